@@ -1,0 +1,143 @@
+//! Plain serde data that job specs carry: description categories, scenario and trace-layout
+//! switches, split choices. Validated by the coordinator, consumed by workers.
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::str::FromStr;
+
+/// The four description categories (LANGUAGE.md §7.2). The authors' code calls `Basic` `base`.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Debug, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DescrCategory {
+    Basic,
+    Spatial,
+    Temporal,
+    SpatioTemporal,
+}
+
+impl DescrCategory {
+    pub const ALL: [DescrCategory; 4] = [
+        DescrCategory::Basic,
+        DescrCategory::Spatial,
+        DescrCategory::Temporal,
+        DescrCategory::SpatioTemporal,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DescrCategory::Basic => "basic",
+            DescrCategory::Spatial => "spatial",
+            DescrCategory::Temporal => "temporal",
+            DescrCategory::SpatioTemporal => "spatio-temporal",
+        }
+    }
+}
+
+impl fmt::Display for DescrCategory {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Which 30 observations a trace holds (ENVIRONMENT.md §9, [INFER]).
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TraceLayout {
+    /// The reset observation plus T − 1 steps; labels after step T − 1 (recommended).
+    #[default]
+    ResetPlusSteps,
+    /// Observations after steps 1..=T; labels after step T.
+    StepsOnly,
+}
+
+/// Which scripted-bot scenario an episode plays (ENVIRONMENT.md §10.1).
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Scenario {
+    Grasp,
+    Grow,
+    Shake,
+}
+
+impl Scenario {
+    pub const ALL: [Scenario; 3] = [Scenario::Grasp, Scenario::Grow, Scenario::Shake];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Scenario::Grasp => "grasp",
+            Scenario::Grow => "grow",
+            Scenario::Shake => "shake",
+        }
+    }
+}
+
+impl FromStr for Scenario {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Scenario::ALL
+            .into_iter()
+            .find(|x| x.name() == s)
+            .ok_or_else(|| format!("unknown scenario `{s}` (expected grasp, grow or shake)"))
+    }
+}
+
+/// The two systematic-split presets (LANGUAGE.md §8.2–§8.3).
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SystematicPreset {
+    /// The authors' code: blue cat / red door / green algae; `bottom most`.
+    #[default]
+    Code,
+    /// The paper's text: red cat / blue door / green cactus; `right of`.
+    Paper,
+}
+
+/// How descriptions are split into train and test.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum SplitSpec {
+    /// 15 % of each category held out, drawn with `seed`.
+    Random { seed: u64 },
+    /// One train set and five systematic test sets.
+    Systematic { preset: SystematicPreset },
+}
+
+/// The seed of the random split when none is given (the authors' seed is unknown).
+pub const DEFAULT_SPLIT_SEED: u64 = 2021;
+
+impl Default for SplitSpec {
+    fn default() -> Self {
+        SplitSpec::Random {
+            seed: DEFAULT_SPLIT_SEED,
+        }
+    }
+}
+
+/// Which word list the vocabulary is built from (LANGUAGE.md §2.2).
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VocabSource {
+    /// The code's full list (D plus `you`, `center`): 53 words, V = 54.
+    #[default]
+    Full,
+    /// The words of D only: 51 words, V = 52.
+    Descriptions,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn split_spec_round_trips_and_rejects_unknown_keys() {
+        let s = SplitSpec::Systematic {
+            preset: SystematicPreset::Paper,
+        };
+        let j = serde_json::to_string(&s).unwrap();
+        assert_eq!(j, r#"{"kind":"systematic","preset":"paper"}"#);
+        assert_eq!(serde_json::from_str::<SplitSpec>(&j).unwrap(), s);
+        assert!(serde_json::from_str::<SplitSpec>(r#"{"kind":"random","seed":1,"x":2}"#).is_err());
+        assert_eq!("grow".parse::<Scenario>().unwrap(), Scenario::Grow);
+        assert!("jump".parse::<Scenario>().unwrap_err().contains("jump"));
+    }
+}

@@ -1,0 +1,135 @@
+//! The `worker` binary end to end: descriptions, golden replay, bot episodes, bad input.
+
+use groundlab_tests::{bin, fixture};
+use std::process::{Command, Stdio};
+
+fn worker(args: &[&str]) -> std::process::Output {
+    Command::new(bin("worker"))
+        .args(args)
+        .output()
+        .expect("run worker")
+}
+
+#[test]
+fn descriptions_tsv_lists_d_sorted() {
+    let out = worker(&["descriptions"]);
+    assert!(out.status.success());
+    let text = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 2672);
+    let sentences: Vec<&str> = lines
+        .iter()
+        .map(|l| l.split_once('\t').unwrap().1)
+        .collect();
+    assert!(
+        sentences.windows(2).all(|w| w[0] < w[1]),
+        "sorted by sentence"
+    );
+    let count = |c: &str| {
+        lines
+            .iter()
+            .filter(|l| l.split('\t').next() == Some(c))
+            .count()
+    };
+    assert_eq!(
+        [
+            count("basic"),
+            count("spatial"),
+            count("temporal"),
+            count("spatio-temporal")
+        ],
+        [152, 156, 648, 1716]
+    );
+    let json = worker(&["descriptions", "--format", "json"]);
+    let v: serde_json::Value = serde_json::from_slice(&json.stdout).unwrap();
+    assert_eq!(v.as_array().unwrap().len(), 2672);
+}
+
+#[test]
+fn replay_reproduces_the_golden_file() {
+    let golden = fixture("golden_traces.jsonl");
+    let out = worker(&["replay", golden.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(&golden).unwrap();
+    let ours: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(ours.len(), 40);
+    for (o, g) in ours.iter().zip(text.lines()) {
+        let g: serde_json::Value = serde_json::from_str(g).unwrap();
+        assert_eq!(o["episode"], g["episode"]);
+        let (os, gs) = (
+            o["steps"].as_array().unwrap(),
+            g["steps"].as_array().unwrap(),
+        );
+        assert_eq!(os.len(), gs.len());
+        for (a, b) in os.iter().zip(gs) {
+            let mut want: Vec<String> = serde_json::from_value(b["true_D"].clone()).unwrap();
+            want.sort();
+            let got: Vec<String> = serde_json::from_value(a["true_D"].clone()).unwrap();
+            assert_eq!(got, want);
+            assert_eq!(a["gripper"].as_f64(), b["gripper"].as_f64());
+        }
+    }
+}
+
+#[test]
+fn replay_reads_stdin_and_rejects_malformed_input_by_line_and_field() {
+    let golden = std::fs::read_to_string(fixture("golden_traces.jsonl")).unwrap();
+    let first = golden.lines().next().unwrap();
+    let bad = first.replacen("\"action\": [", "\"action\": [\"oops\", ", 1);
+    let input = format!("{first}\n{bad}\n");
+    let mut child = Command::new(bin("worker"))
+        .args(["replay", "-"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    use std::io::Write;
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(input.as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("line 2") && err.contains("steps[0].action"),
+        "{err}"
+    );
+    let missing = worker(&["replay", "no/such/file.jsonl"]);
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("no/such/file.jsonl"));
+}
+
+#[test]
+fn episode_is_deterministic_and_draws_an_svg() {
+    let a = worker(&["episode", "--seed", "42", "--scenario", "shake", "--json"]);
+    let b = worker(&["episode", "--seed", "42", "--scenario", "shake", "--json"]);
+    assert!(a.status.success());
+    assert_eq!(a.stdout, b.stdout);
+    let v: serde_json::Value = serde_json::from_slice(&a.stdout).unwrap();
+    assert_eq!(v["scenario"], "shake");
+    assert_eq!(v["frames"].as_array().unwrap().len(), 30);
+    let dir = std::env::temp_dir().join(format!("groundlab-svg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let svg = dir.join("ep.svg");
+    let s = worker(&["episode", "--seed", "7", "--svg", svg.to_str().unwrap()]);
+    assert!(s.status.success());
+    let summary = String::from_utf8(s.stdout).unwrap();
+    assert!(summary.contains("true descriptions at the last step"));
+    let pic = std::fs::read_to_string(&svg).unwrap();
+    assert!(pic.starts_with("<svg") && pic.contains("</svg>"));
+    std::fs::remove_dir_all(&dir).ok();
+    let bad = worker(&["episode", "--seed", "1", "--scenario", "jump"]);
+    assert!(!bad.status.success());
+}

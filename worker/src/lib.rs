@@ -1,0 +1,10 @@
+//! The groundlab worker: the Temporal Playground (environment, scripted bot, language), and
+//! the command-line tools that check the port against the authors' recordings.
+
+pub mod bot;
+pub mod cli;
+pub mod env;
+pub mod grammar;
+pub mod replay;
+pub mod rng;
+pub mod svg;
