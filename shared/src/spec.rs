@@ -141,3 +141,114 @@ mod tests {
         assert!("jump".parse::<Scenario>().unwrap_err().contains("jump"));
     }
 }
+
+/// Everything that changes a generated dataset (issue B). A dataset is a pure function of
+/// this value; its hash names the dataset's cache directory.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DataConfig {
+    /// Seed of the bot episodes (episode i uses stream i).
+    pub seed: u64,
+    /// Observations per trace (T).
+    pub episode_length: usize,
+    pub layout: TraceLayout,
+    /// Relative weights of the grasp, grow and shake scenarios.
+    pub scenario_mix: ScenarioMix,
+    /// Every description of the train and test sets gets at least this many positive traces.
+    pub min_positives: usize,
+    /// Share of the episodes not needed for coverage that are kept anyway (0 = none).
+    pub extra_share: f64,
+    /// Generation fails, naming the uncovered descriptions, past this many episodes.
+    pub max_episodes: usize,
+    pub split: SplitSpec,
+    pub vocab: VocabSource,
+    /// Traces in the new-observation test set (fresh rollouts with another seed).
+    pub obs_test_traces: usize,
+    /// Hard negatives stored per test description (the first ones in trace order).
+    pub hard_negatives_per_description: usize,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        DataConfig {
+            seed: 0,
+            episode_length: 30,
+            layout: TraceLayout::default(),
+            scenario_mix: ScenarioMix::default(),
+            min_positives: 50,
+            extra_share: 0.0,
+            max_episodes: 5_000_000,
+            split: SplitSpec::default(),
+            vocab: VocabSource::default(),
+            obs_test_traces: 20_000,
+            hard_negatives_per_description: 8_000,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioMix {
+    pub grasp: f64,
+    pub grow: f64,
+    pub shake: f64,
+}
+
+impl Default for ScenarioMix {
+    fn default() -> Self {
+        ScenarioMix {
+            grasp: 1.0,
+            grow: 1.0,
+            shake: 1.0,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("data config: `{key}` = {value}: {reason}")]
+pub struct ConfigError {
+    pub key: &'static str,
+    pub value: String,
+    pub reason: &'static str,
+}
+
+impl DataConfig {
+    /// Checks ranges; the error names the key and the value.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let err = |key, value: String, reason| Err(ConfigError { key, value, reason });
+        if self.episode_length < 2 || self.episode_length > 1000 {
+            return err(
+                "episode_length",
+                self.episode_length.to_string(),
+                "must be in 2..=1000",
+            );
+        }
+        let m = self.scenario_mix;
+        for (key, w) in [
+            ("scenario_mix.grasp", m.grasp),
+            ("scenario_mix.grow", m.grow),
+            ("scenario_mix.shake", m.shake),
+        ] {
+            if !(w.is_finite() && w >= 0.0) {
+                return err(key, w.to_string(), "must be a finite weight ≥ 0");
+            }
+        }
+        if m.grasp + m.grow + m.shake <= 0.0 {
+            return err("scenario_mix", format!("{m:?}"), "needs a positive weight");
+        }
+        if self.min_positives == 0 {
+            return err("min_positives", "0".into(), "must be ≥ 1");
+        }
+        if !(0.0..=1.0).contains(&self.extra_share) {
+            return err(
+                "extra_share",
+                self.extra_share.to_string(),
+                "must be in [0, 1]",
+            );
+        }
+        if self.max_episodes == 0 {
+            return err("max_episodes", "0".into(), "must be ≥ 1");
+        }
+        Ok(())
+    }
+}

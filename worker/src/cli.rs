@@ -50,6 +50,11 @@ pub enum Command {
         #[arg(long)]
         steps_only: bool,
     },
+    /// Generate or inspect datasets.
+    Dataset {
+        #[command(subcommand)]
+        command: crate::data_cli::DatasetCommand,
+    },
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
@@ -121,6 +126,7 @@ pub fn run(cli: Cli) -> Result<()> {
             .map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
             tracing::info!(episodes = n, "replayed");
         }
+        Command::Dataset { command } => crate::data_cli::run(command, &mut out)?,
         Command::Episode {
             seed,
             scenario,

@@ -3,6 +3,8 @@
 
 pub mod bot;
 pub mod cli;
+pub mod data;
+pub mod data_cli;
 pub mod env;
 pub mod grammar;
 pub mod replay;
