@@ -252,3 +252,163 @@ impl DataConfig {
         Ok(())
     }
 }
+
+/// The eight architectures (MODELS.md), named as in the authors' code.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Arch {
+    TransformerUt,
+    TransformerUtWa,
+    TransformerSft,
+    TransformerSftWa,
+    TransformerTft,
+    TransformerTftWa,
+    LstmFlat,
+    LstmFactored,
+}
+
+impl Arch {
+    pub const ALL: [Arch; 8] = [
+        Arch::TransformerUt,
+        Arch::TransformerUtWa,
+        Arch::TransformerSft,
+        Arch::TransformerSftWa,
+        Arch::TransformerTft,
+        Arch::TransformerTftWa,
+        Arch::LstmFlat,
+        Arch::LstmFactored,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Arch::TransformerUt => "transformer_ut",
+            Arch::TransformerUtWa => "transformer_ut_wa",
+            Arch::TransformerSft => "transformer_sft",
+            Arch::TransformerSftWa => "transformer_sft_wa",
+            Arch::TransformerTft => "transformer_tft",
+            Arch::TransformerTftWa => "transformer_tft_wa",
+            Arch::LstmFlat => "lstm_flat",
+            Arch::LstmFactored => "lstm_factored",
+        }
+    }
+
+    pub fn is_lstm(self) -> bool {
+        matches!(self, Arch::LstmFlat | Arch::LstmFactored)
+    }
+
+    pub fn word_aggregation(self) -> bool {
+        matches!(
+            self,
+            Arch::TransformerUtWa | Arch::TransformerSftWa | Arch::TransformerTftWa
+        )
+    }
+}
+
+impl fmt::Display for Arch {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Arch {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Arch::ALL
+            .into_iter()
+            .find(|a| a.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Arch::ALL.iter().map(|a| a.name()).collect();
+                format!(
+                    "unknown architecture `{s}` (expected one of {})",
+                    names.join(", ")
+                )
+            })
+    }
+}
+
+/// The spatial-first Transformer as coded (the default) or as the paper describes it.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SftVariant {
+    #[default]
+    Coded,
+    Paper,
+}
+
+/// What builds one model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    pub arch: Arch,
+    pub hidden: usize,
+    pub layers: usize,
+    /// Transformers only; must divide `hidden`.
+    #[serde(default = "default_heads")]
+    pub heads: usize,
+    #[serde(default = "default_dropout")]
+    pub dropout: f64,
+    #[serde(default)]
+    pub sft_variant: SftVariant,
+    /// One-hot width V (54 for the full vocabulary).
+    #[serde(default = "default_vocab")]
+    pub vocab_size: usize,
+}
+
+fn default_heads() -> usize {
+    8
+}
+fn default_dropout() -> f64 {
+    0.1
+}
+fn default_vocab() -> usize {
+    54
+}
+
+impl ModelConfig {
+    pub fn new(arch: Arch, hidden: usize, layers: usize, heads: usize) -> ModelConfig {
+        ModelConfig {
+            arch,
+            hidden,
+            layers,
+            heads,
+            dropout: 0.1,
+            sft_variant: SftVariant::Coded,
+            vocab_size: 54,
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let err = |key, value: String, reason| Err(ConfigError { key, value, reason });
+        if self.hidden == 0 || self.hidden % 2 != 0 {
+            return err("hidden", self.hidden.to_string(), "must be even and > 0");
+        }
+        if self.layers == 0 {
+            return err("layers", "0".into(), "must be ≥ 1");
+        }
+        if !self.arch.is_lstm() && (self.heads == 0 || self.hidden % self.heads != 0) {
+            return err("heads", self.heads.to_string(), "must divide hidden");
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return err("dropout", self.dropout.to_string(), "must be in [0, 1)");
+        }
+        if self.vocab_size < 2 {
+            return err("vocab_size", self.vocab_size.to_string(), "must be ≥ 2");
+        }
+        Ok(())
+    }
+
+    /// Trainable parameters by the closed forms of MODELS.md §8.
+    pub fn parameter_count(&self) -> usize {
+        let (h, l, v) = (self.hidden, self.layers, self.vocab_size);
+        let tf = l * (6 * h * h + 10 * h) + 2 * h;
+        let base = 5 * h * h + (v + 54) * h + 1;
+        let lstm = |i: usize| 4 * h * (i + h) + 8 * h + (l - 1) * (8 * h * h + 8 * h);
+        match self.arch {
+            Arch::TransformerUt => base + tf,
+            Arch::TransformerUtWa | Arch::TransformerSft | Arch::TransformerTft => base + 2 * tf,
+            Arch::TransformerSftWa | Arch::TransformerTftWa => base + 3 * tf,
+            Arch::LstmFlat => lstm(v) + lstm(120) + 2 * h * h + 2 * h + 1,
+            Arch::LstmFactored => 44 * h + lstm(v) + lstm(h) + 5 * h * h + 2 * h + 1,
+        }
+    }
+}

@@ -133,3 +133,95 @@ fn episode_is_deterministic_and_draws_an_svg() {
     let bad = worker(&["episode", "--seed", "1", "--scenario", "jump"]);
     assert!(!bad.status.success());
 }
+
+#[test]
+fn forward_reproduces_a_parity_fixture_and_refuses_mismatches() {
+    let fx = fixture("parity/transformer_tft.safetensors");
+    let dir = std::env::temp_dir().join(format!("groundlab-fwd-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("out.safetensors");
+    let f = fx.to_str().unwrap();
+    let args = |h: &str, arch: &str| -> Vec<String> {
+        [
+            "forward",
+            "--arch",
+            arch,
+            "--hidden",
+            h,
+            "--layers",
+            "2",
+            "--heads",
+            "4",
+            "--weights",
+            f,
+            "--inputs",
+            f,
+            "--out",
+            out.to_str().unwrap(),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let ok = Command::new(bin("worker"))
+        .args(args("32", "transformer_tft"))
+        .output()
+        .unwrap();
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let py = format!(
+        "from safetensors.numpy import load_file\nimport numpy as np\na=load_file({:?})['output.prob']\nb=load_file({:?})['output.prob']\nassert np.abs(a-b).max() <= 1e-5, np.abs(a-b).max()\n",
+        out.to_str().unwrap(), f
+    );
+    if Command::new("python3")
+        .args(["-c", "import safetensors.numpy"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false)
+    {
+        let r = Command::new("python3").args(["-c", &py]).output().unwrap();
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    } else {
+        eprintln!("SKIPPED the numeric comparison: python3 with safetensors is not installed");
+        assert!(std::fs::metadata(&out).unwrap().len() > 0);
+    }
+    let wrong = Command::new(bin("worker"))
+        .args(args("64", "transformer_tft"))
+        .output()
+        .unwrap();
+    assert!(!wrong.status.success());
+    assert!(String::from_utf8_lossy(&wrong.stderr).contains("shape"));
+    let arch = Command::new(bin("worker"))
+        .args(args("32", "transformer_ut"))
+        .output()
+        .unwrap();
+    assert!(!arch.status.success());
+    let err = String::from_utf8_lossy(&arch.stderr);
+    assert!(
+        err.contains("transformer_tft.safetensors")
+            && (err.contains("unexpected") || err.contains("lack")),
+        "{err}"
+    );
+    let bad = Command::new(bin("worker"))
+        .args(args("32", "transformer_xyz"))
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown architecture"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn models_lists_parameter_counts() {
+    let out = worker(&["models", "--hidden", "256", "--layers", "4", "--heads", "8"]);
+    assert!(out.status.success());
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        text.lines()
+            .any(|l| l.starts_with("transformer_ut ") && l.trim_end().ends_with("1938945")),
+        "{text}"
+    );
+    assert_eq!(text.lines().count(), 9);
+}

@@ -50,6 +50,10 @@ pub enum Command {
         #[arg(long)]
         steps_only: bool,
     },
+    /// Run a model's eval-mode forward on inputs from a safetensors file.
+    Forward(crate::model_cli::ForwardArgs),
+    /// List each architecture with its parameter count.
+    Models(crate::model_cli::ModelsArgs),
     /// Generate or inspect datasets.
     Dataset {
         #[command(subcommand)]
@@ -127,6 +131,8 @@ pub fn run(cli: Cli) -> Result<()> {
             tracing::info!(episodes = n, "replayed");
         }
         Command::Dataset { command } => crate::data_cli::run(command, &mut out)?,
+        Command::Forward(args) => crate::model_cli::forward(args, &mut out)?,
+        Command::Models(args) => crate::model_cli::models(args, &mut out)?,
         Command::Episode {
             seed,
             scenario,

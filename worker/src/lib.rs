@@ -7,6 +7,8 @@ pub mod data;
 pub mod data_cli;
 pub mod env;
 pub mod grammar;
+pub mod model_cli;
+pub mod models;
 pub mod replay;
 pub mod rng;
 pub mod svg;

@@ -130,7 +130,7 @@ fn write_tensors(
         .collect();
     let mut meta = std::collections::HashMap::new();
     meta.insert("format_version".to_string(), FORMAT_VERSION.to_string());
-    let bytes = safetensors::serialize(views, &Some(meta))
+    let bytes = safetensors::serialize(views, Some(meta))
         .map_err(|e| invalid(path, format!("cannot serialize: {e}")))?;
     std::fs::write(path, &bytes).map_err(io(path))?;
     Ok(FileInfo {

@@ -1,0 +1,120 @@
+//! The eight truth-function models (MODELS.md), weight-compatible with the authors' PyTorch
+//! classes: parameters carry the PyTorch `state_dict` names, so a safetensors file written by
+//! PyTorch loads as is and ours loads in PyTorch.
+
+pub mod lstm;
+pub mod nn;
+pub mod params;
+pub mod transformer;
+
+use candle_core::{Device, Result, Tensor};
+use candle_nn::VarMap;
+use groundlab_shared::spec::ModelConfig;
+pub use nn::Mode;
+pub use params::WeightsError;
+use std::collections::HashMap;
+use std::path::Path;
+
+pub enum Net {
+    Transformer(Box<transformer::Transformer>),
+    Lstm(lstm::LstmModel),
+}
+
+/// A model and its parameters.
+pub struct Model {
+    pub cfg: ModelConfig,
+    pub net: Net,
+    pub varmap: VarMap,
+}
+
+impl Model {
+    /// Builds a model with parameters initialised as PyTorch does, from our seeded generator.
+    pub fn new(cfg: &ModelConfig, seed: u64, device: &Device) -> Result<Model> {
+        cfg.validate()
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let (vb, varmap) = params::seeded_builder(seed, nn::DTYPE, device);
+        let net = if cfg.arch.is_lstm() {
+            Net::Lstm(lstm::LstmModel::new(cfg, vb)?)
+        } else {
+            Net::Transformer(Box::new(transformer::Transformer::new(cfg, vb)?))
+        };
+        Ok(Model {
+            cfg: cfg.clone(),
+            net,
+            varmap,
+        })
+    }
+
+    /// `objs [B,T,3,39]`, `body [B,T,1,3]`, `descr [B,8,V]` → `prob [B,1]`.
+    pub fn forward(
+        &self,
+        objs: &Tensor,
+        body: &Tensor,
+        descr: &Tensor,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
+        match &self.net {
+            Net::Transformer(t) => t.forward(objs, body, descr, mode),
+            Net::Lstm(l) => l.forward(objs, body, descr),
+        }
+    }
+
+    pub fn parameter_count(&self) -> usize {
+        self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
+    }
+
+    /// Loads weights by their PyTorch names (strict: every parameter, every weight).
+    pub fn load_tensors(
+        &self,
+        tensors: &HashMap<String, Tensor>,
+    ) -> std::result::Result<(), WeightsError> {
+        params::load_into(&self.varmap, tensors)
+    }
+
+    pub fn load_file(&self, path: &Path) -> anyhow::Result<()> {
+        let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        self.load_tensors(&tensors)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    }
+
+    /// Weights by name, with the `pe.pe` buffer for Transformers, as PyTorch's state_dict.
+    pub fn state_dict(&self) -> Result<HashMap<String, Tensor>> {
+        let mut m: HashMap<String, Tensor> = params::named(&self.varmap)
+            .into_iter()
+            .map(|(k, v)| (k, v.as_tensor().clone()))
+            .collect();
+        if let Net::Transformer(t) = &self.net {
+            m.insert("pe.pe".into(), t.pe_buffer()?);
+        }
+        Ok(m)
+    }
+}
+
+/// The loss of EXPERIMENTS.md §4: mean of −[y log(p + 1e-7) + (1 − y) log(1 − p + 1e-7)].
+pub fn bce_loss(prob: &Tensor, labels: &Tensor) -> Result<Tensor> {
+    let p = prob.flatten_all()?;
+    let y = labels.flatten_all()?.to_dtype(p.dtype())?;
+    let pos = (y.clone() * (p.clone() + 1e-7)?.log()?)?;
+    let neg = ((1.0 - y)? * ((1.0 - p)? + 1e-7)?.log()?)?;
+    (pos + neg)?.mean_all()?.neg()
+}
+
+/// `cpu` or `cuda:N` (the latter needs the `cuda` feature).
+pub fn device(spec: &str) -> anyhow::Result<Device> {
+    if spec == "cpu" {
+        return Ok(Device::Cpu);
+    }
+    if let Some(n) = spec.strip_prefix("cuda:") {
+        let n: usize = n
+            .parse()
+            .map_err(|_| anyhow::anyhow!("bad device `{spec}`: expected cuda:N"))?;
+        if !cfg!(feature = "cuda") {
+            anyhow::bail!(
+                "device `{spec}` needs a build with `--features cuda` (this one is CPU-only)"
+            );
+        }
+        return Ok(Device::new_cuda(n)?);
+    }
+    anyhow::bail!("bad device `{spec}`: expected cpu or cuda:N")
+}

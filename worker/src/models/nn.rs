@@ -1,0 +1,315 @@
+//! Building blocks with gradients that are really there: linear layers, the MLP, LayerNorm,
+//! softmax, dropout with seeded masks, multi-head self-attention, the post-norm encoder
+//! stack and the sinusoidal table. Only differentiable candle ops are used (candle's fused
+//! `softmax_last_dim`, `layer_norm` and `sdpa` have no backward pass).
+
+use crate::rng::Seeded;
+use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+/// Train mode carries the generator of the dropout masks; eval mode draws none.
+pub enum Mode<'a> {
+    Eval,
+    Train(&'a mut Seeded),
+}
+
+impl Mode<'_> {
+    pub fn is_train(&self) -> bool {
+        matches!(self, Mode::Train(_))
+    }
+}
+
+/// Inverted dropout with a mask drawn from our generator.
+pub fn dropout(xs: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
+    let Mode::Train(rng) = mode else {
+        return Ok(xs.clone());
+    };
+    if p <= 0.0 {
+        return Ok(xs.clone());
+    }
+    let n = xs.elem_count();
+    let keep = (1.0 - p) as f32;
+    let scale = 1.0 / keep;
+    // 32-bit uniforms, two per ChaCha word.
+    let threshold = (keep as f64 * 4294967296.0) as u64;
+    let mut mask = Vec::with_capacity(n);
+    while mask.len() < n {
+        let w = rng.next_u64();
+        for u in [w & 0xFFFF_FFFF, w >> 32] {
+            if mask.len() < n {
+                mask.push(if u < threshold { scale } else { 0.0 });
+            }
+        }
+    }
+    let mask = Tensor::from_vec(mask, xs.shape(), xs.device())?.to_dtype(xs.dtype())?;
+    xs * mask
+}
+
+/// `y = x Wᵀ + b` over the last axis, as one GEMM.
+#[derive(Clone, Debug)]
+pub struct Linear {
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+/// PyTorch's default `nn.Linear` bound, 1/√fan_in, for weight and bias.
+pub fn default_bound(fan_in: usize) -> f64 {
+    1.0 / (fan_in as f64).sqrt()
+}
+
+fn uniform(b: f64) -> Init {
+    Init::Uniform { lo: -b, up: b }
+}
+
+impl Linear {
+    /// `weight_bound` / `bias` as PyTorch initialises the layer (see MODELS.md §2).
+    pub fn new(
+        vb: VarBuilder,
+        d_in: usize,
+        d_out: usize,
+        weight_init: Init,
+        bias_init: Init,
+    ) -> Result<Linear> {
+        let weight = vb.get_with_hints((d_out, d_in), "weight", weight_init)?;
+        let bias = vb.get_with_hints(d_out, "bias", bias_init)?;
+        Ok(Linear {
+            weight,
+            bias: Some(bias),
+        })
+    }
+
+    /// `nn.Linear` with PyTorch's default init.
+    pub fn torch_default(vb: VarBuilder, d_in: usize, d_out: usize) -> Result<Linear> {
+        let b = default_bound(d_in);
+        Linear::new(vb, d_in, d_out, uniform(b), uniform(b))
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let dims = xs.dims().to_vec();
+        let d_in = *dims.last().expect("rank ≥ 1");
+        let m = xs.elem_count() / d_in;
+        let y = xs.reshape((m, d_in))?.matmul(&self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out = dims;
+        *out.last_mut().expect("rank ≥ 1") = self.weight.dim(0)?;
+        y.reshape(out)
+    }
+}
+
+/// `Linear → ReLU → Linear` (the code's `Feedforward`), kaiming-uniform weights, zero biases.
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    l0: Linear,
+    l1: Linear,
+}
+
+impl Mlp {
+    pub fn new(vb: VarBuilder, d_in: usize, d_hidden: usize, d_out: usize) -> Result<Mlp> {
+        let vb = vb.pp("fc_layers");
+        let kaiming = |fan_in: usize| uniform((6.0 / fan_in as f64).sqrt());
+        Ok(Mlp {
+            l0: Linear::new(vb.pp("0"), d_in, d_hidden, kaiming(d_in), Init::Const(0.0))?,
+            l1: Linear::new(
+                vb.pp("1"),
+                d_hidden,
+                d_out,
+                kaiming(d_hidden),
+                Init::Const(0.0),
+            )?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        self.l1.forward(&self.l0.forward(xs)?.relu()?)
+    }
+}
+
+/// LayerNorm over the last axis (eps 1e-5), from differentiable primitives.
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    pub fn new(vb: VarBuilder, h: usize) -> Result<LayerNorm> {
+        Ok(LayerNorm {
+            weight: vb.get_with_hints(h, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(h, "bias", Init::Const(0.0))?,
+        })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let mean = xs.mean_keepdim(D::Minus1)?;
+        let xc = xs.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        let y = xc.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
+        y.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+    }
+}
+
+/// Softmax over the last axis; the max shift is a constant (detached).
+pub fn softmax_last(xs: &Tensor) -> Result<Tensor> {
+    let max = xs.max_keepdim(D::Minus1)?.detach();
+    let e = xs.broadcast_sub(&max)?.exp()?;
+    let s = e.sum_keepdim(D::Minus1)?;
+    e.broadcast_div(&s)
+}
+
+pub fn sigmoid(xs: &Tensor) -> Result<Tensor> {
+    (xs.neg()?.exp()? + 1.0)?.recip()
+}
+
+/// Multi-head self-attention with a packed `[3h, h]` input projection, no masks.
+#[derive(Clone, Debug)]
+struct SelfAttention {
+    in_proj_weight: Tensor,
+    in_proj_bias: Tensor,
+    out_proj: Linear,
+    heads: usize,
+    dropout: f64,
+}
+
+impl SelfAttention {
+    fn new(vb: VarBuilder, h: usize, heads: usize, dropout: f64) -> Result<SelfAttention> {
+        let xavier = uniform((6.0 / (h + 3 * h) as f64).sqrt());
+        Ok(SelfAttention {
+            in_proj_weight: vb.get_with_hints((3 * h, h), "in_proj_weight", xavier)?,
+            in_proj_bias: vb.get_with_hints(3 * h, "in_proj_bias", Init::Const(0.0))?,
+            out_proj: Linear::new(
+                vb.pp("out_proj"),
+                h,
+                h,
+                uniform(default_bound(h)),
+                Init::Const(0.0),
+            )?,
+            heads,
+            dropout,
+        })
+    }
+
+    /// `xs`: `[n_seq, seq_len, h]`.
+    fn forward(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let (n, l, h) = xs.dims3()?;
+        let dh = h / self.heads;
+        let qkv = Linear {
+            weight: self.in_proj_weight.clone(),
+            bias: Some(self.in_proj_bias.clone()),
+        }
+        .forward(xs)?;
+        let split = |k: usize| -> Result<Tensor> {
+            qkv.narrow(2, k * h, h)?
+                .reshape((n, l, self.heads, dh))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let (q, k, v) = (split(0)?, split(1)?, split(2)?);
+        let scores = (q.matmul(&k.t()?)? * (1.0 / (dh as f64).sqrt()))?;
+        let p = dropout(&softmax_last(&scores)?, self.dropout, mode)?;
+        let o = p.matmul(&v)?.transpose(1, 2)?.reshape((n, l, h))?;
+        self.out_proj.forward(&o)
+    }
+}
+
+/// Post-norm encoder layer, ReLU feed-forward of width h, four dropouts.
+#[derive(Clone, Debug)]
+struct EncoderLayer {
+    attn: SelfAttention,
+    linear1: Linear,
+    linear2: Linear,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+    dropout: f64,
+}
+
+impl EncoderLayer {
+    fn new(vb: VarBuilder, h: usize, heads: usize, dropout: f64) -> Result<EncoderLayer> {
+        Ok(EncoderLayer {
+            attn: SelfAttention::new(vb.pp("self_attn"), h, heads, dropout)?,
+            linear1: Linear::torch_default(vb.pp("linear1"), h, h)?,
+            linear2: Linear::torch_default(vb.pp("linear2"), h, h)?,
+            norm1: LayerNorm::new(vb.pp("norm1"), h)?,
+            norm2: LayerNorm::new(vb.pp("norm2"), h)?,
+            dropout,
+        })
+    }
+
+    fn forward(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let a = dropout(&self.attn.forward(xs, mode)?, self.dropout, mode)?;
+        let x = self.norm1.forward(&(xs + a)?)?;
+        let f = dropout(&self.linear1.forward(&x)?.relu()?, self.dropout, mode)?;
+        let f = dropout(&self.linear2.forward(&f)?, self.dropout, mode)?;
+        self.norm2.forward(&(x + f)?)
+    }
+}
+
+/// `TF(h, H, L)`: L encoder layers and a final LayerNorm, under `<name>.tfm.*`.
+#[derive(Clone, Debug)]
+pub struct Stack {
+    layers: Vec<EncoderLayer>,
+    norm: LayerNorm,
+}
+
+impl Stack {
+    pub fn new(
+        vb: VarBuilder,
+        h: usize,
+        heads: usize,
+        layers: usize,
+        dropout: f64,
+    ) -> Result<Stack> {
+        let vb = vb.pp("tfm");
+        let ls = (0..layers)
+            .map(|k| EncoderLayer::new(vb.pp("layers").pp(k), h, heads, dropout))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Stack {
+            layers: ls,
+            norm: LayerNorm::new(vb.pp("norm"), h)?,
+        })
+    }
+
+    /// `xs`: `[n_seq, seq_len, h]` → same shape.
+    pub fn forward(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let mut x = xs.clone();
+        for l in &self.layers {
+            x = l.forward(&x, mode)?;
+        }
+        self.norm.forward(&x)
+    }
+
+    /// The output at the last position: `[n_seq, h]`.
+    pub fn reduce(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let y = self.forward(xs, mode)?;
+        let l = y.dim(1)?;
+        y.narrow(1, l - 1, 1)?.squeeze(1)
+    }
+}
+
+/// The sinusoidal table `[len, h]` in f32, as PyTorch computes it.
+pub fn positional_table(len: usize, h: usize, device: &Device) -> Result<Tensor> {
+    let mut pe = vec![0f32; len * h];
+    let c = -(10000f64.ln()) / h as f64;
+    for p in 0..len {
+        for k in (0..h).step_by(2) {
+            let freq = ((k as f32) * c as f32).exp();
+            let a = p as f32 * freq;
+            pe[p * h + k] = a.sin();
+            if k + 1 < h {
+                pe[p * h + k + 1] = a.cos();
+            }
+        }
+    }
+    Tensor::from_vec(pe, (len, h), device)
+}
+
+/// The dtype every model computes in.
+pub const DTYPE: DType = DType::F32;

@@ -1,0 +1,209 @@
+//! The six Transformer truth functions (MODELS.md §2–§5): the unstructured Transformer (UT),
+//! the spatial-first (SFT, as coded or as in the paper) and the temporal-first (TFT), each
+//! with or without word aggregation (WA).
+//!
+//! Key characteristics, as the authors coded them: two-layer input encoders; sinusoidal
+//! positions along time for traces and along word index for words, each followed by
+//! dropout; a 2-d modality flag and one shared `Linear(h+2 → h)`; a single zero-initialised
+//! query shared by every reduce and read out at the last position; post-norm encoder layers
+//! with a feed-forward of width h and a final LayerNorm; no masks; a sigmoid head.
+//!
+//! Internally every sequence is batch-first (`[n_seq, len, h]`); the token orders are those
+//! of the reference, so results differ from PyTorch only by float rounding.
+
+use super::nn::{dropout, positional_table, sigmoid, Linear, Mlp, Mode, Stack};
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+use groundlab_shared::spec::{Arch, ModelConfig, SftVariant};
+
+const OBJ: usize = 39;
+const BODY: usize = 3;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Kind {
+    Ut,
+    Sft(SftVariant),
+    Tft,
+}
+
+pub struct Transformer {
+    kind: Kind,
+    h: usize,
+    dropout: f64,
+    fc_cast_obj: Mlp,
+    fc_cast_body: Mlp,
+    fc_cast_words: Mlp,
+    query: Tensor,
+    dim_adjust_proj: Linear,
+    fc_out: Mlp,
+    /// UT: `transformer`; SFT/TFT: (`spatial_transformer`, `temporal_transformer`).
+    main: Option<Stack>,
+    spatial: Option<Stack>,
+    temporal: Option<Stack>,
+    word: Option<Stack>,
+    pe: Tensor,
+}
+
+impl Transformer {
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Transformer> {
+        let (h, l, heads, p) = (cfg.hidden, cfg.layers, cfg.heads, cfg.dropout);
+        let kind = match cfg.arch {
+            Arch::TransformerUt | Arch::TransformerUtWa => Kind::Ut,
+            Arch::TransformerSft | Arch::TransformerSftWa => Kind::Sft(cfg.sft_variant),
+            Arch::TransformerTft | Arch::TransformerTftWa => Kind::Tft,
+            a => candle_core::bail!("{a} is not a Transformer"),
+        };
+        let stack = |name: &str| Stack::new(vb.pp(name), h, heads, l, p);
+        let (main, spatial, temporal) = match kind {
+            Kind::Ut => (Some(stack("transformer")?), None, None),
+            _ => (
+                None,
+                Some(stack("spatial_transformer")?),
+                Some(stack("temporal_transformer")?),
+            ),
+        };
+        Ok(Transformer {
+            kind,
+            h,
+            dropout: p,
+            fc_cast_obj: Mlp::new(vb.pp("fc_cast_obj"), OBJ, h, h)?,
+            fc_cast_body: Mlp::new(vb.pp("fc_cast_body"), BODY, h, h)?,
+            fc_cast_words: Mlp::new(vb.pp("fc_cast_words"), cfg.vocab_size, h, h)?,
+            query: vb.get_with_hints(h, "query", Init::Const(0.0))?,
+            dim_adjust_proj: Linear::torch_default(vb.pp("dim_adjust_proj"), h + 2, h)?,
+            fc_out: Mlp::new(vb.pp("fc_out"), h, h, 1)?,
+            main,
+            spatial,
+            temporal,
+            word: if cfg.arch.word_aggregation() {
+                Some(stack("word_transformer")?)
+            } else {
+                None
+            },
+            pe: positional_table(1024, h, vb.device())?,
+        })
+    }
+
+    /// The positional-encoding buffer as PyTorch saves it (`pe.pe`, `[5000, 1, h]`).
+    pub fn pe_buffer(&self) -> Result<Tensor> {
+        positional_table(5000, self.h, self.pe.device())?.unsqueeze(1)
+    }
+
+    /// Appends the modality flag and applies the shared projection (h + 2 → h).
+    fn tag(&self, xs: &Tensor, sensory: bool) -> Result<Tensor> {
+        let mut shape = xs.dims().to_vec();
+        *shape.last_mut().expect("rank") = 2;
+        let flag = Tensor::new(
+            if sensory { &[1f32, 0.0] } else { &[0f32, 1.0] },
+            xs.device(),
+        )?
+        .to_dtype(xs.dtype())?
+        .broadcast_as(shape)?;
+        self.dim_adjust_proj
+            .forward(&Tensor::cat(&[xs, &flag], xs.rank() - 1)?)
+    }
+
+    /// The query broadcast to `[n, 1, h]`.
+    fn q(&self, n: usize) -> Result<Tensor> {
+        self.query
+            .reshape((1, 1, self.h))?
+            .broadcast_as((n, 1, self.h))
+    }
+
+    /// `objs [B,T,N,39]`, `body [B,T,1,3]`, `descr [B,S,V]` → `prob [B,1]`.
+    pub fn forward(
+        &self,
+        objs: &Tensor,
+        body: &Tensor,
+        descr: &Tensor,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
+        let (b, t, n, _) = objs.dims4()?;
+        let s = descr.dim(1)?;
+        let h = self.h;
+        let pe_t = self.pe.narrow(0, 0, t)?;
+        let o = self
+            .fc_cast_obj
+            .forward(objs)?
+            .broadcast_add(&pe_t.reshape((1, t, 1, h))?)?;
+        let o = self.tag(&dropout(&o, self.dropout, mode)?, true)?; // [B,T,N,h]
+        let bd = self
+            .fc_cast_body
+            .forward(body)?
+            .broadcast_add(&pe_t.reshape((1, t, 1, h))?)?;
+        let bd = self.tag(&dropout(&bd, self.dropout, mode)?, true)?; // [B,T,1,h]
+        let w = self
+            .fc_cast_words
+            .forward(descr)?
+            .broadcast_add(&self.pe.narrow(0, 0, s)?.unsqueeze(0)?)?;
+        let mut w = self.tag(&dropout(&w, self.dropout, mode)?, false)?; // [B,S,h]
+        if let Some(wt) = &self.word {
+            w = wt
+                .reduce(&Tensor::cat(&[&w, &self.q(b)?], 1)?, mode)?
+                .unsqueeze(1)?; // [B,1,h]
+        }
+        let s = w.dim(1)?;
+        let out = match self.kind {
+            Kind::Ut => {
+                let z = Tensor::cat(
+                    &[
+                        &o.reshape((b, t * n, h))?,
+                        &bd.reshape((b, t, h))?,
+                        &w,
+                        &self.q(b)?,
+                    ],
+                    1,
+                )?;
+                self.main.as_ref().expect("UT stack").reduce(&z, mode)?
+            }
+            Kind::Tft => {
+                let e = n + 1;
+                let x = Tensor::cat(&[&o, &bd], 2)?
+                    .permute((0, 2, 1, 3))?
+                    .reshape((b * e, t, h))?;
+                let wb = w
+                    .unsqueeze(1)?
+                    .broadcast_as((b, e, s, h))?
+                    .reshape((b * e, s, h))?;
+                let y1 = Tensor::cat(&[&x, &wb, &self.q(b * e)?], 1)?;
+                let st = self
+                    .temporal
+                    .as_ref()
+                    .expect("stage 1")
+                    .reduce(&y1, mode)?
+                    .reshape((b, e, h))?;
+                self.spatial
+                    .as_ref()
+                    .expect("stage 2")
+                    .reduce(&Tensor::cat(&[&st, &self.q(b)?], 1)?, mode)?
+            }
+            Kind::Sft(variant) => {
+                let k = n + 1 + s + 1;
+                let wb = w.unsqueeze(1)?.broadcast_as((b, t, s, h))?;
+                let qb = self
+                    .query
+                    .reshape((1, 1, 1, h))?
+                    .broadcast_as((b, t, 1, h))?;
+                let y1 = Tensor::cat(&[&o, &bd, &wb, &qb], 2)?; // [B,T,K,h]
+                let stage1 = self.spatial.as_ref().expect("stage 1");
+                let st = match variant {
+                    // As coded: the transpose is discarded, so stage 1 attends over time for
+                    // each token and is read at the last time step.
+                    SftVariant::Coded => {
+                        let seqs = y1.permute((0, 2, 1, 3))?.reshape((b * k, t, h))?;
+                        stage1.reduce(&seqs, mode)?.reshape((b, k, h))?
+                    }
+                    // As in the paper: attend across tokens within each time step, read the query.
+                    SftVariant::Paper => stage1
+                        .reduce(&y1.reshape((b * t, k, h))?, mode)?
+                        .reshape((b, t, h))?,
+                };
+                self.temporal
+                    .as_ref()
+                    .expect("stage 2")
+                    .reduce(&Tensor::cat(&[&st, &self.q(b)?], 1)?, mode)?
+            }
+        };
+        sigmoid(&self.fc_out.forward(&out)?)
+    }
+}
