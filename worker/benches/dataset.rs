@@ -3,6 +3,9 @@
 //!
 //! `cargo bench -p groundlab-worker --bench dataset [-- MIN_POSITIVES]`
 
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use groundlab_shared::spec::DataConfig;
 use groundlab_worker::data::{generate, store, Batch, Dataset, Sampler};
 use groundlab_worker::grammar::Vocab;

@@ -3,6 +3,9 @@
 //!
 //! `cargo bench -p groundlab-worker --bench episodes [-- N]` (N episodes per row; default 20000).
 
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use groundlab_shared::spec::Scenario;
 use groundlab_worker::bot::{play, BotConfig};
 use groundlab_worker::env::World;

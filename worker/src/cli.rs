@@ -54,6 +54,8 @@ pub enum Command {
     Forward(crate::model_cli::ForwardArgs),
     /// List each architecture with its parameter count.
     Models(crate::model_cli::ModelsArgs),
+    /// Train one model (one run of a sweep).
+    Train(crate::train_cli::TrainArgs),
     /// Generate or inspect datasets.
     Dataset {
         #[command(subcommand)]
@@ -132,6 +134,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Dataset { command } => crate::data_cli::run(command, &mut out)?,
         Command::Forward(args) => crate::model_cli::forward(args, &mut out)?,
+        Command::Train(args) => crate::train_cli::run(args, &mut out)?,
         Command::Models(args) => crate::model_cli::models(args, &mut out)?,
         Command::Episode {
             seed,

@@ -12,3 +12,5 @@ pub mod models;
 pub mod replay;
 pub mod rng;
 pub mod svg;
+pub mod train;
+pub mod train_cli;

@@ -1,6 +1,11 @@
 use clap::Parser;
 use std::process::ExitCode;
 
+// Training allocates and frees large tensors every step; mimalloc keeps that memory mapped
+// instead of returning it to the kernel and faulting it back in.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(

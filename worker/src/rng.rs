@@ -32,7 +32,31 @@ pub trait Source {
 #[derive(Clone, Debug)]
 pub struct Seeded(ChaCha8Rng);
 
+/// The exact position of a [`Seeded`] generator, for checkpoints.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RngState {
+    pub seed: [u8; 32],
+    pub stream: u64,
+    /// The word position (a u128), in decimal.
+    pub word_pos: String,
+}
+
 impl Seeded {
+    pub fn state(&self) -> RngState {
+        RngState {
+            seed: self.0.get_seed(),
+            stream: self.0.get_stream(),
+            word_pos: self.0.get_word_pos().to_string(),
+        }
+    }
+
+    pub fn from_state(s: &RngState) -> Option<Self> {
+        let mut rng = ChaCha8Rng::from_seed(s.seed);
+        rng.set_stream(s.stream);
+        rng.set_word_pos(s.word_pos.parse().ok()?);
+        Some(Seeded(rng))
+    }
+
     pub fn new(seed: u64, stream: u64) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(stream);
@@ -117,6 +141,18 @@ mod tests {
         let mut t = Seeded::new(7, 1);
         assert_ne!(a[0], t.uniform());
         assert!(a.iter().all(|&u| (0.0..1.0).contains(&u)));
+    }
+
+    #[test]
+    fn state_round_trips_mid_stream() {
+        let mut a = Seeded::new(3, 4);
+        for _ in 0..13 {
+            a.uniform();
+        }
+        let mut b = Seeded::from_state(&a.state()).unwrap();
+        for _ in 0..50 {
+            assert_eq!(a.uniform(), b.uniform());
+        }
     }
 
     #[test]

@@ -183,7 +183,11 @@ pub fn save(cache: &Path, cfg: &DataConfig, g: &Generated) -> Result<PathBuf, St
         return Ok(dir);
     }
     std::fs::create_dir_all(cache).map_err(io(cache))?;
-    let tmp = cache.join(format!(".tmp-{hash}-{}", std::process::id()));
+    // Unique per call: concurrent writers of one dataset (threads of one process included)
+    // each build their own copy, and the first rename wins.
+    static SEQ: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let seq = SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = cache.join(format!(".tmp-{hash}-{}-{seq}", std::process::id()));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }

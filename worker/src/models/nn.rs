@@ -157,12 +157,62 @@ impl Module for LayerNorm {
     }
 }
 
-/// Softmax over the last axis; the max shift is a constant (detached).
+/// Softmax over the last axis. On the CPU a fused op that keeps only its output (one
+/// tensor instead of four for backprop) and whose backward, `dx = y ⊙ (dy − Σ dy ⊙ y)`, is
+/// written with differentiable tensor ops; elsewhere the same function from primitives.
 pub fn softmax_last(xs: &Tensor) -> Result<Tensor> {
+    if xs.device().is_cpu() && xs.dtype() == DType::F32 {
+        return xs.contiguous()?.apply_op1(SoftmaxLast);
+    }
     let max = xs.max_keepdim(D::Minus1)?.detach();
     let e = xs.broadcast_sub(&max)?.exp()?;
     let s = e.sum_keepdim(D::Minus1)?;
     e.broadcast_div(&s)
+}
+
+struct SoftmaxLast;
+
+impl candle_core::CustomOp1 for SoftmaxLast {
+    fn name(&self) -> &'static str {
+        "groundlab-softmax-last"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let candle_core::CpuStorage::F32(data) = storage else {
+            candle_core::bail!("softmax: f32 only");
+        };
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("softmax: contiguous input only".into()))?;
+        let src = &data[start..end];
+        let n = *layout.dims().last().expect("rank ≥ 1");
+        let mut out = vec![0f32; src.len()];
+        out.par_chunks_mut(n * 64)
+            .zip(src.par_chunks(n * 64))
+            .for_each(|(o, x)| {
+                for (orow, xrow) in o.chunks_mut(n).zip(x.chunks(n)) {
+                    let max = xrow.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    let mut sum = 0f32;
+                    for (y, &v) in orow.iter_mut().zip(xrow) {
+                        *y = (v - max).exp();
+                        sum += *y;
+                    }
+                    let inv = 1.0 / sum;
+                    orow.iter_mut().for_each(|y| *y *= inv);
+                }
+            });
+        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        let dot = (grad_res * res)?.sum_keepdim(D::Minus1)?;
+        Ok(Some(res.mul(&grad_res.broadcast_sub(&dot)?)?))
+    }
 }
 
 pub fn sigmoid(xs: &Tensor) -> Result<Tensor> {
@@ -213,7 +263,9 @@ impl SelfAttention {
                 .contiguous()
         };
         let (q, k, v) = (split(0)?, split(1)?, split(2)?);
-        let scores = (q.matmul(&k.t()?)? * (1.0 / (dh as f64).sqrt()))?;
+        // Scaling q (L × dh) rather than the scores (L × L), as PyTorch does.
+        let q = (q * (1.0 / (dh as f64).sqrt()))?;
+        let scores = q.matmul(&k.t()?)?;
         let p = dropout(&softmax_last(&scores)?, self.dropout, mode)?;
         let o = p.matmul(&v)?.transpose(1, 2)?.reshape((n, l, h))?;
         self.out_proj.forward(&o)

@@ -1,0 +1,157 @@
+//! One training step (train-mode forward + BCE + backward + Adam) or one eval forward,
+//! timed like `shared/bench/torch_train_step.py` so the two can be compared; one JSON line
+//! per configuration.
+//!
+//! `cargo bench -p groundlab-worker --bench train_step -- --arch transformer_ut --hidden 256
+//!  --layers 4 --heads 8 --batch 64 [--eval] [--steps 20] [--warmup 3]`
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+use candle_core::{Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use groundlab_shared::spec::{Arch, ModelConfig};
+use groundlab_worker::models::{bce_loss, Mode, Model};
+use groundlab_worker::rng::{Seeded, Source};
+use std::time::Instant;
+
+fn arg(args: &[String], k: &str) -> Option<String> {
+    args.iter()
+        .position(|a| a == k)
+        .and_then(|i| args.get(i + 1).cloned())
+}
+
+/// Process CPU seconds (user + system) from /proc/self/stat.
+fn cpu_seconds() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let rest = s.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+/// CPU seconds of the whole machine (all processes), from /proc/stat.
+fn machine_cpu_seconds() -> f64 {
+    let s = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    let line = s.lines().next().unwrap_or("");
+    let v: Vec<f64> = line
+        .split_whitespace()
+        .skip(1)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    // user nice system (idle iowait excluded) irq softirq steal
+    (v.first().unwrap_or(&0.0)
+        + v.get(1).unwrap_or(&0.0)
+        + v.get(2).unwrap_or(&0.0)
+        + v.get(5).unwrap_or(&0.0)
+        + v.get(6).unwrap_or(&0.0))
+        / 100.0
+}
+
+fn synthetic(
+    b: usize,
+    v: usize,
+    dev: &Device,
+) -> candle_core::Result<(Tensor, Tensor, Tensor, Tensor)> {
+    let mut r = Seeded::new(1, 0);
+    let mut objs = vec![0f32; b * 30 * 3 * 39];
+    for chunk in objs.chunks_mut(39) {
+        chunk[r.index(32)] = 1.0;
+        chunk[32] = r.range(-1.2, 1.2) as f32;
+        chunk[33] = r.range(-1.2, 1.2) as f32;
+        chunk[34] = r.range(0.2, 0.3) as f32;
+        for c in &mut chunk[35..38] {
+            *c = r.uniform() as f32;
+        }
+        chunk[38] = if r.bernoulli(0.2) { 1.0 } else { -1.0 };
+    }
+    let body: Vec<f32> = (0..b * 30)
+        .flat_map(|_| {
+            [
+                r.range(-1.2, 1.2) as f32,
+                r.range(-1.2, 1.2) as f32,
+                if r.bernoulli(0.5) { 1.0 } else { -1.0 },
+            ]
+        })
+        .collect();
+    let mut descr = vec![0f32; b * 8 * v];
+    for i in 0..b {
+        for k in 0..3 + r.index(6) {
+            descr[(i * 8 + k) * v + 1 + r.index(v - 1)] = 1.0;
+        }
+    }
+    let labels: Vec<f32> = (0..b)
+        .map(|_| if r.bernoulli(0.1) { 1.0 } else { 0.0 })
+        .collect();
+    Ok((
+        Tensor::from_vec(objs, (b, 30, 3, 39), dev)?,
+        Tensor::from_vec(body, (b, 30, 1, 3), dev)?,
+        Tensor::from_vec(descr, (b, 8, v), dev)?,
+        Tensor::from_vec(labels, b, dev)?,
+    ))
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let arch: Arch = arg(&args, "--arch")
+        .unwrap_or("transformer_ut".into())
+        .parse()
+        .map_err(anyhow::Error::msg)?;
+    let hidden: usize = arg(&args, "--hidden").map_or(Ok(256), |s| s.parse())?;
+    let layers: usize = arg(&args, "--layers").map_or(Ok(4), |s| s.parse())?;
+    let heads: usize = arg(&args, "--heads").map_or(Ok(8), |s| s.parse())?;
+    let batch: usize = arg(&args, "--batch").map_or(Ok(64), |s| s.parse())?;
+    let steps: usize = arg(&args, "--steps").map_or(Ok(20), |s| s.parse())?;
+    let warmup: usize = arg(&args, "--warmup").map_or(Ok(3), |s| s.parse())?;
+    let eval = args.iter().any(|a| a == "--eval");
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::new(arch, hidden, layers, heads);
+    let model = Model::new(&cfg, 0, &dev)?;
+    let (objs, body, descr, y) = synthetic(batch, cfg.vocab_size, &dev)?;
+    let mut opt = AdamW::new(
+        model.varmap.all_vars(),
+        ParamsAdamW {
+            lr: 1e-4,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    let mut rng = Seeded::new(7, 0);
+    let mut step = || -> candle_core::Result<()> {
+        if eval {
+            let p = model.forward(&objs, &body, &descr, &mut Mode::Eval)?;
+            let _ = p.sum_all()?.to_scalar::<f32>()?;
+        } else {
+            let p = model.forward(&objs, &body, &descr, &mut Mode::Train(&mut rng))?;
+            let loss = bce_loss(&p, &y)?;
+            opt.backward_step(&loss)?;
+        }
+        Ok(())
+    };
+    for _ in 0..warmup {
+        step()?;
+    }
+    let (c0, m0, w0) = (cpu_seconds(), machine_cpu_seconds(), Instant::now());
+    let mut times = Vec::with_capacity(steps);
+    for _ in 0..steps {
+        let t = Instant::now();
+        step()?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let wall = w0.elapsed().as_secs_f64();
+    let (cpu, machine) = (cpu_seconds() - c0, machine_cpu_seconds() - m0);
+    times.sort_by(|a, b| a.total_cmp(b));
+    let median = times[times.len() / 2];
+    println!(
+        "{}",
+        serde_json::json!({
+            "impl": "groundlab-candle", "arch": arch.name(), "hidden": hidden, "layers": layers, "heads": heads,
+            "batch": batch, "mode": if eval { "eval" } else { "train" }, "steps": steps,
+            "median_ms": median, "min_ms": times[0], "max_ms": times[times.len() - 1],
+            "samples_per_s": batch as f64 / median * 1e3, "cpu_seconds": cpu, "wall_seconds": wall,
+            "cpu_per_wall": cpu / wall, "other_cpu_seconds": (machine - cpu).max(0.0),
+            "threads": candle_core::utils::get_num_threads(), "params": model.parameter_count(),
+        })
+    );
+    Ok(())
+}

@@ -1,0 +1,201 @@
+//! Evaluation (EXPERIMENTS.md §6): per description the first `n_pos` positives and first
+//! `n_neg` negatives, eval-mode forwards in batches, metrics with the NaN conventions, and
+//! per-group macro F1. Test sets: the split's held-out sets, the new-observation set
+//! (training descriptions on fresh traces) and the hard-negative control.
+
+use super::metrics::{mean_nan_as_zero, nanmean, Counts};
+use crate::data::sampler::fill;
+use crate::data::{Batch, Dataset, Traces};
+use crate::grammar::{descriptions, DescrId};
+use crate::models::{Mode, Model};
+use candle_core::{Device, Tensor};
+use groundlab_shared::run::{DescrMetrics, EvalSpec, TestSetResult};
+use groundlab_shared::spec::SplitSpec;
+use std::collections::BTreeMap;
+
+/// One description's evaluation samples.
+struct Item {
+    d: DescrId,
+    pos: Vec<u32>,
+    neg: Vec<u32>,
+}
+
+pub struct Evaluator<'a> {
+    pub ds: &'a Dataset,
+    pub spec: &'a EvalSpec,
+    pub one_hot: &'a [f32],
+    pub vocab_size: usize,
+    pub device: &'a Device,
+}
+
+impl Evaluator<'_> {
+    /// Predictions (p > 0.5) for explicit (description, trace) pairs over `traces`.
+    fn predict(
+        &self,
+        model: &Model,
+        traces: &Traces,
+        pairs: &[(DescrId, u32, bool)],
+    ) -> candle_core::Result<Vec<bool>> {
+        let mut out = Vec::with_capacity(pairs.len());
+        let mut batch = Batch::default();
+        for chunk in pairs.chunks(self.spec.batch_size) {
+            fill(traces, self.one_hot, self.vocab_size, chunk, &mut batch);
+            let b = chunk.len();
+            let objs = Tensor::from_slice(&batch.objs, (b, traces.t, 3, 39), self.device)?;
+            let body = Tensor::from_slice(&batch.body, (b, traces.t, 1, 3), self.device)?;
+            let descr = Tensor::from_slice(&batch.descr, (b, 8, self.vocab_size), self.device)?;
+            let p: Vec<f32> = model
+                .forward(&objs, &body, &descr, &mut Mode::Eval)?
+                .flatten_all()?
+                .to_vec1()?;
+            out.extend(p.iter().map(|&x| x > 0.5));
+        }
+        Ok(out)
+    }
+
+    fn run_set(
+        &self,
+        model: &Model,
+        name: &str,
+        traces: &Traces,
+        items: Vec<Item>,
+        grouping: Grouping,
+    ) -> candle_core::Result<TestSetResult> {
+        let d = descriptions();
+        let mut pairs = Vec::new();
+        for it in &items {
+            pairs.extend(it.pos.iter().map(|&t| (it.d, t, true)));
+            pairs.extend(it.neg.iter().map(|&t| (it.d, t, false)));
+        }
+        let preds = self.predict(model, traces, &pairs)?;
+        let mut k = 0;
+        let mut out = Vec::with_capacity(items.len());
+        for it in &items {
+            let mut c = Counts::default();
+            for _ in 0..it.pos.len() + it.neg.len() {
+                c.add(preds[k], pairs[k].2);
+                k += 1;
+            }
+            let desc = d.get(it.d);
+            out.push(DescrMetrics {
+                text: desc.text.clone(),
+                category: desc.category,
+                n_pos: it.pos.len(),
+                n_neg: it.neg.len(),
+                accuracy: c.accuracy(),
+                precision: c.precision(),
+                recall: c.recall(),
+                f1: c.f1(),
+            });
+        }
+        let mut groups: BTreeMap<String, Vec<Option<f64>>> = BTreeMap::new();
+        for m in &out {
+            let key = match grouping {
+                Grouping::Category => m.category.name().to_string(),
+                Grouping::Whole => name.trim_start_matches("hard_").to_string(),
+            };
+            groups.entry(key).or_default().push(m.f1);
+        }
+        let f1s: Vec<Option<f64>> = out.iter().map(|m| m.f1).collect();
+        Ok(TestSetResult {
+            name: name.to_string(),
+            by_group: groups
+                .into_iter()
+                .map(|(k, v)| (k, mean_nan_as_zero(&v)))
+                .collect(),
+            f1_mean: nanmean(&f1s),
+            descriptions: out,
+        })
+    }
+
+    /// Every configured test set.
+    pub fn evaluate(
+        &self,
+        model: &Model,
+        split: &SplitSpec,
+    ) -> candle_core::Result<Vec<TestSetResult>> {
+        let ds = self.ds;
+        let s = self.spec;
+        let grouping = match split {
+            SplitSpec::Random { .. } => Grouping::Category,
+            SplitSpec::Systematic { .. } => Grouping::Whole,
+        };
+        let mut out = Vec::new();
+        for set in &ds.split.tests {
+            let items = set
+                .ids
+                .iter()
+                .map(|&d| {
+                    let (pos, neg) = Dataset::eval_set(
+                        &ds.traces,
+                        &ds.positives[d as usize],
+                        d,
+                        s.test_size,
+                        s.test_pos_proportion,
+                    );
+                    Item { d, pos, neg }
+                })
+                .collect();
+            out.push(self.run_set(model, &set.name, &ds.traces, items, grouping)?);
+        }
+        if s.hard_negatives {
+            for set in &ds.split.tests {
+                let items = set
+                    .ids
+                    .iter()
+                    .filter_map(|&d| {
+                        let hard = ds.hard_negatives.get(&d)?;
+                        let pos = &ds.positives[d as usize];
+                        let n_pos =
+                            pos.len()
+                                .min((s.test_size as f64 * s.test_pos_proportion / 2.0).floor()
+                                    as usize);
+                        let n_neg = (s.test_size - n_pos).min(hard.len());
+                        Some(Item {
+                            d,
+                            pos: pos[..n_pos].to_vec(),
+                            neg: hard[..n_neg].to_vec(),
+                        })
+                    })
+                    .collect();
+                out.push(self.run_set(
+                    model,
+                    &format!("hard_{}", set.name),
+                    &ds.traces,
+                    items,
+                    grouping,
+                )?);
+            }
+        }
+        if s.obs_test && ds.obs_test.n > 0 {
+            // Training descriptions with a positive among the fresh traces; the others are
+            // absent from the set, as the reference skips descriptions absent from its buffer.
+            let items = ds
+                .split
+                .train
+                .iter()
+                .filter(|&&d| !ds.obs_positives[d as usize].is_empty())
+                .map(|&d| {
+                    let (pos, neg) = Dataset::eval_set(
+                        &ds.obs_test,
+                        &ds.obs_positives[d as usize],
+                        d,
+                        s.obs_test_size,
+                        s.obs_pos_proportion,
+                    );
+                    Item { d, pos, neg }
+                })
+                .collect();
+            out.push(self.run_set(model, "obs", &ds.obs_test, items, Grouping::Category)?);
+        }
+        Ok(out)
+    }
+}
+
+#[derive(Clone, Copy)]
+enum Grouping {
+    /// Per description category (random split, new observations).
+    Category,
+    /// The whole set is one group (the systematic splits).
+    Whole,
+}

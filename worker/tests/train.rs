@@ -1,0 +1,267 @@
+//! One training run end to end at toy scale: determinism, resume, learning on a step budget,
+//! failure and collapse as data, outputs, and config errors.
+
+use groundlab_shared::run::{RunSpec, RunStatus};
+use groundlab_shared::spec::{Arch, DataConfig, ModelConfig};
+use groundlab_worker::train::{train, Observer, Quiet};
+use groundlab_worker::train_cli::read_spec;
+use std::ops::ControlFlow;
+use std::path::PathBuf;
+
+fn root() -> PathBuf {
+    let d = std::env::temp_dir().join("groundlab-train-tests");
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn out(name: &str) -> PathBuf {
+    let d = root().join(format!("{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn data() -> DataConfig {
+    DataConfig {
+        min_positives: 2,
+        obs_test_traces: 400,
+        hard_negatives_per_description: 30,
+        ..Default::default()
+    }
+}
+
+fn spec(name: &str, arch: Arch) -> RunSpec {
+    let mut s: RunSpec = toml::from_str(&format!(
+        "[model]\narch = \"{}\"\nhidden = 16\nlayers = 1\nheads = 2\n",
+        arch.name()
+    ))
+    .unwrap();
+    s.data = data();
+    s.data_cache = root().join("data");
+    s.out_dir = out(name);
+    s.steps = 12;
+    s.batch_size = 32;
+    s.eval_every = 6;
+    s.checkpoint_every = 4;
+    s.log_every = 4;
+    s.lr = 1e-3;
+    // Small evaluations: the full protocol's sizes are for real runs.
+    s.eval.test_size = 10;
+    s.eval.obs_test = false;
+    s.eval.hard_negatives = false;
+    s.eval.obs_test_size = 10;
+    s.eval.batch_size = 512;
+    s
+}
+
+fn finals(r: &groundlab_shared::run::RunResult) -> String {
+    serde_json::to_string(
+        &r.evals
+            .iter()
+            .map(|e| (&e.step, &e.test_sets))
+            .collect::<Vec<_>>(),
+    )
+    .unwrap()
+}
+
+#[test]
+fn same_spec_same_metrics() {
+    let a = train(&spec("det-a", Arch::TransformerTft), false, &mut Quiet).unwrap();
+    let b = train(&spec("det-b", Arch::TransformerTft), false, &mut Quiet).unwrap();
+    assert_eq!(a.status, b.status);
+    assert_eq!(a.evals.len(), 2, "evaluations at step 6 and at the end");
+    assert_eq!(finals(&a), finals(&b));
+}
+
+struct StopAt(usize);
+impl Observer for StopAt {
+    fn step(&mut self, step: usize, _: usize, _: f64) -> ControlFlow<()> {
+        if step >= self.0 {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    }
+}
+
+#[test]
+fn resume_reaches_the_same_result() {
+    for arch in [Arch::TransformerUt, Arch::LstmFactored] {
+        let fs = spec(&format!("full-{arch}"), arch);
+        let full = train(&fs, false, &mut Quiet).unwrap();
+        let s = spec(&format!("resumed-{arch}"), arch);
+        // Stopped after the checkpoint at step 8, mid-window.
+        let e = train(&s, false, &mut StopAt(10)).unwrap_err();
+        assert!(e.to_string().contains("interrupted"), "{e}");
+        let again = train(&s, false, &mut Quiet).unwrap_err();
+        assert!(again.to_string().contains("--resume"), "{again}");
+        let resumed = train(&s, true, &mut Quiet).unwrap();
+        assert_eq!(finals(&full), finals(&resumed), "{arch}");
+        assert_eq!(resumed.steps_done, 12);
+        let curve = |d: &PathBuf| std::fs::read_to_string(d.join("train_curve.csv")).unwrap();
+        assert_eq!(curve(&fs.out_dir), curve(&s.out_dir));
+    }
+}
+
+#[test]
+fn outputs_have_the_reference_columns_and_loadable_weights() {
+    let mut s = spec("outputs", Arch::TransformerTftWa);
+    s.eval.obs_test = true;
+    s.eval.obs_test_size = 4;
+    s.eval.hard_negatives = true;
+    let r = train(&s, false, &mut Quiet).unwrap();
+    let d = &s.out_dir;
+    for f in [
+        "spec.json",
+        "result.json",
+        "f1_test.csv",
+        "f1_test_by_type.csv",
+        "f1_test_obs_test.csv",
+        "f1_test_hard.csv",
+        "train_curve.csv",
+    ] {
+        assert!(d.join(f).exists(), "{f}");
+    }
+    let by = std::fs::read_to_string(d.join("f1_test_by_type.csv")).unwrap();
+    assert_eq!(
+        by.lines().next().unwrap(),
+        ",f1_basic,f1_spatial,f1_temporal,f1_spatio-temporal"
+    );
+    assert_eq!(by.lines().count(), 3, "header + 2 evaluations");
+    let f1 = std::fs::read_to_string(d.join("f1_test.csv")).unwrap();
+    let header: Vec<&str> = f1.lines().next().unwrap().split(',').collect();
+    assert_eq!(header.len(), 1 + 399 + 1);
+    assert_eq!(*header.last().unwrap(), "f1_mean");
+    let curve = std::fs::read_to_string(d.join("train_curve.csv")).unwrap();
+    assert_eq!(curve.lines().count(), 1 + 3);
+    let ck = groundlab_worker::train::checkpoint::load_latest(d)
+        .unwrap()
+        .unwrap();
+    let w = candle_core::safetensors::load_buffer(&ck.model, &candle_core::Device::Cpu).unwrap();
+    assert!(w.contains_key("pe.pe") && w.contains_key("word_transformer.tfm.norm.weight"));
+    let m = groundlab_worker::models::Model::new(&s.model, 99, &candle_core::Device::Cpu).unwrap();
+    m.load_tensors(&w).unwrap();
+    let res: groundlab_shared::run::RunResult =
+        serde_json::from_slice(&std::fs::read(d.join("result.json")).unwrap()).unwrap();
+    assert_eq!(res, r);
+    // A corrupted checkpoint is refused, naming the file.
+    let p = ck.dir.join("model.safetensors");
+    let mut b = std::fs::read(&p).unwrap();
+    let n = b.len();
+    b[n - 3] ^= 1;
+    std::fs::write(&p, b).unwrap();
+    let e = train(&s, true, &mut Quiet).unwrap_err().to_string();
+    assert!(
+        e.contains("model.safetensors") && e.contains("checksum"),
+        "{e}"
+    );
+}
+
+#[test]
+fn failure_and_collapse_are_data() {
+    let mut s = spec("fail", Arch::TransformerUt);
+    s.lr = 1e30;
+    s.steps = 30;
+    let r = train(&s, false, &mut Quiet).unwrap();
+    assert_eq!(r.status, RunStatus::Failed);
+    assert!(
+        r.reason.as_deref().unwrap().contains("non-finite loss"),
+        "{:?}",
+        r.reason
+    );
+    assert!(s.out_dir.join("result.json").exists());
+
+    let mut c = spec("collapse", Arch::LstmFlat);
+    c.positive_ratio = 0.0;
+    c.lr = 1e-2;
+    c.steps = 40;
+    c.eval_every = 40;
+    let r = train(&c, false, &mut Quiet).unwrap();
+    assert_eq!(r.status, RunStatus::Collapsed, "{:?}", r.reason);
+}
+
+/// Learning, asserted on a step budget (never on time): an LSTM trained for 1,200 steps
+/// at B = 64 (half the pairs positive, to learn quickly) scores a basic-category F1 on
+/// held-out descriptions far above a constant "always true" predictor on the same sets.
+/// (A small Transformer needs more steps than a CI run affords at today's step speed.)
+#[test]
+fn a_small_lstm_learns() {
+    let arch = Arch::LstmFlat;
+    let mut s = spec("learn-lstm", arch);
+    s.model = ModelConfig::new(arch, 32, 1, 1);
+    s.steps = 1200;
+    s.batch_size = 64;
+    s.eval_every = 1200;
+    s.checkpoint_every = 0;
+    s.log_every = 300;
+    s.lr = 3e-3;
+    s.positive_ratio = 0.5;
+    s.eval.test_size = 50;
+    let r = train(&s, false, &mut Quiet).unwrap();
+    let set = &r.final_eval().unwrap().test_sets[0];
+    let basic = set.by_group["basic"];
+    let constant: Vec<f64> = set
+        .descriptions
+        .iter()
+        .filter(|m| m.category == groundlab_shared::spec::DescrCategory::Basic)
+        .map(|m| {
+            let p = m.n_pos as f64 / (m.n_pos + m.n_neg) as f64;
+            2.0 * p / (1.0 + p)
+        })
+        .collect();
+    let constant = constant.iter().sum::<f64>() / constant.len() as f64;
+    eprintln!(
+        "basic F1 {basic:.3} vs always-true {constant:.3}; groups {:?}",
+        set.by_group
+    );
+    assert!(
+        basic > 1.6 * constant,
+        "basic F1 {basic} vs constant predictor {constant}"
+    );
+}
+
+#[test]
+fn spec_files_reject_unknown_keys_and_take_overrides() {
+    let dir = out("specs");
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("run.toml");
+    std::fs::write(
+        &p,
+        "steps = 5\n[model]\narch = \"lstm_flat\"\nhidden = 8\nlayers = 1\n",
+    )
+    .unwrap();
+    let s = read_spec(
+        &p,
+        &[
+            "model.hidden=16".into(),
+            "lr=0.01".into(),
+            "device=cpu".into(),
+        ],
+    )
+    .unwrap();
+    assert_eq!((s.model.hidden, s.lr, s.steps), (16, 0.01, 5));
+    std::fs::write(
+        &p,
+        "stepz = 5\n[model]\narch = \"lstm_flat\"\nhidden = 8\nlayers = 1\n",
+    )
+    .unwrap();
+    let e = read_spec(&p, &[]).unwrap_err().to_string();
+    assert!(e.contains("run.toml") && e.contains("stepz"), "{e}");
+    std::fs::write(
+        &p,
+        "[model]\narch = \"lstm_flat\"\nhidden = 8\nlayers = 1\n[data]\nmin_positives = \"many\"\n",
+    )
+    .unwrap();
+    let e = read_spec(&p, &[]).unwrap_err().to_string();
+    assert!(e.contains("data.min_positives"), "{e}");
+    let e = read_spec(&p, &["data.min_positives=0".into()])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("min_positives"), "{e}");
+    std::fs::write(
+        &p,
+        "[model]\narch = \"transformer_xl\"\nhidden = 8\nlayers = 1\n",
+    )
+    .unwrap();
+    let e = read_spec(&p, &[]).unwrap_err().to_string();
+    assert!(e.contains("model.arch"), "{e}");
+}
