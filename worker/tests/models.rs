@@ -233,3 +233,66 @@ fn state_dict_round_trips_with_the_pe_buffer() {
     assert_eq!(pa, pb);
     let _ = DType::F32;
 }
+
+/// The fused train-mode softmax + dropout equals softmax followed by the same mask, in its
+/// output and in its gradient.
+#[test]
+fn fused_softmax_dropout_matches_the_composite_form() {
+    use candle_core::Var;
+    use groundlab_worker::models::nn::{softmax_dropout, softmax_dropout_mask, softmax_last};
+    let dev = Device::Cpu;
+    let mut r = Seeded::new(21, 0);
+    let shape = (3, 2, 7, 129);
+    let n = 3 * 2 * 7 * 129;
+    let x = Var::from_tensor(
+        &Tensor::from_vec(
+            (0..n).map(|_| r.range(-3.0, 3.0) as f32).collect(),
+            shape,
+            &dev,
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let w = Tensor::from_vec(
+        (0..n).map(|_| r.range(-1.0, 1.0) as f32).collect(),
+        shape,
+        &dev,
+    )
+    .unwrap();
+    let mut rng = Seeded::new(5, 0);
+    let seed = rng.clone().next_u64();
+    let fused = softmax_dropout(x.as_tensor(), 0.1, &mut Mode::Train(&mut rng)).unwrap();
+    let mask = Tensor::from_vec(softmax_dropout_mask(seed, 0.1, n), shape, &dev).unwrap();
+    let composite = (softmax_last(x.as_tensor()).unwrap() * &mask).unwrap();
+    let diff = |a: &Tensor, b: &Tensor| {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    assert!(diff(&fused, &composite) < 1e-6);
+    let dropped = softmax_dropout_mask(seed, 0.1, n)
+        .iter()
+        .filter(|&&m| m == 0.0)
+        .count() as f64
+        / n as f64;
+    assert!((0.08..0.12).contains(&dropped), "drop rate {dropped}");
+    let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+    let gc = (composite * &w)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let (gf, gc) = (
+        gf.get(x.as_tensor()).unwrap(),
+        gc.get(x.as_tensor()).unwrap(),
+    );
+    assert!(diff(gf, gc) < 1e-6, "gradient differs by {}", diff(gf, gc));
+}

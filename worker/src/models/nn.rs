@@ -172,6 +172,145 @@ pub fn softmax_last(xs: &Tensor) -> Result<Tensor> {
 
 struct SoftmaxLast;
 
+/// The keep-or-drop decision of element `i` under dropout seed `seed`: a counter-based hash,
+/// so the mask can be regenerated in backward instead of stored, in any chunk order.
+#[inline]
+fn keep(seed: u64, i: u64, threshold: u32) -> bool {
+    let mut z = seed ^ i.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    ((z ^ (z >> 31)) >> 32) as u32 <= threshold
+}
+
+/// Fused `dropout(softmax(x))` over the last axis for training on the CPU. It keeps only
+/// its input and output for backprop: the backward recomputes the softmax from the input
+/// and regenerates the mask from the seed, where the composite form stores four
+/// score-sized tensors.
+struct SoftmaxDropout {
+    seed: u64,
+    p: f64,
+}
+
+impl SoftmaxDropout {
+    fn threshold(&self) -> u32 {
+        (((1.0 - self.p) * 4294967296.0) as u64)
+            .saturating_sub(1)
+            .min(u32::MAX as u64) as u32
+    }
+}
+
+fn softmax_rows(x: &[f32], n: usize, out: &mut [f32]) {
+    for (orow, xrow) in out.chunks_mut(n).zip(x.chunks(n)) {
+        let max = xrow.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0f32;
+        for (y, &v) in orow.iter_mut().zip(xrow) {
+            *y = (v - max).exp();
+            sum += *y;
+        }
+        let inv = 1.0 / sum;
+        orow.iter_mut().for_each(|y| *y *= inv);
+    }
+}
+
+const ROWS_PER_TASK: usize = 64;
+
+impl candle_core::CustomOp1 for SoftmaxDropout {
+    fn name(&self) -> &'static str {
+        "groundlab-softmax-dropout"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let candle_core::CpuStorage::F32(data) = storage else {
+            candle_core::bail!("softmax-dropout: f32 only");
+        };
+        let (start, end) = layout.contiguous_offsets().ok_or_else(|| {
+            candle_core::Error::Msg("softmax-dropout: contiguous input only".into())
+        })?;
+        let src = &data[start..end];
+        let n = *layout.dims().last().expect("rank ≥ 1");
+        let (thr, scale) = (self.threshold(), (1.0 / (1.0 - self.p)) as f32);
+        let mut out = vec![0f32; src.len()];
+        let chunk = n * ROWS_PER_TASK;
+        out.par_chunks_mut(chunk)
+            .zip(src.par_chunks(chunk))
+            .enumerate()
+            .for_each(|(c, (o, x))| {
+                softmax_rows(x, n, o);
+                let base = (c * chunk) as u64;
+                for (k, y) in o.iter_mut().enumerate() {
+                    *y = if keep(self.seed, base + k as u64, thr) {
+                        *y * scale
+                    } else {
+                        0.0
+                    };
+                }
+            });
+        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        use rayon::prelude::*;
+        let x = arg.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let g = grad_res.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let n = *arg.dims().last().expect("rank ≥ 1");
+        let (thr, scale) = (self.threshold(), (1.0 / (1.0 - self.p)) as f32);
+        let mut dx = vec![0f32; x.len()];
+        let chunk = n * ROWS_PER_TASK;
+        dx.par_chunks_mut(chunk)
+            .zip(x.par_chunks(chunk))
+            .zip(g.par_chunks(chunk))
+            .enumerate()
+            .for_each(|(c, ((d, xc), gc))| {
+                let mut y = vec![0f32; xc.len()];
+                softmax_rows(xc, n, &mut y);
+                let base = (c * chunk) as u64;
+                // dy = g ⊙ mask / keep; dx = y ⊙ (dy − Σ dy ⊙ y), row by row.
+                for (r, (drow, yrow)) in d.chunks_mut(n).zip(y.chunks(n)).enumerate() {
+                    let off = r * n;
+                    let mut dot = 0f32;
+                    for j in 0..n {
+                        let dy = if keep(self.seed, base + (off + j) as u64, thr) {
+                            gc[off + j] * scale
+                        } else {
+                            0.0
+                        };
+                        drow[j] = dy;
+                        dot += dy * yrow[j];
+                    }
+                    for j in 0..n {
+                        drow[j] = yrow[j] * (drow[j] - dot);
+                    }
+                }
+            });
+        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
+    }
+}
+
+/// `dropout(softmax(x))` over the last axis: fused on the CPU in train mode.
+pub fn softmax_dropout(xs: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
+    match mode {
+        Mode::Train(rng) if p > 0.0 && xs.device().is_cpu() && xs.dtype() == DType::F32 => {
+            let seed = rng.next_u64();
+            xs.contiguous()?.apply_op1(SoftmaxDropout { seed, p })
+        }
+        _ => dropout(&softmax_last(xs)?, p, mode),
+    }
+}
+
+/// The mask [`softmax_dropout`] applies for `seed` (scaled keep values), for tests.
+pub fn softmax_dropout_mask(seed: u64, p: f64, n: usize) -> Vec<f32> {
+    let op = SoftmaxDropout { seed, p };
+    let (thr, scale) = (op.threshold(), (1.0 / (1.0 - p)) as f32);
+    (0..n as u64)
+        .map(|i| if keep(seed, i, thr) { scale } else { 0.0 })
+        .collect()
+}
+
 impl candle_core::CustomOp1 for SoftmaxLast {
     fn name(&self) -> &'static str {
         "groundlab-softmax-last"
@@ -266,7 +405,7 @@ impl SelfAttention {
         // Scaling q (L × dh) rather than the scores (L × L), as PyTorch does.
         let q = (q * (1.0 / (dh as f64).sqrt()))?;
         let scores = q.matmul(&k.t()?)?;
-        let p = dropout(&softmax_last(&scores)?, self.dropout, mode)?;
+        let p = softmax_dropout(&scores, self.dropout, mode)?;
         let o = p.matmul(&v)?.transpose(1, 2)?.reshape((n, l, h))?;
         self.out_proj.forward(&o)
     }

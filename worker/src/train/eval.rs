@@ -122,20 +122,13 @@ impl Evaluator<'_> {
         };
         let mut out = Vec::new();
         for set in &ds.split.tests {
-            let items = set
-                .ids
-                .iter()
-                .map(|&d| {
-                    let (pos, neg) = Dataset::eval_set(
-                        &ds.traces,
-                        &ds.positives[d as usize],
-                        d,
-                        s.test_size,
-                        s.test_pos_proportion,
-                    );
-                    Item { d, pos, neg }
-                })
-                .collect();
+            let items = standard_items(
+                &ds.traces,
+                &ds.positives,
+                set.ids.iter().copied(),
+                s.test_size,
+                s.test_pos_proportion,
+            );
             out.push(self.run_set(model, &set.name, &ds.traces, items, grouping)?);
         }
         if s.hard_negatives {
@@ -170,26 +163,38 @@ impl Evaluator<'_> {
         if s.obs_test && ds.obs_test.n > 0 {
             // Training descriptions with a positive among the fresh traces; the others are
             // absent from the set, as the reference skips descriptions absent from its buffer.
-            let items = ds
+            let known = ds
                 .split
                 .train
                 .iter()
-                .filter(|&&d| !ds.obs_positives[d as usize].is_empty())
-                .map(|&d| {
-                    let (pos, neg) = Dataset::eval_set(
-                        &ds.obs_test,
-                        &ds.obs_positives[d as usize],
-                        d,
-                        s.obs_test_size,
-                        s.obs_pos_proportion,
-                    );
-                    Item { d, pos, neg }
-                })
-                .collect();
+                .copied()
+                .filter(|&d| !ds.obs_positives[d as usize].is_empty());
+            let items = standard_items(
+                &ds.obs_test,
+                &ds.obs_positives,
+                known,
+                s.obs_test_size,
+                s.obs_pos_proportion,
+            );
             out.push(self.run_set(model, "obs", &ds.obs_test, items, Grouping::Category)?);
         }
         Ok(out)
     }
+}
+
+/// The §6.2 samples of each description: its first positives and first negatives.
+fn standard_items(
+    traces: &Traces,
+    positives: &[Vec<u32>],
+    ids: impl Iterator<Item = DescrId>,
+    m: usize,
+    prop: f64,
+) -> Vec<Item> {
+    ids.map(|d| {
+        let (pos, neg) = Dataset::eval_set(traces, &positives[d as usize], d, m, prop);
+        Item { d, pos, neg }
+    })
+    .collect()
 }
 
 #[derive(Clone, Copy)]
