@@ -265,3 +265,24 @@ fn spec_files_reject_unknown_keys_and_take_overrides() {
     let e = read_spec(&p, &[]).unwrap_err().to_string();
     assert!(e.contains("model.arch"), "{e}");
 }
+
+#[test]
+fn shipped_run_specs_parse_and_validate() {
+    let dir = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../experiments/cpu_study"
+    ));
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "toml") {
+            let s = read_spec(&p, &[]).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            assert_eq!(
+                p.file_stem().unwrap().to_str().unwrap(),
+                s.model.arch.name()
+            );
+            n += 1;
+        }
+    }
+    assert_eq!(n, 3);
+}
