@@ -13,7 +13,8 @@
 //!   the episode's generator, so one seed gives one episode.
 
 use crate::env::{
-    CategoryKey, ObjType, ObjectSpec, World, GROWTH, N_OBJECTS, OBJ_FEATURES, SIZE_CAP, STEP_SIZE,
+    dist, CategoryKey, ObjType, ObjectSpec, World, GROWTH, N_OBJECTS, OBJ_FEATURES, SIZE_CAP,
+    STEP_SIZE,
 };
 use crate::grammar::{DBits, Labeller};
 use crate::rng::{Seeded, Source};
@@ -268,10 +269,6 @@ struct Bot {
     /// Grasp-past: the step of the release. Grow: the last step of contact.
     release_at: Option<usize>,
     grow_until: usize,
-}
-
-fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
-    (a[0] - b[0]).hypot(a[1] - b[1])
 }
 
 /// A move towards `p` (capped at one unit action per axis).

@@ -2,7 +2,7 @@
 //! our seeded generator, gradients on every parameter in train mode, seeded dropout, and
 //! the state_dict round trip.
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use groundlab_shared::spec::{Arch, ModelConfig, SftVariant};
 use groundlab_worker::models::params::named;
 use groundlab_worker::models::{bce_loss, Mode, Model};
@@ -231,7 +231,6 @@ fn state_dict_round_trips_with_the_pe_buffer() {
     let pa = values(&a.forward(&objs, &body, &descr, &mut Mode::Eval).unwrap());
     let pb = values(&b.forward(&objs, &body, &descr, &mut Mode::Eval).unwrap());
     assert_eq!(pa, pb);
-    let _ = DType::F32;
 }
 
 /// The fused train-mode softmax + dropout equals softmax followed by the same mask, in its

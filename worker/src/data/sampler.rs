@@ -5,8 +5,9 @@
 use super::store::Dataset;
 use super::traces::Traces;
 use crate::env::{N_OBJECTS, OBJ_FEATURES};
-use crate::grammar::{descriptions, DescrId, Vocab};
+use crate::grammar::{DescrId, Vocab};
 use crate::rng::{Seeded, Source};
+use std::sync::Arc;
 
 /// One batch of model inputs, row-major f32.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -30,7 +31,7 @@ pub struct Sampler<'a> {
     /// Training descriptions with at least one positive and one negative trace.
     pool: Vec<DescrId>,
     /// One-hot encodings of every description, `[D, 8, V]`.
-    one_hot: Vec<f32>,
+    one_hot: Arc<[f32]>,
     vocab_size: usize,
     p_pos: f64,
     rng: Seeded,
@@ -50,12 +51,7 @@ impl<'a> Sampler<'a> {
                 n > 0 && n < traces.n
             })
             .collect();
-        let mut one_hot = Vec::new();
-        for d in descriptions().all() {
-            vocab
-                .encode_one_hot(&d.text, &mut one_hot)
-                .expect("every description encodes");
-        }
+        let one_hot: Arc<[f32]> = vocab.description_table().into();
         Sampler {
             traces,
             positives,
@@ -74,6 +70,11 @@ impl<'a> Sampler<'a> {
 
     pub fn set_rng(&mut self, rng: Seeded) {
         self.rng = rng;
+    }
+
+    /// The description encodings the batches use (shared, e.g. with the evaluator).
+    pub fn one_hot(&self) -> Arc<[f32]> {
+        self.one_hot.clone()
     }
 
     pub fn pool_size(&self) -> usize {

@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 pub const FORMAT_VERSION: u32 = 1;
 /// Version of what generates the data (bot, environment, grammar): part of the hash, so a
 /// behaviour change never reuses old data. Bump it with any change of their output.
-pub const GENERATOR_VERSION: u32 = 1;
+pub const GENERATOR_VERSION: u32 = 2;
 pub const MANIFEST: &str = "manifest.json";
 pub const TRACES_FILE: &str = "traces.safetensors";
 pub const OBS_FILE: &str = "obs_test.safetensors";
@@ -488,13 +488,18 @@ impl Dataset {
         m: usize,
         prop: f64,
     ) -> (Vec<u32>, Vec<u32>) {
-        let n_pos = pos.len().min((m as f64 * prop / 2.0).floor() as usize);
+        let n_pos = Self::n_positives(pos.len(), m, prop);
         let n_neg = m - n_pos;
         let negs = (0..traces.n as u32)
             .filter(|&i| !traces.label(i as usize, d as usize))
             .take(n_neg)
             .collect();
         (pos[..n_pos].to_vec(), negs)
+    }
+
+    /// `n_pos = min(available, ⌊m · prop / 2⌋)` (EXPERIMENTS.md §6.2).
+    pub fn n_positives(available: usize, m: usize, prop: f64) -> usize {
+        available.min((m as f64 * prop / 2.0).floor() as usize)
     }
 
     /// Bytes of the dataset's files on disk.

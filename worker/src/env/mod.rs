@@ -6,7 +6,7 @@ pub mod catalogue;
 mod world;
 
 pub use catalogue::{Category, CategoryKey, Colour, ObjType, COLOURS, N_TYPES, TYPE_NAMES};
-pub use world::{Object, ObjectSpec, World};
+pub use world::{dist, Object, ObjectSpec, World};
 
 /// Objects per scene.
 pub const N_OBJECTS: usize = 3;

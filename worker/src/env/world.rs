@@ -101,7 +101,8 @@ fn clip(v: f64) -> f64 {
     v.clamp(-CLIP, CLIP)
 }
 
-fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+/// Euclidean distance, as the code's `np.linalg.norm` of the difference.
+pub fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     let (dx, dy) = (a[0] - b[0], a[1] - b[1]);
     (dx * dx + dy * dy).sqrt()
 }

@@ -5,7 +5,7 @@
 //! trace's true descriptions include one with W's predicate word and W's tense (leading `was`).
 
 use super::descriptions::{descriptions, DBits, DescrId};
-use super::sentence::{noun_types, Obj, PREDS};
+use super::sentence::{noun_types, Obj};
 use crate::env::{Colour, ObjType, N_OBJECTS};
 use std::sync::OnceLock;
 
@@ -45,8 +45,6 @@ pub fn is_hard_negative(
     let family = &families()[s.pred as usize][s.was as usize];
     object_match || !labels.and(family).is_empty()
 }
-
-const _: () = assert!(PREDS.len() == 3);
 
 #[cfg(test)]
 mod tests {

@@ -86,6 +86,16 @@ impl Vocab {
         Ok(ids)
     }
 
+    /// The one-hot encodings of all of D in id order, `[D, 8, V]`.
+    pub fn description_table(&self) -> Vec<f32> {
+        let mut out = Vec::with_capacity(descriptions().len() * MAX_WORDS * self.size());
+        for d in descriptions().all() {
+            self.encode_one_hot(&d.text, &mut out)
+                .expect("every description encodes");
+        }
+        out
+    }
+
     /// `[8 × V]` row-major one-hot matrix, appended to `out`.
     pub fn encode_one_hot(&self, sentence: &str, out: &mut Vec<f32>) -> Result<(), EncodeError> {
         let ids = self.encode_ids(sentence)?;

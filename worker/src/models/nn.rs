@@ -212,7 +212,23 @@ fn softmax_rows(x: &[f32], n: usize, out: &mut [f32]) {
     }
 }
 
+/// Rows of the last axis handed to one rayon task.
 const ROWS_PER_TASK: usize = 64;
+
+/// The contiguous f32 data of a custom op's input and the length of its last axis.
+fn contiguous_rows<'a>(
+    storage: &'a candle_core::CpuStorage,
+    layout: &candle_core::Layout,
+    op: &str,
+) -> Result<(&'a [f32], usize)> {
+    let candle_core::CpuStorage::F32(data) = storage else {
+        candle_core::bail!("{op}: f32 only");
+    };
+    let (start, end) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg(format!("{op}: contiguous input only")))?;
+    Ok((&data[start..end], *layout.dims().last().expect("rank ≥ 1")))
+}
 
 impl candle_core::CustomOp1 for SoftmaxDropout {
     fn name(&self) -> &'static str {
@@ -225,14 +241,7 @@ impl candle_core::CustomOp1 for SoftmaxDropout {
         layout: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use rayon::prelude::*;
-        let candle_core::CpuStorage::F32(data) = storage else {
-            candle_core::bail!("softmax-dropout: f32 only");
-        };
-        let (start, end) = layout.contiguous_offsets().ok_or_else(|| {
-            candle_core::Error::Msg("softmax-dropout: contiguous input only".into())
-        })?;
-        let src = &data[start..end];
-        let n = *layout.dims().last().expect("rank ≥ 1");
+        let (src, n) = contiguous_rows(storage, layout, self.name())?;
         let (thr, scale) = (self.threshold(), (1.0 / (1.0 - self.p)) as f32);
         let mut out = vec![0f32; src.len()];
         let chunk = n * ROWS_PER_TASK;
@@ -322,29 +331,11 @@ impl candle_core::CustomOp1 for SoftmaxLast {
         layout: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use rayon::prelude::*;
-        let candle_core::CpuStorage::F32(data) = storage else {
-            candle_core::bail!("softmax: f32 only");
-        };
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("softmax: contiguous input only".into()))?;
-        let src = &data[start..end];
-        let n = *layout.dims().last().expect("rank ≥ 1");
+        let (src, n) = contiguous_rows(storage, layout, self.name())?;
         let mut out = vec![0f32; src.len()];
-        out.par_chunks_mut(n * 64)
-            .zip(src.par_chunks(n * 64))
-            .for_each(|(o, x)| {
-                for (orow, xrow) in o.chunks_mut(n).zip(x.chunks(n)) {
-                    let max = xrow.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    let mut sum = 0f32;
-                    for (y, &v) in orow.iter_mut().zip(xrow) {
-                        *y = (v - max).exp();
-                        sum += *y;
-                    }
-                    let inv = 1.0 / sum;
-                    orow.iter_mut().for_each(|y| *y *= inv);
-                }
-            });
+        out.par_chunks_mut(n * ROWS_PER_TASK)
+            .zip(src.par_chunks(n * ROWS_PER_TASK))
+            .for_each(|(o, x)| softmax_rows(x, n, o));
         Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
     }
 

@@ -140,9 +140,7 @@ impl Evaluator<'_> {
                         let hard = ds.hard_negatives.get(&d)?;
                         let pos = &ds.positives[d as usize];
                         let n_pos =
-                            pos.len()
-                                .min((s.test_size as f64 * s.test_pos_proportion / 2.0).floor()
-                                    as usize);
+                            Dataset::n_positives(pos.len(), s.test_size, s.test_pos_proportion);
                         let n_neg = (s.test_size - n_pos).min(hard.len());
                         Some(Item {
                             d,

@@ -12,7 +12,7 @@ pub mod eval;
 pub mod metrics;
 
 use crate::data::{generate, store, Batch, Dataset, Sampler};
-use crate::grammar::{descriptions, Vocab};
+use crate::grammar::Vocab;
 use crate::models::params::named;
 use crate::models::{bce_loss, device, Mode, Model};
 use crate::rng::{mix_seed, Seeded};
@@ -152,11 +152,7 @@ pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<Run
         }
     }
 
-    let d = descriptions();
-    let mut one_hot = Vec::new();
-    for desc in d.all() {
-        vocab.encode_one_hot(&desc.text, &mut one_hot)?;
-    }
+    let one_hot = sampler.one_hot();
     let evaluator = eval::Evaluator {
         ds: &ds,
         spec: &spec.eval,
