@@ -1,8 +1,12 @@
 //! What crosses the process boundary between the groundlab coordinator and its workers:
-//! job specs, ids and (later) the IPC protocol. No candle, no sqlx, no I/O.
+//! run specs and results, job identity, the protocol messages and their iceoryx2 transport.
+//! No candle, no sqlx.
 
+pub mod ipc;
+pub mod job;
+pub mod protocol;
 pub mod run;
 pub mod spec;
 
 /// Bumped whenever a serialized type shared by the two binaries changes.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;

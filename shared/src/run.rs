@@ -192,6 +192,17 @@ pub struct EvalRecord {
     pub test_sets: Vec<TestSetResult>,
 }
 
+/// One row of the training curve: metrics averaged over a window of `log_every` steps.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CurveRow {
+    pub step: usize,
+    pub loss: f64,
+    pub accuracy: f64,
+    pub precision: f64,
+    pub recall: f64,
+    pub f1: f64,
+}
+
 /// What a run reports.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunResult {
@@ -200,6 +211,9 @@ pub struct RunResult {
     pub steps_done: usize,
     pub parameters: usize,
     pub evals: Vec<EvalRecord>,
+    /// The training curve (also `train_curve.csv` in the run directory).
+    #[serde(default)]
+    pub curve: Vec<CurveRow>,
     pub train_seconds: f64,
     pub eval_seconds: f64,
 }

@@ -379,13 +379,13 @@ impl ModelConfig {
 
     pub fn validate(&self) -> Result<(), ConfigError> {
         let err = |key, value: String, reason| Err(ConfigError { key, value, reason });
-        if self.hidden == 0 || self.hidden % 2 != 0 {
+        if self.hidden == 0 || !self.hidden.is_multiple_of(2) {
             return err("hidden", self.hidden.to_string(), "must be even and > 0");
         }
         if self.layers == 0 {
             return err("layers", "0".into(), "must be ≥ 1");
         }
-        if !self.arch.is_lstm() && (self.heads == 0 || self.hidden % self.heads != 0) {
+        if !self.arch.is_lstm() && (self.heads == 0 || !self.hidden.is_multiple_of(self.heads)) {
             return err("heads", self.heads.to_string(), "must divide hidden");
         }
         if !(0.0..1.0).contains(&self.dropout) {

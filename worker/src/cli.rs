@@ -56,6 +56,8 @@ pub enum Command {
     Models(crate::model_cli::ModelsArgs),
     /// Train one model (one run of a sweep).
     Train(crate::train_cli::TrainArgs),
+    /// Serve a coordinator's jobs over iceoryx2 (started by `coordinator sweep`).
+    Serve(crate::serve::ServeArgs),
     /// Generate or inspect datasets.
     Dataset {
         #[command(subcommand)]
@@ -135,6 +137,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Dataset { command } => crate::data_cli::run(command, &mut out)?,
         Command::Forward(args) => crate::model_cli::forward(args, &mut out)?,
         Command::Train(args) => crate::train_cli::run(args, &mut out)?,
+        Command::Serve(args) => crate::serve::run(args)?,
         Command::Models(args) => crate::model_cli::models(args, &mut out)?,
         Command::Episode {
             seed,

@@ -11,6 +11,7 @@ pub mod model_cli;
 pub mod models;
 pub mod replay;
 pub mod rng;
+pub mod serve;
 pub mod svg;
 pub mod train;
 pub mod train_cli;

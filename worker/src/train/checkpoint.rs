@@ -4,7 +4,7 @@
 //! (rewritten atomically) names the newest. Files carry SHA-256 sums, checked on load.
 
 use crate::rng::RngState;
-use groundlab_shared::run::EvalRecord;
+use groundlab_shared::run::{CurveRow, EvalRecord};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -19,16 +19,6 @@ const LATEST: &str = "LATEST";
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Window {
     pub n: usize,
-    pub loss: f64,
-    pub accuracy: f64,
-    pub precision: f64,
-    pub recall: f64,
-    pub f1: f64,
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct CurveRow {
-    pub step: usize,
     pub loss: f64,
     pub accuracy: f64,
     pub precision: f64,

@@ -18,8 +18,8 @@ use crate::models::{bce_loss, device, Mode, Model};
 use crate::rng::{mix_seed, Seeded};
 use anyhow::{bail, Context, Result};
 use candle_core::Tensor;
-use checkpoint::{CurveRow, TrainState, Window};
-use groundlab_shared::run::{EvalRecord, RunResult, RunSpec, RunStatus, TestSetResult};
+use checkpoint::{TrainState, Window};
+use groundlab_shared::run::{CurveRow, EvalRecord, RunResult, RunSpec, RunStatus, TestSetResult};
 use groundlab_shared::spec::DescrCategory;
 use metrics::Counts;
 use std::collections::HashMap;
@@ -197,14 +197,14 @@ pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<Run
         if obs.step(st.step, spec.steps, lv).is_break() {
             bail!("run interrupted at step {}", st.step);
         }
-        if st.step % spec.log_every == 0 || st.step == spec.steps {
+        if st.step.is_multiple_of(spec.log_every) || st.step == spec.steps {
             let row = window_row(st.step, &st.window);
             tracing::info!(step = st.step, loss = row.loss, f1 = row.f1, "train window");
             st.curve.push(row);
             st.window = Window::default();
             write_curve(out, &st.curve)?;
         }
-        let eval_now = st.step % spec.eval_every == 0 || st.step == spec.steps;
+        let eval_now = st.step.is_multiple_of(spec.eval_every) || st.step == spec.steps;
         if eval_now {
             st.train_seconds += t_train.elapsed().as_secs_f64();
             let t0 = Instant::now();
@@ -220,7 +220,8 @@ pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<Run
             obs.evaluated(st.step, secs);
             t_train = Instant::now();
         }
-        if eval_now || (spec.checkpoint_every > 0 && st.step % spec.checkpoint_every == 0) {
+        if eval_now || (spec.checkpoint_every > 0 && st.step.is_multiple_of(spec.checkpoint_every))
+        {
             st.train_seconds += t_train.elapsed().as_secs_f64();
             t_train = Instant::now();
             st.sampler_rng = sampler.rng().state();
@@ -246,6 +247,7 @@ pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<Run
         steps_done: st.step,
         parameters: model.parameter_count(),
         evals: st.evals,
+        curve: st.curve,
         train_seconds: st.train_seconds,
         eval_seconds: st.eval_seconds,
     };

@@ -1,0 +1,98 @@
+-- groundlab results store, schema 1. Times are Unix seconds (REAL).
+
+CREATE TABLE sweeps (
+    name        TEXT PRIMARY KEY,
+    grid_path   TEXT NOT NULL,
+    grid_text   TEXT NOT NULL,
+    description TEXT NOT NULL DEFAULT '',
+    created_at  REAL NOT NULL,
+    updated_at  REAL NOT NULL
+);
+
+-- A job is one run spec in one seed slot; its id hashes both and the code version, so one
+-- job can belong to several sweeps and is trained once.
+CREATE TABLE jobs (
+    id            TEXT PRIMARY KEY,
+    spec          TEXT NOT NULL,
+    arch          TEXT NOT NULL,
+    hidden        INTEGER NOT NULL,
+    layers        INTEGER NOT NULL,
+    heads         INTEGER NOT NULL,
+    lr            REAL NOT NULL,
+    split         TEXT NOT NULL,
+    seed_slot     INTEGER NOT NULL,
+    seed          INTEGER NOT NULL,
+    status        TEXT NOT NULL DEFAULT 'pending'
+                  CHECK (status IN ('pending', 'running', 'completed', 'collapsed', 'failed', 'error')),
+    attempts      INTEGER NOT NULL DEFAULT 0,
+    crashes       INTEGER NOT NULL DEFAULT 0,
+    reason        TEXT,
+    worker        INTEGER,
+    created_at    REAL NOT NULL,
+    started_at    REAL,
+    finished_at   REAL,
+    steps_done    INTEGER,
+    parameters    INTEGER,
+    train_seconds REAL,
+    eval_seconds  REAL,
+    result        TEXT
+);
+
+CREATE TABLE sweep_jobs (
+    sweep     TEXT NOT NULL REFERENCES sweeps(name) ON DELETE CASCADE,
+    job_id    TEXT NOT NULL REFERENCES jobs(id),
+    position  INTEGER NOT NULL,
+    condition INTEGER NOT NULL,
+    PRIMARY KEY (sweep, job_id)
+);
+CREATE INDEX sweep_jobs_job ON sweep_jobs(job_id);
+
+-- Every dispatch of a job, and how it ended.
+CREATE TABLE attempts (
+    job_id     TEXT NOT NULL REFERENCES jobs(id),
+    attempt    INTEGER NOT NULL,
+    worker     INTEGER NOT NULL,
+    started_at REAL NOT NULL,
+    ended_at   REAL,
+    outcome    TEXT,
+    detail     TEXT,
+    PRIMARY KEY (job_id, attempt)
+);
+
+-- Macro F1 per group (a category, or a systematic set as a whole) per test set per evaluation.
+CREATE TABLE group_results (
+    job_id   TEXT NOT NULL REFERENCES jobs(id),
+    step     INTEGER NOT NULL,
+    test_set TEXT NOT NULL,
+    grp      TEXT NOT NULL,
+    f1       REAL NOT NULL,
+    PRIMARY KEY (job_id, step, test_set, grp)
+);
+
+CREATE TABLE description_results (
+    job_id      TEXT NOT NULL REFERENCES jobs(id),
+    step        INTEGER NOT NULL,
+    test_set    TEXT NOT NULL,
+    description TEXT NOT NULL,
+    category    TEXT NOT NULL,
+    n_pos       INTEGER NOT NULL,
+    n_neg       INTEGER NOT NULL,
+    accuracy    REAL,
+    precision   REAL,
+    recall      REAL,
+    f1          REAL,
+    PRIMARY KEY (job_id, step, test_set, description)
+);
+
+CREATE TABLE curves (
+    job_id    TEXT NOT NULL REFERENCES jobs(id),
+    step      INTEGER NOT NULL,
+    loss      REAL NOT NULL,
+    accuracy  REAL NOT NULL,
+    precision REAL NOT NULL,
+    recall    REAL NOT NULL,
+    f1        REAL NOT NULL,
+    PRIMARY KEY (job_id, step)
+);
+
+PRAGMA user_version = 1;

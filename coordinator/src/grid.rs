@@ -1,0 +1,413 @@
+//! Grid files: what a sweep varies and what it fixes (schema: `experiments/README.md`).
+//!
+//! Parsed in passes. (1) The TOML text into raw structs that reject unknown keys; (2)
+//! validation of every value, each error naming the file, the key path and the line; (3) a
+//! deterministic expansion into jobs: the paper's order (lr × seed slot × architecture ×
+//! condition × split, EXPERIMENTS.md §7.1), per-architecture overrides applied last (§7.2),
+//! each job identified by [`groundlab_shared::job::identify`].
+
+use groundlab_shared::job::identify;
+use groundlab_shared::run::RunSpec;
+use groundlab_shared::spec::{Arch, SplitSpec, SystematicPreset};
+use serde::Deserialize;
+use std::collections::{BTreeMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use toml::Spanned;
+
+/// A grid file error: the file, the line (when known), the key path and what is wrong.
+#[derive(Debug, thiserror::Error)]
+#[error("{file}{}: {}{message}", line.map(|l| format!(":{l}")).unwrap_or_default(), key.as_ref().map(|k| format!("key `{k}`: ")).unwrap_or_default())]
+pub struct GridError {
+    pub file: String,
+    pub line: Option<usize>,
+    pub key: Option<String>,
+    pub message: String,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct GridDef {
+    name: Spanned<String>,
+    #[serde(default)]
+    description: String,
+    grid: AxesDef,
+    /// Per-architecture overrides of the condition and the learning rate.
+    #[serde(default)]
+    arch: BTreeMap<Spanned<String>, OverrideDef>,
+    /// Run-spec keys every job shares.
+    #[serde(default)]
+    fixed: toml::Table,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AxesDef {
+    archs: Spanned<Vec<Spanned<String>>>,
+    lrs: Spanned<Vec<Spanned<f64>>>,
+    /// How many seed slots (each job's seed comes from its id).
+    seeds: Spanned<u32>,
+    #[serde(default = "default_splits")]
+    splits: Spanned<Vec<Spanned<SplitDef>>>,
+    conditions: Spanned<Vec<Spanned<ConditionDef>>>,
+}
+
+fn default_splits() -> Spanned<Vec<Spanned<SplitDef>>> {
+    Spanned::new(
+        0..0,
+        vec![Spanned::new(0..0, SplitDef::Name("random".into()))],
+    )
+}
+
+#[derive(Debug, Deserialize, Clone)]
+#[serde(untagged)]
+enum SplitDef {
+    Name(String),
+    Full(SplitSpec),
+}
+
+#[derive(Debug, Deserialize, Clone, Copy)]
+#[serde(deny_unknown_fields)]
+struct ConditionDef {
+    hidden: usize,
+    layers: usize,
+    #[serde(default)]
+    heads: Option<usize>,
+}
+
+#[derive(Debug, Deserialize, Clone, Copy, Default)]
+#[serde(deny_unknown_fields)]
+struct OverrideDef {
+    hidden: Option<usize>,
+    layers: Option<usize>,
+    heads: Option<usize>,
+    lr: Option<f64>,
+}
+
+/// One job of a sweep.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Job {
+    pub id: String,
+    pub seed_slot: u32,
+    /// Index of the grid's condition this job came from.
+    pub condition: usize,
+    /// `random`, `systematic` (or the split's full form).
+    pub split: String,
+    /// Fully resolved: seed, out_dir and data_cache filled in.
+    pub spec: RunSpec,
+}
+
+/// A parsed, validated and expanded grid.
+#[derive(Clone, Debug)]
+pub struct Grid {
+    pub name: String,
+    pub description: String,
+    pub path: PathBuf,
+    pub text: String,
+    pub jobs: Vec<Job>,
+    /// Expansion points that gave an already listed job (counted, not run twice).
+    pub duplicates: usize,
+}
+
+/// Where the grid places files.
+#[derive(Clone, Debug)]
+pub struct Placement {
+    pub runs_dir: PathBuf,
+    pub data_cache: PathBuf,
+}
+
+/// Keys the grid sets itself; `fixed` may not.
+const RESERVED: [&str; 8] = [
+    "lr",
+    "seed",
+    "out_dir",
+    "data_cache",
+    "model.arch",
+    "model.hidden",
+    "model.layers",
+    "model.heads",
+];
+
+fn line_of(text: &str, offset: usize) -> usize {
+    text[..offset.min(text.len())].matches('\n').count() + 1
+}
+
+/// The line of a dotted key path in the document, if it is there.
+fn line_of_key(text: &str, path: &str) -> Option<usize> {
+    let doc = toml_edit::ImDocument::parse(text.to_string()).ok()?;
+    let mut item = doc.as_item();
+    let mut span = None;
+    for part in path.split('.') {
+        if part.parse::<usize>().is_ok() {
+            break; // an array element: the array's line is close enough
+        }
+        let table = item.as_table_like()?;
+        let (key, next) = table.get_key_value(part)?;
+        span = key.span().or_else(|| next.span());
+        item = next;
+    }
+    span.map(|s| line_of(text, s.start))
+}
+
+impl Grid {
+    /// Reads, validates and expands a grid file.
+    pub fn load(path: &Path, place: &Placement) -> Result<Grid, GridError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| GridError {
+            file: file.clone(),
+            line: None,
+            key: None,
+            message: format!("cannot read: {e}"),
+        })?;
+        Grid::parse(&file, &text, path, place)
+    }
+
+    pub fn parse(
+        file: &str,
+        text: &str,
+        path: &Path,
+        place: &Placement,
+    ) -> Result<Grid, GridError> {
+        let err = |line: Option<usize>, key: &str, message: String| GridError {
+            file: file.to_string(),
+            line,
+            key: (!key.is_empty()).then(|| key.to_string()),
+            message,
+        };
+        let at = |span: std::ops::Range<usize>| (span.end > 0).then(|| line_of(text, span.start));
+
+        // Pass 1: structure, unknown keys, types.
+        let def: GridDef = serde_path_to_error::deserialize(toml::Deserializer::new(text))
+            .map_err(|e| {
+                let key = e.path().to_string();
+                let inner = e.into_inner();
+                let line = inner.span().map(|s| line_of(text, s.start));
+                err(
+                    line,
+                    if key == "." { "" } else { &key },
+                    inner.message().to_string(),
+                )
+            })?;
+
+        // Pass 2: values.
+        let name = def.name.get_ref();
+        if name.is_empty()
+            || name.len() > 64
+            || !name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-' || c == '.')
+            || name.starts_with('.')
+        {
+            return Err(err(
+                at(def.name.span()),
+                "name",
+                format!(
+                    "`{name}`: a sweep name is 1–64 of A–Z a–z 0–9 _ - . (not starting with .)"
+                ),
+            ));
+        }
+        let g = &def.grid;
+        let empty =
+            |span, key: &str| err(at(span), key, "must list at least one value".to_string());
+        if g.archs.get_ref().is_empty() {
+            return Err(empty(g.archs.span(), "grid.archs"));
+        }
+        let mut archs = Vec::new();
+        for (i, a) in g.archs.get_ref().iter().enumerate() {
+            let arch = Arch::from_str(a.get_ref())
+                .map_err(|m| err(at(a.span()), &format!("grid.archs[{i}]"), m))?;
+            if archs.contains(&arch) {
+                return Err(err(
+                    at(a.span()),
+                    &format!("grid.archs[{i}]"),
+                    format!("`{}` listed twice", a.get_ref()),
+                ));
+            }
+            archs.push(arch);
+        }
+        if g.lrs.get_ref().is_empty() {
+            return Err(empty(g.lrs.span(), "grid.lrs"));
+        }
+        for (i, lr) in g.lrs.get_ref().iter().enumerate() {
+            let v = *lr.get_ref();
+            if !(v.is_finite() && v > 0.0) {
+                return Err(err(
+                    at(lr.span()),
+                    &format!("grid.lrs[{i}]"),
+                    format!("{v}: a learning rate must be a positive number"),
+                ));
+            }
+        }
+        if *g.seeds.get_ref() == 0 {
+            return Err(err(
+                at(g.seeds.span()),
+                "grid.seeds",
+                "0: at least one seed slot".into(),
+            ));
+        }
+        if g.splits.get_ref().is_empty() {
+            return Err(empty(g.splits.span(), "grid.splits"));
+        }
+        let mut splits = Vec::new();
+        for (i, s) in g.splits.get_ref().iter().enumerate() {
+            let (label, spec) = match s.get_ref() {
+                SplitDef::Name(n) if n == "random" => ("random".to_string(), SplitSpec::default()),
+                SplitDef::Name(n) if n == "systematic" => (
+                    "systematic".to_string(),
+                    SplitSpec::Systematic { preset: SystematicPreset::default() },
+                ),
+                SplitDef::Name(n) => {
+                    return Err(err(at(s.span()), &format!("grid.splits[{i}]"), format!("unknown split `{n}` (expected random, systematic, or a table like {{ kind = \"random\", seed = 7 }})")))
+                }
+                SplitDef::Full(spec @ SplitSpec::Random { .. }) => ("random".to_string(), *spec),
+                SplitDef::Full(spec @ SplitSpec::Systematic { .. }) => ("systematic".to_string(), *spec),
+            };
+            splits.push((label, spec));
+        }
+        if g.conditions.get_ref().is_empty() {
+            return Err(empty(g.conditions.span(), "grid.conditions"));
+        }
+        let mut overrides = BTreeMap::new();
+        for (k, o) in &def.arch {
+            let arch = Arch::from_str(k.get_ref())
+                .map_err(|m| err(at(k.span()), &format!("arch.{}", k.get_ref()), m))?;
+            if !archs.contains(&arch) {
+                return Err(err(
+                    at(k.span()),
+                    &format!("arch.{}", k.get_ref()),
+                    "overrides an architecture that grid.archs does not list".into(),
+                ));
+            }
+            if let Some(lr) = o.lr {
+                if !(lr.is_finite() && lr > 0.0) {
+                    return Err(err(
+                        at(k.span()),
+                        &format!("arch.{}.lr", k.get_ref()),
+                        format!("{lr}: a learning rate must be a positive number"),
+                    ));
+                }
+            }
+            overrides.insert(arch, *o);
+        }
+        for key in RESERVED {
+            let mut t = Some(&def.fixed);
+            let parts: Vec<&str> = key.split('.').collect();
+            for p in &parts[..parts.len() - 1] {
+                t = t.and_then(|t| t.get(*p)).and_then(|v| v.as_table());
+            }
+            if t.is_some_and(|t| t.contains_key(parts[parts.len() - 1])) {
+                let k = format!("fixed.{key}");
+                return Err(err(line_of_key(text, &k), &k, "is set by the grid (its axes, overrides, or the job id); remove it from [fixed]".into()));
+            }
+        }
+        if def
+            .fixed
+            .get("data")
+            .and_then(|d| d.as_table())
+            .is_some_and(|d| d.contains_key("split"))
+        {
+            let k = "fixed.data.split";
+            return Err(err(
+                line_of_key(text, k),
+                k,
+                "the split is an axis: set grid.splits instead".into(),
+            ));
+        }
+
+        // Pass 3: expansion, in the reference's order.
+        let mut jobs = Vec::new();
+        let mut seen = HashSet::new();
+        let mut duplicates = 0;
+        for lr in g.lrs.get_ref() {
+            for slot in 0..*g.seeds.get_ref() {
+                for &arch in &archs {
+                    for (ci, c) in g.conditions.get_ref().iter().enumerate() {
+                        for (split_label, split) in &splits {
+                            let c0 = *c.get_ref();
+                            let o = overrides.get(&arch).copied().unwrap_or_default();
+                            let mut t = def.fixed.clone();
+                            let model = t
+                                .entry("model")
+                                .or_insert_with(|| toml::Value::Table(Default::default()));
+                            let Some(model) = model.as_table_mut() else {
+                                return Err(err(
+                                    line_of_key(text, "fixed.model"),
+                                    "fixed.model",
+                                    "must be a table".into(),
+                                ));
+                            };
+                            let heads = o.heads.or(c0.heads).unwrap_or(8);
+                            model.insert("arch".into(), arch.name().into());
+                            model.insert(
+                                "hidden".into(),
+                                (o.hidden.unwrap_or(c0.hidden) as i64).into(),
+                            );
+                            model.insert(
+                                "layers".into(),
+                                (o.layers.unwrap_or(c0.layers) as i64).into(),
+                            );
+                            model.insert("heads".into(), (heads as i64).into());
+                            t.insert("lr".into(), o.lr.unwrap_or(*lr.get_ref()).into());
+                            let data = t
+                                .entry("data")
+                                .or_insert_with(|| toml::Value::Table(Default::default()));
+                            let Some(data) = data.as_table_mut() else {
+                                return Err(err(
+                                    line_of_key(text, "fixed.data"),
+                                    "fixed.data",
+                                    "must be a table".into(),
+                                ));
+                            };
+                            data.insert(
+                                "split".into(),
+                                toml::Value::try_from(split).expect("a split serializes"),
+                            );
+                            let mut spec: RunSpec = serde_path_to_error::deserialize(
+                                toml::Value::Table(t),
+                            )
+                            .map_err(|e| {
+                                let k = format!("fixed.{}", e.path());
+                                err(
+                                    line_of_key(text, &k).or_else(|| line_of_key(text, "fixed")),
+                                    &k,
+                                    e.into_inner().to_string(),
+                                )
+                            })?;
+                            spec.validate().map_err(|e| {
+                                let line = ["", "data.", "model.", "eval."]
+                                    .iter()
+                                    .find_map(|p| line_of_key(text, &format!("fixed.{p}{}", e.key)))
+                                    .or_else(|| line_of_key(text, "grid.conditions"));
+                                let k = format!("condition {ci} ({arch})");
+                                err(line, &k, format!("`{}` = {}: {}", e.key, e.value, e.reason))
+                            })?;
+                            let ident = identify(&spec, slot);
+                            if !seen.insert(ident.id.clone()) {
+                                duplicates += 1;
+                                continue;
+                            }
+                            spec.seed = ident.seed;
+                            spec.out_dir = place.runs_dir.join(name).join(&ident.id);
+                            spec.data_cache = place.data_cache.clone();
+                            jobs.push(Job {
+                                id: ident.id,
+                                seed_slot: slot,
+                                condition: ci,
+                                split: split_label.clone(),
+                                spec,
+                            });
+                        }
+                    }
+                }
+            }
+        }
+        Ok(Grid {
+            name: name.clone(),
+            description: def.description,
+            path: path.to_path_buf(),
+            text: text.to_string(),
+            jobs,
+            duplicates,
+        })
+    }
+}

@@ -1,0 +1,509 @@
+//! Read-side commands: `status`, `results` (mean ± sd and n per group of final-evaluation
+//! F1s) and `export`. They open the database read-only, so they work while a sweep runs.
+
+use crate::store::{Store, StoreError};
+use groundlab_shared::spec::{Arch, DescrCategory};
+use serde::Serialize;
+use sqlx::Row;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::str::FromStr;
+
+/// The keys results can be grouped by.
+pub const GROUP_KEYS: [&str; 11] = [
+    "arch",
+    "hidden",
+    "layers",
+    "heads",
+    "lr",
+    "split",
+    "test_set",
+    "category",
+    "seed_slot",
+    "condition",
+    "status",
+];
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Format {
+    Table,
+    Csv,
+    Json,
+}
+
+/// One final-evaluation F1 of one job.
+#[derive(Clone, Debug, Serialize)]
+pub struct FinalRow {
+    pub job_id: String,
+    pub sweep: String,
+    pub arch: String,
+    pub hidden: i64,
+    pub layers: i64,
+    pub heads: i64,
+    pub lr: f64,
+    pub split: String,
+    pub seed_slot: i64,
+    pub condition: i64,
+    pub status: String,
+    pub test_set: String,
+    pub category: String,
+    pub f1: f64,
+}
+
+impl FinalRow {
+    pub fn key(&self, k: &str) -> String {
+        match k {
+            "arch" => self.arch.clone(),
+            "hidden" => self.hidden.to_string(),
+            "layers" => self.layers.to_string(),
+            "heads" => self.heads.to_string(),
+            "lr" => format!("{:e}", self.lr),
+            "split" => self.split.clone(),
+            "test_set" => self.test_set.clone(),
+            "category" => self.category.clone(),
+            "seed_slot" => self.seed_slot.to_string(),
+            "condition" => self.condition.to_string(),
+            "status" => self.status.clone(),
+            _ => String::new(),
+        }
+    }
+}
+
+/// The F1 of every group of every job's last evaluation.
+pub async fn final_rows(store: &Store, sweep: Option<&str>) -> Result<Vec<FinalRow>, StoreError> {
+    let rows = sqlx::query(
+        "SELECT j.id, s.sweep, j.arch, j.hidden, j.layers, j.heads, j.lr, j.split, j.seed_slot,
+                s.condition, j.status, g.test_set, g.grp, g.f1
+         FROM group_results g
+         JOIN jobs j ON j.id = g.job_id
+         JOIN sweep_jobs s ON s.job_id = j.id
+         WHERE (?1 IS NULL OR s.sweep = ?1)
+           AND g.step = (SELECT MAX(step) FROM group_results g2 WHERE g2.job_id = g.job_id)
+         ORDER BY s.sweep, s.position, g.test_set, g.grp",
+    )
+    .bind(sweep)
+    .fetch_all(&store.pool)
+    .await
+    .map_err(|source| StoreError::Sql {
+        path: store.path.display().to_string(),
+        source,
+    })?;
+    Ok(rows
+        .into_iter()
+        .map(|r| FinalRow {
+            job_id: r.get(0),
+            sweep: r.get(1),
+            arch: r.get(2),
+            hidden: r.get(3),
+            layers: r.get(4),
+            heads: r.get(5),
+            lr: r.get(6),
+            split: r.get(7),
+            seed_slot: r.get(8),
+            condition: r.get(9),
+            status: r.get(10),
+            test_set: r.get(11),
+            category: r.get(12),
+            f1: r.get(13),
+        })
+        .collect())
+}
+
+/// Mean, sample standard deviation (ddof = 1; `None` for n < 2) and n.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Summary {
+    pub mean: f64,
+    pub sd: Option<f64>,
+    pub n: usize,
+}
+
+pub fn summarize(xs: &[f64]) -> Summary {
+    let n = xs.len();
+    let mean = xs.iter().sum::<f64>() / n.max(1) as f64;
+    let sd = (n >= 2)
+        .then(|| (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt());
+    Summary { mean, sd, n }
+}
+
+/// A sort key that puts architectures, categories and test sets in their natural order.
+fn order_key(k: &str, v: &str) -> (usize, String) {
+    let rank = match k {
+        "arch" => Arch::from_str(v)
+            .ok()
+            .and_then(|a| Arch::ALL.iter().position(|x| *x == a)),
+        "category" => DescrCategory::ALL.iter().position(|c| c.name() == v),
+        "test_set" => Some(match v {
+            "random" => 0,
+            "obs" => 10,
+            x if x.starts_with("hard") => 20,
+            _ => 5,
+        }),
+        _ => v.parse::<f64>().ok().map(|x| (x * 1e6) as usize),
+    };
+    (rank.unwrap_or(usize::MAX), v.to_string())
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Group {
+    pub keys: BTreeMap<String, String>,
+    #[serde(flatten)]
+    pub summary: Summary,
+}
+
+/// Groups rows by `keys` (in order) and summarizes each group.
+pub fn group(rows: &[FinalRow], keys: &[String]) -> Vec<Group> {
+    type Values = (Vec<String>, Vec<f64>);
+    let mut map: BTreeMap<Vec<(usize, String)>, Values> = BTreeMap::new();
+    for r in rows {
+        let vals: Vec<String> = keys.iter().map(|k| r.key(k)).collect();
+        let ord: Vec<(usize, String)> = keys
+            .iter()
+            .zip(&vals)
+            .map(|(k, v)| order_key(k, v))
+            .collect();
+        map.entry(ord)
+            .or_insert_with(|| (vals, Vec::new()))
+            .1
+            .push(r.f1);
+    }
+    map.into_values()
+        .map(|(vals, xs)| Group {
+            keys: keys.iter().cloned().zip(vals).collect(),
+            summary: summarize(&xs),
+        })
+        .collect()
+}
+
+fn cell(s: &Summary) -> String {
+    match s.sd {
+        Some(sd) => format!("{:.3} ± {:.3}", s.mean, sd),
+        None => format!("{:.3}", s.mean),
+    }
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+/// Renders grouped results. The table pivots categories into columns when grouping by
+/// category; CSV and JSON are long (one row per group).
+pub fn render(groups: &[Group], keys: &[String], format: Format) -> String {
+    let mut out = String::new();
+    match format {
+        Format::Json => {
+            out = serde_json::to_string_pretty(groups).expect("groups serialize");
+            out.push('\n');
+        }
+        Format::Csv => {
+            let mut head: Vec<String> = keys.to_vec();
+            head.extend(["mean".into(), "sd".into(), "n".into()]);
+            let _ = writeln!(out, "{}", head.join(","));
+            for g in groups {
+                let mut f: Vec<String> = keys.iter().map(|k| csv_field(&g.keys[k])).collect();
+                f.push(format!("{}", g.summary.mean));
+                f.push(g.summary.sd.map(|x| x.to_string()).unwrap_or_default());
+                f.push(g.summary.n.to_string());
+                let _ = writeln!(out, "{}", f.join(","));
+            }
+        }
+        Format::Table => {
+            let pivot = keys.iter().position(|k| k == "category");
+            let (row_keys, cols): (Vec<String>, Vec<String>) = match pivot {
+                Some(p) => {
+                    let mut cols: Vec<String> = Vec::new();
+                    for g in groups {
+                        let c = &g.keys["category"];
+                        if !cols.contains(c) {
+                            cols.push(c.clone());
+                        }
+                    }
+                    cols.sort_by_key(|c| order_key("category", c));
+                    let mut rk = keys.to_vec();
+                    rk.remove(p);
+                    (rk, cols)
+                }
+                None => (keys.to_vec(), vec!["f1".to_string()]),
+            };
+            let mut rows: Vec<(Vec<String>, BTreeMap<String, String>, usize)> = Vec::new();
+            for g in groups {
+                let rv: Vec<String> = row_keys.iter().map(|k| g.keys[k].clone()).collect();
+                let col = if pivot.is_some() {
+                    g.keys["category"].clone()
+                } else {
+                    "f1".into()
+                };
+                match rows.iter_mut().find(|r| r.0 == rv) {
+                    Some(r) => {
+                        r.1.insert(col, cell(&g.summary));
+                        r.2 = r.2.max(g.summary.n);
+                    }
+                    None => rows.push((rv, BTreeMap::from([(col, cell(&g.summary))]), g.summary.n)),
+                }
+            }
+            let mut header: Vec<String> = row_keys.clone();
+            header.extend(cols.iter().cloned());
+            header.push("n".into());
+            let body: Vec<Vec<String>> = rows
+                .iter()
+                .map(|(rv, cells, n)| {
+                    let mut line = rv.clone();
+                    line.extend(
+                        cols.iter()
+                            .map(|c| cells.get(c).cloned().unwrap_or_else(|| "–".into())),
+                    );
+                    line.push(n.to_string());
+                    line
+                })
+                .collect();
+            let widths: Vec<usize> = (0..header.len())
+                .map(|i| {
+                    body.iter()
+                        .map(|l| l[i].chars().count())
+                        .chain([header[i].chars().count()])
+                        .max()
+                        .unwrap_or(0)
+                })
+                .collect();
+            let line = |l: &[String]| {
+                l.iter()
+                    .zip(&widths)
+                    .map(|(s, w)| format!("{s:<w$}", w = *w))
+                    .collect::<Vec<_>>()
+                    .join("  ")
+                    .trim_end()
+                    .to_string()
+            };
+            let _ = writeln!(out, "{}", line(&header));
+            let _ = writeln!(
+                out,
+                "{}",
+                widths
+                    .iter()
+                    .map(|w| "-".repeat(*w))
+                    .collect::<Vec<_>>()
+                    .join("  ")
+            );
+            for l in &body {
+                let _ = writeln!(out, "{}", line(l));
+            }
+        }
+    }
+    out
+}
+
+/// Job counts per status for each sweep.
+pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreError> {
+    let sql = |source| StoreError::Sql {
+        path: store.path.display().to_string(),
+        source,
+    };
+    let rows = sqlx::query(
+        "SELECT s.sweep, j.status, COUNT(*), SUM(j.attempts), SUM(j.crashes)
+         FROM sweep_jobs s JOIN jobs j ON j.id = s.job_id
+         WHERE (?1 IS NULL OR s.sweep = ?1)
+         GROUP BY s.sweep, j.status ORDER BY s.sweep",
+    )
+    .bind(sweep)
+    .fetch_all(&store.pool)
+    .await
+    .map_err(sql)?;
+    let mut by: BTreeMap<String, BTreeMap<String, (i64, i64, i64)>> = BTreeMap::new();
+    for r in rows {
+        by.entry(r.get(0))
+            .or_default()
+            .insert(r.get(1), (r.get(2), r.get(3), r.get(4)));
+    }
+    let mut out = String::new();
+    if by.is_empty() {
+        let _ = writeln!(
+            out,
+            "no sweeps{}",
+            sweep.map(|s| format!(" named {s}")).unwrap_or_default()
+        );
+    }
+    for (name, st) in &by {
+        let total: i64 = st.values().map(|v| v.0).sum();
+        let attempts: i64 = st.values().map(|v| v.1).sum();
+        let crashes: i64 = st.values().map(|v| v.2).sum();
+        let parts: Vec<String> = [
+            "completed",
+            "collapsed",
+            "failed",
+            "running",
+            "pending",
+            "error",
+        ]
+        .iter()
+        .filter_map(|s| st.get(*s).map(|v| format!("{} {s}", v.0)))
+        .collect();
+        let _ = writeln!(
+            out,
+            "sweep {name}: {total} jobs: {} ({attempts} attempts, {crashes} worker crashes)",
+            parts.join(", ")
+        );
+        let running = sqlx::query(
+            "SELECT j.id, j.arch, j.worker, j.attempts FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id
+             WHERE s.sweep = ? AND j.status = 'running' ORDER BY s.position",
+        )
+        .bind(name)
+        .fetch_all(&store.pool)
+        .await
+        .map_err(sql)?;
+        for r in running {
+            let w: Option<i64> = r.get(2);
+            let _ = writeln!(
+                out,
+                "  running {} {} on worker {} (attempt {})",
+                r.get::<String, _>(0),
+                r.get::<String, _>(1),
+                w.map(|w| w.to_string()).unwrap_or("?".into()),
+                r.get::<i64, _>(3)
+            );
+        }
+        let bad = sqlx::query(
+            "SELECT j.id, j.arch, j.status, j.reason FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id
+             WHERE s.sweep = ? AND j.status IN ('error', 'failed', 'collapsed') ORDER BY s.position",
+        )
+        .bind(name)
+        .fetch_all(&store.pool)
+        .await
+        .map_err(sql)?;
+        for r in bad {
+            let reason: Option<String> = r.get(3);
+            let _ = writeln!(
+                out,
+                "  {} {} {}: {}",
+                r.get::<String, _>(2),
+                r.get::<String, _>(0),
+                r.get::<String, _>(1),
+                reason.unwrap_or_default()
+            );
+        }
+    }
+    Ok(out)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExportWhat {
+    /// One row per job: its labels, status, timings and seed.
+    Jobs,
+    /// Every group F1 of every evaluation.
+    Groups,
+    /// Every per-description metric of every evaluation.
+    Descriptions,
+    /// The training curves.
+    Curves,
+}
+
+/// Exports one table (joined to the sweep's jobs) as CSV or JSON records.
+pub async fn export(
+    store: &Store,
+    sweep: Option<&str>,
+    what: ExportWhat,
+    format: Format,
+) -> Result<String, StoreError> {
+    let (cols, sql): (&[&str], &str) = match what {
+        ExportWhat::Jobs => (
+            &["sweep", "job_id", "arch", "hidden", "layers", "heads", "lr", "split", "seed_slot", "seed", "status", "attempts", "crashes", "reason", "steps_done", "parameters", "train_seconds", "eval_seconds"],
+            "SELECT s.sweep, j.id, j.arch, j.hidden, j.layers, j.heads, j.lr, j.split, j.seed_slot, j.seed, j.status, j.attempts, j.crashes, j.reason, j.steps_done, j.parameters, j.train_seconds, j.eval_seconds
+             FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position",
+        ),
+        ExportWhat::Groups => (
+            &["sweep", "job_id", "arch", "seed_slot", "step", "test_set", "group", "f1"],
+            "SELECT s.sweep, j.id, j.arch, j.seed_slot, g.step, g.test_set, g.grp, g.f1
+             FROM group_results g JOIN jobs j ON j.id = g.job_id JOIN sweep_jobs s ON s.job_id = j.id
+             WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position, g.step, g.test_set, g.grp",
+        ),
+        ExportWhat::Descriptions => (
+            &["sweep", "job_id", "arch", "seed_slot", "step", "test_set", "description", "category", "n_pos", "n_neg", "accuracy", "precision", "recall", "f1"],
+            "SELECT s.sweep, j.id, j.arch, j.seed_slot, d.step, d.test_set, d.description, d.category, d.n_pos, d.n_neg, d.accuracy, d.precision, d.recall, d.f1
+             FROM description_results d JOIN jobs j ON j.id = d.job_id JOIN sweep_jobs s ON s.job_id = j.id
+             WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position, d.step, d.test_set, d.description",
+        ),
+        ExportWhat::Curves => (
+            &["sweep", "job_id", "arch", "seed_slot", "step", "loss", "accuracy", "precision", "recall", "f1"],
+            "SELECT s.sweep, j.id, j.arch, j.seed_slot, c.step, c.loss, c.accuracy, c.precision, c.recall, c.f1
+             FROM curves c JOIN jobs j ON j.id = c.job_id JOIN sweep_jobs s ON s.job_id = j.id
+             WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position, c.step",
+        ),
+    };
+    let rows = sqlx::query(sql)
+        .bind(sweep)
+        .fetch_all(&store.pool)
+        .await
+        .map_err(|source| StoreError::Sql {
+            path: store.path.display().to_string(),
+            source,
+        })?;
+    let value = |r: &sqlx::sqlite::SqliteRow, i: usize| -> serde_json::Value {
+        use sqlx::ValueRef;
+        let raw = r.try_get_raw(i).expect("column index in range");
+        if raw.is_null() {
+            return serde_json::Value::Null;
+        }
+        if let Ok(v) = r.try_get::<i64, _>(i) {
+            return v.into();
+        }
+        if let Ok(v) = r.try_get::<f64, _>(i) {
+            return v.into();
+        }
+        r.try_get::<String, _>(i)
+            .map(Into::into)
+            .unwrap_or(serde_json::Value::Null)
+    };
+    let mut out = String::new();
+    match format {
+        Format::Json | Format::Table => {
+            let recs: Vec<serde_json::Map<String, serde_json::Value>> = rows
+                .iter()
+                .map(|r| {
+                    cols.iter()
+                        .enumerate()
+                        .map(|(i, c)| (c.to_string(), value(r, i)))
+                        .collect()
+                })
+                .collect();
+            out = serde_json::to_string_pretty(&recs).expect("records serialize");
+            out.push('\n');
+        }
+        Format::Csv => {
+            let _ = writeln!(out, "{}", cols.join(","));
+            for r in &rows {
+                let f: Vec<String> = (0..cols.len())
+                    .map(|i| match value(r, i) {
+                        serde_json::Value::Null => String::new(),
+                        serde_json::Value::String(s) => csv_field(&s),
+                        v => v.to_string(),
+                    })
+                    .collect();
+                let _ = writeln!(out, "{}", f.join(","));
+            }
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn summary_uses_the_sample_sd() {
+        let s = summarize(&[1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(s.n, 4);
+        assert!((s.mean - 2.5).abs() < 1e-12);
+        assert!((s.sd.unwrap() - 1.2909944487358056).abs() < 1e-12);
+        assert_eq!(summarize(&[0.7]).sd, None);
+    }
+
+    #[test]
+    fn csv_fields_are_quoted_when_needed() {
+        assert_eq!(csv_field("a,b"), "\"a,b\"");
+        assert_eq!(csv_field("say \"x\""), "\"say \"\"x\"\"\"");
+        assert_eq!(csv_field("plain"), "plain");
+    }
+}

@@ -1,0 +1,605 @@
+//! The results store: one SQLite file through sqlx. Embedded migrations, WAL, and the
+//! coordinator as its only writer: a sweep holds an exclusive OS lock on `<db>.lock` (which
+//! the kernel releases when the process dies, however it dies), and the lock file says who
+//! holds it. Every change is one transaction, so a coordinator killed at any point leaves
+//! the database as it was before the change or after it, never between.
+
+use crate::grid::{Grid, Job};
+use groundlab_shared::run::RunResult;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{QueryBuilder, Row, Sqlite, SqlitePool};
+use std::fs::File;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Duration;
+
+/// The schema this build writes (`PRAGMA user_version`, set by the last migration).
+pub const SCHEMA_VERSION: i64 = 1;
+
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("{path}: {source}")]
+    Sql {
+        path: String,
+        #[source]
+        source: sqlx::Error,
+    },
+    #[error("{path}: migrations: {source}")]
+    Migrate {
+        path: String,
+        #[source]
+        source: sqlx::migrate::MigrateError,
+    },
+    #[error("{path}: schema version {found} is newer than this groundlab's ({SCHEMA_VERSION}); use the groundlab that wrote it, or a newer one")]
+    Newer { path: String, found: i64 },
+    #[error("{path}: no such database (run `coordinator sweep` first, or pass --db)")]
+    Missing { path: String },
+    #[error(
+        "{path} is in use by another coordinator ({holder}); wait for it to finish or stop it"
+    )]
+    Locked { path: String, holder: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: job {job}: stored data is unreadable: {detail}")]
+    Corrupt {
+        path: String,
+        job: String,
+        detail: String,
+    },
+}
+
+pub fn now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
+}
+
+/// The store, open for reading (queries) or writing (a sweep, holding the lock).
+pub struct Store {
+    pub pool: SqlitePool,
+    pub path: PathBuf,
+    _lock: Option<File>,
+}
+
+/// A job as the dispatcher needs it.
+#[derive(Clone, Debug)]
+pub struct QueuedJob {
+    pub id: String,
+    pub spec: groundlab_shared::run::RunSpec,
+    pub attempts: u32,
+    pub crashes: u32,
+    pub arch: String,
+}
+
+/// What registering a grid found.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Registered {
+    pub total: usize,
+    pub new: usize,
+    pub done: usize,
+    pub to_run: usize,
+    /// Jobs that ended in `error` last time and are retried.
+    pub retried: usize,
+}
+
+fn lock_path(db: &Path) -> PathBuf {
+    let mut s = db.as_os_str().to_os_string();
+    s.push(".lock");
+    PathBuf::from(s)
+}
+
+impl Store {
+    fn sql(&self) -> impl Fn(sqlx::Error) -> StoreError + '_ {
+        move |source| StoreError::Sql {
+            path: self.path.display().to_string(),
+            source,
+        }
+    }
+
+    async fn check_version(pool: &SqlitePool, path: &Path) -> Result<i64, StoreError> {
+        let v: i64 = sqlx::query_scalar("PRAGMA user_version")
+            .fetch_one(pool)
+            .await
+            .map_err(|source| StoreError::Sql {
+                path: path.display().to_string(),
+                source,
+            })?;
+        if v > SCHEMA_VERSION {
+            return Err(StoreError::Newer {
+                path: path.display().to_string(),
+                found: v,
+            });
+        }
+        Ok(v)
+    }
+
+    /// Opens (creating if needed) the database for a sweep: takes the lock, checks the
+    /// schema version, applies migrations.
+    pub async fn open_writer(path: &Path) -> Result<Store, StoreError> {
+        let p = path.display().to_string();
+        let io = |source| StoreError::Io {
+            path: p.clone(),
+            source,
+        };
+        if let Some(parent) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent).map_err(io)?;
+        }
+        let lp = lock_path(path);
+        let mut lock = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&lp)
+            .map_err(|source| StoreError::Io {
+                path: lp.display().to_string(),
+                source,
+            })?;
+        if lock.try_lock().is_err() {
+            let mut holder = String::new();
+            let _ = lock.read_to_string(&mut holder);
+            return Err(StoreError::Locked {
+                path: p,
+                holder: if holder.trim().is_empty() {
+                    "unknown".into()
+                } else {
+                    holder.trim().to_string()
+                },
+            });
+        }
+        let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default();
+        let _ = lock.set_len(0);
+        let _ = write!(
+            lock,
+            "pid {} on {}, since {:.0}",
+            std::process::id(),
+            host.trim(),
+            now()
+        );
+        let _ = lock.flush();
+
+        let opts = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))
+            .map_err(|source| StoreError::Sql {
+                path: p.clone(),
+                source,
+            })?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .foreign_keys(true)
+            .busy_timeout(Duration::from_secs(10));
+        let pool = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(opts)
+            .await
+            .map_err(|source| StoreError::Sql {
+                path: p.clone(),
+                source,
+            })?;
+        Store::check_version(&pool, path).await?;
+        MIGRATOR
+            .run(&pool)
+            .await
+            .map_err(|source| StoreError::Migrate {
+                path: p.clone(),
+                source,
+            })?;
+        Ok(Store {
+            pool,
+            path: path.to_path_buf(),
+            _lock: Some(lock),
+        })
+    }
+
+    /// Opens an existing database read-only (allowed while a sweep writes to it).
+    pub async fn open_reader(path: &Path) -> Result<Store, StoreError> {
+        let p = path.display().to_string();
+        if !path.exists() {
+            return Err(StoreError::Missing { path: p });
+        }
+        let opts = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))
+            .map_err(|source| StoreError::Sql {
+                path: p.clone(),
+                source,
+            })?
+            .read_only(true)
+            .busy_timeout(Duration::from_secs(10));
+        let pool = SqlitePoolOptions::new()
+            .max_connections(2)
+            .connect_with(opts)
+            .await
+            .map_err(|source| StoreError::Sql {
+                path: p.clone(),
+                source,
+            })?;
+        let v = Store::check_version(&pool, path).await?;
+        if v == 0 {
+            return Err(StoreError::Missing { path: p });
+        }
+        Ok(Store {
+            pool,
+            path: path.to_path_buf(),
+            _lock: None,
+        })
+    }
+
+    /// Records the grid as a sweep: new jobs are added, jobs already stored keep their
+    /// results, jobs that ended in `error` are reset for another try. The sweep's job list
+    /// becomes exactly the grid's.
+    pub async fn register(&self, grid: &Grid) -> Result<Registered, StoreError> {
+        let sql = self.sql();
+        let t = now();
+        let mut tx = self.pool.begin().await.map_err(&sql)?;
+        sqlx::query(
+            "INSERT INTO sweeps (name, grid_path, grid_text, description, created_at, updated_at)
+             VALUES (?, ?, ?, ?, ?, ?)
+             ON CONFLICT(name) DO UPDATE SET grid_path = excluded.grid_path,
+               grid_text = excluded.grid_text, description = excluded.description,
+               updated_at = excluded.updated_at",
+        )
+        .bind(&grid.name)
+        .bind(grid.path.display().to_string())
+        .bind(&grid.text)
+        .bind(&grid.description)
+        .bind(t)
+        .bind(t)
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?;
+        sqlx::query("DELETE FROM sweep_jobs WHERE sweep = ?")
+            .bind(&grid.name)
+            .execute(&mut *tx)
+            .await
+            .map_err(&sql)?;
+        let mut reg = Registered {
+            total: grid.jobs.len(),
+            ..Default::default()
+        };
+        for (pos, job) in grid.jobs.iter().enumerate() {
+            let status: Option<String> = sqlx::query_scalar("SELECT status FROM jobs WHERE id = ?")
+                .bind(&job.id)
+                .fetch_optional(&mut *tx)
+                .await
+                .map_err(&sql)?;
+            match status.as_deref() {
+                None => {
+                    insert_job(&mut tx, job, t).await.map_err(&sql)?;
+                    reg.new += 1;
+                    reg.to_run += 1;
+                }
+                Some("completed" | "collapsed" | "failed") => reg.done += 1,
+                Some("error") => {
+                    sqlx::query(
+                        "UPDATE jobs SET status = 'pending', crashes = 0, reason = NULL WHERE id = ?",
+                    )
+                    .bind(&job.id)
+                    .execute(&mut *tx)
+                    .await
+                    .map_err(&sql)?;
+                    reg.retried += 1;
+                    reg.to_run += 1;
+                }
+                Some(_) => reg.to_run += 1,
+            }
+            sqlx::query(
+                "INSERT INTO sweep_jobs (sweep, job_id, position, condition) VALUES (?, ?, ?, ?)",
+            )
+            .bind(&grid.name)
+            .bind(&job.id)
+            .bind(pos as i64)
+            .bind(job.condition as i64)
+            .execute(&mut *tx)
+            .await
+            .map_err(&sql)?;
+        }
+        tx.commit().await.map_err(&sql)?;
+        Ok(reg)
+    }
+
+    /// Jobs left `running` by a coordinator that died go back to `pending` (their attempt
+    /// is closed as `interrupted`; the next attempt resumes from the run's checkpoint).
+    pub async fn recover_running(&self) -> Result<u64, StoreError> {
+        let sql = self.sql();
+        let mut tx = self.pool.begin().await.map_err(&sql)?;
+        sqlx::query(
+            "UPDATE attempts SET ended_at = ?, outcome = 'interrupted',
+               detail = 'the coordinator stopped while the job ran'
+             WHERE ended_at IS NULL",
+        )
+        .bind(now())
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?;
+        let n = sqlx::query(
+            "UPDATE jobs SET status = 'pending', worker = NULL WHERE status = 'running'",
+        )
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?
+        .rows_affected();
+        tx.commit().await.map_err(&sql)?;
+        Ok(n)
+    }
+
+    /// The sweep's jobs still to run, in grid order.
+    pub async fn queue(&self, sweep: &str) -> Result<Vec<QueuedJob>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT j.id, j.spec, j.attempts, j.crashes, j.arch FROM jobs j
+             JOIN sweep_jobs s ON s.job_id = j.id
+             WHERE s.sweep = ? AND j.status IN ('pending', 'running')
+             ORDER BY s.position",
+        )
+        .bind(sweep)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.sql())?;
+        rows.into_iter()
+            .map(|r| {
+                let id: String = r.get(0);
+                let spec_text: String = r.get(1);
+                let spec = serde_json::from_str(&spec_text).map_err(|e| StoreError::Corrupt {
+                    path: self.path.display().to_string(),
+                    job: id.clone(),
+                    detail: e.to_string(),
+                })?;
+                Ok(QueuedJob {
+                    id,
+                    spec,
+                    attempts: r.get::<i64, _>(2) as u32,
+                    crashes: r.get::<i64, _>(3) as u32,
+                    arch: r.get(4),
+                })
+            })
+            .collect()
+    }
+
+    /// A job goes to a worker: a new attempt.
+    pub async fn start_attempt(
+        &self,
+        job: &str,
+        attempt: u32,
+        worker: usize,
+    ) -> Result<(), StoreError> {
+        let sql = self.sql();
+        let t = now();
+        let mut tx = self.pool.begin().await.map_err(&sql)?;
+        sqlx::query(
+            "UPDATE jobs SET status = 'running', attempts = ?, worker = ?,
+               started_at = COALESCE(started_at, ?) WHERE id = ?",
+        )
+        .bind(attempt as i64)
+        .bind(worker as i64)
+        .bind(t)
+        .bind(job)
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?;
+        sqlx::query(
+            "INSERT OR REPLACE INTO attempts (job_id, attempt, worker, started_at) VALUES (?, ?, ?, ?)",
+        )
+        .bind(job)
+        .bind(attempt as i64)
+        .bind(worker as i64)
+        .bind(t)
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?;
+        tx.commit().await.map_err(&sql)?;
+        Ok(())
+    }
+
+    /// An attempt ended without a result. `crashed`: the worker died (counts towards the
+    /// crash limit); otherwise the run reported an error. Returns the job's new status.
+    pub async fn end_attempt_without_result(
+        &self,
+        job: &str,
+        attempt: u32,
+        crashed: bool,
+        reason: &str,
+        crash_limit: u32,
+    ) -> Result<&'static str, StoreError> {
+        let sql = self.sql();
+        let mut tx = self.pool.begin().await.map_err(&sql)?;
+        let (current, crashes): (i64, i64) =
+            sqlx::query_as("SELECT attempts, crashes FROM jobs WHERE id = ?")
+                .bind(job)
+                .fetch_one(&mut *tx)
+                .await
+                .map_err(&sql)?;
+        if current != attempt as i64 {
+            return Ok("stale");
+        }
+        let crashes = crashes + crashed as i64;
+        let status = if crashed && crashes < crash_limit as i64 {
+            "pending"
+        } else {
+            "error"
+        };
+        let reason = if crashed && status == "error" {
+            format!("worker died {crashes} times running this job (limit {crash_limit}); last: {reason}")
+        } else {
+            reason.to_string()
+        };
+        sqlx::query(
+            "UPDATE jobs SET status = ?, crashes = ?, reason = ?, worker = NULL WHERE id = ?",
+        )
+        .bind(status)
+        .bind(crashes)
+        .bind(&reason)
+        .bind(job)
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?;
+        sqlx::query(
+            "UPDATE attempts SET ended_at = ?, outcome = ?, detail = ? WHERE job_id = ? AND attempt = ?",
+        )
+        .bind(now())
+        .bind(if crashed { "crashed" } else { "error" })
+        .bind(&reason)
+        .bind(job)
+        .bind(attempt as i64)
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?;
+        tx.commit().await.map_err(&sql)?;
+        Ok(status)
+    }
+
+    /// Stores a run's result, with every per-group, per-description and curve row, in one
+    /// transaction. Idempotent: a report from another attempt than the job's current one,
+    /// or for a job that already has its result, changes nothing (returns false).
+    pub async fn ingest(&self, job: &str, attempt: u32, r: &RunResult) -> Result<bool, StoreError> {
+        let sql = self.sql();
+        let mut tx = self.pool.begin().await.map_err(&sql)?;
+        let row: Option<(i64, String)> =
+            sqlx::query_as("SELECT attempts, status FROM jobs WHERE id = ?")
+                .bind(job)
+                .fetch_optional(&mut *tx)
+                .await
+                .map_err(&sql)?;
+        match row {
+            Some((a, s)) if a == attempt as i64 && (s == "running" || s == "pending") => {}
+            _ => return Ok(false),
+        }
+        let status = serde_json::to_value(r.status)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_else(|| "completed".into());
+        let t = now();
+        sqlx::query(
+            "UPDATE jobs SET status = ?, reason = ?, finished_at = ?, steps_done = ?, parameters = ?,
+               train_seconds = ?, eval_seconds = ?, result = ?, worker = NULL WHERE id = ?",
+        )
+        .bind(&status)
+        .bind(&r.reason)
+        .bind(t)
+        .bind(r.steps_done as i64)
+        .bind(r.parameters as i64)
+        .bind(r.train_seconds)
+        .bind(r.eval_seconds)
+        .bind(serde_json::to_string(r).expect("results serialize"))
+        .bind(job)
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?;
+        sqlx::query(
+            "UPDATE attempts SET ended_at = ?, outcome = ? WHERE job_id = ? AND attempt = ?",
+        )
+        .bind(t)
+        .bind(&status)
+        .bind(job)
+        .bind(attempt as i64)
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?;
+        for delete in [
+            "DELETE FROM group_results WHERE job_id = ?",
+            "DELETE FROM description_results WHERE job_id = ?",
+            "DELETE FROM curves WHERE job_id = ?",
+        ] {
+            sqlx::query(delete)
+                .bind(job)
+                .execute(&mut *tx)
+                .await
+                .map_err(&sql)?;
+        }
+        // Multi-row inserts: one statement per few hundred rows keeps ingest well under a
+        // millisecond per result.
+        let mut groups = Vec::new();
+        let mut descrs = Vec::new();
+        for e in &r.evals {
+            for s in &e.test_sets {
+                for (g, f1) in &s.by_group {
+                    groups.push((e.step, &s.name, g, *f1));
+                }
+                for d in &s.descriptions {
+                    descrs.push((e.step, &s.name, d));
+                }
+            }
+        }
+        for chunk in groups.chunks(1000) {
+            let mut q = QueryBuilder::<Sqlite>::new(
+                "INSERT INTO group_results (job_id, step, test_set, grp, f1) ",
+            );
+            q.push_values(chunk, |mut b, (step, set, g, f1)| {
+                b.push_bind(job)
+                    .push_bind(*step as i64)
+                    .push_bind(set.as_str())
+                    .push_bind(g.as_str())
+                    .push_bind(*f1);
+            });
+            q.build().execute(&mut *tx).await.map_err(&sql)?;
+        }
+        for chunk in descrs.chunks(500) {
+            let mut q = QueryBuilder::<Sqlite>::new(
+                "INSERT INTO description_results (job_id, step, test_set, description, category,
+                   n_pos, n_neg, accuracy, precision, recall, f1) ",
+            );
+            q.push_values(chunk, |mut b, (step, set, d)| {
+                b.push_bind(job)
+                    .push_bind(*step as i64)
+                    .push_bind(set.as_str())
+                    .push_bind(d.text.as_str())
+                    .push_bind(d.category.name())
+                    .push_bind(d.n_pos as i64)
+                    .push_bind(d.n_neg as i64)
+                    .push_bind(d.accuracy)
+                    .push_bind(d.precision)
+                    .push_bind(d.recall)
+                    .push_bind(d.f1);
+            });
+            q.build().execute(&mut *tx).await.map_err(&sql)?;
+        }
+        for chunk in r.curve.chunks(1000) {
+            let mut q = QueryBuilder::<Sqlite>::new(
+                "INSERT INTO curves (job_id, step, loss, accuracy, precision, recall, f1) ",
+            );
+            q.push_values(chunk, |mut b, c| {
+                b.push_bind(job)
+                    .push_bind(c.step as i64)
+                    .push_bind(c.loss)
+                    .push_bind(c.accuracy)
+                    .push_bind(c.precision)
+                    .push_bind(c.recall)
+                    .push_bind(c.f1);
+            });
+            q.build().execute(&mut *tx).await.map_err(&sql)?;
+        }
+        tx.commit().await.map_err(&sql)?;
+        Ok(true)
+    }
+}
+
+async fn insert_job(
+    tx: &mut sqlx::Transaction<'_, Sqlite>,
+    job: &Job,
+    t: f64,
+) -> Result<(), sqlx::Error> {
+    let m = &job.spec.model;
+    sqlx::query(
+        "INSERT INTO jobs (id, spec, arch, hidden, layers, heads, lr, split, seed_slot, seed, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(&job.id)
+    .bind(serde_json::to_string(&job.spec).expect("specs serialize"))
+    .bind(m.arch.name())
+    .bind(m.hidden as i64)
+    .bind(m.layers as i64)
+    .bind(m.heads as i64)
+    .bind(job.spec.lr)
+    .bind(&job.split)
+    .bind(job.seed_slot as i64)
+    .bind(job.spec.seed as i64)
+    .bind(t)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}

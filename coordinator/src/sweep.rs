@@ -1,0 +1,379 @@
+//! `coordinator sweep GRID`: expand the grid, record it, run what is missing on local
+//! workers, show progress, print the results table. Running a grid again is a resume.
+
+use crate::dispatch::{self, DispatchOptions, Monitor};
+use crate::grid::{Grid, Placement};
+use crate::store::{QueuedJob, Store};
+use crate::{query, DbArg};
+use anyhow::{Context, Result};
+use groundlab_shared::run::RunResult;
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use std::collections::{BTreeMap, VecDeque};
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+#[derive(clap::Args, Debug)]
+pub struct SweepArgs {
+    /// The grid file (TOML; schema in experiments/README.md).
+    pub grid: PathBuf,
+    #[command(flatten)]
+    pub db: DbArg,
+    /// Worker processes (default: the number of cores).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Compute threads per worker.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// List the jobs and their counts; run and store nothing.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// Where run directories go (`<runs-dir>/<sweep>/<job id>`).
+    #[arg(long, default_value = "runs")]
+    pub runs_dir: PathBuf,
+    /// Where datasets are cached.
+    #[arg(long, default_value = "data")]
+    pub data_cache: PathBuf,
+    /// A busy worker silent for this many seconds is presumed dead and replaced.
+    #[arg(long, default_value_t = 30.0)]
+    pub lease: f64,
+    /// Cancel a job that runs longer than this many seconds (status `error`).
+    #[arg(long)]
+    pub job_timeout: Option<f64>,
+    /// A job that kills this many workers ends in `error`.
+    #[arg(long, default_value_t = 3)]
+    pub crash_limit: u32,
+    /// The worker binary (default: `worker` beside this binary).
+    #[arg(long, env = "GROUNDLAB_WORKER")]
+    pub worker_bin: Option<PathBuf>,
+}
+
+fn default_worker_bin() -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("cannot find this executable")?;
+    let p = exe.with_file_name("worker");
+    if !p.exists() {
+        anyhow::bail!(
+            "no worker binary at {} (build the workspace, or pass --worker-bin)",
+            p.display()
+        );
+    }
+    Ok(p)
+}
+
+fn dry_run(grid: &Grid) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "sweep {}: {} jobs{}",
+        grid.name,
+        grid.jobs.len(),
+        if grid.duplicates > 0 {
+            format!(" ({} duplicate grid points merged)", grid.duplicates)
+        } else {
+            String::new()
+        }
+    );
+    let _ = writeln!(
+        out,
+        "{:>4}  {:<20}  {:<20}  {:>6}  {:>6}  {:>5}  {:>7}  {:<10}  seed",
+        "#", "job", "arch", "hidden", "layers", "heads", "lr", "split"
+    );
+    for (i, j) in grid.jobs.iter().enumerate() {
+        let m = &j.spec.model;
+        let _ = writeln!(
+            out,
+            "{:>4}  {:<20}  {:<20}  {:>6}  {:>6}  {:>5}  {:>7.0e}  {:<10}  {}",
+            i,
+            j.id,
+            m.arch.name(),
+            m.hidden,
+            m.layers,
+            m.heads,
+            j.spec.lr,
+            j.split,
+            j.seed_slot
+        );
+    }
+    let mut per: BTreeMap<&str, usize> = BTreeMap::new();
+    for j in &grid.jobs {
+        *per.entry(j.spec.model.arch.name()).or_default() += 1;
+    }
+    let parts: Vec<String> = per.iter().map(|(a, n)| format!("{a} {n}")).collect();
+    let _ = writeln!(out, "per architecture: {}", parts.join(", "));
+    let _ = writeln!(out, "total: {} jobs", grid.jobs.len());
+    out
+}
+
+/// Progress on a terminal: an overall bar and one line per worker. Elsewhere: plain lines.
+struct Live {
+    multi: MultiProgress,
+    overall: ProgressBar,
+    workers: BTreeMap<usize, ProgressBar>,
+    job_of: BTreeMap<usize, String>,
+    term: bool,
+    done: usize,
+    total: usize,
+    last_line: Instant,
+}
+
+impl Live {
+    fn new(total: usize, done: usize) -> Live {
+        let term = std::io::stderr().is_terminal();
+        let multi = MultiProgress::with_draw_target(if term {
+            ProgressDrawTarget::stderr()
+        } else {
+            ProgressDrawTarget::hidden()
+        });
+        let overall = multi.add(ProgressBar::new(total as u64));
+        overall.set_style(
+            ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} jobs [{elapsed_precise}, eta {eta}] {msg}",
+            )
+            .expect("template"),
+        );
+        overall.set_position(done as u64);
+        Live {
+            multi,
+            overall,
+            workers: BTreeMap::new(),
+            job_of: BTreeMap::new(),
+            term,
+            done,
+            total,
+            last_line: Instant::now(),
+        }
+    }
+    fn line(&self, s: String) {
+        if self.term {
+            self.multi.suspend(|| eprintln!("{s}"));
+        } else {
+            eprintln!("{s}");
+        }
+    }
+    fn bar(&mut self, k: usize) -> &ProgressBar {
+        let multi = &self.multi;
+        self.workers.entry(k).or_insert_with(|| {
+            let b = multi.add(ProgressBar::new(1));
+            b.set_style(
+                ProgressStyle::with_template("  w{prefix} {bar:20} {pos}/{len} {msg}")
+                    .expect("template"),
+            );
+            b.set_prefix(k.to_string());
+            b
+        })
+    }
+}
+
+fn short(r: &RunResult) -> String {
+    let Some(e) = r.final_eval() else {
+        return String::new();
+    };
+    let Some(s) = e.test_sets.first() else {
+        return String::new();
+    };
+    let g: Vec<String> = s
+        .by_group
+        .iter()
+        .map(|(k, v)| format!("{k} {v:.2}"))
+        .collect();
+    format!("{}: {}", s.name, g.join(", "))
+}
+
+impl Monitor for Live {
+    fn job_started(
+        &mut self,
+        k: usize,
+        job: &QueuedJob,
+        attempt: u32,
+        resumed_from: Option<usize>,
+    ) {
+        self.job_of
+            .insert(k, format!("{} {}", &job.id[..8], job.arch));
+        let steps = job.spec.steps as u64;
+        let msg = format!("{} {}", &job.id[..8], job.arch);
+        let b = self.bar(k);
+        b.set_length(steps);
+        b.set_position(0);
+        b.set_message(msg);
+        let extra = match (attempt, resumed_from) {
+            (a, Some(s)) => format!(" (attempt {a}, resuming from step {s})"),
+            (a, None) if a > 1 => format!(" (attempt {a})"),
+            _ => String::new(),
+        };
+        if !self.term || !extra.is_empty() {
+            self.line(format!("worker {k}: job {} {}{extra}", job.id, job.arch));
+        }
+    }
+    fn progress(&mut self, k: usize, step: usize, total: usize, loss: f64) {
+        let label = self.job_of.get(&k).cloned().unwrap_or_default();
+        let b = self.bar(k);
+        b.set_length(total as u64);
+        b.set_position(step as u64);
+        b.set_message(format!("{label} loss {loss:.4}"));
+    }
+    fn job_finished(&mut self, k: usize, job: &QueuedJob, r: &RunResult) {
+        self.done += 1;
+        self.overall.set_position(self.done as u64);
+        self.line(format!(
+            "[{}/{}] {} {} {:?} after {} steps; {}",
+            self.done,
+            self.total,
+            job.id,
+            job.arch,
+            r.status,
+            r.steps_done,
+            short(r)
+        ));
+        if let Some(b) = self.workers.get(&k) {
+            b.set_message("idle");
+        }
+    }
+    fn job_lost(&mut self, k: usize, job: &QueuedJob, reason: &str, status: &str) {
+        if status != "pending" {
+            self.done += 1;
+            self.overall.set_position(self.done as u64);
+        }
+        let what = if status == "pending" {
+            "re-queued"
+        } else {
+            "gave up"
+        };
+        self.line(format!(
+            "worker {k}: job {} {}: {reason}; {what}",
+            job.id, job.arch
+        ));
+    }
+    fn tick(&mut self) {
+        if !self.term && self.last_line.elapsed() > Duration::from_secs(30) {
+            self.last_line = Instant::now();
+            let busy: Vec<String> = self.job_of.values().cloned().collect();
+            eprintln!(
+                "{}/{} jobs done; running: {}",
+                self.done,
+                self.total,
+                busy.join(", ")
+            );
+        }
+    }
+}
+
+pub async fn run(a: SweepArgs) -> Result<()> {
+    let place = Placement {
+        runs_dir: a.runs_dir.clone(),
+        data_cache: a.data_cache.clone(),
+    };
+    let grid = Grid::load(&a.grid, &place)?;
+    if a.dry_run {
+        print!("{}", dry_run(&grid));
+        if a.db.db.exists() {
+            if let Ok(st) = Store::open_reader(&a.db.db).await {
+                let mut done = 0;
+                for j in &grid.jobs {
+                    let s: Option<String> =
+                        sqlx::query_scalar("SELECT status FROM jobs WHERE id = ?")
+                            .bind(&j.id)
+                            .fetch_optional(&st.pool)
+                            .await?;
+                    if matches!(s.as_deref(), Some("completed" | "collapsed" | "failed")) {
+                        done += 1;
+                    }
+                }
+                println!(
+                    "already in {}: {done} of {} jobs have results",
+                    a.db.db.display(),
+                    grid.jobs.len()
+                );
+            }
+        }
+        return Ok(());
+    }
+    let worker_bin = match &a.worker_bin {
+        Some(p) => p.clone(),
+        None => default_worker_bin()?,
+    };
+    if a.lease <= 0.0 || !a.lease.is_finite() {
+        anyhow::bail!("--lease {}: must be a positive number of seconds", a.lease);
+    }
+    let store = Store::open_writer(&a.db.db).await?;
+    let recovered = store.recover_running().await?;
+    if recovered > 0 {
+        eprintln!("{recovered} jobs were running when the last coordinator stopped; they resume from their checkpoints");
+    }
+    let reg = store.register(&grid).await?;
+    eprintln!(
+        "sweep {}: {} jobs ({} new, {} with results, {} to run{})",
+        grid.name,
+        reg.total,
+        reg.new,
+        reg.done,
+        reg.to_run,
+        if reg.retried > 0 {
+            format!(", {} retried after errors", reg.retried)
+        } else {
+            String::new()
+        }
+    );
+    let queue: VecDeque<QueuedJob> = store.queue(&grid.name).await?.into();
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let opts = DispatchOptions {
+        workers: a.workers.unwrap_or(cores).max(1),
+        worker_bin,
+        threads: a.threads.max(1),
+        lease: Duration::from_secs_f64(a.lease),
+        job_timeout: a.job_timeout.map(Duration::from_secs_f64),
+        crash_limit: a.crash_limit.max(1),
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let s2 = stop.clone();
+    tokio::spawn(async move {
+        if tokio::signal::ctrl_c().await.is_ok() {
+            s2.store(true, Ordering::Relaxed);
+        }
+    });
+    let t0 = Instant::now();
+    let mut live = Live::new(reg.total, reg.done);
+    let prefix = format!("groundlab/{}/{}", grid.name, std::process::id());
+    let stats = dispatch::run(&store, &prefix, queue, &opts, &mut live, &stop).await;
+    live.multi.clear().ok();
+    let stats = match stats {
+        Ok(s) => s,
+        Err(e) => {
+            // Jobs that were running go back to pending now, so `status` tells the truth.
+            let _ = store.recover_running().await;
+            return Err(e);
+        }
+    };
+    let secs = t0.elapsed().as_secs_f64();
+    eprintln!(
+        "sweep {}: {} jobs finished, {} errors, {} worker crashes in {:.1} s (coordinator: {:.2} ms dispatch + {:.2} ms ingest per job)",
+        grid.name, stats.finished, stats.errors, stats.crashes, secs,
+        per_job_ms(stats.dispatch_time, stats.finished + stats.errors),
+        per_job_ms(stats.ingest_time, stats.finished),
+    );
+    drop(store);
+    let args = crate::ResultsArgs {
+        db: a.db.clone(),
+        sweep: Some(grid.name.clone()),
+        split: None,
+        test_set: None,
+        group_by: "arch,test_set,category".into(),
+        format: query::Format::Table,
+    };
+    match crate::results_text(&args).await {
+        Ok(t) => print!("{t}"),
+        Err(e) => eprintln!("{e:#}"),
+    }
+    let st = Store::open_reader(&a.db.db).await?;
+    let status = query::status(&st, Some(&grid.name)).await?;
+    eprint!("{status}");
+    Ok(())
+}
+
+fn per_job_ms(d: Duration, n: usize) -> f64 {
+    d.as_secs_f64() * 1e3 / n.max(1) as f64
+}
