@@ -411,3 +411,166 @@ impl Grid {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"name = "t"
+[grid]
+archs = ["lstm_flat", "transformer_ut"]
+lrs = [1e-4, 1e-5]
+seeds = 2
+conditions = [
+    { hidden = 16, layers = 1, heads = 2 },
+    { hidden = 32, layers = 2, heads = 4 },
+]
+
+[arch.transformer_ut]
+lr = 3e-4
+
+[fixed]
+steps = 10
+[fixed.eval]
+test_size = 20
+"#;
+
+    fn place() -> Placement {
+        Placement {
+            runs_dir: "runs".into(),
+            data_cache: "data".into(),
+        }
+    }
+    fn parse(text: &str) -> Result<Grid, GridError> {
+        Grid::parse("g.toml", text, Path::new("g.toml"), &place())
+    }
+
+    #[test]
+    fn expansion_follows_the_reference_order_and_applies_overrides() {
+        let g = parse(GOOD).unwrap();
+        assert_eq!(
+            g.jobs.len(),
+            2 * 2 * 2 * 2 - 4,
+            "UT's lr override merges its two lr points"
+        );
+        assert_eq!(g.duplicates, 4);
+        let first: Vec<(String, usize, f64, u32)> = g
+            .jobs
+            .iter()
+            .take(4)
+            .map(|j| {
+                (
+                    j.spec.model.arch.name().to_string(),
+                    j.spec.model.hidden,
+                    j.spec.lr,
+                    j.seed_slot,
+                )
+            })
+            .collect();
+        assert_eq!(
+            first,
+            vec![
+                ("lstm_flat".into(), 16, 1e-4, 0),
+                ("lstm_flat".into(), 32, 1e-4, 0),
+                ("transformer_ut".into(), 16, 3e-4, 0),
+                ("transformer_ut".into(), 32, 3e-4, 0),
+            ]
+        );
+        let j = &g.jobs[0];
+        assert_eq!(j.spec.steps, 10);
+        assert_eq!(j.spec.eval.test_size, 20);
+        assert_eq!(j.spec.out_dir, Path::new("runs/t").join(&j.id));
+        assert_eq!(j.spec.seed, identify(&j.spec, 0).seed);
+        // Deterministic: the same text gives the same ids.
+        let again = parse(GOOD).unwrap();
+        assert_eq!(g.jobs, again.jobs);
+    }
+
+    fn error(text: &str) -> String {
+        parse(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn errors_name_the_file_the_line_and_the_key() {
+        let e = error(&GOOD.replace("seeds = 2", "seeds = 2\ncolour = 1"));
+        assert!(
+            e.starts_with("g.toml:6:") && e.contains("unknown field `colour`"),
+            "{e}"
+        );
+        let e = error(&GOOD.replace("steps = 10", "steps = \"ten\""));
+        assert!(
+            e.starts_with("g.toml:") && e.contains("key `fixed.steps`"),
+            "{e}"
+        );
+        let e = error(&GOOD.replace("lrs = [1e-4, 1e-5]", "lrs = []"));
+        assert!(
+            e.starts_with("g.toml:4:")
+                && e.contains("key `grid.lrs`: must list at least one value"),
+            "{e}"
+        );
+        let e = error(&GOOD.replace("\"transformer_ut\"]", "\"transformer_utt\"]"));
+        assert!(
+            e.starts_with("g.toml:3:") && e.contains("unknown architecture `transformer_utt`"),
+            "{e}"
+        );
+        let e = error(&GOOD.replace("lrs = [1e-4, 1e-5]", "lrs = [1e-4, -1.0]"));
+        assert!(e.contains("grid.lrs[1]") && e.contains("positive"), "{e}");
+        let e = error(&GOOD.replace("seeds = 2", "seeds = 0"));
+        assert!(
+            e.starts_with("g.toml:5:") && e.contains("grid.seeds"),
+            "{e}"
+        );
+        let e = error(&GOOD.replace("[fixed.eval]", "[fixed.eval]\nbogus = 3"));
+        assert!(
+            e.contains("fixed.eval.bogus") && e.contains("g.toml:17"),
+            "{e}"
+        );
+        let e = error(&GOOD.replace("test_size = 20", "test_size = 0"));
+        assert!(
+            e.contains("test_size") && e.starts_with("g.toml:17:"),
+            "{e}"
+        );
+        let e = error(&GOOD.replace("heads = 4 }", "heads = 5 }"));
+        assert!(e.contains("heads") && e.contains("condition 1"), "{e}");
+        let e = error(&GOOD.replace("[arch.transformer_ut]", "[arch.transformer_tft]"));
+        assert!(
+            e.contains("arch.transformer_tft") && e.contains("does not list"),
+            "{e}"
+        );
+        let e = error(&GOOD.replace("steps = 10", "steps = 10\nout_dir = \"x\""));
+        assert!(
+            e.contains("fixed.out_dir") && e.contains("set by the grid"),
+            "{e}"
+        );
+        let e = error(&GOOD.replace("name = \"t\"", "name = \"a b\""));
+        assert!(
+            e.starts_with("g.toml:1:") && e.contains("sweep name"),
+            "{e}"
+        );
+        let e = error(&GOOD.replace("seeds = 2", "seeds = 2\nsplits = [\"diagonal\"]"));
+        assert!(e.contains("unknown split `diagonal`"), "{e}");
+        let e = error("name = \"t\"\n[grid\n");
+        assert!(e.starts_with("g.toml:2:"), "{e}");
+    }
+
+    #[test]
+    fn splits_are_an_axis() {
+        let g = parse(&GOOD.replace(
+            "seeds = 2",
+            "seeds = 1\nsplits = [\"random\", \"systematic\", { kind = \"random\", seed = 7 }]",
+        ))
+        .unwrap();
+        let splits: Vec<SplitSpec> = g.jobs.iter().take(3).map(|j| j.spec.data.split).collect();
+        assert_eq!(
+            splits,
+            vec![
+                SplitSpec::default(),
+                SplitSpec::Systematic {
+                    preset: SystematicPreset::default()
+                },
+                SplitSpec::Random { seed: 7 }
+            ]
+        );
+        assert_eq!(g.jobs[1].split, "systematic");
+    }
+}

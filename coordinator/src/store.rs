@@ -603,3 +603,60 @@ async fn insert_job(
     .await?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn temp_db(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("groundlab-store-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d.join("s.db")
+    }
+
+    #[tokio::test]
+    async fn a_database_from_a_newer_groundlab_is_refused() {
+        let p = temp_db("newer");
+        let st = Store::open_writer(&p).await.unwrap();
+        sqlx::query("PRAGMA user_version = 99")
+            .execute(&st.pool)
+            .await
+            .unwrap();
+        st.pool.close().await;
+        drop(st);
+        let e = Store::open_writer(&p)
+            .await
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(e.contains("schema version 99 is newer"), "{e}");
+        let e = Store::open_reader(&p)
+            .await
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(e.contains("schema version 99 is newer"), "{e}");
+    }
+
+    #[tokio::test]
+    async fn one_writer_at_a_time_and_readers_need_a_database() {
+        let p = temp_db("lock");
+        let e = Store::open_reader(&p)
+            .await
+            .err()
+            .expect("missing")
+            .to_string();
+        assert!(e.contains("no such database"), "{e}");
+        let w = Store::open_writer(&p).await.unwrap();
+        let e = Store::open_writer(&p)
+            .await
+            .err()
+            .expect("locked")
+            .to_string();
+        assert!(e.contains(&format!("pid {}", std::process::id())), "{e}");
+        Store::open_reader(&p).await.expect("readers are welcome");
+        drop(w);
+        Store::open_writer(&p).await.expect("free again");
+    }
+}

@@ -30,3 +30,56 @@ pub fn bin(name: &str) -> PathBuf {
     );
     p
 }
+
+/// A scratch directory for one test, removed first if a previous run left it.
+pub fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir()
+        .join("groundlab-e2e")
+        .join(format!("{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+/// One dataset cache for every end-to-end test (content-addressed and safe to share).
+pub fn shared_data_cache() -> PathBuf {
+    let d = std::env::temp_dir().join("groundlab-e2e").join("data");
+    std::fs::create_dir_all(&d).expect("data cache");
+    d
+}
+
+/// The parent pid of a process (from /proc), if it is alive.
+pub fn ppid(pid: u32) -> Option<u32> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // "pid (comm) state ppid ..." — comm may hold spaces; split after the last ')'.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    rest.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// Live children of `pid`.
+pub fn children(pid: u32) -> Vec<u32> {
+    let mut out = Vec::new();
+    if let Ok(rd) = std::fs::read_dir("/proc") {
+        for e in rd.flatten() {
+            if let Some(p) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) {
+                let zombie = std::fs::read_to_string(format!("/proc/{p}/stat"))
+                    .map(|s| s[s.rfind(')').map_or(0, |i| i + 2)..].starts_with('Z'))
+                    .unwrap_or(true);
+                if ppid(p) == Some(pid) && !zombie {
+                    out.push(p);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Sends SIGKILL to a process.
+pub fn kill9(pid: u32) {
+    let ok = std::process::Command::new("kill")
+        .args(["-9", &pid.to_string()])
+        .status()
+        .expect("run kill")
+        .success();
+    assert!(ok, "kill -9 {pid}");
+}

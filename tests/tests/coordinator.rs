@@ -1,0 +1,431 @@
+//! The coordinator end to end: real `coordinator` and `worker` processes, real iceoryx2,
+//! a real SQLite file. Tiny training jobs (a few hundred steps of h = 8 models) keep each
+//! sweep to seconds.
+
+use groundlab_tests::{bin, children, kill9, scratch, shared_data_cache};
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// A tiny grid: `archs` at h = 8, one layer, `seeds` slots, `steps` steps.
+fn grid(name: &str, archs: &[&str], seeds: u32, steps: usize) -> String {
+    let archs: Vec<String> = archs.iter().map(|a| format!("\"{a}\"")).collect();
+    format!(
+        r#"name = "{name}"
+[grid]
+archs = [{}]
+lrs = [1e-3]
+seeds = {seeds}
+conditions = [{{ hidden = 8, layers = 1, heads = 2 }}]
+
+[fixed]
+steps = {steps}
+batch_size = 16
+eval_every = {steps}
+checkpoint_every = 20
+log_every = 20
+
+[fixed.data]
+min_positives = 2
+obs_test_traces = 400
+hard_negatives_per_description = 30
+
+[fixed.eval]
+test_size = 10
+obs_test = false
+hard_negatives = false
+"#,
+        archs.join(", ")
+    )
+}
+
+struct Env {
+    dir: PathBuf,
+}
+
+impl Env {
+    fn new(name: &str) -> Env {
+        Env { dir: scratch(name) }
+    }
+    fn write(&self, file: &str, text: &str) -> PathBuf {
+        let p = self.dir.join(file);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+    fn db(&self) -> PathBuf {
+        self.dir.join("results.db")
+    }
+    fn cmd(&self, args: &[&str]) -> Command {
+        let mut c = Command::new(bin("coordinator"));
+        c.current_dir(&self.dir)
+            .args(args)
+            .env("GROUNDLAB_DB", self.db())
+            .env("GROUNDLAB_WORKER", bin("worker"))
+            .stdin(Stdio::null());
+        c
+    }
+    fn sweep_args(&self, grid: &Path, workers: usize) -> Vec<String> {
+        vec![
+            "sweep".into(),
+            grid.display().to_string(),
+            "--workers".into(),
+            workers.to_string(),
+            "--data-cache".into(),
+            shared_data_cache().display().to_string(),
+        ]
+    }
+    fn sweep(&self, grid: &Path, workers: usize) -> Output {
+        let args = self.sweep_args(grid, workers);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        self.cmd(&args).output().unwrap()
+    }
+    fn spawn_sweep(&self, grid: &Path, workers: usize) -> Child {
+        let args = self.sweep_args(grid, workers);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        self.cmd(&args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap()
+    }
+    fn export(&self, what: &str) -> Vec<Value> {
+        let out = self
+            .cmd(&["export", "--what", what, "--format", "json"])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice::<Value>(&out.stdout)
+            .unwrap()
+            .as_array()
+            .unwrap()
+            .clone()
+    }
+    /// Final group F1 per (job, test set, group): what "the results" are.
+    fn finals(&self) -> BTreeMap<(String, String, String), f64> {
+        let rows = self.export("groups");
+        let mut last: BTreeMap<String, i64> = BTreeMap::new();
+        for r in &rows {
+            let e = last
+                .entry(r["job_id"].as_str().unwrap().to_string())
+                .or_default();
+            *e = (*e).max(r["step"].as_i64().unwrap());
+        }
+        let mut out = BTreeMap::new();
+        for r in &rows {
+            let job = r["job_id"].as_str().unwrap().to_string();
+            if r["step"].as_i64() == last.get(&job).copied() {
+                let k = (
+                    job,
+                    r["test_set"].as_str().unwrap().into(),
+                    r["group"].as_str().unwrap().into(),
+                );
+                assert!(
+                    out.insert(k.clone(), r["f1"].as_f64().unwrap()).is_none(),
+                    "doubled row {k:?}"
+                );
+            }
+        }
+        out
+    }
+}
+
+fn ok(out: &Output) -> String {
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        out.status.success(),
+        "exit {:?}\nstderr:\n{err}",
+        out.status
+    );
+    String::from_utf8_lossy(&out.stdout).to_string()
+}
+
+fn wait_for(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !f() {
+        assert!(t0.elapsed() < limit, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn has_checkpoint(runs: &Path) -> bool {
+    let Ok(sweeps) = std::fs::read_dir(runs) else {
+        return false;
+    };
+    sweeps.flatten().any(|s| {
+        std::fs::read_dir(s.path())
+            .map(|jobs| {
+                jobs.flatten()
+                    .any(|j| j.path().join("checkpoints").join("LATEST").exists())
+            })
+            .unwrap_or(false)
+    })
+}
+
+#[test]
+fn a_tiny_sweep_completes_and_a_rerun_is_a_resume() {
+    let env = Env::new("tiny-sweep");
+    let g = env.write(
+        "tiny.toml",
+        &grid("tiny", &["lstm_flat", "transformer_ut"], 2, 20),
+    );
+    let out = env.sweep(&g, 2);
+    let table = ok(&out);
+    assert!(
+        table.contains("lstm_flat") && table.contains("transformer_ut"),
+        "{table}"
+    );
+    assert!(table.contains("spatio-temporal"), "{table}");
+    let jobs = env.export("jobs");
+    assert_eq!(jobs.len(), 4);
+    for j in &jobs {
+        assert!(
+            ["completed", "collapsed"].contains(&j["status"].as_str().unwrap()),
+            "{j}"
+        );
+        assert_eq!(j["attempts"], 1);
+        assert_eq!(j["steps_done"], 20);
+    }
+    let finals = env.finals();
+    // 4 jobs × the random test set's 4 categories.
+    assert_eq!(finals.len(), 16, "{finals:?}");
+    let descr = env.export("descriptions");
+    assert_eq!(
+        descr.len(),
+        4 * 399,
+        "every held-out description of every job, once"
+    );
+    let curves = env.export("curves");
+    assert_eq!(curves.len(), 4, "one window of 20 steps per job");
+
+    // The same grid again runs nothing; a grown grid runs only the new jobs.
+    let again = env.sweep(&g, 2);
+    ok(&again);
+    assert!(String::from_utf8_lossy(&again.stderr).contains("0 new, 4 with results, 0 to run"));
+    let g3 = env.write(
+        "tiny3.toml",
+        &grid("tiny", &["lstm_flat", "transformer_ut"], 3, 20),
+    );
+    let grown = env.sweep(&g3, 2);
+    ok(&grown);
+    assert!(String::from_utf8_lossy(&grown.stderr).contains("2 new, 4 with results, 2 to run"));
+    let after = env.finals();
+    assert_eq!(after.len(), 24);
+    for (k, v) in &finals {
+        assert_eq!(after[k], *v, "stored results are kept as they were");
+    }
+    for j in env.export("jobs") {
+        assert_eq!(j["attempts"], 1, "no job ran twice: {j}");
+    }
+
+    // Queries.
+    let csv = ok(&env
+        .cmd(&["results", "--group-by", "arch,category", "--format", "csv"])
+        .output()
+        .unwrap());
+    assert!(csv.starts_with("arch,category,mean,sd,n\n"), "{csv}");
+    assert_eq!(csv.lines().count(), 1 + 2 * 4);
+    assert!(csv.lines().skip(1).all(|l| l.ends_with(",3")), "{csv}");
+    let status = ok(&env.cmd(&["status"]).output().unwrap());
+    assert!(status.contains("sweep tiny: 6 jobs"), "{status}");
+    let bad = env
+        .cmd(&["results", "--group-by", "arch,colour"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown key `colour`"));
+}
+
+#[test]
+fn a_worker_killed_mid_job_costs_one_attempt_and_changes_no_result() {
+    // Reference: the same grid, uninterrupted.
+    let reference = Env::new("worker-kill-ref");
+    let text = grid("wk", &["lstm_flat"], 1, 400);
+    let g = reference.write("g.toml", &text);
+    ok(&reference.sweep(&g, 1));
+    let expected = reference.finals();
+
+    let env = Env::new("worker-kill");
+    let g = env.write("g.toml", &text);
+    let mut coord = env.spawn_sweep(&g, 1);
+    let runs = env.dir.join("runs");
+    wait_for("a checkpoint", Duration::from_secs(120), || {
+        has_checkpoint(&runs)
+    });
+    let workers = children(coord.id());
+    assert_eq!(workers.len(), 1, "one worker: {workers:?}");
+    kill9(workers[0]);
+    let status = coord.wait().unwrap();
+    assert!(status.success(), "{status:?}");
+    let jobs = env.export("jobs");
+    assert_eq!(jobs.len(), 1);
+    assert_eq!(jobs[0]["status"], reference.export("jobs")[0]["status"]);
+    assert_eq!(jobs[0]["attempts"], 2, "{}", jobs[0]);
+    assert_eq!(jobs[0]["crashes"], 1);
+    assert_eq!(
+        env.finals(),
+        expected,
+        "resumed from the checkpoint to the same result"
+    );
+}
+
+#[test]
+fn a_coordinator_killed_mid_sweep_resumes_to_the_uninterrupted_results() {
+    let text = grid("ck", &["lstm_flat", "transformer_ut"], 1, 300);
+    let reference = Env::new("coord-kill-ref");
+    let g = reference.write("g.toml", &text);
+    ok(&reference.sweep(&g, 1));
+    let expected = reference.finals();
+
+    let env = Env::new("coord-kill");
+    let g = env.write("g.toml", &text);
+    let mut coord = env.spawn_sweep(&g, 1);
+    let runs = env.dir.join("runs");
+    wait_for("a checkpoint", Duration::from_secs(120), || {
+        has_checkpoint(&runs)
+    });
+
+    // A second coordinator on the same database refuses, naming the holder.
+    let second = env.sweep(&g, 1);
+    assert!(!second.status.success());
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(
+        err.contains("in use by another coordinator")
+            && err.contains(&format!("pid {}", coord.id())),
+        "{err}"
+    );
+
+    let workers = children(coord.id());
+    kill9(coord.id());
+    coord.wait().unwrap();
+    // Its orphaned worker notices and exits.
+    for w in workers {
+        wait_for(
+            "the orphaned worker to exit",
+            Duration::from_secs(10),
+            || groundlab_tests::ppid(w).is_none(),
+        );
+    }
+    let resumed = env.sweep(&g, 1);
+    let stderr = String::from_utf8_lossy(&resumed.stderr).to_string();
+    ok(&resumed);
+    assert!(
+        stderr.contains("were running when the last coordinator stopped"),
+        "{stderr}"
+    );
+    assert_eq!(env.finals(), expected);
+    let statuses = |e: &Env| -> Vec<(Value, Value)> {
+        e.export("jobs")
+            .iter()
+            .map(|j| (j["job_id"].clone(), j["status"].clone()))
+            .collect()
+    };
+    assert_eq!(statuses(&env), statuses(&reference));
+}
+
+#[test]
+fn bad_grid_files_are_refused_with_file_line_and_key_and_leave_the_database_alone() {
+    let env = Env::new("bad-grids");
+    let g = env.write("good.toml", &grid("good", &["lstm_flat"], 1, 4));
+    ok(&env.sweep(&g, 1));
+    let before = std::fs::read(env.db()).unwrap();
+    let jobs_before = env.export("jobs");
+    let good = grid("good", &["lstm_flat"], 1, 4);
+    let cases: [(&str, String, &str); 5] = [
+        (
+            "unknown key",
+            good.replace("seeds = 1", "seeds = 1\ncolour = \"red\""),
+            "unknown field `colour`",
+        ),
+        (
+            "wrong type",
+            good.replace("steps = 4", "steps = \"four\""),
+            "fixed.steps",
+        ),
+        (
+            "empty axis",
+            good.replace("lrs = [1e-3]", "lrs = []"),
+            "grid.lrs",
+        ),
+        (
+            "unknown architecture",
+            good.replace("\"lstm_flat\"", "\"lstm_flatt\""),
+            "unknown architecture `lstm_flatt`",
+        ),
+        (
+            "reserved key",
+            good.replace("steps = 4", "steps = 4\nseed = 3"),
+            "fixed.seed",
+        ),
+    ];
+    for (what, text, needle) in cases {
+        let p = env.write("bad.toml", &text);
+        let out = env.sweep(&p, 1);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{what}: accepted");
+        assert!(err.contains("bad.toml:"), "{what}: no file:line in {err}");
+        assert!(err.contains(needle), "{what}: {err}");
+    }
+    assert_eq!(
+        std::fs::read(env.db()).unwrap(),
+        before,
+        "database bytes unchanged"
+    );
+    assert_eq!(env.export("jobs"), jobs_before);
+}
+
+#[test]
+fn the_paper_grids_expand_to_the_papers_job_counts() {
+    let root = groundlab_tests::repo_root();
+    for (file, n) in [
+        ("experiments/paper/hparam_search.toml", 432),
+        ("experiments/paper/retrain_random.toml", 80),
+        ("experiments/paper/retrain_systematic.toml", 80),
+    ] {
+        let out = Command::new(bin("coordinator"))
+            .args(["sweep", &root.join(file).display().to_string(), "--dry-run"])
+            .current_dir(std::env::temp_dir())
+            .output()
+            .unwrap();
+        let text = ok(&out);
+        assert!(text.contains(&format!("total: {n} jobs")), "{file}: {text}");
+        let listed = text
+            .lines()
+            .filter(|l| l.trim_start().starts_with(char::is_numeric))
+            .count();
+        assert_eq!(listed, n, "{file}");
+    }
+}
+
+#[test]
+fn a_broken_worker_binary_stops_the_sweep_with_a_clear_error() {
+    let env = Env::new("broken-worker");
+    let g = env.write("g.toml", &grid("bw", &["lstm_flat"], 1, 4));
+    let out = env
+        .cmd(&[
+            "sweep",
+            &g.display().to_string(),
+            "--workers",
+            "1",
+            "--worker-bin",
+            "/bin/false",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("failed before the handshake") && err.contains("/bin/false"),
+        "{err}"
+    );
+    let jobs = env.export("jobs");
+    assert_eq!(
+        jobs[0]["status"], "pending",
+        "nothing is lost: the job waits for the next run"
+    );
+}
