@@ -35,6 +35,7 @@ CREATE TABLE jobs (
     parameters    INTEGER,
     train_seconds REAL,
     eval_seconds  REAL,
+    -- The run's result without its per-description rows and curve (those are tables).
     result        TEXT
 );
 
@@ -69,20 +70,33 @@ CREATE TABLE group_results (
     PRIMARY KEY (job_id, step, test_set, grp)
 );
 
-CREATE TABLE description_results (
-    job_id      TEXT NOT NULL REFERENCES jobs(id),
-    step        INTEGER NOT NULL,
-    test_set    TEXT NOT NULL,
-    description TEXT NOT NULL,
-    category    TEXT NOT NULL,
-    n_pos       INTEGER NOT NULL,
-    n_neg       INTEGER NOT NULL,
-    accuracy    REAL,
-    precision   REAL,
-    recall      REAL,
-    f1          REAL,
-    PRIMARY KEY (job_id, step, test_set, description)
+-- The description texts, once each (results refer to them by number).
+CREATE TABLE descriptions (
+    id       INTEGER PRIMARY KEY,
+    text     TEXT NOT NULL UNIQUE,
+    category TEXT NOT NULL
 );
+
+-- Per-description metrics, one row per (job, evaluation, test set) holding a JSON array of
+-- [description id, n_pos, n_neg, accuracy, precision, recall, f1] (null where the
+-- reference has NaN): one insert per test set keeps ingest under a millisecond per result.
+-- The view below gives one row per description.
+CREATE TABLE description_sets (
+    job_id   TEXT NOT NULL REFERENCES jobs(id),
+    step     INTEGER NOT NULL,
+    test_set TEXT NOT NULL,
+    metrics  TEXT NOT NULL,
+    PRIMARY KEY (job_id, step, test_set)
+) WITHOUT ROWID;
+
+CREATE VIEW description_results AS
+SELECT s.job_id, s.step, s.test_set,
+       d.text AS description, d.category,
+       e.value ->> 1 AS n_pos, e.value ->> 2 AS n_neg,
+       e.value ->> 3 AS accuracy, e.value ->> 4 AS precision,
+       e.value ->> 5 AS recall, e.value ->> 6 AS f1
+FROM description_sets s, json_each(s.metrics) e
+JOIN descriptions d ON d.id = e.value ->> 0;
 
 CREATE TABLE curves (
     job_id    TEXT NOT NULL REFERENCES jobs(id),

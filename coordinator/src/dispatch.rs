@@ -122,6 +122,7 @@ pub async fn run(
             while let Some(bytes) = slot.link.try_recv()? {
                 active = true;
                 slot.last_seen = Instant::now();
+                let t0 = Instant::now();
                 let msg = match ToCoordinator::decode(&bytes) {
                     Ok(m) => m,
                     Err(e) => {
@@ -129,6 +130,9 @@ pub async fn run(
                         continue;
                     }
                 };
+                if matches!(msg, ToCoordinator::Finished { .. }) {
+                    stats.ingest_time += t0.elapsed();
+                }
                 handle(store, slot, msg, opts, monitor, &mut stats, &mut queue).await?;
                 if matches!(slot.state, State::Handshake { .. }) {
                     continue;

@@ -67,6 +67,8 @@ pub struct Store {
     pub pool: SqlitePool,
     pub path: PathBuf,
     _lock: Option<File>,
+    /// Description text → id in the `descriptions` table (filled as results arrive).
+    descr_ids: std::sync::Mutex<std::collections::HashMap<String, i64>>,
 }
 
 /// A job as the dispatcher needs it.
@@ -176,8 +178,12 @@ impl Store {
             .synchronous(SqliteSynchronous::Normal)
             .foreign_keys(true)
             .busy_timeout(Duration::from_secs(10));
+        // One connection, never pinged before use: every round trip to sqlx's SQLite thread
+        // costs a thread wake-up, which is most of the ingest time on a busy machine.
         let pool = SqlitePoolOptions::new()
             .max_connections(1)
+            .min_connections(1)
+            .test_before_acquire(false)
             .connect_with(opts)
             .await
             .map_err(|source| StoreError::Sql {
@@ -196,6 +202,7 @@ impl Store {
             pool,
             path: path.to_path_buf(),
             _lock: Some(lock),
+            descr_ids: Default::default(),
         })
     }
 
@@ -228,6 +235,7 @@ impl Store {
             pool,
             path: path.to_path_buf(),
             _lock: None,
+            descr_ids: Default::default(),
         })
     }
 
@@ -453,30 +461,50 @@ impl Store {
         Ok(status)
     }
 
+    async fn description_id(
+        &self,
+        tx: &mut sqlx::Transaction<'_, Sqlite>,
+        text: &str,
+        category: &str,
+    ) -> Result<i64, sqlx::Error> {
+        if let Some(id) = self.descr_ids.lock().expect("not poisoned").get(text) {
+            return Ok(*id);
+        }
+        sqlx::query("INSERT OR IGNORE INTO descriptions (text, category) VALUES (?, ?)")
+            .bind(text)
+            .bind(category)
+            .execute(&mut **tx)
+            .await?;
+        let id: i64 = sqlx::query_scalar("SELECT id FROM descriptions WHERE text = ?")
+            .bind(text)
+            .fetch_one(&mut **tx)
+            .await?;
+        // Cached only once the transaction commits would be stricter; a rolled-back insert
+        // is re-done by the next `INSERT OR IGNORE` anyway, and ids are never reused.
+        self.descr_ids
+            .lock()
+            .expect("not poisoned")
+            .insert(text.to_string(), id);
+        Ok(id)
+    }
+
     /// Stores a run's result, with every per-group, per-description and curve row, in one
     /// transaction. Idempotent: a report from another attempt than the job's current one,
     /// or for a job that already has its result, changes nothing (returns false).
     pub async fn ingest(&self, job: &str, attempt: u32, r: &RunResult) -> Result<bool, StoreError> {
         let sql = self.sql();
         let mut tx = self.pool.begin().await.map_err(&sql)?;
-        let row: Option<(i64, String)> =
-            sqlx::query_as("SELECT attempts, status FROM jobs WHERE id = ?")
-                .bind(job)
-                .fetch_optional(&mut *tx)
-                .await
-                .map_err(&sql)?;
-        match row {
-            Some((a, s)) if a == attempt as i64 && (s == "running" || s == "pending") => {}
-            _ => return Ok(false),
-        }
         let status = serde_json::to_value(r.status)
             .ok()
             .and_then(|v| v.as_str().map(str::to_string))
             .unwrap_or_else(|| "completed".into());
         let t = now();
-        sqlx::query(
+        // Guarded: only the job's current attempt, and only once. Result rows are written in
+        // this same transaction, so a job without its result has none to clean up.
+        let changed = sqlx::query(
             "UPDATE jobs SET status = ?, reason = ?, finished_at = ?, steps_done = ?, parameters = ?,
-               train_seconds = ?, eval_seconds = ?, result = ?, worker = NULL WHERE id = ?",
+               train_seconds = ?, eval_seconds = ?, result = ?, worker = NULL
+             WHERE id = ? AND attempts = ? AND status IN ('running', 'pending')",
         )
         .bind(&status)
         .bind(&r.reason)
@@ -485,11 +513,16 @@ impl Store {
         .bind(r.parameters as i64)
         .bind(r.train_seconds)
         .bind(r.eval_seconds)
-        .bind(serde_json::to_string(r).expect("results serialize"))
+        .bind(serde_json::to_string(&summary_of(r)).expect("results serialize"))
         .bind(job)
+        .bind(attempt as i64)
         .execute(&mut *tx)
         .await
-        .map_err(&sql)?;
+        .map_err(&sql)?
+        .rows_affected();
+        if changed == 0 {
+            return Ok(false);
+        }
         sqlx::query(
             "UPDATE attempts SET ended_at = ?, outcome = ? WHERE job_id = ? AND attempt = ?",
         )
@@ -500,28 +533,13 @@ impl Store {
         .execute(&mut *tx)
         .await
         .map_err(&sql)?;
-        for delete in [
-            "DELETE FROM group_results WHERE job_id = ?",
-            "DELETE FROM description_results WHERE job_id = ?",
-            "DELETE FROM curves WHERE job_id = ?",
-        ] {
-            sqlx::query(delete)
-                .bind(job)
-                .execute(&mut *tx)
-                .await
-                .map_err(&sql)?;
-        }
         // Multi-row inserts: one statement per few hundred rows keeps ingest well under a
         // millisecond per result.
         let mut groups = Vec::new();
-        let mut descrs = Vec::new();
         for e in &r.evals {
             for s in &e.test_sets {
                 for (g, f1) in &s.by_group {
                     groups.push((e.step, &s.name, g, *f1));
-                }
-                for d in &s.descriptions {
-                    descrs.push((e.step, &s.name, d));
                 }
             }
         }
@@ -538,25 +556,35 @@ impl Store {
             });
             q.build().execute(&mut *tx).await.map_err(&sql)?;
         }
-        for chunk in descrs.chunks(500) {
-            let mut q = QueryBuilder::<Sqlite>::new(
-                "INSERT INTO description_results (job_id, step, test_set, description, category,
-                   n_pos, n_neg, accuracy, precision, recall, f1) ",
-            );
-            q.push_values(chunk, |mut b, (step, set, d)| {
-                b.push_bind(job)
-                    .push_bind(*step as i64)
-                    .push_bind(set.as_str())
-                    .push_bind(d.text.as_str())
-                    .push_bind(d.category.name())
-                    .push_bind(d.n_pos as i64)
-                    .push_bind(d.n_neg as i64)
-                    .push_bind(d.accuracy)
-                    .push_bind(d.precision)
-                    .push_bind(d.recall)
-                    .push_bind(d.f1);
-            });
-            q.build().execute(&mut *tx).await.map_err(&sql)?;
+        for e in &r.evals {
+            for set in &e.test_sets {
+                let mut rows = Vec::with_capacity(set.descriptions.len());
+                for d in &set.descriptions {
+                    let id = self
+                        .description_id(&mut tx, &d.text, d.category.name())
+                        .await
+                        .map_err(&sql)?;
+                    rows.push((
+                        id,
+                        d.n_pos,
+                        d.n_neg,
+                        d.accuracy,
+                        d.precision,
+                        d.recall,
+                        d.f1,
+                    ));
+                }
+                sqlx::query(
+                    "INSERT INTO description_sets (job_id, step, test_set, metrics) VALUES (?, ?, ?, ?)",
+                )
+                .bind(job)
+                .bind(e.step as i64)
+                .bind(&set.name)
+                .bind(serde_json::to_string(&rows).expect("metrics serialize"))
+                .execute(&mut *tx)
+                .await
+                .map_err(&sql)?;
+            }
         }
         for chunk in r.curve.chunks(1000) {
             let mut q = QueryBuilder::<Sqlite>::new(
@@ -576,6 +604,18 @@ impl Store {
         tx.commit().await.map_err(&sql)?;
         Ok(true)
     }
+}
+
+/// The result as stored in `jobs.result`: everything but the rows that have their own tables.
+fn summary_of(r: &RunResult) -> RunResult {
+    let mut s = r.clone();
+    s.curve.clear();
+    for e in &mut s.evals {
+        for t in &mut e.test_sets {
+            t.descriptions.clear();
+        }
+    }
+    s
 }
 
 async fn insert_job(
