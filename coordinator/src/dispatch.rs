@@ -158,6 +158,9 @@ pub async fn run(
                 active = true;
                 let _ = slot.child.kill();
                 let _ = slot.child.wait();
+                // What the dead worker's node left in shared memory goes now, not at the
+                // next sweep.
+                ipc::cleanup_dead_nodes();
                 let slot = slots[k].take().expect("present");
                 match slot.state {
                     State::Busy { job, attempt, .. } => {

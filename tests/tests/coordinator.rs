@@ -81,12 +81,15 @@ impl Env {
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         self.cmd(&args).output().unwrap()
     }
-    fn spawn_sweep(&self, grid: &Path, workers: usize) -> Child {
-        let args = self.sweep_args(grid, workers);
+    /// A sweep in the background; its stderr goes to `<dir>/<log>`.
+    fn spawn_sweep(&self, grid: &Path, workers: usize, extra: &[&str], log: &str) -> Child {
+        let mut args = self.sweep_args(grid, workers);
+        args.extend(extra.iter().map(|s| s.to_string()));
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let err = std::fs::File::create(self.dir.join(log)).unwrap();
         self.cmd(&args)
             .stdout(Stdio::null())
-            .stderr(Stdio::null())
+            .stderr(err)
             .spawn()
             .unwrap()
     }
@@ -252,7 +255,7 @@ fn a_worker_killed_mid_job_costs_one_attempt_and_changes_no_result() {
 
     let env = Env::new("worker-kill");
     let g = env.write("g.toml", &text);
-    let mut coord = env.spawn_sweep(&g, 1);
+    let mut coord = env.spawn_sweep(&g, 1, &[], "sweep.log");
     let runs = env.dir.join("runs");
     wait_for("a checkpoint", Duration::from_secs(120), || {
         has_checkpoint(&runs)
@@ -262,6 +265,9 @@ fn a_worker_killed_mid_job_costs_one_attempt_and_changes_no_result() {
     kill9(workers[0]);
     let status = coord.wait().unwrap();
     assert!(status.success(), "{status:?}");
+    let log = std::fs::read_to_string(env.dir.join("sweep.log")).unwrap();
+    assert!(log.contains("killed by signal 9; re-queued"), "{log}");
+    assert!(log.contains("(attempt 2, resuming from step"), "{log}");
     let jobs = env.export("jobs");
     assert_eq!(jobs.len(), 1);
     assert_eq!(jobs[0]["status"], reference.export("jobs")[0]["status"]);
@@ -284,7 +290,7 @@ fn a_coordinator_killed_mid_sweep_resumes_to_the_uninterrupted_results() {
 
     let env = Env::new("coord-kill");
     let g = env.write("g.toml", &text);
-    let mut coord = env.spawn_sweep(&g, 1);
+    let mut coord = env.spawn_sweep(&g, 1, &[], "sweep.log");
     let runs = env.dir.join("runs");
     wait_for("a checkpoint", Duration::from_secs(120), || {
         has_checkpoint(&runs)
@@ -428,4 +434,53 @@ fn a_broken_worker_binary_stops_the_sweep_with_a_clear_error() {
         jobs[0]["status"], "pending",
         "nothing is lost: the job waits for the next run"
     );
+}
+
+#[test]
+fn a_silent_worker_loses_its_lease_and_a_slow_job_times_out() {
+    // A worker stopped with SIGSTOP is alive but silent: after the lease it is killed and
+    // replaced, and its job resumes on the new worker.
+    let env = Env::new("lease");
+    let g = env.write("g.toml", &grid("lease", &["lstm_flat"], 1, 400));
+    let mut coord = env.spawn_sweep(&g, 1, &["--lease", "2"], "sweep.log");
+    let runs = env.dir.join("runs");
+    wait_for("a checkpoint", Duration::from_secs(120), || {
+        has_checkpoint(&runs)
+    });
+    let workers = children(coord.id());
+    assert_eq!(workers.len(), 1);
+    let stopped = Command::new("kill")
+        .args(["-STOP", &workers[0].to_string()])
+        .status()
+        .unwrap();
+    assert!(stopped.success());
+    assert!(coord.wait().unwrap().success());
+    let log = std::fs::read_to_string(env.dir.join("sweep.log")).unwrap();
+    assert!(log.contains("no heartbeat for 2 s (lease)"), "{log}");
+    let jobs = env.export("jobs");
+    assert_eq!(jobs[0]["attempts"], 2, "{}", jobs[0]);
+    assert_eq!(jobs[0]["steps_done"], 400);
+
+    // A job over its time limit is cancelled and recorded as an error with the reason.
+    let env = Env::new("timeout");
+    let g = env.write("g.toml", &grid("timeout", &["lstm_flat"], 1, 100_000));
+    let out = env
+        .cmd(&[
+            "sweep",
+            &g.display().to_string(),
+            "--workers",
+            "1",
+            "--job-timeout",
+            "3",
+            "--data-cache",
+            &shared_data_cache().display().to_string(),
+        ])
+        .output()
+        .unwrap();
+    ok(&out);
+    let jobs = env.export("jobs");
+    assert_eq!(jobs[0]["status"], "error");
+    assert_eq!(jobs[0]["reason"], "timed out after 3 s");
+    let status = ok(&env.cmd(&["status"]).output().unwrap());
+    assert!(status.contains("timed out after 3 s"), "{status}");
 }
