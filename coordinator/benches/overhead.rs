@@ -105,8 +105,11 @@ hard_negatives = false
     };
     let dispatch = num("ms dispatch");
     let ingest = num("ms ingest");
+    let median = num("ms, p90");
+    let mean = num("ms, median");
+    let p90 = num("ms)");
     println!(
-        "{{\"bench\":\"coordinator_overhead\",\"jobs\":{jobs},\"workers\":{workers},\"wall_s\":{wall:.2},\"jobs_per_s\":{:.1},\"dispatch_ms_per_job\":{dispatch},\"ingest_ms_per_job\":{ingest},\"overhead_ms_per_job\":{:.3}}}",
+        "{{\"bench\":\"coordinator_overhead\",\"jobs\":{jobs},\"workers\":{workers},\"wall_s\":{wall:.2},\"jobs_per_s\":{:.1},\"dispatch_ms_per_job\":{dispatch},\"ingest_ms_per_job\":{ingest},\"overhead_ms_per_job\":{:.3},\"overhead_mean_ms\":{mean},\"overhead_median_ms\":{median},\"overhead_p90_ms\":{p90}}}",
         jobs as f64 / wall,
         dispatch + ingest
     );

@@ -60,6 +60,22 @@ CREATE TABLE attempts (
     PRIMARY KEY (job_id, attempt)
 );
 
+-- The attempts log follows the jobs table: a new attempt number opens an attempt, a result
+-- closes it. Triggers keep the two in step without extra round trips per job.
+CREATE TRIGGER attempt_opens AFTER UPDATE OF attempts ON jobs
+WHEN NEW.attempts > OLD.attempts
+BEGIN
+    INSERT OR REPLACE INTO attempts (job_id, attempt, worker, started_at)
+    VALUES (NEW.id, NEW.attempts, COALESCE(NEW.worker, -1), unixepoch('subsec'));
+END;
+
+CREATE TRIGGER attempt_ends_with_result AFTER UPDATE OF status ON jobs
+WHEN NEW.status IN ('completed', 'collapsed', 'failed') AND OLD.status NOT IN ('completed', 'collapsed', 'failed')
+BEGIN
+    UPDATE attempts SET ended_at = NEW.finished_at, outcome = NEW.status
+    WHERE job_id = NEW.id AND attempt = NEW.attempts;
+END;
+
 -- Macro F1 per group (a category, or a systematic set as a whole) per test set per evaluation.
 CREATE TABLE group_results (
     job_id   TEXT NOT NULL REFERENCES jobs(id),

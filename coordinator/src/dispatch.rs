@@ -58,6 +58,22 @@ pub struct DispatchStats {
     pub dispatch_time: Duration,
     /// Time spent decoding results and storing them.
     pub ingest_time: Duration,
+    /// Per finished job: its dispatch + the decoding and storing of its result.
+    pub per_job: Vec<Duration>,
+}
+
+impl DispatchStats {
+    /// (mean, median, 90th percentile) of the per-job overhead, in ms.
+    pub fn overhead_ms(&self) -> (f64, f64, f64) {
+        if self.per_job.is_empty() {
+            return (0.0, 0.0, 0.0);
+        }
+        let mut v: Vec<f64> = self.per_job.iter().map(|d| d.as_secs_f64() * 1e3).collect();
+        v.sort_by(|a, b| a.total_cmp(b));
+        let mean = v.iter().sum::<f64>() / v.len() as f64;
+        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        (mean, q(0.5), q(0.9))
+    }
 }
 
 enum State {
@@ -70,6 +86,8 @@ enum State {
         attempt: u32,
         since: Instant,
         cancelled: bool,
+        /// The coordinator's time spent dispatching it.
+        cost: Duration,
     },
 }
 
@@ -130,10 +148,11 @@ pub async fn run(
                         continue;
                     }
                 };
+                let decode = t0.elapsed();
                 if matches!(msg, ToCoordinator::Finished { .. }) {
-                    stats.ingest_time += t0.elapsed();
+                    stats.ingest_time += decode;
                 }
-                handle(store, slot, msg, opts, monitor, &mut stats, &mut queue).await?;
+                handle(store, slot, msg, decode, opts, monitor, &mut stats).await?;
                 if matches!(slot.state, State::Handshake { .. }) {
                     continue;
                 }
@@ -218,6 +237,7 @@ pub async fn run(
                     attempt,
                     since,
                     cancelled,
+                    ..
                 },
             ) = (opts.job_timeout, &mut slot.state)
             {
@@ -244,12 +264,14 @@ pub async fn run(
                         spec: job.spec.clone(),
                     }));
                     slot.link.send(&msg.encode())?;
-                    stats.dispatch_time += t0.elapsed();
+                    let cost = t0.elapsed();
+                    stats.dispatch_time += cost;
                     slot.state = State::Busy {
                         job: Box::new(job),
                         attempt,
                         since: Instant::now(),
                         cancelled: false,
+                        cost,
                     };
                     slot.last_seen = Instant::now();
                 }
@@ -356,10 +378,10 @@ async fn handle(
     store: &Store,
     slot: &mut Slot,
     msg: ToCoordinator,
+    decode: Duration,
     opts: &DispatchOptions,
     monitor: &mut dyn Monitor,
     stats: &mut DispatchStats,
-    _queue: &mut VecDeque<QueuedJob>,
 ) -> Result<(), StoreError> {
     let k = slot.index;
     match msg {
@@ -430,7 +452,8 @@ async fn handle(
             store.ingest(&job_id, attempt, &result).await?;
             stats.ingest_time += t0.elapsed();
             stats.finished += 1;
-            if let State::Busy { job, .. } = std::mem::replace(&mut slot.state, State::Idle) {
+            if let State::Busy { job, cost, .. } = std::mem::replace(&mut slot.state, State::Idle) {
+                stats.per_job.push(cost + decode + t0.elapsed());
                 monitor.job_finished(k, &job, &result);
             }
         }

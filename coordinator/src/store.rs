@@ -7,7 +7,7 @@
 use crate::grid::{Grid, Job};
 use groundlab_shared::run::RunResult;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{QueryBuilder, Row, Sqlite, SqlitePool};
+use sqlx::{Row, Sqlite, SqlitePool};
 use std::fs::File;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
@@ -378,7 +378,7 @@ impl Store {
     ) -> Result<(), StoreError> {
         let sql = self.sql();
         let t = now();
-        let mut tx = self.pool.begin().await.map_err(&sql)?;
+        // One statement: the `attempt_opens` trigger logs the attempt.
         sqlx::query(
             "UPDATE jobs SET status = 'running', attempts = ?, worker = ?,
                started_at = COALESCE(started_at, ?) WHERE id = ?",
@@ -387,20 +387,9 @@ impl Store {
         .bind(worker as i64)
         .bind(t)
         .bind(job)
-        .execute(&mut *tx)
+        .execute(&self.pool)
         .await
         .map_err(&sql)?;
-        sqlx::query(
-            "INSERT OR REPLACE INTO attempts (job_id, attempt, worker, started_at) VALUES (?, ?, ?, ?)",
-        )
-        .bind(job)
-        .bind(attempt as i64)
-        .bind(worker as i64)
-        .bind(t)
-        .execute(&mut *tx)
-        .await
-        .map_err(&sql)?;
-        tx.commit().await.map_err(&sql)?;
         Ok(())
     }
 
@@ -523,41 +512,17 @@ impl Store {
         if changed == 0 {
             return Ok(false);
         }
-        sqlx::query(
-            "UPDATE attempts SET ended_at = ?, outcome = ? WHERE job_id = ? AND attempt = ?",
-        )
-        .bind(t)
-        .bind(&status)
-        .bind(job)
-        .bind(attempt as i64)
-        .execute(&mut *tx)
-        .await
-        .map_err(&sql)?;
-        // Multi-row inserts: one statement per few hundred rows keeps ingest well under a
-        // millisecond per result.
+        // The `attempt_ends_with_result` trigger closed the attempt.
+        // Every row of the result in one round trip to SQLite's thread (each round trip is a
+        // thread hand-off, the main cost of an ingest): three statements in one query,
+        // each fanning a JSON array out into rows.
         let mut groups = Vec::new();
-        for e in &r.evals {
-            for s in &e.test_sets {
-                for (g, f1) in &s.by_group {
-                    groups.push((e.step, &s.name, g, *f1));
-                }
-            }
-        }
-        for chunk in groups.chunks(1000) {
-            let mut q = QueryBuilder::<Sqlite>::new(
-                "INSERT INTO group_results (job_id, step, test_set, grp, f1) ",
-            );
-            q.push_values(chunk, |mut b, (step, set, g, f1)| {
-                b.push_bind(job)
-                    .push_bind(*step as i64)
-                    .push_bind(set.as_str())
-                    .push_bind(g.as_str())
-                    .push_bind(*f1);
-            });
-            q.build().execute(&mut *tx).await.map_err(&sql)?;
-        }
+        let mut sets = Vec::new();
         for e in &r.evals {
             for set in &e.test_sets {
+                for (g, f1) in &set.by_group {
+                    groups.push((e.step, set.name.as_str(), g.as_str(), *f1));
+                }
                 let mut rows = Vec::with_capacity(set.descriptions.len());
                 for d in &set.descriptions {
                     let id = self
@@ -574,33 +539,34 @@ impl Store {
                         d.f1,
                     ));
                 }
-                sqlx::query(
-                    "INSERT INTO description_sets (job_id, step, test_set, metrics) VALUES (?, ?, ?, ?)",
-                )
-                .bind(job)
-                .bind(e.step as i64)
-                .bind(&set.name)
-                .bind(serde_json::to_string(&rows).expect("metrics serialize"))
-                .execute(&mut *tx)
-                .await
-                .map_err(&sql)?;
+                sets.push((
+                    e.step,
+                    set.name.as_str(),
+                    serde_json::to_string(&rows).expect("metrics serialize"),
+                ));
             }
         }
-        for chunk in r.curve.chunks(1000) {
-            let mut q = QueryBuilder::<Sqlite>::new(
-                "INSERT INTO curves (job_id, step, loss, accuracy, precision, recall, f1) ",
-            );
-            q.push_values(chunk, |mut b, c| {
-                b.push_bind(job)
-                    .push_bind(c.step as i64)
-                    .push_bind(c.loss)
-                    .push_bind(c.accuracy)
-                    .push_bind(c.precision)
-                    .push_bind(c.recall)
-                    .push_bind(c.f1);
-            });
-            q.build().execute(&mut *tx).await.map_err(&sql)?;
-        }
+        let curve: Vec<_> = r
+            .curve
+            .iter()
+            .map(|c| (c.step, c.loss, c.accuracy, c.precision, c.recall, c.f1))
+            .collect();
+        sqlx::query(
+            "INSERT INTO group_results (job_id, step, test_set, grp, f1)
+               SELECT ?1, value ->> 0, value ->> 1, value ->> 2, value ->> 3 FROM json_each(?2);
+             INSERT INTO description_sets (job_id, step, test_set, metrics)
+               SELECT ?1, value ->> 0, value ->> 1, value ->> 2 FROM json_each(?3);
+             INSERT INTO curves (job_id, step, loss, accuracy, precision, recall, f1)
+               SELECT ?1, value ->> 0, value ->> 1, value ->> 2, value ->> 3, value ->> 4, value ->> 5
+               FROM json_each(?4);",
+        )
+        .bind(job)
+        .bind(serde_json::to_string(&groups).expect("groups serialize"))
+        .bind(serde_json::to_string(&sets).expect("sets serialize"))
+        .bind(serde_json::to_string(&curve).expect("curve serializes"))
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?;
         tx.commit().await.map_err(&sql)?;
         Ok(true)
     }

@@ -349,9 +349,14 @@ pub async fn run(a: SweepArgs) -> Result<()> {
         }
     };
     let secs = t0.elapsed().as_secs_f64();
+    let (mean, median, p90) = stats.overhead_ms();
     eprintln!(
-        "sweep {}: {} jobs finished, {} errors, {} worker crashes in {:.1} s (coordinator: {:.2} ms dispatch + {:.2} ms ingest per job)",
-        grid.name, stats.finished, stats.errors, stats.crashes, secs,
+        "sweep {}: {} jobs finished, {} errors, {} worker crashes in {:.1} s (coordinator: {:.2} ms dispatch + {:.2} ms ingest per job; overhead per job mean {mean:.2} ms, median {median:.2} ms, p90 {p90:.2} ms)",
+        grid.name,
+        stats.finished,
+        stats.errors,
+        stats.crashes,
+        secs,
         per_job_ms(stats.dispatch_time, stats.finished + stats.errors),
         per_job_ms(stats.ingest_time, stats.finished),
     );

@@ -1,5 +1,7 @@
 //! The messages between the coordinator and a `worker serve` process. Each message is one
-//! JSON document in one iceoryx2 sample (see [`crate::ipc`]); every job-related message
+//! JSON document in one iceoryx2 sample (see [`crate::ipc`]), externally tagged
+//! (`{"finished": {...}}`): serde decodes that in one pass, where an internal tag would
+//! first buffer the whole document (a result is ~56 kB); every job-related message
 //! carries the job id and the attempt number, so that the coordinator can ignore reports
 //! of an attempt it has already given up on.
 
@@ -8,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 /// Coordinator → worker.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "type", rename_all = "snake_case")]
+#[serde(rename_all = "snake_case")]
 pub enum ToWorker {
     /// The answer to a matching [`ToCoordinator::Hello`].
     Welcome,
@@ -35,7 +37,7 @@ pub struct JobOrder {
 
 /// Worker → coordinator.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "type", rename_all = "snake_case")]
+#[serde(rename_all = "snake_case")]
 pub enum ToCoordinator {
     Hello {
         protocol: u32,
