@@ -144,6 +144,14 @@ pub async fn run(
                 let msg = match ToCoordinator::decode(&bytes) {
                     Ok(m) => m,
                     Err(e) => {
+                        if matches!(slot.state, State::Handshake { .. }) {
+                            // Its very first message is unreadable: another groundlab build.
+                            shutdown(&mut slots);
+                            bail!(
+                                "{} sent a hello this coordinator cannot read ({e}); it is from another groundlab version: rebuild the workspace",
+                                opts.worker_bin.display()
+                            );
+                        }
                         tracing::warn!(worker = k, "unreadable message: {e}");
                         continue;
                     }

@@ -3,11 +3,15 @@
 //!
 //! Modules: [`grid`] (grid files → jobs), [`store`] (the SQLite results store),
 //! [`dispatch`] (worker processes over iceoryx2), [`query`] (status, results, export),
-//! [`sweep`] (the `sweep` command and its live display).
+//! [`sweep`] (the `sweep` command and its live display), [`stats`] (Welch, Holm, Hedges'
+//! g), [`compare`] (the `compare` command).
 
+mod compare;
 mod dispatch;
 mod grid;
 mod query;
+mod report;
+mod stats;
 mod store;
 mod sweep;
 
@@ -46,6 +50,11 @@ enum Command {
     },
     /// Mean ± sd (n) of the final-evaluation F1 per group.
     Results(ResultsArgs),
+    /// Welch's t-test of two groups of runs on one category and test set, with Hedges' g
+    /// and the 95 % interval of the difference.
+    Compare(compare::CompareArgs),
+    /// report.md and a self-contained report.html: figures, tables, tests.
+    Report(report::ReportArgs),
     /// Write one table of the store as CSV or JSON.
     Export {
         #[command(flatten)]
@@ -145,6 +154,14 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Status { db, sweep } => {
             let st = store::Store::open_reader(&db.db).await?;
             print!("{}", query::status(&st, sweep.as_deref()).await?);
+            Ok(())
+        }
+        Command::Report(a) => {
+            eprint!("{}", report::run(&a).await?);
+            Ok(())
+        }
+        Command::Compare(a) => {
+            print!("{}", compare::run(&a).await?);
             Ok(())
         }
         Command::Results(a) => {

@@ -574,14 +574,35 @@ impl Store {
 
 /// The result as stored in `jobs.result`: everything but the rows that have their own tables.
 fn summary_of(r: &RunResult) -> RunResult {
-    let mut s = r.clone();
-    s.curve.clear();
-    for e in &mut s.evals {
-        for t in &mut e.test_sets {
-            t.descriptions.clear();
-        }
+    use groundlab_shared::run::{EvalRecord, TestSetResult};
+    // Built field by field: cloning the result first would copy every description.
+    RunResult {
+        status: r.status,
+        reason: r.reason.clone(),
+        steps_done: r.steps_done,
+        parameters: r.parameters,
+        evals: r
+            .evals
+            .iter()
+            .map(|e| EvalRecord {
+                step: e.step,
+                seconds: e.seconds,
+                test_sets: e
+                    .test_sets
+                    .iter()
+                    .map(|t| TestSetResult {
+                        name: t.name.clone(),
+                        by_group: t.by_group.clone(),
+                        f1_mean: t.f1_mean,
+                        descriptions: Vec::new(),
+                    })
+                    .collect(),
+            })
+            .collect(),
+        curve: Vec::new(),
+        train_seconds: r.train_seconds,
+        eval_seconds: r.eval_seconds,
     }
-    s
 }
 
 async fn insert_job(

@@ -9,4 +9,4 @@ pub mod run;
 pub mod spec;
 
 /// Bumped whenever a serialized type shared by the two binaries changes.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
