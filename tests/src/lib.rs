@@ -28,7 +28,36 @@ pub fn bin(name: &str) -> PathBuf {
         "{} not built; run the tests through cargo from the workspace",
         p.display()
     );
+    // `cargo test -p groundlab-tests` alone does not rebuild other packages' binaries: a
+    // binary older than its sources would test yesterday's code.
+    let built = std::fs::metadata(&p).and_then(|m| m.modified()).expect("binary mtime");
+    for src in [format!("{name}/src"), format!("{name}/migrations"), "shared/src".into()] {
+        if let Some(newer) = newest(&repo_root().join(&src)) {
+            assert!(
+                newer <= built,
+                "{} is older than its sources under {src}/; run `cargo test --workspace` (or `cargo build --workspace` first)",
+                p.display()
+            );
+        }
+    }
     p
+}
+
+fn newest(dir: &Path) -> Option<std::time::SystemTime> {
+    let mut best = None;
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).ok()?.flatten() {
+            let path = e.path();
+            if path.is_dir() {
+                stack.push(path);
+            } else if path.extension().is_some_and(|x| x == "rs" || x == "sql" || x == "toml") {
+                let t = e.metadata().ok()?.modified().ok()?;
+                best = Some(best.map_or(t, |b: std::time::SystemTime| b.max(t)));
+            }
+        }
+    }
+    best
 }
 
 /// A scratch directory for one test, removed first if a previous run left it.
