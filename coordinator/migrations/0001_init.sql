@@ -125,4 +125,19 @@ CREATE TABLE curves (
     PRIMARY KEY (job_id, step)
 );
 
+-- A pipeline's choice of configuration per architecture for a stage, with its rule.
+CREATE TABLE selections (
+    sweep   TEXT NOT NULL REFERENCES sweeps(name) ON DELETE CASCADE,
+    arch    TEXT NOT NULL,
+    source  TEXT NOT NULL,
+    rule    TEXT NOT NULL,
+    hidden  INTEGER NOT NULL,
+    layers  INTEGER NOT NULL,
+    heads   INTEGER NOT NULL,
+    lr      REAL NOT NULL,
+    score   REAL NOT NULL,
+    n       INTEGER NOT NULL,
+    PRIMARY KEY (sweep, arch)
+);
+
 PRAGMA user_version = 1;

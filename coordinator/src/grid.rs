@@ -75,13 +75,24 @@ struct ConditionDef {
     heads: Option<usize>,
 }
 
-#[derive(Debug, Deserialize, Clone, Copy, Default)]
+/// A per-architecture override of the condition and the learning rate (a grid's `[arch.*]`
+/// tables, or a pipeline's selection).
+#[derive(Debug, Deserialize, Clone, Copy, Default, PartialEq)]
 #[serde(deny_unknown_fields)]
-struct OverrideDef {
-    hidden: Option<usize>,
-    layers: Option<usize>,
-    heads: Option<usize>,
-    lr: Option<f64>,
+pub struct OverrideDef {
+    pub hidden: Option<usize>,
+    pub layers: Option<usize>,
+    pub heads: Option<usize>,
+    pub lr: Option<f64>,
+}
+
+/// What a pipeline changes in a stage's grid.
+#[derive(Clone, Debug, Default)]
+pub struct Adjust {
+    /// Replaces the grid's name (a pipeline names its stages `<pipeline>.<stage>`).
+    pub name: Option<String>,
+    /// Replace the grid's `[arch.*]` overrides for these architectures.
+    pub overrides: BTreeMap<Arch, OverrideDef>,
 }
 
 /// One job of a sweep.
@@ -162,11 +173,37 @@ impl Grid {
         Grid::parse(&file, &text, path, place)
     }
 
+    /// [`Grid::load`] with a pipeline's adjustments.
+    pub fn load_adjusted(
+        path: &Path,
+        place: &Placement,
+        adjust: &Adjust,
+    ) -> Result<Grid, GridError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| GridError {
+            file: file.clone(),
+            line: None,
+            key: None,
+            message: format!("cannot read: {e}"),
+        })?;
+        Grid::parse_adjusted(&file, &text, path, place, adjust)
+    }
+
     pub fn parse(
         file: &str,
         text: &str,
         path: &Path,
         place: &Placement,
+    ) -> Result<Grid, GridError> {
+        Grid::parse_adjusted(file, text, path, place, &Adjust::default())
+    }
+
+    pub fn parse_adjusted(
+        file: &str,
+        text: &str,
+        path: &Path,
+        place: &Placement,
+        adjust: &Adjust,
     ) -> Result<Grid, GridError> {
         let err = |line: Option<usize>, key: &str, message: String| GridError {
             file: file.to_string(),
@@ -289,6 +326,12 @@ impl Grid {
             }
             overrides.insert(arch, *o);
         }
+        for (arch, o) in &adjust.overrides {
+            if archs.contains(arch) {
+                overrides.insert(*arch, *o);
+            }
+        }
+        let name = adjust.name.as_ref().unwrap_or(name);
         for key in RESERVED {
             let mut t = Some(&def.fixed);
             let parts: Vec<&str> = key.split('.').collect();

@@ -9,6 +9,7 @@
 mod compare;
 mod dispatch;
 mod grid;
+mod pipeline;
 mod query;
 mod report;
 mod stats;

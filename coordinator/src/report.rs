@@ -375,6 +375,48 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
         let _ = writeln!(html, "</ul>");
     }
 
+    // A pipeline's choice of configurations, with its rule.
+    let sel = crate::pipeline::selections(&st, a.sweep.as_deref()).await?;
+    if !sel.is_empty() {
+        let _ = writeln!(md, "## Selected configurations\n");
+        let _ = writeln!(html, "<h2>Selected configurations</h2>");
+        let mut rules: Vec<(&str, &str, &str)> = sel
+            .iter()
+            .map(|s| (s.sweep.as_str(), s.source.as_str(), s.rule.as_str()))
+            .collect();
+        rules.dedup();
+        for (sw, src, rule) in rules {
+            let line = format!("{sw}: chosen from {src} by the rule: {rule}.");
+            let _ = writeln!(md, "{line}\n");
+            let _ = writeln!(html, "<p>{}</p>", escape(&line));
+        }
+        let _ = writeln!(
+            md,
+            "| sweep | architecture | configuration | score | n |\n|---|---|---|---|---|"
+        );
+        let _ = writeln!(html, "<table><tr><th>sweep</th><th>architecture</th><th>configuration</th><th>score</th><th>n</th></tr>");
+        for s in &sel {
+            let cells = [
+                s.sweep.clone(),
+                s.arch.clone(),
+                s.config.clone(),
+                format!("{:.4}", s.score),
+                s.n.to_string(),
+            ];
+            let _ = writeln!(md, "| {} |", cells.join(" | "));
+            let _ = writeln!(
+                html,
+                "<tr>{}</tr>",
+                cells
+                    .iter()
+                    .map(|c| format!("<td>{}</td>", escape(c)))
+                    .collect::<String>()
+            );
+        }
+        let _ = writeln!(md);
+        let _ = writeln!(html, "</table>");
+    }
+
     // Figures and tables per test set; systematic sets share one figure.
     let systematic: Vec<&String> = sets
         .iter()

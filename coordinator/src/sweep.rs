@@ -62,7 +62,7 @@ fn default_worker_bin() -> Result<PathBuf> {
     Ok(p)
 }
 
-fn dry_run(grid: &Grid) -> String {
+pub fn dry_run(grid: &Grid) -> String {
     use std::fmt::Write;
     let mut out = String::new();
     let _ = writeln!(
@@ -265,6 +265,9 @@ pub async fn run(a: SweepArgs) -> Result<()> {
         runs_dir: a.runs_dir.clone(),
         data_cache: a.data_cache.clone(),
     };
+    if crate::pipeline::is_pipeline(&a.grid) {
+        return crate::pipeline::run(&a, &place).await;
+    }
     let grid = Grid::load(&a.grid, &place)?;
     if a.dry_run {
         print!("{}", dry_run(&grid));
@@ -290,6 +293,13 @@ pub async fn run(a: SweepArgs) -> Result<()> {
         }
         return Ok(());
     }
+    let (store, worker_bin) = open_for_sweep(&a).await?;
+    execute(&a, &store, &grid, &worker_bin).await
+}
+
+/// Checks the options, takes the database (lock, migrations) and recovers jobs a killed
+/// coordinator left running.
+pub async fn open_for_sweep(a: &SweepArgs) -> Result<(Store, PathBuf)> {
     let worker_bin = match &a.worker_bin {
         Some(p) => p.clone(),
         None => default_worker_bin()?,
@@ -302,7 +312,17 @@ pub async fn run(a: SweepArgs) -> Result<()> {
     if recovered > 0 {
         eprintln!("{recovered} jobs were running when the last coordinator stopped; they resume from their checkpoints");
     }
-    let reg = store.register(&grid).await?;
+    Ok((store, worker_bin))
+}
+
+/// Records one grid as a sweep, runs what it lacks, prints its results table.
+pub async fn execute(
+    a: &SweepArgs,
+    store: &Store,
+    grid: &Grid,
+    worker_bin: &std::path::Path,
+) -> Result<()> {
+    let reg = store.register(grid).await?;
     eprintln!(
         "sweep {}: {} jobs ({} new, {} with results, {} to run{})",
         grid.name,
@@ -322,7 +342,7 @@ pub async fn run(a: SweepArgs) -> Result<()> {
         .unwrap_or(1);
     let opts = DispatchOptions {
         workers: a.workers.unwrap_or(cores).max(1),
-        worker_bin,
+        worker_bin: worker_bin.to_path_buf(),
         threads: a.threads.max(1),
         lease: Duration::from_secs_f64(a.lease),
         job_timeout: a.job_timeout.map(Duration::from_secs_f64),
@@ -338,7 +358,7 @@ pub async fn run(a: SweepArgs) -> Result<()> {
     let t0 = Instant::now();
     let mut live = Live::new(reg.total, reg.done);
     let prefix = format!("groundlab/{}/{}", grid.name, std::process::id());
-    let stats = dispatch::run(&store, &prefix, queue, &opts, &mut live, &stop).await;
+    let stats = dispatch::run(store, &prefix, queue, &opts, &mut live, &stop).await;
     live.multi.clear().ok();
     let stats = match stats {
         Ok(s) => s,
@@ -360,7 +380,6 @@ pub async fn run(a: SweepArgs) -> Result<()> {
         per_job_ms(stats.dispatch_time, stats.finished + stats.errors),
         per_job_ms(stats.ingest_time, stats.finished),
     );
-    drop(store);
     let args = crate::ResultsArgs {
         db: a.db.clone(),
         sweep: Some(grid.name.clone()),

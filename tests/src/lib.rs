@@ -30,8 +30,14 @@ pub fn bin(name: &str) -> PathBuf {
     );
     // `cargo test -p groundlab-tests` alone does not rebuild other packages' binaries: a
     // binary older than its sources would test yesterday's code.
-    let built = std::fs::metadata(&p).and_then(|m| m.modified()).expect("binary mtime");
-    for src in [format!("{name}/src"), format!("{name}/migrations"), "shared/src".into()] {
+    let built = std::fs::metadata(&p)
+        .and_then(|m| m.modified())
+        .expect("binary mtime");
+    for src in [
+        format!("{name}/src"),
+        format!("{name}/migrations"),
+        "shared/src".into(),
+    ] {
         if let Some(newer) = newest(&repo_root().join(&src)) {
             assert!(
                 newer <= built,
@@ -51,7 +57,10 @@ fn newest(dir: &Path) -> Option<std::time::SystemTime> {
             let path = e.path();
             if path.is_dir() {
                 stack.push(path);
-            } else if path.extension().is_some_and(|x| x == "rs" || x == "sql" || x == "toml") {
+            } else if path
+                .extension()
+                .is_some_and(|x| x == "rs" || x == "sql" || x == "toml")
+            {
                 let t = e.metadata().ok()?.modified().ok()?;
                 best = Some(best.map_or(t, |b: std::time::SystemTime| b.max(t)));
             }

@@ -406,6 +406,27 @@ fn the_paper_grids_expand_to_the_papers_job_counts() {
             .count();
         assert_eq!(listed, n, "{file}");
     }
+    let out = Command::new(bin("coordinator"))
+        .args([
+            "sweep",
+            &root
+                .join("experiments/paper/pipeline.toml")
+                .display()
+                .to_string(),
+            "--dry-run",
+        ])
+        .current_dir(std::env::temp_dir())
+        .output()
+        .unwrap();
+    let text = ok(&out);
+    for line in [
+        "stage search (hparam_search.toml): 432 jobs",
+        "stage retrain_random (retrain_random.toml): 80 jobs; configuration per architecture selected from stage search",
+        "stage retrain_systematic (retrain_systematic.toml): 80 jobs; configuration per architecture selected from stage search",
+        "total: 592 jobs in 3 stages",
+    ] {
+        assert!(text.contains(line), "pipeline dry run lacks `{line}`:\n{text}");
+    }
 }
 
 #[test]
@@ -483,4 +504,106 @@ fn a_silent_worker_loses_its_lease_and_a_slow_job_times_out() {
     assert_eq!(jobs[0]["reason"], "timed out after 3 s");
     let status = ok(&env.cmd(&["status"]).output().unwrap());
     assert!(status.contains("timed out after 3 s"), "{status}");
+}
+
+#[test]
+fn a_pipeline_selects_the_best_search_configuration_and_retrains_it() {
+    let env = Env::new("pipeline");
+    let search = grid("s", &["lstm_flat", "transformer_ut"], 2, 20).replace(
+        "conditions = [{ hidden = 8, layers = 1, heads = 2 }]",
+        "conditions = [{ hidden = 8, layers = 1, heads = 2 }, { hidden = 12, layers = 1, heads = 2 }]",
+    );
+    env.write("search.toml", &search);
+    env.write(
+        "retrain.toml",
+        &grid("r", &["lstm_flat", "transformer_ut"], 3, 20),
+    );
+    let p = env.write(
+        "pipe.toml",
+        "name = \"pipe\"\n[[stage]]\nname = \"search\"\ngrid = \"search.toml\"\n\n[[stage]]\nname = \"retrain\"\ngrid = \"retrain.toml\"\nselect_from = \"search\"\n",
+    );
+    let dry = ok(&env
+        .cmd(&["sweep", &p.display().to_string(), "--dry-run"])
+        .output()
+        .unwrap());
+    assert!(
+        dry.contains("stage search (search.toml): 8 jobs")
+            && dry.contains("stage retrain (retrain.toml): 6 jobs"),
+        "{dry}"
+    );
+    let out = env.sweep(&p, 2);
+    ok(&out);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        log.contains("configurations selected from pipe.search"),
+        "{log}"
+    );
+
+    // The expected choice, from the search's results: the best mean per (arch, hidden).
+    let res = ok(&env
+        .cmd(&[
+            "results",
+            "--sweep",
+            "pipe.search",
+            "--test-set",
+            "random",
+            "--group-by",
+            "arch,hidden",
+            "--format",
+            "json",
+        ])
+        .output()
+        .unwrap());
+    let groups: Vec<Value> = serde_json::from_str(&res).unwrap();
+    let mut best: BTreeMap<String, (f64, String)> = BTreeMap::new();
+    for g in &groups {
+        let arch = g["keys"]["arch"].as_str().unwrap().to_string();
+        let mean = g["mean"].as_f64().unwrap();
+        let hidden = g["keys"]["hidden"].as_str().unwrap().to_string();
+        if best.get(&arch).is_none_or(|b| mean > b.0 + 1e-12) {
+            best.insert(arch, (mean, hidden));
+        }
+    }
+    let jobs = ok(&env
+        .cmd(&[
+            "export",
+            "--sweep",
+            "pipe.retrain",
+            "--what",
+            "jobs",
+            "--format",
+            "json",
+        ])
+        .output()
+        .unwrap());
+    let jobs: Vec<Value> = serde_json::from_str(&jobs).unwrap();
+    assert_eq!(jobs.len(), 6);
+    for j in &jobs {
+        let arch = j["arch"].as_str().unwrap();
+        assert_eq!(
+            j["hidden"].to_string(),
+            best[arch].1,
+            "{arch}: retrained the search's best"
+        );
+    }
+    let out = env
+        .cmd(&["report", "--sweep", "pipe.retrain", "--out", "rep"])
+        .output()
+        .unwrap();
+    ok(&out);
+    let md = std::fs::read_to_string(env.dir.join("rep/report.md")).unwrap();
+    assert!(
+        md.contains("Selected configurations")
+            && md.contains("chosen from pipe.search by the rule"),
+        "{md}"
+    );
+    // Again: a resume, nothing runs.
+    let again = env.sweep(&p, 2);
+    ok(&again);
+    assert_eq!(
+        String::from_utf8_lossy(&again.stderr)
+            .matches(" 0 to run")
+            .count(),
+        2
+    );
 }
