@@ -139,7 +139,21 @@ const RESERVED: [&str; 8] = [
     "model.heads",
 ];
 
-fn line_of(text: &str, offset: usize) -> usize {
+/// A grid or pipeline file's name and text.
+pub fn read(path: &Path) -> Result<(String, String), GridError> {
+    let file = path.display().to_string();
+    match std::fs::read_to_string(path) {
+        Ok(text) => Ok((file, text)),
+        Err(e) => Err(GridError {
+            file,
+            line: None,
+            key: None,
+            message: format!("cannot read: {e}"),
+        }),
+    }
+}
+
+pub fn line_of(text: &str, offset: usize) -> usize {
     text[..offset.min(text.len())].matches('\n').count() + 1
 }
 
@@ -163,14 +177,7 @@ fn line_of_key(text: &str, path: &str) -> Option<usize> {
 impl Grid {
     /// Reads, validates and expands a grid file.
     pub fn load(path: &Path, place: &Placement) -> Result<Grid, GridError> {
-        let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| GridError {
-            file: file.clone(),
-            line: None,
-            key: None,
-            message: format!("cannot read: {e}"),
-        })?;
-        Grid::parse(&file, &text, path, place)
+        Grid::load_adjusted(path, place, &Adjust::default())
     }
 
     /// [`Grid::load`] with a pipeline's adjustments.
@@ -189,6 +196,7 @@ impl Grid {
         Grid::parse_adjusted(&file, &text, path, place, adjust)
     }
 
+    #[cfg(test)]
     pub fn parse(
         file: &str,
         text: &str,

@@ -7,7 +7,7 @@
 //! runs carry the new-observation test and the hard-negative control.
 
 use crate::grid::{Adjust, Grid, GridError, OverrideDef, Placement};
-use crate::store::{Store, StoreError};
+use crate::store::Store;
 use crate::sweep::{self, SweepArgs};
 use anyhow::{bail, Context, Result};
 use groundlab_shared::run::RunResult;
@@ -74,13 +74,7 @@ pub fn is_pipeline(path: &Path) -> bool {
 }
 
 fn load(path: &Path) -> Result<PipelineDef, GridError> {
-    let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| GridError {
-        file: file.clone(),
-        line: None,
-        key: None,
-        message: format!("cannot read: {e}"),
-    })?;
+    let (file, text) = crate::grid::read(path)?;
     let def: PipelineDef = serde_path_to_error::deserialize(toml::Deserializer::new(&text))
         .map_err(|e| {
             let key = e.path().to_string();
@@ -153,10 +147,7 @@ async fn select(
     .bind(source)
     .fetch_all(&store.pool)
     .await
-    .map_err(|source| StoreError::Sql {
-        path: store.path.display().to_string(),
-        source,
-    })?;
+    .map_err(store.sql())?;
     if rows.is_empty() {
         bail!("stage {source} has no jobs");
     }
@@ -227,24 +218,21 @@ async fn record_selection(
     rule: Rule,
     sel: &BTreeMap<Arch, (OverrideDef, f64, usize)>,
 ) -> Result<()> {
-    let sql = |source| StoreError::Sql {
-        path: store.path.display().to_string(),
-        source,
-    };
-    let mut tx = store.pool.begin().await.map_err(sql)?;
+    let sql = store.sql();
+    let mut tx = store.pool.begin().await.map_err(&sql)?;
     sqlx::query("DELETE FROM selections WHERE sweep = ?")
         .bind(sweep)
         .execute(&mut *tx)
         .await
-        .map_err(sql)?;
+        .map_err(&sql)?;
     for (arch, (o, score, n)) in sel {
         sqlx::query("INSERT INTO selections (sweep, arch, source, rule, hidden, layers, heads, lr, score, n) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
             .bind(sweep).bind(arch.name()).bind(source).bind(rule.name())
             .bind(o.hidden.unwrap_or(0) as i64).bind(o.layers.unwrap_or(0) as i64).bind(o.heads.unwrap_or(0) as i64).bind(o.lr.unwrap_or(0.0))
             .bind(*score).bind(*n as i64)
-            .execute(&mut *tx).await.map_err(sql)?;
+            .execute(&mut *tx).await.map_err(&sql)?;
     }
-    tx.commit().await.map_err(sql)?;
+    tx.commit().await.map_err(&sql)?;
     Ok(())
 }
 
@@ -343,7 +331,7 @@ pub async fn selections(store: &Store, sweep: Option<&str>) -> Result<Vec<Select
         .bind(sweep)
         .fetch_all(&store.pool)
         .await
-        .map_err(|source| StoreError::Sql { path: store.path.display().to_string(), source })?;
+        .map_err(store.sql())?;
     Ok(rows
         .iter()
         .map(|r| {

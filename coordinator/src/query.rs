@@ -84,10 +84,7 @@ pub async fn final_rows(store: &Store, sweep: Option<&str>) -> Result<Vec<FinalR
     .bind(sweep)
     .fetch_all(&store.pool)
     .await
-    .map_err(|source| StoreError::Sql {
-        path: store.path.display().to_string(),
-        source,
-    })?;
+    .map_err(store.sql())?;
     Ok(rows
         .into_iter()
         .map(|r| FinalRow {
@@ -297,10 +294,7 @@ pub fn render(groups: &[Group], keys: &[String], format: Format) -> String {
 
 /// Job counts per status for each sweep.
 pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreError> {
-    let sql = |source| StoreError::Sql {
-        path: store.path.display().to_string(),
-        source,
-    };
+    let sql = store.sql();
     let rows = sqlx::query(
         "SELECT s.sweep, j.status, COUNT(*), SUM(j.attempts), SUM(j.crashes)
          FROM sweep_jobs s JOIN jobs j ON j.id = s.job_id
@@ -310,7 +304,7 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
     .bind(sweep)
     .fetch_all(&store.pool)
     .await
-    .map_err(sql)?;
+    .map_err(&sql)?;
     let mut by: BTreeMap<String, BTreeMap<String, (i64, i64, i64)>> = BTreeMap::new();
     for r in rows {
         by.entry(r.get(0))
@@ -352,7 +346,7 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
         .bind(name)
         .fetch_all(&store.pool)
         .await
-        .map_err(sql)?;
+        .map_err(&sql)?;
         for r in running {
             let w: Option<i64> = r.get(2);
             let _ = writeln!(
@@ -371,7 +365,7 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
         .bind(name)
         .fetch_all(&store.pool)
         .await
-        .map_err(sql)?;
+        .map_err(&sql)?;
         for r in bad {
             let reason: Option<String> = r.get(3);
             let _ = writeln!(
@@ -435,10 +429,7 @@ pub async fn export(
         .bind(sweep)
         .fetch_all(&store.pool)
         .await
-        .map_err(|source| StoreError::Sql {
-            path: store.path.display().to_string(),
-            source,
-        })?;
+        .map_err(store.sql())?;
     let value = |r: &sqlx::sqlite::SqliteRow, i: usize| -> serde_json::Value {
         use sqlx::ValueRef;
         let raw = r.try_get_raw(i).expect("column index in range");

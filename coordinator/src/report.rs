@@ -403,15 +403,7 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
                 format!("{:.4}", s.score),
                 s.n.to_string(),
             ];
-            let _ = writeln!(md, "| {} |", cells.join(" | "));
-            let _ = writeln!(
-                html,
-                "<tr>{}</tr>",
-                cells
-                    .iter()
-                    .map(|c| format!("<td>{}</td>", escape(c)))
-                    .collect::<String>()
-            );
+            row(&mut md, &mut html, &cells);
         }
         let _ = writeln!(md);
         let _ = writeln!(html, "</table>");
@@ -606,15 +598,7 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
                     why.to_string(),
                 ],
             };
-            let _ = writeln!(md, "| {} |", cells.join(" | "));
-            let _ = writeln!(
-                html,
-                "<tr>{}</tr>",
-                cells
-                    .iter()
-                    .map(|c| format!("<td>{}</td>", escape(c)))
-                    .collect::<String>()
-            );
+            row(&mut md, &mut html, &cells);
         }
         let _ = writeln!(md);
         let _ = writeln!(html, "</table>");
@@ -797,6 +781,16 @@ fn table(md: &mut String, html: &mut String, d: &BTreeMap<String, BTreeMap<Strin
     }
     let _ = writeln!(md);
     let _ = writeln!(html, "</table>");
+}
+
+/// One table row in both documents.
+fn row(md: &mut String, html: &mut String, cells: &[String]) {
+    let _ = writeln!(md, "| {} |", cells.join(" | "));
+    let tds: String = cells
+        .iter()
+        .map(|c| format!("<td>{}</td>", escape(c)))
+        .collect();
+    let _ = writeln!(html, "<tr>{tds}</tr>");
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {

@@ -11,7 +11,6 @@ use sqlx::{Row, Sqlite, SqlitePool};
 use std::fs::File;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 use std::time::Duration;
 
 /// The schema this build writes (`PRAGMA user_version`, set by the last migration).
@@ -99,7 +98,8 @@ fn lock_path(db: &Path) -> PathBuf {
 }
 
 impl Store {
-    fn sql(&self) -> impl Fn(sqlx::Error) -> StoreError + '_ {
+    /// Wraps an sqlx error with the database's path.
+    pub fn sql(&self) -> impl Fn(sqlx::Error) -> StoreError + '_ {
         move |source| StoreError::Sql {
             path: self.path.display().to_string(),
             source,
@@ -168,11 +168,8 @@ impl Store {
         );
         let _ = lock.flush();
 
-        let opts = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))
-            .map_err(|source| StoreError::Sql {
-                path: p.clone(),
-                source,
-            })?
+        let opts = SqliteConnectOptions::new()
+            .filename(path)
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
             .synchronous(SqliteSynchronous::Normal)
@@ -212,11 +209,8 @@ impl Store {
         if !path.exists() {
             return Err(StoreError::Missing { path: p });
         }
-        let opts = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))
-            .map_err(|source| StoreError::Sql {
-                path: p.clone(),
-                source,
-            })?
+        let opts = SqliteConnectOptions::new()
+            .filename(path)
             .read_only(true)
             .busy_timeout(Duration::from_secs(10));
         let pool = SqlitePoolOptions::new()
