@@ -1,0 +1,47 @@
+//! The `coordinator` binary's own command line (its sweeps are tested end to end in
+//! `tests/`). Being an integration test of this package also makes `cargo test --workspace`
+//! build the binary that those end-to-end tests run.
+
+use std::process::Command;
+
+fn coordinator(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_coordinator"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn version_and_help_name_the_commands() {
+    let v = coordinator(&["--version"]);
+    assert!(v.status.success());
+    assert!(String::from_utf8_lossy(&v.stdout).contains(env!("CARGO_PKG_VERSION")));
+    let h = String::from_utf8_lossy(&coordinator(&["--help"]).stdout).to_string();
+    for c in ["sweep", "status", "results", "compare", "report", "export"] {
+        assert!(h.contains(c), "help lacks {c}: {h}");
+    }
+}
+
+#[test]
+fn the_quick_sweep_dry_run_lists_six_jobs() {
+    let out = coordinator(&["sweep", "../experiments/quick.toml", "--dry-run"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("sweep quick: 6 jobs") && text.contains("total: 6 jobs"),
+        "{text}"
+    );
+}
+
+#[test]
+fn status_without_a_database_says_so() {
+    let out = coordinator(&["status", "--db", "/nonexistent/groundlab.db"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no such database"), "{err}");
+}
