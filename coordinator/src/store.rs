@@ -54,6 +54,14 @@ pub enum StoreError {
     },
 }
 
+/// Wraps an sqlx error with the database's path.
+fn sql_at(path: &str) -> impl Fn(sqlx::Error) -> StoreError + '_ {
+    move |source| StoreError::Sql {
+        path: path.to_string(),
+        source,
+    }
+}
+
 pub fn now() -> f64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -183,10 +191,7 @@ impl Store {
             .test_before_acquire(false)
             .connect_with(opts)
             .await
-            .map_err(|source| StoreError::Sql {
-                path: p.clone(),
-                source,
-            })?;
+            .map_err(sql_at(&p))?;
         Store::check_version(&pool, path).await?;
         MIGRATOR
             .run(&pool)
@@ -217,10 +222,7 @@ impl Store {
             .max_connections(2)
             .connect_with(opts)
             .await
-            .map_err(|source| StoreError::Sql {
-                path: p.clone(),
-                source,
-            })?;
+            .map_err(sql_at(&p))?;
         let v = Store::check_version(&pool, path).await?;
         if v == 0 {
             return Err(StoreError::Missing { path: p });

@@ -227,11 +227,13 @@ impl Monitor for Live {
             r.steps_done,
             short(r)
         ));
+        self.job_of.remove(&k);
         if let Some(b) = self.workers.get(&k) {
             b.set_message("idle");
         }
     }
     fn job_lost(&mut self, k: usize, job: &QueuedJob, reason: &str, status: &str) {
+        self.job_of.remove(&k);
         if status != "pending" {
             self.done += 1;
             self.overall.set_position(self.done as u64);

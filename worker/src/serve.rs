@@ -65,14 +65,13 @@ fn start(order: JobOrder) -> Running {
     let obs_cancel = cancel.clone();
     let spec = order.spec;
     let handle = std::thread::spawn(move || {
-        let resume = crate::train::checkpoint::load_latest(&spec.out_dir)
-            .map(|c| c.is_some())
-            .unwrap_or(false);
         let mut obs = ChannelObserver {
             tx,
             cancel: obs_cancel,
         };
-        train(&spec, resume, &mut obs)
+        // Resume: continues from the run directory's last checkpoint if it has one, and
+        // starts afresh otherwise.
+        train(&spec, true, &mut obs)
     });
     Running {
         job_id: order.job_id,
