@@ -3,8 +3,9 @@
 //!
 //! Modules: [`grid`] (grid files → jobs), [`store`] (the SQLite results store),
 //! [`dispatch`] (worker processes over iceoryx2), [`query`] (status, results, export),
-//! [`sweep`] (the `sweep` command and its live display), [`stats`] (Welch, Holm, Hedges'
-//! g), [`compare`] (the `compare` command).
+//! [`sweep`] (the `sweep` and `sync` commands and their live display), [`slurm`] (the
+//! Slurm backend), [`stats`] (Welch, Holm, Hedges' g), [`compare`] (the `compare` command),
+//! [`pipeline`] (multi-stage sweeps), [`report`] (report.md and report.html).
 
 mod compare;
 mod dispatch;
@@ -12,6 +13,7 @@ mod grid;
 mod pipeline;
 mod query;
 mod report;
+mod slurm;
 mod stats;
 mod store;
 mod sweep;
@@ -42,6 +44,9 @@ pub struct DbArg {
 enum Command {
     /// Run (or resume) the sweep a grid file describes.
     Sweep(sweep::SweepArgs),
+    /// Ingest the results that Slurm array tasks wrote (sweeps run with `--backend slurm
+    /// --no-wait`) and end the submissions whose tasks are over.
+    Sync(sweep::SyncArgs),
     /// Job counts per status, running jobs, and the errors.
     Status {
         #[command(flatten)]
@@ -152,6 +157,7 @@ fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
 async fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Sweep(a) => sweep::run(a).await,
+        Command::Sync(a) => sweep::sync(&a).await,
         Command::Status { db, sweep } => {
             let st = store::Store::open_reader(&db.db).await?;
             print!("{}", query::status(&st, sweep.as_deref()).await?);

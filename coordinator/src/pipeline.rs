@@ -276,6 +276,12 @@ pub async fn run(a: &SweepArgs, place: &Placement) -> Result<()> {
         println!("total: {total} jobs in {} stages", def.stage.len());
         return Ok(());
     }
+    if a.slurm.no_wait {
+        anyhow::bail!(
+            "{}: --no-wait: a pipeline's later stages are chosen from the earlier stages' results; run it without --no-wait (on a login node, under tmux or screen)",
+            a.grid.display()
+        );
+    }
     let (store, worker_bin) = sweep::open_for_sweep(a).await?;
     for s in &def.stage {
         let name = stage_name(s);

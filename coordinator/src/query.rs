@@ -339,8 +339,31 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
             "sweep {name}: {total} jobs: {} ({attempts} attempts, {crashes} worker crashes)",
             parts.join(", ")
         );
+        let subs = sqlx::query(
+            "SELECT s.job_name, s.dir, s.trials,
+               (SELECT COUNT(*) FROM slurm_held h WHERE h.submission = s.id),
+               (SELECT group_concat(a.array_id, ', ') FROM slurm_arrays a WHERE a.submission = s.id)
+             FROM slurm_submissions s WHERE s.sweep = ? AND s.state != 'ended' ORDER BY s.id",
+        )
+        .bind(name)
+        .fetch_all(&store.pool)
+        .await
+        .map_err(&sql)?;
+        for r in subs {
+            let _ = writeln!(
+                out,
+                "  slurm submission {} (arrays {}): {} of {} trials out; files in {} (`coordinator sync` collects)",
+                r.get::<String, _>(0),
+                r.get::<Option<String>, _>(4).unwrap_or_default(),
+                r.get::<i64, _>(3),
+                r.get::<i64, _>(2),
+                r.get::<String, _>(1),
+            );
+        }
         let running = sqlx::query(
-            "SELECT j.id, j.arch, j.worker, j.attempts FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id
+            "SELECT j.id, j.arch, j.worker, j.attempts, h.array_id, h.task FROM jobs j
+             JOIN sweep_jobs s ON s.job_id = j.id
+             LEFT JOIN slurm_held h ON h.job_id = j.id
              WHERE s.sweep = ? AND j.status = 'running' ORDER BY s.position",
         )
         .bind(name)
@@ -349,12 +372,16 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
         .map_err(&sql)?;
         for r in running {
             let w: Option<i64> = r.get(2);
+            let array: Option<String> = r.get(4);
+            let place = match array {
+                Some(a) => format!("Slurm task {a}_{}", r.get::<Option<i64>, _>(5).unwrap_or(0)),
+                None => format!("worker {}", w.map(|w| w.to_string()).unwrap_or("?".into())),
+            };
             let _ = writeln!(
                 out,
-                "  running {} {} on worker {} (attempt {})",
+                "  running {} {} on {place} (attempt {})",
                 r.get::<String, _>(0),
                 r.get::<String, _>(1),
-                w.map(|w| w.to_string()).unwrap_or("?".into()),
                 r.get::<i64, _>(3)
             );
         }
@@ -391,6 +418,8 @@ pub enum ExportWhat {
     Descriptions,
     /// The training curves.
     Curves,
+    /// One row per Slurm array: its submission, tasks and state.
+    Slurm,
 }
 
 /// Exports one table (joined to the sweep's jobs) as CSV or JSON records.
@@ -423,6 +452,12 @@ pub async fn export(
             "SELECT s.sweep, j.id, j.arch, j.seed_slot, c.step, c.loss, c.accuracy, c.precision, c.recall, c.f1
              FROM curves c JOIN jobs j ON j.id = c.job_id JOIN sweep_jobs s ON s.job_id = j.id
              WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position, c.step",
+        ),
+        ExportWhat::Slurm => (
+            &["sweep", "submission", "job_name", "state", "trials", "array_id", "first_shard", "tasks", "dir", "created_at", "ended_at"],
+            "SELECT s.sweep, s.id, s.job_name, s.state, s.trials, a.array_id, a.first_shard, a.tasks, s.dir, s.created_at, s.ended_at
+             FROM slurm_submissions s LEFT JOIN slurm_arrays a ON a.submission = s.id
+             WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.id, a.first_shard",
         ),
     };
     let rows = sqlx::query(sql)

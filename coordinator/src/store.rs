@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 /// The schema this build writes (`PRAGMA user_version`, set by the last migration).
-pub const SCHEMA_VERSION: i64 = 1;
+pub const SCHEMA_VERSION: i64 = 2;
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
@@ -310,20 +310,23 @@ impl Store {
 
     /// Jobs left `running` by a coordinator that died go back to `pending` (their attempt
     /// is closed as `interrupted`; the next attempt resumes from the run's checkpoint).
+    /// Jobs out on Slurm stay as they are: Slurm still runs them.
     pub async fn recover_running(&self) -> Result<u64, StoreError> {
         let sql = self.sql();
         let mut tx = self.pool.begin().await.map_err(&sql)?;
         sqlx::query(
             "UPDATE attempts SET ended_at = ?, outcome = 'interrupted',
                detail = 'the coordinator stopped while the job ran'
-             WHERE ended_at IS NULL",
+             WHERE ended_at IS NULL AND NOT EXISTS (SELECT 1 FROM slurm_held h
+               WHERE h.job_id = attempts.job_id AND h.attempt = attempts.attempt)",
         )
         .bind(now())
         .execute(&mut *tx)
         .await
         .map_err(&sql)?;
         let n = sqlx::query(
-            "UPDATE jobs SET status = 'pending', worker = NULL WHERE status = 'running'",
+            "UPDATE jobs SET status = 'pending', worker = NULL WHERE status = 'running'
+             AND id NOT IN (SELECT job_id FROM slurm_held)",
         )
         .execute(&mut *tx)
         .await
@@ -333,12 +336,13 @@ impl Store {
         Ok(n)
     }
 
-    /// The sweep's jobs still to run, in grid order.
+    /// The sweep's jobs still to run, in grid order (not those out on Slurm).
     pub async fn queue(&self, sweep: &str) -> Result<Vec<QueuedJob>, StoreError> {
         let rows = sqlx::query(
             "SELECT j.id, j.spec, j.attempts, j.crashes, j.arch FROM jobs j
              JOIN sweep_jobs s ON s.job_id = j.id
              WHERE s.sweep = ? AND j.status IN ('pending', 'running')
+               AND j.id NOT IN (SELECT job_id FROM slurm_held)
              ORDER BY s.position",
         )
         .bind(sweep)

@@ -3,6 +3,7 @@
 
 use crate::dispatch::{self, DispatchOptions, Monitor};
 use crate::grid::{Grid, Placement};
+use crate::slurm::Backend;
 use crate::store::{QueuedJob, Store};
 use crate::{query, DbArg};
 use anyhow::{Context, Result};
@@ -45,9 +46,12 @@ pub struct SweepArgs {
     /// A job that kills this many workers ends in `error`.
     #[arg(long, default_value_t = 3)]
     pub crash_limit: u32,
-    /// The worker binary (default: `worker` beside this binary).
+    /// The worker binary (default: `worker` beside this binary). With `--backend slurm`
+    /// it must be reachable at the same path on the compute nodes.
     #[arg(long, env = "GROUNDLAB_WORKER")]
     pub worker_bin: Option<PathBuf>,
+    #[command(flatten)]
+    pub slurm: crate::slurm::SlurmArgs,
 }
 
 fn default_worker_bin() -> Result<PathBuf> {
@@ -114,13 +118,15 @@ struct Live {
     workers: BTreeMap<usize, ProgressBar>,
     job_of: BTreeMap<usize, String>,
     term: bool,
+    /// What runs a job: "worker" (local) or "task" (a Slurm array task).
+    unit: &'static str,
     done: usize,
     total: usize,
     last_line: Instant,
 }
 
 impl Live {
-    fn new(total: usize, done: usize) -> Live {
+    fn new(total: usize, done: usize, unit: &'static str) -> Live {
         let term = std::io::stderr().is_terminal();
         let multi = MultiProgress::with_draw_target(if term {
             ProgressDrawTarget::stderr()
@@ -141,6 +147,7 @@ impl Live {
             workers: BTreeMap::new(),
             job_of: BTreeMap::new(),
             term,
+            unit,
             done,
             total,
             last_line: Instant::now(),
@@ -155,13 +162,14 @@ impl Live {
     }
     fn bar(&mut self, k: usize) -> &ProgressBar {
         let multi = &self.multi;
+        let unit = self.unit;
         self.workers.entry(k).or_insert_with(|| {
             let b = multi.add(ProgressBar::new(1));
             b.set_style(
-                ProgressStyle::with_template("  w{prefix} {bar:20} {pos}/{len} {msg}")
+                ProgressStyle::with_template("  {prefix} {bar:20} {pos}/{len} {msg}")
                     .expect("template"),
             );
-            b.set_prefix(k.to_string());
+            b.set_prefix(format!("{}{k}", &unit[..1]));
             b
         })
     }
@@ -204,7 +212,10 @@ impl Monitor for Live {
             _ => String::new(),
         };
         if !self.term || !extra.is_empty() {
-            self.line(format!("worker {k}: job {} {}{extra}", job.id, job.arch));
+            self.line(format!(
+                "{} {k}: job {} {}{extra}",
+                self.unit, job.id, job.arch
+            ));
         }
     }
     fn progress(&mut self, k: usize, step: usize, total: usize, loss: f64) {
@@ -244,8 +255,8 @@ impl Monitor for Live {
             "gave up"
         };
         self.line(format!(
-            "worker {k}: job {} {}: {reason}; {what}",
-            job.id, job.arch
+            "{} {k}: job {} {}: {reason}; {what}",
+            self.unit, job.id, job.arch
         ));
     }
     fn tick(&mut self) {
@@ -309,6 +320,17 @@ pub async fn open_for_sweep(a: &SweepArgs) -> Result<(Store, PathBuf)> {
     if a.lease <= 0.0 || !a.lease.is_finite() {
         anyhow::bail!("--lease {}: must be a positive number of seconds", a.lease);
     }
+    if a.slurm.backend == Backend::Slurm {
+        a.slurm.sbatch_options(a.threads)?;
+        if !crate::slurm::cluster::available() {
+            anyhow::bail!(
+                "--backend slurm: `sbatch` is not on PATH (run this on a Slurm login node)"
+            );
+        }
+    }
+    // Array tasks run on other machines: they need the worker's absolute path.
+    let worker_bin = std::fs::canonicalize(&worker_bin)
+        .with_context(|| format!("no worker binary at {}", worker_bin.display()))?;
     let store = Store::open_writer(&a.db.db).await?;
     let recovered = store.recover_running().await?;
     if recovered > 0 {
@@ -338,6 +360,9 @@ pub async fn execute(
             String::new()
         }
     );
+    if a.slurm.backend == Backend::Slurm {
+        return execute_slurm(a, store, grid, worker_bin, reg).await;
+    }
     let queue: VecDeque<QueuedJob> = store.queue(&grid.name).await?.into();
     let cores = std::thread::available_parallelism()
         .map(|n| n.get())
@@ -350,15 +375,9 @@ pub async fn execute(
         job_timeout: a.job_timeout.map(Duration::from_secs_f64),
         crash_limit: a.crash_limit.max(1),
     };
-    let stop = Arc::new(AtomicBool::new(false));
-    let s2 = stop.clone();
-    tokio::spawn(async move {
-        if tokio::signal::ctrl_c().await.is_ok() {
-            s2.store(true, Ordering::Relaxed);
-        }
-    });
+    let stop = ctrl_c_flag();
     let t0 = Instant::now();
-    let mut live = Live::new(reg.total, reg.done);
+    let mut live = Live::new(reg.total, reg.done, "worker");
     let prefix = format!("groundlab/{}/{}", grid.name, std::process::id());
     let stats = dispatch::run(store, &prefix, queue, &opts, &mut live, &stop).await;
     live.multi.clear().ok();
@@ -382,6 +401,11 @@ pub async fn execute(
         per_job_ms(stats.dispatch_time, stats.finished + stats.errors),
         per_job_ms(stats.ingest_time, stats.finished),
     );
+    print_outcome(a, grid).await
+}
+
+/// The sweep's results table (stdout) and status (stderr).
+async fn print_outcome(a: &SweepArgs, grid: &Grid) -> Result<()> {
     let args = crate::ResultsArgs {
         db: a.db.clone(),
         sweep: Some(grid.name.clone()),
@@ -397,6 +421,142 @@ pub async fn execute(
     let st = Store::open_reader(&a.db.db).await?;
     let status = query::status(&st, Some(&grid.name)).await?;
     eprint!("{status}");
+    Ok(())
+}
+
+fn ctrl_c_flag() -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s2 = stop.clone();
+    tokio::spawn(async move {
+        if tokio::signal::ctrl_c().await.is_ok() {
+            s2.store(true, Ordering::Relaxed);
+        }
+    });
+    stop
+}
+
+async fn execute_slurm(
+    a: &SweepArgs,
+    store: &Store,
+    grid: &Grid,
+    worker_bin: &std::path::Path,
+    reg: crate::store::Registered,
+) -> Result<()> {
+    let sbatch = a.slurm.sbatch_options(a.threads)?;
+    let max_array = crate::slurm::array_limit(&a.slurm)?;
+    let spec = crate::slurm::SubmitSpec {
+        sweep: &grid.name,
+        runs_dir: &a.runs_dir,
+        worker_bin,
+        threads: a.threads.max(1),
+        per_task: a.slurm.per_task,
+        max_array,
+        sbatch: &sbatch,
+    };
+    let stop = ctrl_c_flag();
+    let t0 = Instant::now();
+    let mut live = Live::new(reg.total, reg.done, "task");
+    let stats = crate::slurm::run(
+        store,
+        &grid.name,
+        &spec,
+        &a.slurm,
+        a.crash_limit.max(1),
+        &mut live,
+        &stop,
+    )
+    .await;
+    live.multi.clear().ok();
+    let stats = stats?;
+    let secs = t0.elapsed().as_secs_f64();
+    let s = &stats.synced;
+    if a.slurm.no_wait && s.live_tasks + stats.submitted_trials > 0 {
+        eprintln!(
+            "sweep {}: {} trials submitted, {} results ingested so far; `coordinator sync{}` collects the rest",
+            grid.name,
+            stats.submitted_trials,
+            s.ingested,
+            if a.db.db == std::path::Path::new("groundlab.db") {
+                String::new()
+            } else {
+                format!(" --db {}", a.db.db.display())
+            }
+        );
+        let st = Store::open_reader(&a.db.db).await?;
+        eprint!("{}", query::status(&st, Some(&grid.name)).await?);
+        return Ok(());
+    }
+    eprintln!(
+        "sweep {}: {} results ingested, {} errors, {} trials lost (re-submitted up to the crash limit) in {:.1} s over {} submission(s); {:.1} trials/s; ingest {:.2} ms per result",
+        grid.name,
+        s.ingested,
+        s.errors,
+        s.lost,
+        secs,
+        stats.submissions,
+        s.ingested as f64 / secs.max(1e-9),
+        per_job_ms(stats.ingest_time, s.ingested),
+    );
+    print_outcome(a, grid).await
+}
+
+#[derive(clap::Args, Debug)]
+pub struct SyncArgs {
+    #[command(flatten)]
+    pub db: DbArg,
+    /// Only this sweep's submissions.
+    #[arg(long)]
+    pub sweep: Option<String>,
+    /// Keep following until every submission has ended.
+    #[arg(long)]
+    pub wait: bool,
+    /// Seconds between looks at Slurm (with --wait).
+    #[arg(long, default_value_t = 2.0)]
+    pub poll: f64,
+    /// A trial lost this many times ends in `error`.
+    #[arg(long, default_value_t = 3)]
+    pub crash_limit: u32,
+}
+
+/// `coordinator sync`: results of `--no-wait` Slurm sweeps into the store.
+pub async fn sync(a: &SyncArgs) -> Result<()> {
+    if !(a.poll > 0.0 && a.poll.is_finite()) {
+        anyhow::bail!("--poll {}: must be a positive number of seconds", a.poll);
+    }
+    if !a.db.db.exists() {
+        Store::open_reader(&a.db.db).await?;
+    }
+    let store = Store::open_writer(&a.db.db).await?;
+    let subs = crate::slurm::submissions(&store, a.sweep.as_deref(), true).await?;
+    let mut total = 0;
+    for s in &subs {
+        total += crate::slurm::held(&store, s.id).await?.len();
+    }
+    let stop = ctrl_c_flag();
+    let mut live = Live::new(total, 0, "task");
+    let r = crate::slurm::sync(
+        &store,
+        a.sweep.as_deref(),
+        a.wait,
+        Duration::from_secs_f64(a.poll),
+        a.crash_limit.max(1),
+        &mut live,
+        &stop,
+    )
+    .await;
+    live.multi.clear().ok();
+    let r = r?;
+    eprintln!(
+        "synced {} submission(s): {} results ingested, {} errors, {} trials lost; {} submission(s) ended, {} Slurm tasks still queued or running",
+        subs.len(),
+        r.ingested,
+        r.errors,
+        r.lost,
+        r.ended_submissions,
+        r.live_tasks
+    );
+    let st = Store::open_reader(&a.db.db).await?;
+    eprint!("{}", query::status(&st, a.sweep.as_deref()).await?);
     Ok(())
 }
 

@@ -6,6 +6,7 @@ pub mod ipc;
 pub mod job;
 pub mod protocol;
 pub mod run;
+pub mod shard;
 pub mod spec;
 
 /// Bumped whenever a serialized type shared by the two binaries changes.

@@ -58,6 +58,9 @@ pub enum Command {
     Train(crate::train_cli::TrainArgs),
     /// Serve a coordinator's jobs over iceoryx2 (started by `coordinator sweep`).
     Serve(crate::serve::ServeArgs),
+    /// Run one Slurm array task's share of a submission's trials (started by the batch
+    /// scripts of `coordinator sweep --backend slurm`).
+    RunShard(crate::shard::RunShardArgs),
     /// Generate or inspect datasets.
     Dataset {
         #[command(subcommand)]
@@ -138,6 +141,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Forward(args) => crate::model_cli::forward(args, &mut out)?,
         Command::Train(args) => crate::train_cli::run(args, &mut out)?,
         Command::Serve(args) => crate::serve::run(args)?,
+        Command::RunShard(args) => crate::shard::run(args)?,
         Command::Models(args) => crate::model_cli::models(args, &mut out)?,
         Command::Episode {
             seed,

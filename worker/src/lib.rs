@@ -12,6 +12,7 @@ pub mod models;
 pub mod replay;
 pub mod rng;
 pub mod serve;
+pub mod shard;
 pub mod svg;
 pub mod train;
 pub mod train_cli;

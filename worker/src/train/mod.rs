@@ -24,7 +24,8 @@ use groundlab_shared::spec::DescrCategory;
 use metrics::Counts;
 use std::collections::HashMap;
 use std::ops::ControlFlow;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 const WEIGHTS_STREAM: u64 = 0x3E16;
@@ -45,14 +46,28 @@ pub struct Quiet;
 impl Observer for Quiet {}
 
 /// Loads the run's dataset from the cache, generating it first when it is missing.
-pub fn dataset_for(spec: &RunSpec) -> Result<Dataset> {
+///
+/// The last dataset loaded stays in memory: a worker runs many jobs on one data config, and
+/// loading checks every file's SHA-256 (tens of milliseconds, more than a one-step job).
+/// Dataset directories are immutable once renamed into place, so a cached copy never
+/// goes stale.
+pub fn dataset_for(spec: &RunSpec) -> Result<Arc<Dataset>> {
+    static LAST: Mutex<Option<(PathBuf, Arc<Dataset>)>> = Mutex::new(None);
     let dir = spec.data_cache.join(store::config_hash(&spec.data));
+    let mut last = LAST.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some((d, ds)) = last.as_ref() {
+        if *d == dir && dir.join(store::MANIFEST).exists() {
+            return Ok(ds.clone());
+        }
+    }
     if !dir.join(store::MANIFEST).exists() {
         tracing::info!(dir = %dir.display(), "generating the run's dataset");
         let g = generate(&spec.data, None, &mut |_| {})?;
         store::save(&spec.data_cache, &spec.data, &g)?;
     }
-    Ok(Dataset::load(&dir)?)
+    let ds = Arc::new(Dataset::load(&dir)?);
+    *last = Some((dir, ds.clone()));
+    Ok(ds)
 }
 
 fn tensors_bytes(map: &HashMap<String, Tensor>) -> Result<Vec<u8>> {

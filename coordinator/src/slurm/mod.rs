@@ -1,0 +1,802 @@
+//! The Slurm backend: `coordinator sweep GRID --backend slurm` and `coordinator sync`.
+//!
+//! A sweep's missing jobs become one *submission*: a plan (JSON, on the shared filesystem)
+//! that splits the trials into shards of `--per-task` trials, submitted as job arrays of at
+//! most the cluster's `MaxArraySize` tasks. Array task `i` runs `worker run-shard`, which
+//! writes one result file per trial; the coordinator, the only process that opens the
+//! SQLite file, ingests those files (idempotently: a trial Slurm ran twice is stored once)
+//! and follows the arrays with `squeue` (and `sacct` or `scontrol` for how tasks ended).
+//! When every task of a submission is over, the trials that left no result lose their
+//! attempt as a crash, and the sweep submits them again (resuming from their checkpoints)
+//! until the crash limit. `--no-wait` submits and returns; `coordinator sync` ingests later.
+//!
+//! The store records submissions before `sbatch` runs and each array right after, so a
+//! coordinator killed at any point finds, next time, what Slurm is running for it.
+
+pub mod cluster;
+
+use crate::dispatch::{Interrupted, Monitor};
+use crate::store::{now, QueuedJob, Store};
+use anyhow::{bail, Context, Result};
+use cluster::SbatchOptions;
+use groundlab_shared::job::CODE_VERSION;
+use groundlab_shared::protocol::JobOrder;
+use groundlab_shared::shard::{self, Outcome, Plan, TaskProgress, TrialReport};
+use sqlx::Row;
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Backend {
+    /// `worker serve` processes on this machine, over iceoryx2.
+    #[default]
+    Local,
+    /// Job arrays on a Slurm cluster; results come back as files.
+    Slurm,
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct SlurmArgs {
+    /// Where the jobs run.
+    #[arg(long, value_enum, default_value_t = Backend::Local)]
+    pub backend: Backend,
+    /// Slurm partition (`sbatch --partition`).
+    #[arg(long, help_heading = "Slurm")]
+    pub partition: Option<String>,
+    /// Slurm account (`sbatch --account`).
+    #[arg(long, help_heading = "Slurm")]
+    pub account: Option<String>,
+    /// Time limit per array task (`sbatch --time`, e.g. `2-00:00:00`). A task that runs
+    /// out is submitted again and resumes from its checkpoints.
+    #[arg(long, help_heading = "Slurm")]
+    pub time: Option<String>,
+    /// Memory per array task (`sbatch --mem`, e.g. `16G`).
+    #[arg(long, help_heading = "Slurm")]
+    pub mem: Option<String>,
+    /// Generic resources per task (`sbatch --gres`, e.g. `gpu:1`); pair with a spec's
+    /// `device = "cuda"` and a worker built with `--features cuda`.
+    #[arg(long, help_heading = "Slurm")]
+    pub gres: Option<String>,
+    /// Trials per array task, run one after the other (pack short trials to spare Slurm's
+    /// scheduler, which starts a few tasks per second).
+    #[arg(long, default_value_t = 1, help_heading = "Slurm")]
+    pub per_task: usize,
+    /// At most this many tasks of an array run at once (`--array=…%N`).
+    #[arg(long, help_heading = "Slurm")]
+    pub max_concurrent: Option<usize>,
+    /// Split arrays below this many tasks even when the cluster allows more.
+    #[arg(long, help_heading = "Slurm")]
+    pub max_array_size: Option<usize>,
+    /// A further sbatch option, passed as one argument (repeatable): `--sbatch-arg=--qos=long`.
+    #[arg(
+        long = "sbatch-arg",
+        value_name = "OPTION",
+        allow_hyphen_values = true,
+        help_heading = "Slurm"
+    )]
+    pub sbatch_args: Vec<String>,
+    /// Submit and return; `coordinator sync` ingests the results later.
+    #[arg(long, help_heading = "Slurm")]
+    pub no_wait: bool,
+    /// Seconds between looks at Slurm and at the results directory.
+    #[arg(long, default_value_t = 2.0, help_heading = "Slurm")]
+    pub poll: f64,
+}
+
+impl SlurmArgs {
+    pub fn sbatch_options(&self, threads: usize) -> Result<SbatchOptions> {
+        let o = SbatchOptions {
+            partition: self.partition.clone(),
+            account: self.account.clone(),
+            time: self.time.clone(),
+            mem: self.mem.clone(),
+            gres: self.gres.clone(),
+            cpus_per_task: threads.max(1),
+            max_concurrent: self.max_concurrent,
+            extra: self.sbatch_args.clone(),
+        };
+        o.validate().map_err(anyhow::Error::msg)?;
+        if self.per_task == 0 {
+            bail!("--per-task 0: an array task runs at least one trial");
+        }
+        if self.max_array_size == Some(0) {
+            bail!("--max-array-size 0: must be at least 1");
+        }
+        if !(self.poll > 0.0 && self.poll.is_finite()) {
+            bail!("--poll {}: must be a positive number of seconds", self.poll);
+        }
+        Ok(o)
+    }
+}
+
+/// A submission as the store records it.
+#[derive(Clone, Debug)]
+pub struct Submission {
+    pub id: i64,
+    pub sweep: String,
+    pub dir: PathBuf,
+    pub job_name: String,
+    pub state: String,
+    /// (array job id, first shard, tasks).
+    pub arrays: Vec<(String, usize, usize)>,
+}
+
+impl Submission {
+    fn results_dir(&self) -> PathBuf {
+        self.dir.join("results")
+    }
+    fn array_of(&self, shard: usize) -> Option<(&str, usize)> {
+        self.arrays
+            .iter()
+            .find(|(_, first, n)| shard >= *first && shard < first + n)
+            .map(|(a, first, _)| (a.as_str(), shard - first))
+    }
+}
+
+/// A trial out on Slurm: the job, its current attempt, where it runs.
+#[derive(Clone, Debug)]
+pub struct Held {
+    pub job: QueuedJob,
+    pub attempt: u32,
+    pub shard: usize,
+}
+
+fn absolute(p: &Path) -> Result<PathBuf> {
+    Ok(if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        std::env::current_dir()
+            .context("cannot read the working directory")?
+            .join(p)
+    })
+}
+
+pub async fn submissions(
+    store: &Store,
+    sweep: Option<&str>,
+    active_only: bool,
+) -> Result<Vec<Submission>> {
+    let rows = sqlx::query(
+        "SELECT id, sweep, dir, job_name, state FROM slurm_submissions
+         WHERE (?1 IS NULL OR sweep = ?1) AND (?2 = 0 OR state != 'ended') ORDER BY id",
+    )
+    .bind(sweep)
+    .bind(active_only as i64)
+    .fetch_all(&store.pool)
+    .await
+    .map_err(store.sql())?;
+    let mut out = Vec::new();
+    for r in rows {
+        let id: i64 = r.get(0);
+        let arrays = sqlx::query(
+            "SELECT array_id, first_shard, tasks FROM slurm_arrays WHERE submission = ? ORDER BY first_shard",
+        )
+        .bind(id)
+        .fetch_all(&store.pool)
+        .await
+        .map_err(store.sql())?
+        .into_iter()
+        .map(|a| {
+            (
+                a.get::<String, _>(0),
+                a.get::<i64, _>(1) as usize,
+                a.get::<i64, _>(2) as usize,
+            )
+        })
+        .collect();
+        out.push(Submission {
+            id,
+            sweep: r.get(1),
+            dir: PathBuf::from(r.get::<String, _>(2)),
+            job_name: r.get(3),
+            state: r.get(4),
+            arrays,
+        });
+    }
+    Ok(out)
+}
+
+/// The trials a submission still carries (no result yet, attempt not given up).
+pub async fn held(store: &Store, submission: i64) -> Result<Vec<Held>> {
+    let rows = sqlx::query(
+        "SELECT j.id, j.spec, j.attempts, j.crashes, j.arch, h.shard FROM slurm_held h
+         JOIN jobs j ON j.id = h.job_id WHERE h.submission = ? ORDER BY h.shard, h.seq",
+    )
+    .bind(submission)
+    .fetch_all(&store.pool)
+    .await
+    .map_err(store.sql())?;
+    rows.into_iter()
+        .map(|r| {
+            let id: String = r.get(0);
+            let spec = serde_json::from_str(r.get::<&str, _>(1))
+                .with_context(|| format!("{}: job {id}: unreadable spec", store.path.display()))?;
+            let attempts = r.get::<i64, _>(2) as u32;
+            Ok(Held {
+                job: QueuedJob {
+                    id,
+                    spec,
+                    attempts,
+                    crashes: r.get::<i64, _>(3) as u32,
+                    arch: r.get(4),
+                },
+                attempt: attempts,
+                shard: r.get::<i64, _>(5) as usize,
+            })
+        })
+        .collect()
+}
+
+/// A trial that ended without a result and without a crash (its submission never reached
+/// Slurm): back to `pending`, the attempt closed as `interrupted`.
+async fn release(store: &Store, h: &Held, why: &str) -> Result<()> {
+    let sql = store.sql();
+    let mut tx = store.pool.begin().await.map_err(&sql)?;
+    sqlx::query("UPDATE jobs SET status = 'pending', worker = NULL WHERE id = ? AND attempts = ? AND status = 'running'")
+        .bind(&h.job.id)
+        .bind(h.attempt as i64)
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?;
+    sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'interrupted', detail = ? WHERE job_id = ? AND attempt = ?")
+        .bind(now())
+        .bind(why)
+        .bind(&h.job.id)
+        .bind(h.attempt as i64)
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?;
+    tx.commit().await.map_err(&sql)?;
+    Ok(())
+}
+
+async fn set_state(store: &Store, id: i64, state: &str) -> Result<()> {
+    sqlx::query("UPDATE slurm_submissions SET state = ?, ended_at = CASE WHEN ? = 'ended' THEN ? END WHERE id = ?")
+        .bind(state)
+        .bind(state)
+        .bind(now())
+        .bind(id)
+        .execute(&store.pool)
+        .await
+        .map_err(store.sql())?;
+    Ok(())
+}
+
+/// Where a sweep's submissions live: `<runs-dir>/<sweep>/slurm/<id>`.
+fn submission_dir(runs_dir: &Path, sweep: &str, id: i64) -> PathBuf {
+    runs_dir.join(sweep).join("slurm").join(id.to_string())
+}
+
+/// The Slurm job name of a submission: the sweep and the submission, plus a short hash of
+/// its directory, so that two databases never share a name (`scancel --name` uses it).
+fn job_name(sweep: &str, id: i64, dir: &Path) -> String {
+    use sha2::{Digest, Sha256};
+    let h = Sha256::digest(dir.display().to_string().as_bytes());
+    let hex: String = h.iter().take(4).map(|b| format!("{b:02x}")).collect();
+    format!("gl-{sweep}-{id}-{hex}")
+}
+
+/// What one submission sends: recorded first, then written, then submitted.
+pub struct SubmitSpec<'a> {
+    pub sweep: &'a str,
+    pub runs_dir: &'a Path,
+    pub worker_bin: &'a Path,
+    pub threads: usize,
+    pub per_task: usize,
+    pub max_array: usize,
+    pub sbatch: &'a SbatchOptions,
+}
+
+/// Records, writes and submits one submission of `jobs`; returns it (active).
+pub async fn submit(store: &Store, s: &SubmitSpec<'_>, jobs: &[QueuedJob]) -> Result<Submission> {
+    let sql = store.sql();
+    let runs_dir = absolute(s.runs_dir)?;
+    let workdir = std::env::current_dir().context("cannot read the working directory")?;
+    let shards: Vec<&[QueuedJob]> = jobs.chunks(s.per_task).collect();
+    let t = now();
+    // 1. Record: the submission, its trials, each job's new attempt.
+    let mut tx = store.pool.begin().await.map_err(&sql)?;
+    let id: i64 = sqlx::query_scalar(
+        "INSERT INTO slurm_submissions (sweep, dir, job_name, trials, shards, created_at)
+         VALUES (?, '', '', ?, ?, ?) RETURNING id",
+    )
+    .bind(s.sweep)
+    .bind(jobs.len() as i64)
+    .bind(shards.len() as i64)
+    .bind(t)
+    .fetch_one(&mut *tx)
+    .await
+    .map_err(&sql)?;
+    let dir = submission_dir(&runs_dir, s.sweep, id);
+    let name = job_name(s.sweep, id, &dir);
+    sqlx::query("UPDATE slurm_submissions SET dir = ?, job_name = ? WHERE id = ?")
+        .bind(dir.display().to_string())
+        .bind(&name)
+        .bind(id)
+        .execute(&mut *tx)
+        .await
+        .map_err(&sql)?;
+    let mut plan_shards = Vec::with_capacity(shards.len());
+    for (k, chunk) in shards.iter().enumerate() {
+        let mut orders = Vec::with_capacity(chunk.len());
+        for j in chunk.iter() {
+            let attempt = j.attempts + 1;
+            sqlx::query(
+                "UPDATE jobs SET status = 'running', attempts = ?, worker = NULL,
+                   started_at = COALESCE(started_at, ?) WHERE id = ?",
+            )
+            .bind(attempt as i64)
+            .bind(t)
+            .bind(&j.id)
+            .execute(&mut *tx)
+            .await
+            .map_err(&sql)?;
+            sqlx::query(
+                "INSERT INTO slurm_trials (submission, job_id, attempt, shard) VALUES (?, ?, ?, ?)",
+            )
+            .bind(id)
+            .bind(&j.id)
+            .bind(attempt as i64)
+            .bind(k as i64)
+            .execute(&mut *tx)
+            .await
+            .map_err(&sql)?;
+            orders.push(JobOrder {
+                job_id: j.id.clone(),
+                attempt,
+                spec: j.spec.clone(),
+            });
+        }
+        plan_shards.push(orders);
+    }
+    tx.commit().await.map_err(&sql)?;
+
+    let sub = Submission {
+        id,
+        sweep: s.sweep.to_string(),
+        dir: dir.clone(),
+        job_name: name.clone(),
+        state: "preparing".into(),
+        arrays: Vec::new(),
+    };
+    match write_and_submit(store, s, &sub, plan_shards, &workdir).await {
+        Ok(arrays) => {
+            set_state(store, id, "active").await?;
+            Ok(Submission {
+                state: "active".into(),
+                arrays,
+                ..sub
+            })
+        }
+        Err(e) => {
+            // Nothing half-submitted stays behind: cancel what reached Slurm, hand the
+            // trials back to the queue.
+            let _ = cluster::cancel_by_name(&name);
+            for h in held(store, id).await? {
+                release(store, &h, "the submission failed").await?;
+            }
+            set_state(store, id, "ended").await?;
+            Err(e)
+        }
+    }
+}
+
+async fn write_and_submit(
+    store: &Store,
+    s: &SubmitSpec<'_>,
+    sub: &Submission,
+    shards: Vec<Vec<JobOrder>>,
+    workdir: &Path,
+) -> Result<Vec<(String, usize, usize)>> {
+    let results = sub.results_dir();
+    let logs = sub.dir.join("logs");
+    for d in [&results.join("progress"), &logs] {
+        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+    }
+    let n = shards.len();
+    let plan = Plan {
+        protocol: groundlab_shared::PROTOCOL_VERSION,
+        code_version: CODE_VERSION.to_string(),
+        sweep: sub.sweep.clone(),
+        submission: sub.id,
+        results_dir: results,
+        shards,
+    };
+    let plan_path = sub.dir.join("plan.json");
+    shard::write_atomic(&plan_path, &serde_json::to_vec(&plan)?)
+        .with_context(|| format!("cannot write {}", plan_path.display()))?;
+    let mut arrays = Vec::new();
+    let mut first = 0;
+    while first < n {
+        let tasks = (n - first).min(s.max_array);
+        let script = sub.dir.join(format!("array-{first}.sh"));
+        let text = cluster::batch_script(
+            &format!(
+                "groundlab sweep {}, submission {}, shards {first}..{}",
+                sub.sweep,
+                sub.id,
+                first + tasks - 1
+            ),
+            s.worker_bin,
+            &plan_path,
+            first,
+            s.threads,
+        );
+        shard::write_atomic(&script, text.as_bytes())
+            .with_context(|| format!("cannot write {}", script.display()))?;
+        let array = cluster::submit_array(&script, tasks, &sub.job_name, &logs, workdir, s.sbatch)
+            .with_context(|| format!("submitting {}", script.display()))?;
+        sqlx::query("INSERT INTO slurm_arrays (submission, array_id, first_shard, tasks) VALUES (?, ?, ?, ?)")
+            .bind(sub.id)
+            .bind(&array)
+            .bind(first as i64)
+            .bind(tasks as i64)
+            .execute(&store.pool)
+            .await
+            .map_err(store.sql())?;
+        tracing::info!(array = %array, first, tasks, "submitted");
+        arrays.push((array, first, tasks));
+        first += tasks;
+    }
+    Ok(arrays)
+}
+
+/// Counters of the work `sync` did.
+#[derive(Clone, Debug, Default)]
+pub struct Synced {
+    pub ingested: usize,
+    pub errors: usize,
+    pub lost: usize,
+    pub live_tasks: usize,
+    pub ended_submissions: usize,
+}
+
+/// What a sync remembers between polls (for the display only).
+#[derive(Default)]
+pub struct Follow {
+    shown: HashMap<(i64, usize), (String, u32)>,
+    warned_held: BTreeSet<String>,
+    pub ingest_time: Duration,
+}
+
+fn read_report(path: &Path, h: &Held) -> std::result::Result<TrialReport, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let r: TrialReport = serde_json::from_slice(&bytes)
+        .map_err(|e| format!("{}: not a trial result: {e}", path.display()))?;
+    if r.job_id != h.job.id || r.attempt != h.attempt {
+        return Err(format!(
+            "{} holds job {} attempt {}, not job {} attempt {}",
+            path.display(),
+            r.job_id,
+            r.attempt,
+            h.job.id,
+            h.attempt
+        ));
+    }
+    Ok(r)
+}
+
+/// One look at the submissions: ingest new result files, show progress, and end the
+/// submissions whose tasks are all over (their trials without a result lose the attempt).
+pub async fn sync_once(
+    store: &Store,
+    subs: &mut Vec<Submission>,
+    crash_limit: u32,
+    monitor: &mut dyn Monitor,
+    follow: &mut Follow,
+) -> Result<Synced> {
+    let mut out = Synced::default();
+    for sub in subs.iter_mut() {
+        // Slurm first, files second: a task that Slurm says is over wrote its files before
+        // it ended, so this scan sees all of them.
+        let arrays: Vec<String> = sub.arrays.iter().map(|a| a.0.clone()).collect();
+        let live = if sub.state == "preparing" {
+            // A coordinator died while submitting: what reached Slurm under this name is
+            // cancelled, and the trials go back to the queue.
+            cluster::cancel_by_name(&sub.job_name).with_context(|| {
+                format!("cancelling the unfinished submission {}", sub.job_name)
+            })?;
+            Vec::new()
+        } else {
+            cluster::live_tasks(&arrays)?
+        };
+        out.live_tasks += live.len();
+        for t in &live {
+            if t.state == "PENDING" && (t.reason.contains("Held") || t.reason.contains("held")) {
+                let key = format!("{}_{}", t.array, t.task);
+                if follow.warned_held.insert(key.clone()) {
+                    eprintln!(
+                        "Slurm holds task {key} ({}): `scontrol release {key}` lets it run",
+                        t.reason
+                    );
+                }
+            }
+        }
+        let results = sub.results_dir();
+        for h in held(store, sub.id).await? {
+            let path = shard::result_path(&results, &h.job.id, h.attempt);
+            if !path.exists() {
+                continue;
+            }
+            let t0 = Instant::now();
+            let report = read_report(&path, &h);
+            let shown = follow.shown.remove(&(sub.id, h.shard)).is_some();
+            if !shown {
+                monitor.job_started(h.shard, &h.job, h.attempt, None);
+            }
+            match report {
+                Ok(TrialReport {
+                    outcome: Outcome::Finished(r),
+                    ..
+                }) => {
+                    if store.ingest(&h.job.id, h.attempt, &r).await? {
+                        out.ingested += 1;
+                        follow.ingest_time += t0.elapsed();
+                        monitor.job_finished(h.shard, &h.job, &r);
+                    }
+                }
+                Ok(TrialReport {
+                    outcome: Outcome::Error { reason },
+                    ran_on,
+                    ..
+                }) => {
+                    let reason = format!("{reason} (on {ran_on})");
+                    let st = store
+                        .end_attempt_without_result(
+                            &h.job.id,
+                            h.attempt,
+                            false,
+                            &reason,
+                            crash_limit,
+                        )
+                        .await?;
+                    out.errors += 1;
+                    monitor.job_lost(h.shard, &h.job, &reason, st);
+                }
+                Err(reason) => {
+                    let st = store
+                        .end_attempt_without_result(
+                            &h.job.id,
+                            h.attempt,
+                            true,
+                            &reason,
+                            crash_limit,
+                        )
+                        .await?;
+                    out.lost += 1;
+                    monitor.job_lost(h.shard, &h.job, &reason, st);
+                }
+            }
+        }
+        show_progress(store, sub, monitor, follow).await?;
+        if live.is_empty() {
+            let states: BTreeMap<String, BTreeMap<usize, String>> = if sub.state == "preparing" {
+                BTreeMap::new()
+            } else {
+                arrays
+                    .iter()
+                    .map(|a| (a.clone(), cluster::final_states(a)))
+                    .collect()
+            };
+            let mut charged = BTreeSet::new();
+            for h in held(store, sub.id).await? {
+                if sub.state == "preparing" {
+                    release(store, &h, "the coordinator stopped while submitting").await?;
+                    continue;
+                }
+                // A shard runs its trials in order: the first one without a result is the
+                // one its task was running (or failed to start); it is charged the crash.
+                // Those after it never started and go back to the queue uncharged.
+                if !charged.insert(h.shard) {
+                    release(store, &h, "its array task ended before reaching it").await?;
+                    follow.shown.remove(&(sub.id, h.shard));
+                    monitor.job_lost(
+                        h.shard,
+                        &h.job,
+                        "its array task ended before reaching it",
+                        "pending",
+                    );
+                    continue;
+                }
+                let reason = match sub.array_of(h.shard) {
+                    Some((a, task)) => {
+                        let how = states
+                            .get(a)
+                            .and_then(|m| m.get(&task))
+                            .cloned()
+                            .unwrap_or_else(|| "(Slurm no longer knows how)".into());
+                        format!("Slurm task {a}_{task} ended {how} without this trial's result")
+                    }
+                    None => "its array was never submitted".into(),
+                };
+                let st = store
+                    .end_attempt_without_result(&h.job.id, h.attempt, true, &reason, crash_limit)
+                    .await?;
+                out.lost += 1;
+                follow.shown.remove(&(sub.id, h.shard));
+                monitor.job_lost(h.shard, &h.job, &reason, st);
+            }
+            set_state(store, sub.id, "ended").await?;
+            sub.state = "ended".into();
+            out.ended_submissions += 1;
+        }
+    }
+    subs.retain(|s| s.state != "ended");
+    Ok(out)
+}
+
+/// Reads the running tasks' progress files into the display.
+async fn show_progress(
+    store: &Store,
+    sub: &Submission,
+    monitor: &mut dyn Monitor,
+    follow: &mut Follow,
+) -> Result<()> {
+    let dir = sub.results_dir().join("progress");
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Ok(());
+    };
+    let mut jobs: Option<HashMap<String, Held>> = None;
+    for e in entries.flatten() {
+        let name = e.file_name();
+        if name.to_string_lossy().starts_with('.') {
+            continue;
+        }
+        let Ok(bytes) = std::fs::read(e.path()) else {
+            continue;
+        };
+        let Ok(p) = serde_json::from_slice::<TaskProgress>(&bytes) else {
+            continue;
+        };
+        let key = (sub.id, p.shard);
+        let known = follow.shown.get(&key) == Some(&(p.job_id.clone(), p.attempt));
+        if !known {
+            let map = match &mut jobs {
+                Some(m) => m,
+                None => jobs.insert(
+                    held(store, sub.id)
+                        .await?
+                        .into_iter()
+                        .map(|h| (h.job.id.clone(), h))
+                        .collect(),
+                ),
+            };
+            let Some(h) = map.get(&p.job_id).filter(|h| h.attempt == p.attempt) else {
+                continue;
+            };
+            monitor.job_started(p.shard, &h.job, h.attempt, p.resumed_from);
+            follow.shown.insert(key, (p.job_id.clone(), p.attempt));
+        }
+        if p.loss.is_finite() {
+            monitor.progress(p.shard, p.step, p.total, p.loss);
+        }
+    }
+    Ok(())
+}
+
+/// What a Slurm sweep did.
+#[derive(Clone, Debug, Default)]
+pub struct SlurmStats {
+    pub submissions: usize,
+    pub submitted_trials: usize,
+    pub synced: Synced,
+    pub ingest_time: Duration,
+}
+
+/// Runs a sweep's missing jobs on Slurm: follows the submissions already out, submits what
+/// is missing, and (unless `no_wait`) waits, re-submitting lost trials until each job has a
+/// result or has reached the crash limit.
+#[allow(clippy::too_many_arguments)]
+pub async fn run(
+    store: &Store,
+    sweep: &str,
+    spec: &SubmitSpec<'_>,
+    args: &SlurmArgs,
+    crash_limit: u32,
+    monitor: &mut dyn Monitor,
+    stop: &AtomicBool,
+) -> Result<SlurmStats> {
+    let mut stats = SlurmStats::default();
+    let mut follow = Follow::default();
+    let mut subs = submissions(store, Some(sweep), true).await?;
+    if !subs.is_empty() {
+        eprintln!(
+            "following {} earlier submission(s) of sweep {sweep}: {}",
+            subs.len(),
+            subs.iter()
+                .map(|s| s.job_name.clone())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    let poll = Duration::from_secs_f64(args.poll);
+    loop {
+        let s = sync_once(store, &mut subs, crash_limit, monitor, &mut follow).await?;
+        add(&mut stats.synced, &s);
+        if subs.is_empty() {
+            let queue = store.queue(sweep).await?;
+            if queue.is_empty() {
+                break;
+            }
+            let sub = submit(store, spec, &queue).await?;
+            stats.submissions += 1;
+            stats.submitted_trials += queue.len();
+            eprintln!(
+                "submitted {} trials of sweep {sweep} in {} array task(s) as {} (Slurm array{} {}); files under {}",
+                queue.len(),
+                sub.arrays.iter().map(|a| a.2).sum::<usize>(),
+                sub.job_name,
+                if sub.arrays.len() == 1 { "" } else { "s" },
+                sub.arrays.iter().map(|a| a.0.clone()).collect::<Vec<_>>().join(", "),
+                sub.dir.display()
+            );
+            subs.push(sub);
+        }
+        if args.no_wait {
+            break;
+        }
+        monitor.tick();
+        let t0 = Instant::now();
+        while t0.elapsed() < poll {
+            if stop.load(Ordering::Relaxed) {
+                eprintln!(
+                    "Slurm keeps running the submitted tasks: `coordinator sync` (or the same sweep command) collects their results; `scancel --name=<job name>` stops them"
+                );
+                return Err(Interrupted.into());
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+    stats.ingest_time = follow.ingest_time;
+    Ok(stats)
+}
+
+fn add(a: &mut Synced, b: &Synced) {
+    a.ingested += b.ingested;
+    a.errors += b.errors;
+    a.lost += b.lost;
+    a.live_tasks = b.live_tasks;
+    a.ended_submissions += b.ended_submissions;
+}
+
+/// `coordinator sync`: ingests what Slurm tasks wrote, ends finished submissions; with
+/// `wait`, until none is left.
+pub async fn sync(
+    store: &Store,
+    sweep: Option<&str>,
+    wait: bool,
+    poll: Duration,
+    crash_limit: u32,
+    monitor: &mut dyn Monitor,
+    stop: &AtomicBool,
+) -> Result<Synced> {
+    let mut subs = submissions(store, sweep, true).await?;
+    let mut total = Synced::default();
+    let mut follow = Follow::default();
+    loop {
+        let s = sync_once(store, &mut subs, crash_limit, monitor, &mut follow).await?;
+        add(&mut total, &s);
+        if !wait || subs.is_empty() {
+            return Ok(total);
+        }
+        let t0 = Instant::now();
+        while t0.elapsed() < poll {
+            if stop.load(Ordering::Relaxed) {
+                return Err(Interrupted.into());
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+}
+
+/// The largest array this cluster (and the user) allows.
+pub fn array_limit(args: &SlurmArgs) -> Result<usize> {
+    let cluster = cluster::max_array_size().context("reading MaxArraySize")?;
+    Ok(args
+        .max_array_size
+        .unwrap_or(usize::MAX)
+        .min(cluster)
+        .max(1))
+}

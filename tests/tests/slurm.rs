@@ -1,0 +1,326 @@
+//! The Slurm backend end to end on a real Slurm cluster (the single-node one that `.ci/run`
+//! starts with `scripts/local-slurm.sh`): `sbatch` arrays of `worker run-shard` tasks,
+//! result files on the filesystem, the coordinator ingesting them into a real SQLite file.
+//! Without a cluster the tests say so loudly and pass without checking anything.
+
+use groundlab_tests::sweep::{grid, ok, wait_for, Env};
+use groundlab_tests::{kill9, shared_data_cache};
+use std::path::Path;
+use std::process::{Command, Output};
+use std::time::Duration;
+
+/// Whether a Slurm cluster answers; a loud skip otherwise.
+fn cluster(test: &str) -> bool {
+    let up = Command::new("sinfo")
+        .args(["--noheader", "--format=%t"])
+        .output()
+        .is_ok_and(|o| {
+            o.status.success()
+                && String::from_utf8_lossy(&o.stdout)
+                    .lines()
+                    .any(|l| ["idle", "mix", "alloc"].contains(&l.trim()))
+        });
+    if !up {
+        eprintln!(
+            "SKIPPED {test}: no Slurm cluster answers `sinfo` (start one with scripts/local-slurm.sh start; .ci/run does)"
+        );
+    }
+    up
+}
+
+fn slurm_args<'a>(env: &Env, grid: &Path, extra: &[&'a str]) -> Vec<String> {
+    let mut a = env.sweep_args(grid, 1);
+    a.extend(
+        ["--backend", "slurm", "--poll", "0.3"]
+            .iter()
+            .chain(extra)
+            .map(|s| s.to_string()),
+    );
+    a
+}
+
+fn run(env: &Env, args: &[String]) -> Output {
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    env.cmd(&args).output().unwrap()
+}
+
+/// The Slurm array ids a database's submissions used.
+fn arrays(env: &Env) -> Vec<String> {
+    env.export("slurm")
+        .iter()
+        .filter_map(|r| r["array_id"].as_str().map(str::to_string))
+        .collect()
+}
+
+fn live_tasks(array: &str) -> usize {
+    let o = Command::new("squeue")
+        .args([
+            "--noheader",
+            "--array",
+            &format!("--jobs={array}"),
+            "--format=%i",
+        ])
+        .output()
+        .unwrap();
+    String::from_utf8_lossy(&o.stdout).lines().count()
+}
+
+/// A local sweep of the same grid: the reference table.
+fn local_reference(name: &str, g: &str) -> Env {
+    let env = Env::new(name);
+    let p = env.write("grid.toml", g);
+    ok(&env.sweep(&p, 2));
+    env
+}
+
+#[test]
+fn a_slurm_sweep_gives_the_local_table_and_a_rerun_submits_nothing() {
+    if !cluster("a_slurm_sweep_gives_the_local_table_and_a_rerun_submits_nothing") {
+        return;
+    }
+    let g = grid("viaslurm", &["lstm_flat", "transformer_ut"], 2, 20);
+    let reference = local_reference("slurm-ref", &g);
+    let env = Env::new("slurm-sweep");
+    let p = env.write("grid.toml", &g);
+    // A hostile runs directory: quotes, a command substitution, backquotes, a `%`. Every
+    // path in the batch scripts is quoted, so the shell runs none of it.
+    let hostile = "runs dir 'q' \"d\" $(touch PWNED) `touch PWNED2` %A";
+    let args = slurm_args(
+        &env,
+        &p,
+        &[
+            "--per-task",
+            "2",
+            "--max-array-size",
+            "1",
+            "--runs-dir",
+            hostile,
+        ],
+    );
+    let out = run(&env, &args);
+    let table = ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        err.contains("in 2 array task(s)") && err.contains("Slurm arrays"),
+        "{err}"
+    );
+    assert!(
+        table.contains("lstm_flat") && table.contains("transformer_ut"),
+        "{table}"
+    );
+    assert!(!env.dir.join("PWNED").exists() && !env.dir.join("PWNED2").exists());
+    // Two arrays of one task each (MaxArraySize 1), each with its own quoted script.
+    assert_eq!(arrays(&env).len(), 2);
+    let sub = env
+        .dir
+        .join(hostile)
+        .join("viaslurm")
+        .join("slurm")
+        .join("1");
+    let script = std::fs::read_to_string(sub.join("array-1.sh")).unwrap();
+    assert!(script.contains("--shard-offset 1"), "{script}");
+    assert!(script.contains(r#"'\''q'\''"#), "{script}");
+    // Task logs landed where asked, with the literal `%A` of the directory kept.
+    let logs: Vec<_> = std::fs::read_dir(sub.join("logs"))
+        .unwrap()
+        .flatten()
+        .collect();
+    assert_eq!(logs.len(), 2, "{logs:?}");
+
+    // The same numbers as the local workers', nothing doubled, one attempt each.
+    assert_eq!(env.finals(), reference.finals());
+    for j in env.export("jobs") {
+        assert_eq!(j["attempts"], 1, "{j}");
+    }
+    assert_eq!(
+        env.export("descriptions").len(),
+        reference.export("descriptions").len()
+    );
+
+    // Again: a resume with nothing to do submits nothing.
+    let out = run(&env, &args);
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        err.contains("0 to run") && !err.lines().any(|l| l.starts_with("submitted")),
+        "{err}"
+    );
+    assert_eq!(arrays(&env).len(), 2);
+}
+
+#[test]
+fn a_task_killed_mid_run_is_retried_and_resumes_to_the_same_result() {
+    if !cluster("a_task_killed_mid_run_is_retried_and_resumes_to_the_same_result") {
+        return;
+    }
+    let g = grid("slurmkill", &["lstm_flat"], 1, 600);
+    let reference = local_reference("slurm-kill-ref", &g);
+    let env = Env::new("slurm-kill");
+    let p = env.write("grid.toml", &g);
+    let args = slurm_args(&env, &p, &[]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let log = env.dir.join("sweep.log");
+    let mut child = env
+        .cmd(&args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    // The task's worker, once it has written a checkpoint.
+    let runs = env.dir.join("runs").join("slurmkill");
+    let mut pid = None;
+    wait_for(
+        "a checkpoint of the Slurm task",
+        Duration::from_secs(120),
+        || {
+            let ck = std::fs::read_dir(&runs).ok().is_some_and(|d| {
+                d.flatten()
+                    .any(|j| j.path().join("checkpoints").join("LATEST").exists())
+            });
+            if ck {
+                pid = run_shard_pid(&env.dir);
+            }
+            pid.is_some()
+        },
+    );
+    kill9(pid.unwrap());
+    let status = child.wait().unwrap();
+    let err = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "{err}");
+    assert!(
+        err.contains("ended FAILED"),
+        "the lost task is reported: {err}"
+    );
+    assert!(err.contains("attempt 2, resuming from step"), "{err}");
+    let jobs = env.export("jobs");
+    assert_eq!(jobs[0]["attempts"], 2, "{jobs:?}");
+    assert_eq!(jobs[0]["crashes"], 1, "{jobs:?}");
+    assert_eq!(env.finals(), reference.finals());
+}
+
+/// The pid of a `worker run-shard` whose plan lies under `dir`.
+fn run_shard_pid(dir: &Path) -> Option<u32> {
+    let needle = dir.display().to_string();
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+        let pid: u32 = e.file_name().to_str()?.parse().ok()?;
+        let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        (cmd.contains("run-shard") && cmd.contains(&needle)).then_some(pid)
+    })
+}
+
+#[test]
+fn no_wait_then_sync_and_a_requeued_task_doubles_nothing() {
+    if !cluster("no_wait_then_sync_and_a_requeued_task_doubles_nothing") {
+        return;
+    }
+    let g = grid("slurmsync", &["lstm_flat", "transformer_tft"], 2, 20);
+    let reference = local_reference("slurm-sync-ref", &g);
+    let env = Env::new("slurm-sync");
+    let p = env.write("grid.toml", &g);
+    let out = run(
+        &env,
+        &slurm_args(&env, &p, &["--no-wait", "--per-task", "2"]),
+    );
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        err.contains("`coordinator sync") && err.contains("4 trials submitted"),
+        "{err}"
+    );
+    let status = ok(&env.cmd(&["status"]).output().unwrap());
+    assert!(
+        status.contains("slurm submission") && status.contains("4 running"),
+        "{status}"
+    );
+    let ids = arrays(&env);
+    assert_eq!(ids.len(), 1);
+    wait_for("the array to finish", Duration::from_secs(180), || {
+        live_tasks(&ids[0]) == 0
+    });
+
+    // Slurm runs a finished task again before anyone synced…
+    requeue(&format!("{}_0", ids[0]));
+    wait_for("the requeued task", Duration::from_secs(120), || {
+        live_tasks(&ids[0]) == 0
+    });
+    let out = env.cmd(&["sync"]).output().unwrap();
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        err.contains("4 results ingested") && err.contains("1 submission(s) ended"),
+        "{err}"
+    );
+    let first = env.finals();
+    assert_eq!(first, reference.finals());
+
+    // …and once more after: nothing changes, nothing doubles.
+    requeue(&format!("{}_1", ids[0]));
+    wait_for("the requeued task", Duration::from_secs(120), || {
+        live_tasks(&ids[0]) == 0
+    });
+    let out = env.cmd(&["sync"]).output().unwrap();
+    ok(&out);
+    assert_eq!(env.finals(), first);
+    for j in env.export("jobs") {
+        assert_eq!(j["attempts"], 1, "{j}");
+    }
+    assert_eq!(
+        env.export("descriptions").len(),
+        reference.export("descriptions").len()
+    );
+    let status = ok(&env.cmd(&["status"]).output().unwrap());
+    assert!(!status.contains("slurm submission"), "{status}");
+}
+
+/// `scontrol requeue`, made eligible at once (Slurm otherwise waits two minutes).
+fn requeue(task: &str) {
+    let ok = Command::new("scontrol")
+        .args(["requeue", task])
+        .status()
+        .unwrap();
+    assert!(ok.success(), "scontrol requeue {task}");
+    let _ = Command::new("scontrol")
+        .args(["update", &format!("JobId={task}"), "StartTime=now"])
+        .status();
+}
+
+#[test]
+fn bad_slurm_options_are_refused_and_a_failed_submission_leaves_jobs_pending() {
+    let g = grid("slurmbad", &["lstm_flat"], 1, 20);
+    let env = Env::new("slurm-bad");
+    let p = env.write("grid.toml", &g);
+    // Refused before anything is opened or submitted (no cluster needed).
+    let out = run(
+        &env,
+        &slurm_args(&env, &p, &["--partition", "gpu; touch PWNED"]),
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--partition") && err.contains("gpu; touch PWNED"),
+        "{err}"
+    );
+    assert!(!env.db().exists() && !env.dir.join("PWNED").exists());
+    let out = run(&env, &slurm_args(&env, &p, &["--per-task", "0"]));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--per-task 0"));
+
+    if !cluster("bad_slurm_options_are_refused_and_a_failed_submission_leaves_jobs_pending") {
+        return;
+    }
+    // sbatch itself refuses: its message comes through, and the job goes back to pending.
+    let out = run(
+        &env,
+        &slurm_args(&env, &p, &["--partition", "nosuchpartition"]),
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("sbatch") && err.contains("partition"), "{err}");
+    let jobs = env.export("jobs");
+    assert_eq!(jobs[0]["status"], "pending", "{jobs:?}");
+    let status = ok(&env.cmd(&["status"]).output().unwrap());
+    assert!(!status.contains("slurm submission"), "{status}");
+    // And the same sweep with a good partition runs it.
+    ok(&run(&env, &slurm_args(&env, &p, &["--partition", "local"])));
+    let _ = shared_data_cache();
+}
