@@ -6,88 +6,15 @@
 //! `cargo build --release --workspace && cargo bench -p groundlab-coordinator --bench overhead`
 //! (`OVERHEAD_JOBS`, default 200; `OVERHEAD_WORKERS`, default 2).
 
-use std::path::PathBuf;
-use std::process::Command;
-use std::time::Instant;
+mod common;
 
 fn main() {
-    let coordinator = PathBuf::from(env!("CARGO_BIN_EXE_coordinator"));
-    let worker = coordinator.with_file_name("worker");
-    assert!(
-        worker.exists(),
-        "{} missing: build the workspace in the same profile first",
-        worker.display()
-    );
-    let jobs: usize = std::env::var("OVERHEAD_JOBS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(200);
-    let workers: usize = std::env::var("OVERHEAD_WORKERS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(2);
-    let dir = std::env::temp_dir().join(format!("groundlab-overhead-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let grid = dir.join("grid.toml");
-    std::fs::write(
-        &grid,
-        format!(
-            r#"name = "overhead"
-[grid]
-archs = ["lstm_flat"]
-lrs = [1e-3]
-seeds = {jobs}
-conditions = [{{ hidden = 8, layers = 1 }}]
-[fixed]
-steps = 1
-batch_size = 8
-[fixed.data]
-min_positives = 2
-obs_test_traces = 400
-[fixed.eval]
-test_size = 4
-obs_test = false
-hard_negatives = false
-"#
-        ),
-    )
-    .unwrap();
-    // Warm the dataset cache so that generation is not part of the measurement.
-    let warm = dir.join("warm.toml");
-    std::fs::write(
-        &warm,
-        std::fs::read_to_string(&grid)
-            .unwrap()
-            .replace("seeds = ", "seeds = 1 #")
-            .replace("name = \"overhead\"", "name = \"warm\""),
-    )
-    .unwrap();
-    let run = |g: &PathBuf| {
-        let t0 = Instant::now();
-        let out = Command::new(&coordinator)
-            .current_dir(&dir)
-            .args([
-                "sweep",
-                &g.display().to_string(),
-                "--workers",
-                &workers.to_string(),
-            ])
-            .env("GROUNDLAB_WORKER", &worker)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        (
-            t0.elapsed().as_secs_f64(),
-            String::from_utf8_lossy(&out.stderr).to_string(),
-        )
-    };
-    run(&warm);
-    let (wall, stderr) = run(&grid);
+    let jobs = common::env_or("OVERHEAD_JOBS", 200);
+    let workers = common::env_or("OVERHEAD_WORKERS", 2);
+    let b = common::Bench::new("overhead");
+    b.warm();
+    let grid = b.one_step_grid("overhead", jobs, 4);
+    let (wall, stderr) = b.sweep(&grid, &["--workers", &workers.to_string()]);
     let line = stderr
         .lines()
         .find(|l| l.contains("ms dispatch"))
@@ -113,5 +40,4 @@ hard_negatives = false
         jobs as f64 / wall,
         dispatch + ingest
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -365,6 +365,11 @@ fn spawn(
         .arg("--index")
         .arg(k.to_string())
         .env("RAYON_NUM_THREADS", opts.threads.to_string())
+        .env(
+            crate::slurm::cluster::MIMALLOC_PURGE.0,
+            std::env::var(crate::slurm::cluster::MIMALLOC_PURGE.0)
+                .unwrap_or_else(|_| crate::slurm::cluster::MIMALLOC_PURGE.1.into()),
+        )
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())

@@ -43,7 +43,7 @@ pub struct DbArg {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Run (or resume) the sweep a grid file describes.
-    Sweep(sweep::SweepArgs),
+    Sweep(Box<sweep::SweepArgs>),
     /// Ingest the results that Slurm array tasks wrote (sweeps run with `--backend slurm
     /// --no-wait`) and end the submissions whose tasks are over.
     Sync(sweep::SyncArgs),
@@ -156,7 +156,7 @@ fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
 
 async fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Sweep(a) => sweep::run(a).await,
+        Command::Sweep(a) => sweep::run(*a).await,
         Command::Sync(a) => sweep::sync(&a).await,
         Command::Status { db, sweep } => {
             let st = store::Store::open_reader(&db.db).await?;

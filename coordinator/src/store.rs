@@ -34,6 +34,8 @@ pub enum StoreError {
     },
     #[error("{path}: schema version {found} is newer than this groundlab's ({SCHEMA_VERSION}); use the groundlab that wrote it, or a newer one")]
     Newer { path: String, found: i64 },
+    #[error("{path}: schema version {found} is older than this groundlab's ({SCHEMA_VERSION}); `coordinator sweep` or `coordinator sync` upgrades it")]
+    Older { path: String, found: i64 },
     #[error("{path}: no such database (run `coordinator sweep` first, or pass --db)")]
     Missing { path: String },
     #[error(
@@ -226,6 +228,9 @@ impl Store {
         let v = Store::check_version(&pool, path).await?;
         if v == 0 {
             return Err(StoreError::Missing { path: p });
+        }
+        if v < SCHEMA_VERSION {
+            return Err(StoreError::Older { path: p, found: v });
         }
         Ok(Store {
             pool,
@@ -664,6 +669,45 @@ mod tests {
             .expect("refused")
             .to_string();
         assert!(e.contains("schema version 99 is newer"), "{e}");
+    }
+
+    #[tokio::test]
+    async fn a_schema_1_database_is_upgraded_by_a_writer_and_refused_by_readers_before() {
+        let p = temp_db("upgrade");
+        // A database as groundlab with schema 1 left it: only the first migration.
+        let only_first = p.with_file_name("migrations-1");
+        std::fs::create_dir_all(&only_first).unwrap();
+        std::fs::copy(
+            concat!(env!("CARGO_MANIFEST_DIR"), "/migrations/0001_init.sql"),
+            only_first.join("0001_init.sql"),
+        )
+        .unwrap();
+        let old = sqlx::migrate::Migrator::new(only_first.as_path())
+            .await
+            .unwrap();
+        let opts = SqliteConnectOptions::new()
+            .filename(&p)
+            .create_if_missing(true);
+        let pool = SqlitePool::connect_with(opts).await.unwrap();
+        old.run(&pool).await.unwrap();
+        pool.close().await;
+        let e = Store::open_reader(&p)
+            .await
+            .err()
+            .expect("older")
+            .to_string();
+        assert!(
+            e.contains("schema version 1 is older") && e.contains("upgrades it"),
+            "{e}"
+        );
+        let w = Store::open_writer(&p).await.unwrap();
+        let v: i64 = sqlx::query_scalar("PRAGMA user_version")
+            .fetch_one(&w.pool)
+            .await
+            .unwrap();
+        assert_eq!(v, SCHEMA_VERSION);
+        drop(w);
+        Store::open_reader(&p).await.expect("upgraded");
     }
 
     #[tokio::test]

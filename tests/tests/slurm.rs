@@ -28,7 +28,7 @@ fn cluster(test: &str) -> bool {
     up
 }
 
-fn slurm_args<'a>(env: &Env, grid: &Path, extra: &[&'a str]) -> Vec<String> {
+fn slurm_args(env: &Env, grid: &Path, extra: &[&str]) -> Vec<String> {
     let mut a = env.sweep_args(grid, 1);
     a.extend(
         ["--backend", "slurm", "--poll", "0.3"]

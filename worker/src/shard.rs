@@ -53,7 +53,7 @@ impl ProgressFile {
             resumed_from: self.resumed_from,
         };
         // Progress is for display only: a failed write must not fail the trial.
-        if let Err(e) = shard::write_atomic(
+        if let Err(e) = shard::write_atomic_unsynced(
             &self.path,
             &serde_json::to_vec(&p).expect("progress serializes"),
         ) {
