@@ -324,3 +324,51 @@ fn bad_slurm_options_are_refused_and_a_failed_submission_leaves_jobs_pending() {
     ok(&run(&env, &slurm_args(&env, &p, &["--partition", "local"])));
     let _ = shared_data_cache();
 }
+
+#[test]
+fn a_coordinator_killed_while_slurm_runs_is_followed_up_by_the_next_one() {
+    if !cluster("a_coordinator_killed_while_slurm_runs_is_followed_up_by_the_next_one") {
+        return;
+    }
+    let g = grid("slurmfollow", &["lstm_flat"], 2, 400);
+    let reference = local_reference("slurm-follow-ref", &g);
+    let env = Env::new("slurm-follow");
+    let p = env.write("grid.toml", &g);
+    let args = slurm_args(&env, &p, &[]);
+    let argv: Vec<&str> = args.iter().map(String::as_str).collect();
+    let mut child = env
+        .cmd(&argv)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Killed once a task reports progress: the jobs are out on Slurm.
+    let sub = env
+        .dir
+        .join("runs")
+        .join("slurmfollow")
+        .join("slurm")
+        .join("1");
+    wait_for("a task's progress", Duration::from_secs(120), || {
+        std::fs::read_dir(sub.join("results").join("progress")).is_ok_and(|d| {
+            d.flatten()
+                .any(|e| !e.file_name().to_string_lossy().starts_with('.'))
+        })
+    });
+    kill9(child.id());
+    child.wait().unwrap();
+    // Meanwhile the database says where the jobs run; the next coordinator follows them
+    // instead of running them again.
+    let status = ok(&env.cmd(&["status"]).output().unwrap());
+    assert!(status.contains("on Slurm task"), "{status}");
+    let out = run(&env, &args);
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(err.contains("following 1 earlier submission"), "{err}");
+    assert!(!err.lines().any(|l| l.starts_with("submitted")), "{err}");
+    assert_eq!(arrays(&env).len(), 1);
+    for j in env.export("jobs") {
+        assert_eq!(j["attempts"], 1, "{j}");
+    }
+    assert_eq!(env.finals(), reference.finals());
+}
