@@ -515,11 +515,26 @@ pub async fn sync_once(
             }
         }
         let results = sub.results_dir();
-        for h in held(store, sub.id).await? {
+        // Most polls find nothing new: look for files by (job, attempt) alone, and read
+        // the jobs' specs only when some have arrived.
+        let keys: Vec<(String, i64)> =
+            sqlx::query_as("SELECT job_id, attempt FROM slurm_held WHERE submission = ?")
+                .bind(sub.id)
+                .fetch_all(&store.pool)
+                .await
+                .map_err(store.sql())?;
+        let arrived: BTreeSet<String> = keys
+            .into_iter()
+            .filter(|(job, attempt)| shard::result_path(&results, job, *attempt as u32).exists())
+            .map(|(job, _)| job)
+            .collect();
+        let ready = if arrived.is_empty() {
+            Vec::new()
+        } else {
+            held(store, sub.id).await?
+        };
+        for h in ready.into_iter().filter(|h| arrived.contains(&h.job.id)) {
             let path = shard::result_path(&results, &h.job.id, h.attempt);
-            if !path.exists() {
-                continue;
-            }
             let t0 = Instant::now();
             let report = read_report(&path, &h);
             let shown = follow.shown.remove(&(sub.id, h.shard)).is_some();
