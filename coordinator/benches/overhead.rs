@@ -4,7 +4,8 @@
 //! curve row). Prints one JSON line.
 //!
 //! `cargo build --release --workspace && cargo bench -p groundlab-coordinator --bench overhead`
-//! (`OVERHEAD_JOBS`, default 200; `OVERHEAD_WORKERS`, default 2).
+//! (`OVERHEAD_JOBS`, default 200; `OVERHEAD_WORKERS`, default 2; `OVERHEAD_NICE`, the
+//! workers' `--worker-nice`, default 10).
 
 mod common;
 
@@ -14,7 +15,16 @@ fn main() {
     let b = common::Bench::new("overhead");
     b.warm();
     let grid = b.one_step_grid("overhead", jobs, 4);
-    let (wall, stderr) = b.sweep(&grid, &["--workers", &workers.to_string()]);
+    let nice = common::env_or("OVERHEAD_NICE", 10);
+    let (wall, stderr) = b.sweep(
+        &grid,
+        &[
+            "--workers",
+            &workers.to_string(),
+            "--worker-nice",
+            &nice.to_string(),
+        ],
+    );
     let line = stderr
         .lines()
         .find(|l| l.contains("ms dispatch"))
@@ -36,7 +46,7 @@ fn main() {
     let mean = num("ms, median");
     let p90 = num("ms)");
     println!(
-        "{{\"bench\":\"coordinator_overhead\",\"jobs\":{jobs},\"workers\":{workers},\"wall_s\":{wall:.2},\"jobs_per_s\":{:.1},\"dispatch_ms_per_job\":{dispatch},\"ingest_ms_per_job\":{ingest},\"overhead_ms_per_job\":{:.3},\"overhead_mean_ms\":{mean},\"overhead_median_ms\":{median},\"overhead_p90_ms\":{p90}}}",
+        "{{\"bench\":\"coordinator_overhead\",\"jobs\":{jobs},\"workers\":{workers},\"worker_nice\":{nice},\"wall_s\":{wall:.2},\"jobs_per_s\":{:.1},\"dispatch_ms_per_job\":{dispatch},\"ingest_ms_per_job\":{ingest},\"overhead_ms_per_job\":{:.3},\"overhead_mean_ms\":{mean},\"overhead_median_ms\":{median},\"overhead_p90_ms\":{p90}}}",
         jobs as f64 / wall,
         dispatch + ingest
     );

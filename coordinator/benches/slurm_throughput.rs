@@ -50,7 +50,10 @@ fn main() {
             .lines()
             .find(|l| l.contains("results ingested"))
             .expect("summary line");
-        assert!(line.contains(&format!("{trials} results ingested")), "{line}");
+        assert!(
+            line.contains(&format!("{trials} results ingested")),
+            "{line}"
+        );
         let ms: f64 = line
             .rsplit("ingest ")
             .next()

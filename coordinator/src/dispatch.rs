@@ -29,6 +29,8 @@ pub struct DispatchOptions {
     pub lease: Duration,
     pub job_timeout: Option<Duration>,
     pub crash_limit: u32,
+    /// Workers run this much below the coordinator's CPU priority (0: the same).
+    pub nice: u32,
 }
 
 /// What a caller wants to see while a sweep runs.
@@ -358,7 +360,16 @@ fn spawn(
     // unread samples, its dead ports) can never reach the new one.
     let name = format!("{prefix}/g{generation}");
     let link = Link::open(node, &name, k, Side::Coordinator)?;
-    let child = Command::new(&opts.worker_bin)
+    // Through `nice`, which execs the worker (same pid): when workers fill every core, the
+    // coordinator still gets one at once to store a result and hand out the next job.
+    let mut cmd = if opts.nice > 0 && nice_available() {
+        let mut c = Command::new("nice");
+        c.arg("-n").arg(opts.nice.to_string()).arg(&opts.worker_bin);
+        c
+    } else {
+        Command::new(&opts.worker_bin)
+    };
+    let child = cmd
         .arg("serve")
         .arg("--prefix")
         .arg(&name)
@@ -384,6 +395,18 @@ fn spawn(
             since: Instant::now(),
         },
         last_seen: Instant::now(),
+    })
+}
+
+fn nice_available() -> bool {
+    static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *OK.get_or_init(|| {
+        Command::new("nice")
+            .arg("true")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
     })
 }
 

@@ -711,6 +711,87 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn a_result_is_stored_once_and_only_for_the_current_attempt() {
+        use groundlab_shared::run::{CurveRow, DescrMetrics, EvalRecord, RunStatus, TestSetResult};
+        use groundlab_shared::spec::DescrCategory;
+        let p = temp_db("ingest");
+        let st = Store::open_writer(&p).await.unwrap();
+        sqlx::query(
+            "INSERT INTO jobs (id, spec, arch, hidden, layers, heads, lr, split, seed_slot, seed, created_at, status, attempts)
+             VALUES ('j1', '{}', 'lstm_flat', 8, 1, 1, 0.001, 'random', 0, 1, 0, 'running', 2)",
+        )
+        .execute(&st.pool)
+        .await
+        .unwrap();
+        let r = RunResult {
+            status: RunStatus::Completed,
+            reason: None,
+            steps_done: 3,
+            parameters: 10,
+            evals: vec![EvalRecord {
+                step: 3,
+                seconds: 0.1,
+                test_sets: vec![TestSetResult {
+                    name: "random".into(),
+                    by_group: [("basic".to_string(), 0.5)].into_iter().collect(),
+                    f1_mean: Some(0.5),
+                    descriptions: vec![DescrMetrics {
+                        text: "grasp any cat".into(),
+                        category: DescrCategory::Basic,
+                        n_pos: 1,
+                        n_neg: 1,
+                        accuracy: Some(0.5),
+                        precision: None,
+                        recall: Some(0.0),
+                        f1: None,
+                    }],
+                }],
+            }],
+            curve: vec![CurveRow {
+                step: 3,
+                loss: 0.7,
+                accuracy: 0.5,
+                precision: 0.5,
+                recall: 0.5,
+                f1: 0.5,
+            }],
+            train_seconds: 1.0,
+            eval_seconds: 0.1,
+        };
+        let count = |table: &'static str| {
+            let pool = st.pool.clone();
+            async move {
+                sqlx::query_scalar::<_, i64>(sqlx::AssertSqlSafe(format!(
+                    "SELECT COUNT(*) FROM {table}"
+                )))
+                .fetch_one(&pool)
+                .await
+                .unwrap()
+            }
+        };
+        assert!(
+            !st.ingest("j1", 1, &r).await.unwrap(),
+            "a stale attempt is ignored"
+        );
+        assert_eq!(count("group_results").await, 0);
+        assert!(st.ingest("j1", 2, &r).await.unwrap());
+        assert!(!st.ingest("j1", 2, &r).await.unwrap(), "stored once");
+        for (t, n) in [
+            ("group_results", 1),
+            ("description_sets", 1),
+            ("curves", 1),
+            ("description_results", 1),
+        ] {
+            assert_eq!(count(t).await, n, "{t}");
+        }
+        let status: String = sqlx::query_scalar("SELECT status FROM jobs WHERE id = 'j1'")
+            .fetch_one(&st.pool)
+            .await
+            .unwrap();
+        assert_eq!(status, "completed");
+    }
+
+    #[tokio::test]
     async fn one_writer_at_a_time_and_readers_need_a_database() {
         let p = temp_db("lock");
         let e = Store::open_reader(&p)

@@ -46,6 +46,10 @@ pub struct SweepArgs {
     /// A job that kills this many workers ends in `error`.
     #[arg(long, default_value_t = 3)]
     pub crash_limit: u32,
+    /// Local workers run this much below the coordinator's CPU priority (`nice`; 0: the
+    /// same), so that results are stored and jobs handed out without waiting for a core.
+    #[arg(long, default_value_t = 10)]
+    pub worker_nice: u32,
     /// The worker binary (default: `worker` beside this binary). With `--backend slurm`
     /// it must be reachable at the same path on the compute nodes.
     #[arg(long, env = "GROUNDLAB_WORKER")]
@@ -374,6 +378,7 @@ pub async fn execute(
         lease: Duration::from_secs_f64(a.lease),
         job_timeout: a.job_timeout.map(Duration::from_secs_f64),
         crash_limit: a.crash_limit.max(1),
+        nice: a.worker_nice.min(19),
     };
     let stop = ctrl_c_flag();
     let t0 = Instant::now();
