@@ -354,24 +354,24 @@ impl Store {
         .fetch_all(&self.pool)
         .await
         .map_err(self.sql())?;
-        rows.into_iter()
-            .map(|r| {
-                let id: String = r.get(0);
-                let spec_text: String = r.get(1);
-                let spec = serde_json::from_str(&spec_text).map_err(|e| StoreError::Corrupt {
-                    path: self.path.display().to_string(),
-                    job: id.clone(),
-                    detail: e.to_string(),
-                })?;
-                Ok(QueuedJob {
-                    id,
-                    spec,
-                    attempts: r.get::<i64, _>(2) as u32,
-                    crashes: r.get::<i64, _>(3) as u32,
-                    arch: r.get(4),
-                })
-            })
-            .collect()
+        rows.iter().map(|r| self.queued_job(r)).collect()
+    }
+
+    /// A job from a row whose first columns are `id, spec, attempts, crashes, arch`.
+    pub fn queued_job(&self, r: &sqlx::sqlite::SqliteRow) -> Result<QueuedJob, StoreError> {
+        let id: String = r.get(0);
+        let spec = serde_json::from_str(r.get::<&str, _>(1)).map_err(|e| StoreError::Corrupt {
+            path: self.path.display().to_string(),
+            job: id.clone(),
+            detail: e.to_string(),
+        })?;
+        Ok(QueuedJob {
+            id,
+            spec,
+            attempts: r.get::<i64, _>(2) as u32,
+            crashes: r.get::<i64, _>(3) as u32,
+            arch: r.get(4),
+        })
     }
 
     /// A job goes to a worker: a new attempt.

@@ -3,8 +3,8 @@
 //! result files on the filesystem, the coordinator ingesting them into a real SQLite file.
 //! Without a cluster the tests say so loudly and pass without checking anything.
 
+use groundlab_tests::kill9;
 use groundlab_tests::sweep::{grid, ok, wait_for, Env};
-use groundlab_tests::{kill9, shared_data_cache};
 use std::path::Path;
 use std::process::{Command, Output};
 use std::time::Duration;
@@ -28,14 +28,12 @@ fn cluster(test: &str) -> bool {
     up
 }
 
+/// What makes a test's sweep a Slurm sweep.
+const SLURM: &[&str] = &["--backend", "slurm", "--poll", "0.3"];
+
 fn slurm_args(env: &Env, grid: &Path, extra: &[&str]) -> Vec<String> {
     let mut a = env.sweep_args(grid, 1);
-    a.extend(
-        ["--backend", "slurm", "--poll", "0.3"]
-            .iter()
-            .chain(extra)
-            .map(|s| s.to_string()),
-    );
+    a.extend(SLURM.iter().chain(extra).map(|s| s.to_string()));
     a
 }
 
@@ -157,15 +155,7 @@ fn a_task_killed_mid_run_is_retried_and_resumes_to_the_same_result() {
     let reference = local_reference("slurm-kill-ref", &g);
     let env = Env::new("slurm-kill");
     let p = env.write("grid.toml", &g);
-    let args = slurm_args(&env, &p, &[]);
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let log = env.dir.join("sweep.log");
-    let mut child = env
-        .cmd(&args)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::fs::File::create(&log).unwrap())
-        .spawn()
-        .unwrap();
+    let mut child = env.spawn_sweep(&p, 1, SLURM, "sweep.log");
     // The task's worker, once it has written a checkpoint.
     let runs = env.dir.join("runs").join("slurmkill");
     let mut pid = None;
@@ -185,7 +175,7 @@ fn a_task_killed_mid_run_is_retried_and_resumes_to_the_same_result() {
     );
     kill9(pid.unwrap());
     let status = child.wait().unwrap();
-    let err = std::fs::read_to_string(&log).unwrap();
+    let err = std::fs::read_to_string(env.dir.join("sweep.log")).unwrap();
     assert!(status.success(), "{err}");
     assert!(
         err.contains("ended FAILED"),
@@ -322,7 +312,6 @@ fn bad_slurm_options_are_refused_and_a_failed_submission_leaves_jobs_pending() {
     assert!(!status.contains("slurm submission"), "{status}");
     // And the same sweep with a good partition runs it.
     ok(&run(&env, &slurm_args(&env, &p, &["--partition", "local"])));
-    let _ = shared_data_cache();
 }
 
 #[test]
@@ -334,14 +323,7 @@ fn a_coordinator_killed_while_slurm_runs_is_followed_up_by_the_next_one() {
     let reference = local_reference("slurm-follow-ref", &g);
     let env = Env::new("slurm-follow");
     let p = env.write("grid.toml", &g);
-    let args = slurm_args(&env, &p, &[]);
-    let argv: Vec<&str> = args.iter().map(String::as_str).collect();
-    let mut child = env
-        .cmd(&argv)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = env.spawn_sweep(&p, 1, SLURM, "first.log");
     // Killed once a task reports progress: the jobs are out on Slurm.
     let sub = env
         .dir
@@ -361,7 +343,7 @@ fn a_coordinator_killed_while_slurm_runs_is_followed_up_by_the_next_one() {
     // instead of running them again.
     let status = ok(&env.cmd(&["status"]).output().unwrap());
     assert!(status.contains("on Slurm task"), "{status}");
-    let out = run(&env, &args);
+    let out = run(&env, &slurm_args(&env, &p, &[]));
     ok(&out);
     let err = String::from_utf8_lossy(&out.stderr).to_string();
     assert!(err.contains("following 1 earlier submission"), "{err}");

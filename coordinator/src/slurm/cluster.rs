@@ -86,15 +86,20 @@ pub struct SbatchOptions {
 impl SbatchOptions {
     /// Refuses values that no Slurm option takes (control characters, empty strings): they
     /// can only be mistakes, and would be confusing in sbatch's own error.
+    /// The options that take a value, by their sbatch (and our) name.
+    fn named(&self) -> [(&'static str, &Option<String>); 5] {
+        [
+            ("partition", &self.partition),
+            ("account", &self.account),
+            ("time", &self.time),
+            ("mem", &self.mem),
+            ("gres", &self.gres),
+        ]
+    }
+
     pub fn validate(&self) -> Result<(), String> {
-        let named = [
-            ("--partition", &self.partition),
-            ("--account", &self.account),
-            ("--time", &self.time),
-            ("--mem", &self.mem),
-            ("--gres", &self.gres),
-        ];
-        for (flag, v) in named {
+        for (name, v) in self.named() {
+            let flag = format!("--{name}");
             if let Some(v) = v {
                 if v.is_empty() || v.chars().any(|c| c.is_control() || c.is_whitespace()) {
                     return Err(format!(
@@ -143,14 +148,7 @@ pub fn submit_array(
         format!("--chdir={}", workdir.display()),
         format!("--cpus-per-task={}", o.cpus_per_task.max(1)),
     ];
-    let named = [
-        ("partition", &o.partition),
-        ("account", &o.account),
-        ("time", &o.time),
-        ("mem", &o.mem),
-        ("gres", &o.gres),
-    ];
-    for (k, v) in named {
+    for (k, v) in o.named() {
         if let Some(v) = v {
             args.push(format!("--{k}={v}"));
         }

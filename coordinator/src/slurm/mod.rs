@@ -208,22 +208,13 @@ pub async fn held(store: &Store, submission: i64) -> Result<Vec<Held>> {
     .fetch_all(&store.pool)
     .await
     .map_err(store.sql())?;
-    rows.into_iter()
+    rows.iter()
         .map(|r| {
-            let id: String = r.get(0);
-            let spec = serde_json::from_str(r.get::<&str, _>(1))
-                .with_context(|| format!("{}: job {id}: unreadable spec", store.path.display()))?;
-            let attempts = r.get::<i64, _>(2) as u32;
+            let job = store.queued_job(r)?;
             Ok(Held {
-                job: QueuedJob {
-                    id,
-                    spec,
-                    attempts,
-                    crashes: r.get::<i64, _>(3) as u32,
-                    arch: r.get(4),
-                },
-                attempt: attempts,
+                attempt: job.attempts,
                 shard: r.get::<i64, _>(5) as usize,
+                job,
             })
         })
         .collect()
@@ -541,7 +532,9 @@ pub async fn sync_once(
             if !shown {
                 monitor.job_started(h.shard, &h.job, h.attempt, None);
             }
-            match report {
+            // A run that reported an error is not retried; an unreadable file counts as a
+            // crash (the next attempt writes a file of its own).
+            let (reason, crashed) = match report {
                 Ok(TrialReport {
                     outcome: Outcome::Finished(r),
                     ..
@@ -551,39 +544,24 @@ pub async fn sync_once(
                         follow.ingest_time += t0.elapsed();
                         monitor.job_finished(h.shard, &h.job, &r);
                     }
+                    continue;
                 }
                 Ok(TrialReport {
                     outcome: Outcome::Error { reason },
                     ran_on,
                     ..
-                }) => {
-                    let reason = format!("{reason} (on {ran_on})");
-                    let st = store
-                        .end_attempt_without_result(
-                            &h.job.id,
-                            h.attempt,
-                            false,
-                            &reason,
-                            crash_limit,
-                        )
-                        .await?;
-                    out.errors += 1;
-                    monitor.job_lost(h.shard, &h.job, &reason, st);
-                }
-                Err(reason) => {
-                    let st = store
-                        .end_attempt_without_result(
-                            &h.job.id,
-                            h.attempt,
-                            true,
-                            &reason,
-                            crash_limit,
-                        )
-                        .await?;
-                    out.lost += 1;
-                    monitor.job_lost(h.shard, &h.job, &reason, st);
-                }
+                }) => (format!("{reason} (on {ran_on})"), false),
+                Err(reason) => (reason, true),
+            };
+            let st = store
+                .end_attempt_without_result(&h.job.id, h.attempt, crashed, &reason, crash_limit)
+                .await?;
+            if crashed {
+                out.lost += 1;
+            } else {
+                out.errors += 1;
             }
+            monitor.job_lost(h.shard, &h.job, &reason, st);
         }
         show_progress(store, sub, monitor, follow).await?;
         if live.is_empty() {
@@ -753,15 +731,11 @@ pub async fn run(
             break;
         }
         monitor.tick();
-        let t0 = Instant::now();
-        while t0.elapsed() < poll {
-            if stop.load(Ordering::Relaxed) {
-                eprintln!(
-                    "Slurm keeps running the submitted tasks: `coordinator sync` (or the same sweep command) collects their results; `scancel --name=<job name>` stops them"
-                );
-                return Err(Interrupted.into());
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
+        if stopped_during(poll, stop).await {
+            eprintln!(
+                "Slurm keeps running the submitted tasks: `coordinator sync` (or the same sweep command) collects their results; `scancel --name=<job name>` stops them"
+            );
+            return Err(Interrupted.into());
         }
     }
     stats.ingest_time = follow.ingest_time;
@@ -796,14 +770,22 @@ pub async fn sync(
         if !wait || subs.is_empty() {
             return Ok(total);
         }
-        let t0 = Instant::now();
-        while t0.elapsed() < poll {
-            if stop.load(Ordering::Relaxed) {
-                return Err(Interrupted.into());
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
+        if stopped_during(poll, stop).await {
+            return Err(Interrupted.into());
         }
     }
+}
+
+/// Waits `poll`; true (at once) if the user pressed Ctrl-C meanwhile.
+async fn stopped_during(poll: Duration, stop: &AtomicBool) -> bool {
+    let t0 = Instant::now();
+    while t0.elapsed() < poll {
+        if stop.load(Ordering::Relaxed) {
+            return true;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    false
 }
 
 /// The largest array this cluster (and the user) allows.
