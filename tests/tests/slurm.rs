@@ -144,6 +144,20 @@ fn a_slurm_sweep_gives_the_local_table_and_a_rerun_submits_nothing() {
         "{err}"
     );
     assert_eq!(arrays(&env).len(), 2);
+
+    // A new database over the same runs directory: submission ids start again at 1, and
+    // the old submission's result files are moved aside instead of being taken as new.
+    for ext in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(format!("{}{ext}", env.db().display()));
+    }
+    let out = run(&env, &args);
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        err.contains("was left by another database") && err.contains("4 results ingested"),
+        "{err}"
+    );
+    assert_eq!(env.finals(), reference.finals());
 }
 
 #[test]

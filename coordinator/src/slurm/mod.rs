@@ -383,6 +383,20 @@ async fn write_and_submit(
 ) -> Result<Vec<(String, usize, usize)>> {
     let results = sub.results_dir();
     let logs = sub.dir.join("logs");
+    if sub.dir.exists() {
+        // Left by a database that no longer exists (submission ids restart with a new
+        // one): its result files must not pass for this submission's.
+        let aside = sub
+            .dir
+            .with_file_name(format!("{}.stale-{:.0}", sub.id, now()));
+        std::fs::rename(&sub.dir, &aside)
+            .with_context(|| format!("cannot move {} aside", sub.dir.display()))?;
+        eprintln!(
+            "{} was left by another database; moved to {}",
+            sub.dir.display(),
+            aside.display()
+        );
+    }
     for d in [&results.join("progress"), &logs] {
         std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
     }
