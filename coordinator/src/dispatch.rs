@@ -317,7 +317,7 @@ pub async fn run(
         monitor.tick();
         if stop.load(std::sync::atomic::Ordering::Relaxed) {
             shutdown(&mut slots);
-            return Err(Interrupted.into());
+            return Err(Interrupted::LOCAL.into());
         }
         if !active {
             tokio::time::sleep(Duration::from_millis(1)).await;
@@ -325,12 +325,20 @@ pub async fn run(
     }
 }
 
-/// The sweep was stopped by the user (Ctrl-C); jobs that ran are resumed next time.
+/// The sweep was stopped by the user (Ctrl-C); what happens to its jobs depends on where
+/// they ran (the message says).
 #[derive(Debug, thiserror::Error)]
-#[error(
-    "interrupted: running jobs go back to the queue and resume from their checkpoints next time"
-)]
-pub struct Interrupted;
+#[error("interrupted: {0}")]
+pub struct Interrupted(pub &'static str);
+
+impl Interrupted {
+    pub const LOCAL: Interrupted = Interrupted(
+        "running jobs go back to the queue and resume from their checkpoints next time",
+    );
+    pub const SLURM: Interrupted = Interrupted(
+        "Slurm keeps running the submitted tasks; `coordinator sync` (or the same sweep command) collects their results, `scancel --name=<job name>` stops them",
+    );
+}
 
 fn shutdown(slots: &mut [Option<Slot>]) {
     for s in slots.iter_mut().flatten() {

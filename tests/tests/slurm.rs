@@ -368,3 +368,38 @@ fn a_coordinator_killed_while_slurm_runs_is_followed_up_by_the_next_one() {
     }
     assert_eq!(env.finals(), reference.finals());
 }
+
+#[test]
+fn ctrl_c_leaves_the_tasks_running_and_sync_wait_collects_them() {
+    if !cluster("ctrl_c_leaves_the_tasks_running_and_sync_wait_collects_them") {
+        return;
+    }
+    let g = grid("slurmint", &["lstm_flat"], 2, 300);
+    let reference = local_reference("slurm-int-ref", &g);
+    let env = Env::new("slurm-int");
+    let p = env.write("grid.toml", &g);
+    let mut child = env.spawn_sweep(&p, 1, SLURM, "sweep.log");
+    wait_for("the submission", Duration::from_secs(60), || {
+        std::fs::read_to_string(env.dir.join("sweep.log")).is_ok_and(|l| l.contains("submitted"))
+    });
+    let sent = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    let status = child.wait().unwrap();
+    let err = std::fs::read_to_string(env.dir.join("sweep.log")).unwrap();
+    assert_eq!(status.code(), Some(130), "{err}");
+    assert!(
+        err.contains("Slurm keeps running") && err.contains("coordinator sync"),
+        "{err}"
+    );
+    let out = env
+        .cmd(&["sync", "--wait", "--poll", "0.3"])
+        .output()
+        .unwrap();
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(err.contains("2 results ingested"), "{err}");
+    assert_eq!(env.finals(), reference.finals());
+}

@@ -746,10 +746,7 @@ pub async fn run(
         }
         monitor.tick();
         if stopped_during(poll, stop).await {
-            eprintln!(
-                "Slurm keeps running the submitted tasks: `coordinator sync` (or the same sweep command) collects their results; `scancel --name=<job name>` stops them"
-            );
-            return Err(Interrupted.into());
+            return Err(Interrupted::SLURM.into());
         }
     }
     stats.ingest_time = follow.ingest_time;
@@ -785,7 +782,7 @@ pub async fn sync(
             return Ok(total);
         }
         if stopped_during(poll, stop).await {
-            return Err(Interrupted.into());
+            return Err(Interrupted::SLURM.into());
         }
     }
 }
