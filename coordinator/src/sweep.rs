@@ -533,15 +533,17 @@ pub async fn sync(a: &SyncArgs) -> Result<()> {
     }
     let store = Store::open_writer(&a.db.db).await?;
     let subs = crate::slurm::submissions(&store, a.sweep.as_deref(), true).await?;
-    let mut total = 0;
-    for s in &subs {
-        total += crate::slurm::held(&store, s.id).await?.len();
-    }
+    let n_subs = subs.len();
+    let total: i64 =
+        sqlx::query_scalar("SELECT COUNT(*) FROM slurm_held WHERE ?1 IS NULL OR sweep = ?1")
+            .bind(a.sweep.as_deref())
+            .fetch_one(&store.pool)
+            .await?;
     let stop = ctrl_c_flag();
-    let mut live = Live::new(total, 0, "task");
+    let mut live = Live::new(total as usize, 0, "task");
     let r = crate::slurm::sync(
         &store,
-        a.sweep.as_deref(),
+        subs,
         a.wait,
         Duration::from_secs_f64(a.poll),
         a.crash_limit.max(1),
@@ -553,7 +555,7 @@ pub async fn sync(a: &SyncArgs) -> Result<()> {
     let r = r?;
     eprintln!(
         "synced {} submission(s): {} results ingested, {} errors, {} trials lost; {} submission(s) ended, {} Slurm tasks still queued or running",
-        subs.len(),
+        n_subs,
         r.ingested,
         r.errors,
         r.lost,

@@ -150,12 +150,9 @@ pub fn run(a: ServeArgs) -> Result<()> {
                         &ToCoordinator::Started {
                             job_id: order.job_id.clone(),
                             attempt: order.attempt,
-                            resumed_from: crate::train::checkpoint::load_latest(
+                            resumed_from: crate::train::checkpoint::latest_step(
                                 &order.spec.out_dir,
-                            )
-                            .ok()
-                            .flatten()
-                            .map(|c| c.state.step),
+                            ),
                         },
                     )?;
                     running = Some(start(*order));

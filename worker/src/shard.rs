@@ -96,10 +96,7 @@ fn read_plan(path: &Path) -> Result<Plan> {
 }
 
 fn run_trial(order: &JobOrder, shard: usize, results: &Path) -> Outcome {
-    let resumed_from = crate::train::checkpoint::load_latest(&order.spec.out_dir)
-        .ok()
-        .flatten()
-        .map(|c| c.state.step);
+    let resumed_from = crate::train::checkpoint::latest_step(&order.spec.out_dir);
     let mut progress = ProgressFile {
         path: shard::progress_path(results, shard),
         shard,

@@ -579,16 +579,19 @@ pub async fn sync_once(
         }
         show_progress(store, sub, monitor, follow).await?;
         if live.is_empty() {
-            let states: BTreeMap<String, BTreeMap<usize, String>> = if sub.state == "preparing" {
-                BTreeMap::new()
-            } else {
-                arrays
-                    .iter()
-                    .map(|a| (a.clone(), cluster::final_states(a)))
-                    .collect()
-            };
+            let left = held(store, sub.id).await?;
+            // How tasks ended is asked only when some trial lacks its result.
+            let states: BTreeMap<String, BTreeMap<usize, String>> =
+                if sub.state == "preparing" || left.is_empty() {
+                    BTreeMap::new()
+                } else {
+                    arrays
+                        .iter()
+                        .map(|a| (a.clone(), cluster::final_states(a)))
+                        .collect()
+                };
             let mut charged = BTreeSet::new();
-            for h in held(store, sub.id).await? {
+            for h in left {
                 if sub.state == "preparing" {
                     release(store, &h, "the coordinator stopped while submitting").await?;
                     continue;
@@ -761,18 +764,17 @@ fn add(a: &mut Synced, b: &Synced) {
     a.ended_submissions += b.ended_submissions;
 }
 
-/// `coordinator sync`: ingests what Slurm tasks wrote, ends finished submissions; with
-/// `wait`, until none is left.
+/// `coordinator sync`: ingests what the open submissions' tasks wrote, ends those whose
+/// tasks are over; with `wait`, until none is left.
 pub async fn sync(
     store: &Store,
-    sweep: Option<&str>,
+    mut subs: Vec<Submission>,
     wait: bool,
     poll: Duration,
     crash_limit: u32,
     monitor: &mut dyn Monitor,
     stop: &AtomicBool,
 ) -> Result<Synced> {
-    let mut subs = submissions(store, sweep, true).await?;
     let mut total = Synced::default();
     let mut follow = Follow::default();
     loop {

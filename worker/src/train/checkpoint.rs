@@ -112,6 +112,17 @@ pub struct Loaded {
     pub optim: Vec<u8>,
 }
 
+/// The step of the newest checkpoint, for display (what a resume will continue from): reads
+/// only `LATEST` and its state file, not the tensors; [`load_latest`] verifies those.
+pub fn latest_step(out: &Path) -> Option<usize> {
+    let root = checkpoints_dir(out);
+    let name = std::fs::read_to_string(root.join(LATEST)).ok()?;
+    let text = std::fs::read(root.join(name.trim()).join(STATE_FILE)).ok()?;
+    serde_json::from_slice::<TrainState>(&text)
+        .ok()
+        .map(|s| s.step)
+}
+
 /// The newest checkpoint, or `None` when there is none; a damaged one is an error naming it.
 pub fn load_latest(out: &Path) -> anyhow::Result<Option<Loaded>> {
     let root = checkpoints_dir(out);
