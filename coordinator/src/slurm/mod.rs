@@ -135,12 +135,18 @@ impl Submission {
     }
 }
 
-/// A trial out on Slurm: the job, its current attempt, where it runs.
+/// A trial out on Slurm: the job and the shard that runs it.
 #[derive(Clone, Debug)]
 pub struct Held {
+    /// Its current attempt is `job.attempts` (the one the submission carries).
     pub job: QueuedJob,
-    pub attempt: u32,
     pub shard: usize,
+}
+
+impl Held {
+    pub fn attempt(&self) -> u32 {
+        self.job.attempts
+    }
 }
 
 fn absolute(p: &Path) -> Result<PathBuf> {
@@ -212,7 +218,6 @@ pub async fn held(store: &Store, submission: i64) -> Result<Vec<Held>> {
         .map(|r| {
             let job = store.queued_job(r)?;
             Ok(Held {
-                attempt: job.attempts,
                 shard: r.get::<i64, _>(5) as usize,
                 job,
             })
@@ -227,7 +232,7 @@ async fn release(store: &Store, h: &Held, why: &str) -> Result<()> {
     let mut tx = store.pool.begin().await.map_err(&sql)?;
     sqlx::query("UPDATE jobs SET status = 'pending', worker = NULL WHERE id = ? AND attempts = ? AND status = 'running'")
         .bind(&h.job.id)
-        .bind(h.attempt as i64)
+        .bind(h.attempt() as i64)
         .execute(&mut *tx)
         .await
         .map_err(&sql)?;
@@ -235,7 +240,7 @@ async fn release(store: &Store, h: &Held, why: &str) -> Result<()> {
         .bind(now())
         .bind(why)
         .bind(&h.job.id)
-        .bind(h.attempt as i64)
+        .bind(h.attempt() as i64)
         .execute(&mut *tx)
         .await
         .map_err(&sql)?;
@@ -470,14 +475,14 @@ fn read_report(path: &Path, h: &Held) -> std::result::Result<TrialReport, String
     let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     let r: TrialReport = serde_json::from_slice(&bytes)
         .map_err(|e| format!("{}: not a trial result: {e}", path.display()))?;
-    if r.job_id != h.job.id || r.attempt != h.attempt {
+    if r.job_id != h.job.id || r.attempt != h.attempt() {
         return Err(format!(
             "{} holds job {} attempt {}, not job {} attempt {}",
             path.display(),
             r.job_id,
             r.attempt,
             h.job.id,
-            h.attempt
+            h.attempt()
         ));
     }
     Ok(r)
@@ -539,12 +544,12 @@ pub async fn sync_once(
             held(store, sub.id).await?
         };
         for h in ready.into_iter().filter(|h| arrived.contains(&h.job.id)) {
-            let path = shard::result_path(&results, &h.job.id, h.attempt);
+            let path = shard::result_path(&results, &h.job.id, h.attempt());
             let t0 = Instant::now();
             let report = read_report(&path, &h);
             let shown = follow.shown.remove(&(sub.id, h.shard)).is_some();
             if !shown {
-                monitor.job_started(h.shard, &h.job, h.attempt, None);
+                monitor.job_started(h.shard, &h.job, h.attempt(), None);
             }
             // A run that reported an error is not retried; an unreadable file counts as a
             // crash (the next attempt writes a file of its own).
@@ -553,7 +558,7 @@ pub async fn sync_once(
                     outcome: Outcome::Finished(r),
                     ..
                 }) => {
-                    if store.ingest(&h.job.id, h.attempt, &r).await? {
+                    if store.ingest(&h.job.id, h.attempt(), &r).await? {
                         out.ingested += 1;
                         follow.ingest_time += t0.elapsed();
                         monitor.job_finished(h.shard, &h.job, &r);
@@ -568,7 +573,7 @@ pub async fn sync_once(
                 Err(reason) => (reason, true),
             };
             let st = store
-                .end_attempt_without_result(&h.job.id, h.attempt, crashed, &reason, crash_limit)
+                .end_attempt_without_result(&h.job.id, h.attempt(), crashed, &reason, crash_limit)
                 .await?;
             if crashed {
                 out.lost += 1;
@@ -622,7 +627,7 @@ pub async fn sync_once(
                     None => "its array was never submitted".into(),
                 };
                 let st = store
-                    .end_attempt_without_result(&h.job.id, h.attempt, true, &reason, crash_limit)
+                    .end_attempt_without_result(&h.job.id, h.attempt(), true, &reason, crash_limit)
                     .await?;
                 out.lost += 1;
                 follow.shown.remove(&(sub.id, h.shard));
@@ -673,10 +678,10 @@ async fn show_progress(
                         .collect(),
                 ),
             };
-            let Some(h) = map.get(&p.job_id).filter(|h| h.attempt == p.attempt) else {
+            let Some(h) = map.get(&p.job_id).filter(|h| h.attempt() == p.attempt) else {
                 continue;
             };
-            monitor.job_started(p.shard, &h.job, h.attempt, p.resumed_from);
+            monitor.job_started(p.shard, &h.job, h.attempt(), p.resumed_from);
             follow.shown.insert(key, (p.job_id.clone(), p.attempt));
         }
         if p.loss.is_finite() {
