@@ -12,6 +12,7 @@ use groundlab_worker::grammar::Vocab;
 use std::time::Instant;
 
 fn main() {
+    groundlab_worker::alloc::keep_freed_memory();
     let min: usize = std::env::args()
         .skip(1)
         .find_map(|a| a.parse().ok())

@@ -15,6 +15,7 @@ use std::hint::black_box;
 use std::time::Instant;
 
 fn main() {
+    groundlab_worker::alloc::keep_freed_memory();
     let n: u64 = std::env::args()
         .skip(1)
         .find_map(|a| a.parse().ok())

@@ -92,6 +92,7 @@ fn synthetic(
 }
 
 fn main() -> anyhow::Result<()> {
+    groundlab_worker::alloc::keep_freed_memory();
     let args: Vec<String> = std::env::args().collect();
     let arch: Arch = arg(&args, "--arch")
         .unwrap_or("transformer_ut".into())

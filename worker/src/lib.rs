@@ -1,6 +1,7 @@
 //! The groundlab worker: the Temporal Playground (environment, scripted bot, language), and
 //! the command-line tools that check the port against the authors' recordings.
 
+pub mod alloc;
 pub mod bot;
 pub mod cli;
 pub mod data;

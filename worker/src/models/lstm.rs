@@ -4,6 +4,7 @@
 //! language LSTM over the words. Both read the one-hot rows including trailing zero pads
 //! and take the last output; `nn.LSTM` semantics (gates i, f, g, o; two biases; zero state).
 
+use super::kernels;
 use super::nn::{default_bound, sigmoid, Linear, Mlp};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -44,11 +45,31 @@ impl Lstm {
         let mut seq = xs.clone();
         let mut last = None;
         for (li, (ih, hh)) in self.layers.iter().enumerate() {
+            let top = li + 1 == self.layers.len();
+            if kernels::applies(xs) {
+                // All input projections of the layer in one GEMM, both biases folded in;
+                // the recurrence and its backward through time in one fused op.
+                let bias = match (&ih.bias, &hh.bias) {
+                    (Some(a), Some(b)) => (a + b)?,
+                    _ => candle_core::bail!("LSTM layers have both biases"),
+                };
+                let xi = Linear {
+                    weight: ih.weight.clone(),
+                    bias: Some(bias),
+                }
+                .forward(&seq)?;
+                let out = kernels::lstm_layer(&xi, &hh.weight)?;
+                if top {
+                    last = Some(out.narrow(1, len - 1, 1)?.squeeze(1)?);
+                } else {
+                    seq = out;
+                }
+                continue;
+            }
             // All input projections of the layer in one GEMM.
             let xi = ih.forward(&seq)?; // [B, len, 4h]
             let mut hs = Tensor::zeros((b, h), xs.dtype(), xs.device())?;
             let mut cs = hs.clone();
-            let top = li + 1 == self.layers.len();
             let mut outs = Vec::with_capacity(if top { 0 } else { len });
             for t in 0..len {
                 let g = (xi.narrow(1, t, 1)?.squeeze(1)? + hh.forward(&hs)?)?;

@@ -2,6 +2,7 @@
 //! classes: parameters carry the PyTorch `state_dict` names, so a safetensors file written by
 //! PyTorch loads as is and ours loads in PyTorch.
 
+pub mod kernels;
 pub mod lstm;
 pub mod nn;
 pub mod params;

@@ -3,6 +3,7 @@
 //! stack and the sinusoidal table. Only differentiable candle ops are used (candle's fused
 //! `softmax_last_dim`, `layer_norm` and `sdpa` have no backward pass).
 
+use super::kernels;
 use crate::rng::Seeded;
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
@@ -19,13 +20,24 @@ impl Mode<'_> {
     }
 }
 
-/// Inverted dropout with a mask drawn from our generator.
+/// Inverted dropout. On the CPU a fused op whose mask is a hash of (a seed drawn from our
+/// generator, element index), regenerated in backward; elsewhere a mask drawn element by
+/// element from the generator.
 pub fn dropout(xs: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
     let Mode::Train(rng) = mode else {
         return Ok(xs.clone());
     };
     if p <= 0.0 {
         return Ok(xs.clone());
+    }
+    if kernels::applies(xs) {
+        return kernels::dropout(
+            xs,
+            kernels::Mask {
+                seed: rng.next_u64(),
+                p,
+            },
+        );
     }
     let n = xs.elem_count();
     let keep = (1.0 - p) as f32;
@@ -85,19 +97,43 @@ impl Linear {
     }
 }
 
-impl Module for Linear {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+impl Linear {
+    /// `act(x Wᵀ + b)`: on the CPU one fused op (bias and ReLU applied as the GEMM's rows
+    /// are written; backward by two GEMMs and a column sum).
+    fn apply(&self, xs: &Tensor, relu: bool) -> Result<Tensor> {
         let dims = xs.dims().to_vec();
         let d_in = *dims.last().expect("rank ≥ 1");
         let m = xs.elem_count() / d_in;
-        let y = xs.reshape((m, d_in))?.matmul(&self.weight.t()?)?;
+        let x2 = xs.reshape((m, d_in))?;
         let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
+            Some(b) if kernels::applies(xs) => kernels::linear(&x2, &self.weight, b, relu)?,
+            bias => {
+                let y = x2.matmul(&self.weight.t()?)?;
+                let y = match bias {
+                    Some(b) => y.broadcast_add(b)?,
+                    None => y,
+                };
+                if relu {
+                    y.relu()?
+                } else {
+                    y
+                }
+            }
         };
         let mut out = dims;
         *out.last_mut().expect("rank ≥ 1") = self.weight.dim(0)?;
         y.reshape(out)
+    }
+
+    /// `relu(x Wᵀ + b)`.
+    pub fn forward_relu(&self, xs: &Tensor) -> Result<Tensor> {
+        self.apply(xs, true)
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        self.apply(xs, false)
     }
 }
 
@@ -127,7 +163,7 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        self.l1.forward(&self.l0.forward(xs)?.relu()?)
+        self.l1.forward(&self.l0.forward_relu(xs)?)
     }
 }
 
@@ -149,6 +185,9 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        if kernels::applies(xs) {
+            return kernels::layer_norm(xs, &self.weight, &self.bias, 1e-5);
+        }
         let mean = xs.mean_keepdim(D::Minus1)?;
         let xc = xs.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
@@ -157,192 +196,13 @@ impl Module for LayerNorm {
     }
 }
 
-/// Softmax over the last axis. On the CPU a fused op that keeps only its output (one
-/// tensor instead of four for backprop) and whose backward, `dx = y ⊙ (dy − Σ dy ⊙ y)`, is
-/// written with differentiable tensor ops; elsewhere the same function from primitives.
+/// Softmax over the last axis from differentiable primitives (the attention's fallback
+/// off the CPU; on the CPU the fused attention kernel computes it).
 pub fn softmax_last(xs: &Tensor) -> Result<Tensor> {
-    if xs.device().is_cpu() && xs.dtype() == DType::F32 {
-        return xs.contiguous()?.apply_op1(SoftmaxLast);
-    }
     let max = xs.max_keepdim(D::Minus1)?.detach();
     let e = xs.broadcast_sub(&max)?.exp()?;
     let s = e.sum_keepdim(D::Minus1)?;
     e.broadcast_div(&s)
-}
-
-struct SoftmaxLast;
-
-/// The keep-or-drop decision of element `i` under dropout seed `seed`: a counter-based hash,
-/// so the mask can be regenerated in backward instead of stored, in any chunk order.
-#[inline]
-fn keep(seed: u64, i: u64, threshold: u32) -> bool {
-    let mut z = seed ^ i.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    ((z ^ (z >> 31)) >> 32) as u32 <= threshold
-}
-
-/// Fused `dropout(softmax(x))` over the last axis for training on the CPU. It keeps only
-/// its input and output for backprop: the backward recomputes the softmax from the input
-/// and regenerates the mask from the seed, where the composite form stores four
-/// score-sized tensors.
-struct SoftmaxDropout {
-    seed: u64,
-    p: f64,
-}
-
-impl SoftmaxDropout {
-    fn threshold(&self) -> u32 {
-        (((1.0 - self.p) * 4294967296.0) as u64)
-            .saturating_sub(1)
-            .min(u32::MAX as u64) as u32
-    }
-}
-
-fn softmax_rows(x: &[f32], n: usize, out: &mut [f32]) {
-    for (orow, xrow) in out.chunks_mut(n).zip(x.chunks(n)) {
-        let max = xrow.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0f32;
-        for (y, &v) in orow.iter_mut().zip(xrow) {
-            *y = (v - max).exp();
-            sum += *y;
-        }
-        let inv = 1.0 / sum;
-        orow.iter_mut().for_each(|y| *y *= inv);
-    }
-}
-
-/// Rows of the last axis handed to one rayon task.
-const ROWS_PER_TASK: usize = 64;
-
-/// The contiguous f32 data of a custom op's input and the length of its last axis.
-fn contiguous_rows<'a>(
-    storage: &'a candle_core::CpuStorage,
-    layout: &candle_core::Layout,
-    op: &str,
-) -> Result<(&'a [f32], usize)> {
-    let candle_core::CpuStorage::F32(data) = storage else {
-        candle_core::bail!("{op}: f32 only");
-    };
-    let (start, end) = layout
-        .contiguous_offsets()
-        .ok_or_else(|| candle_core::Error::Msg(format!("{op}: contiguous input only")))?;
-    Ok((&data[start..end], *layout.dims().last().expect("rank ≥ 1")))
-}
-
-impl candle_core::CustomOp1 for SoftmaxDropout {
-    fn name(&self) -> &'static str {
-        "groundlab-softmax-dropout"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &candle_core::CpuStorage,
-        layout: &candle_core::Layout,
-    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
-        let (src, n) = contiguous_rows(storage, layout, self.name())?;
-        let (thr, scale) = (self.threshold(), (1.0 / (1.0 - self.p)) as f32);
-        let mut out = vec![0f32; src.len()];
-        let chunk = n * ROWS_PER_TASK;
-        out.par_chunks_mut(chunk)
-            .zip(src.par_chunks(chunk))
-            .enumerate()
-            .for_each(|(c, (o, x))| {
-                softmax_rows(x, n, o);
-                let base = (c * chunk) as u64;
-                for (k, y) in o.iter_mut().enumerate() {
-                    *y = if keep(self.seed, base + k as u64, thr) {
-                        *y * scale
-                    } else {
-                        0.0
-                    };
-                }
-            });
-        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
-    }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        use rayon::prelude::*;
-        let x = arg.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let g = grad_res.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let n = *arg.dims().last().expect("rank ≥ 1");
-        let (thr, scale) = (self.threshold(), (1.0 / (1.0 - self.p)) as f32);
-        let mut dx = vec![0f32; x.len()];
-        let chunk = n * ROWS_PER_TASK;
-        dx.par_chunks_mut(chunk)
-            .zip(x.par_chunks(chunk))
-            .zip(g.par_chunks(chunk))
-            .enumerate()
-            .for_each(|(c, ((d, xc), gc))| {
-                let mut y = vec![0f32; xc.len()];
-                softmax_rows(xc, n, &mut y);
-                let base = (c * chunk) as u64;
-                // dy = g ⊙ mask / keep; dx = y ⊙ (dy − Σ dy ⊙ y), row by row.
-                for (r, (drow, yrow)) in d.chunks_mut(n).zip(y.chunks(n)).enumerate() {
-                    let off = r * n;
-                    let mut dot = 0f32;
-                    for j in 0..n {
-                        let dy = if keep(self.seed, base + (off + j) as u64, thr) {
-                            gc[off + j] * scale
-                        } else {
-                            0.0
-                        };
-                        drow[j] = dy;
-                        dot += dy * yrow[j];
-                    }
-                    for j in 0..n {
-                        drow[j] = yrow[j] * (drow[j] - dot);
-                    }
-                }
-            });
-        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
-    }
-}
-
-/// `dropout(softmax(x))` over the last axis: fused on the CPU in train mode.
-pub fn softmax_dropout(xs: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
-    match mode {
-        Mode::Train(rng) if p > 0.0 && xs.device().is_cpu() && xs.dtype() == DType::F32 => {
-            let seed = rng.next_u64();
-            xs.contiguous()?.apply_op1(SoftmaxDropout { seed, p })
-        }
-        _ => dropout(&softmax_last(xs)?, p, mode),
-    }
-}
-
-/// The mask [`softmax_dropout`] applies for `seed` (scaled keep values), for tests.
-pub fn softmax_dropout_mask(seed: u64, p: f64, n: usize) -> Vec<f32> {
-    let op = SoftmaxDropout { seed, p };
-    let (thr, scale) = (op.threshold(), (1.0 / (1.0 - p)) as f32);
-    (0..n as u64)
-        .map(|i| if keep(seed, i, thr) { scale } else { 0.0 })
-        .collect()
-}
-
-impl candle_core::CustomOp1 for SoftmaxLast {
-    fn name(&self) -> &'static str {
-        "groundlab-softmax-last"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &candle_core::CpuStorage,
-        layout: &candle_core::Layout,
-    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
-        let (src, n) = contiguous_rows(storage, layout, self.name())?;
-        let mut out = vec![0f32; src.len()];
-        out.par_chunks_mut(n * ROWS_PER_TASK)
-            .zip(src.par_chunks(n * ROWS_PER_TASK))
-            .for_each(|(o, x)| softmax_rows(x, n, o));
-        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
-    }
-
-    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        let dot = (grad_res * res)?.sum_keepdim(D::Minus1)?;
-        Ok(Some(res.mul(&grad_res.broadcast_sub(&dot)?)?))
-    }
 }
 
 pub fn sigmoid(xs: &Tensor) -> Result<Tensor> {
@@ -386,6 +246,18 @@ impl SelfAttention {
             bias: Some(self.in_proj_bias.clone()),
         }
         .forward(xs)?;
+        if kernels::applies(xs) {
+            let mask = match mode {
+                Mode::Train(rng) if self.dropout > 0.0 => Some(kernels::Mask {
+                    seed: rng.next_u64(),
+                    p: self.dropout,
+                }),
+                _ => None,
+            };
+            return self
+                .out_proj
+                .forward(&kernels::attention(&qkv, self.heads, mask)?);
+        }
         let split = |k: usize| -> Result<Tensor> {
             qkv.narrow(2, k * h, h)?
                 .reshape((n, l, self.heads, dh))?
@@ -396,7 +268,7 @@ impl SelfAttention {
         // Scaling q (L × dh) rather than the scores (L × L), as PyTorch does.
         let q = (q * (1.0 / (dh as f64).sqrt()))?;
         let scores = q.matmul(&k.t()?)?;
-        let p = softmax_dropout(&scores, self.dropout, mode)?;
+        let p = dropout(&softmax_last(&scores)?, self.dropout, mode)?;
         let o = p.matmul(&v)?.transpose(1, 2)?.reshape((n, l, h))?;
         self.out_proj.forward(&o)
     }
@@ -428,7 +300,7 @@ impl EncoderLayer {
     fn forward(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
         let a = dropout(&self.attn.forward(xs, mode)?, self.dropout, mode)?;
         let x = self.norm1.forward(&(xs + a)?)?;
-        let f = dropout(&self.linear1.forward(&x)?.relu()?, self.dropout, mode)?;
+        let f = dropout(&self.linear1.forward_relu(&x)?, self.dropout, mode)?;
         let f = dropout(&self.linear2.forward(&f)?, self.dropout, mode)?;
         self.norm2.forward(&(x + f)?)
     }

@@ -1,0 +1,264 @@
+//! Every fused CPU kernel against the same function written with candle's differentiable
+//! primitives: outputs and the gradients of every input, on odd shapes.
+
+use candle_core::{Device, Tensor, Var, D};
+use groundlab_worker::models::kernels::{self, Mask};
+use groundlab_worker::rng::{Seeded, Source};
+
+fn random(r: &mut Seeded, shape: &[usize], lo: f64, hi: f64) -> Var {
+    let n = shape.iter().product();
+    let v = (0..n).map(|_| r.range(lo, hi) as f32).collect();
+    Var::from_tensor(&Tensor::from_vec(v, shape, &Device::Cpu).unwrap()).unwrap()
+}
+
+fn max_abs(t: &Tensor) -> f32 {
+    t.abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
+
+/// `f` (fused) and `g` (composite) agree in value and in the gradient of `Σ w ⊙ out` with
+/// respect to each input.
+fn agree(
+    name: &str,
+    inputs: &[&Var],
+    f: impl Fn() -> Tensor,
+    g: impl Fn() -> Tensor,
+    tol: f32,
+    r: &mut Seeded,
+) {
+    let a = f();
+    let b = g();
+    assert_eq!(a.dims(), b.dims(), "{name}: shapes");
+    let d = max_abs(&(&a - &b).unwrap());
+    assert!(
+        d <= tol * max_abs(&b).max(1.0),
+        "{name}: outputs differ by {d}"
+    );
+    let w = random(r, a.dims(), -1.0, 1.0);
+    let ga = (a * w.as_tensor())
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let gb = (b * w.as_tensor())
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    for (k, v) in inputs.iter().enumerate() {
+        let x = ga
+            .get(v.as_tensor())
+            .unwrap_or_else(|| panic!("{name}: no gradient for input {k}"));
+        let y = gb.get(v.as_tensor()).expect("composite gradient");
+        let d = max_abs(&(x - y).unwrap());
+        let scale = max_abs(y);
+        assert!(scale > 0.0, "{name}: input {k} has a zero gradient");
+        assert!(
+            d <= tol * scale.max(1.0),
+            "{name}: gradient of input {k} differs by {d} (max {scale})"
+        );
+    }
+}
+
+#[test]
+fn linear_with_and_without_relu() {
+    let mut r = Seeded::new(1, 0);
+    let x = random(&mut r, &[37, 19], -1.0, 1.0);
+    let w = random(&mut r, &[23, 19], -1.0, 1.0);
+    let b = random(&mut r, &[23], -1.0, 1.0);
+    for relu in [false, true] {
+        agree(
+            &format!("linear relu={relu}"),
+            &[&x, &w, &b],
+            || kernels::linear(x.as_tensor(), w.as_tensor(), b.as_tensor(), relu).unwrap(),
+            || {
+                let y = x
+                    .as_tensor()
+                    .matmul(&w.as_tensor().t().unwrap())
+                    .unwrap()
+                    .broadcast_add(b.as_tensor())
+                    .unwrap();
+                if relu {
+                    y.relu().unwrap()
+                } else {
+                    y
+                }
+            },
+            1e-5,
+            &mut r,
+        );
+    }
+}
+
+#[test]
+fn linear_at_a_size_the_gemm_runs_in_parallel() {
+    let mut r = Seeded::new(2, 0);
+    let x = random(&mut r, &[300, 130], -1.0, 1.0);
+    let w = random(&mut r, &[140, 130], -0.2, 0.2);
+    let b = random(&mut r, &[140], -1.0, 1.0);
+    agree(
+        "linear (large)",
+        &[&x, &w, &b],
+        || kernels::linear(x.as_tensor(), w.as_tensor(), b.as_tensor(), true).unwrap(),
+        || {
+            x.as_tensor()
+                .matmul(&w.as_tensor().t().unwrap())
+                .unwrap()
+                .broadcast_add(b.as_tensor())
+                .unwrap()
+                .relu()
+                .unwrap()
+        },
+        1e-5,
+        &mut r,
+    );
+}
+
+#[test]
+fn layer_norm() {
+    let mut r = Seeded::new(3, 0);
+    let x = random(&mut r, &[41, 24], -3.0, 5.0);
+    let w = random(&mut r, &[24], 0.5, 1.5);
+    let b = random(&mut r, &[24], -1.0, 1.0);
+    agree(
+        "layer_norm",
+        &[&x, &w, &b],
+        || kernels::layer_norm(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5).unwrap(),
+        || {
+            let x = x.as_tensor();
+            let mean = x.mean_keepdim(D::Minus1).unwrap();
+            let xc = x.broadcast_sub(&mean).unwrap();
+            let var = xc.sqr().unwrap().mean_keepdim(D::Minus1).unwrap();
+            xc.broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap())
+                .unwrap()
+                .broadcast_mul(w.as_tensor())
+                .unwrap()
+                .broadcast_add(b.as_tensor())
+                .unwrap()
+        },
+        1e-5,
+        &mut r,
+    );
+}
+
+#[test]
+fn dropout_is_the_hashed_mask_and_keeps_about_one_minus_p() {
+    let mut r = Seeded::new(4, 0);
+    let shape = [5, 7, 1001];
+    let n: usize = shape.iter().product();
+    let x = random(&mut r, &shape, -1.0, 1.0);
+    let m = Mask { seed: 99, p: 0.1 };
+    let mask = Tensor::from_vec(m.values(n), &shape, &Device::Cpu).unwrap();
+    agree(
+        "dropout",
+        &[&x],
+        || kernels::dropout(x.as_tensor(), m).unwrap(),
+        || (x.as_tensor() * &mask).unwrap(),
+        0.0,
+        &mut r,
+    );
+    let kept = m.values(n).iter().filter(|&&v| v > 0.0).count() as f64 / n as f64;
+    assert!((kept - 0.9).abs() < 0.01, "kept {kept}");
+    assert_ne!(m.values(64), Mask { seed: 100, p: 0.1 }.values(64));
+}
+
+/// Attention from primitives: per head softmax(q kᵀ/√dh) (⊙ mask) v.
+fn attention_composite(qkv: &Tensor, heads: usize, mask: Option<Mask>) -> Tensor {
+    let (n, l, h3) = qkv.dims3().unwrap();
+    let h = h3 / 3;
+    let dh = h / heads;
+    let split = |k: usize| {
+        qkv.narrow(2, k * h, h)
+            .unwrap()
+            .reshape((n, l, heads, dh))
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .contiguous()
+            .unwrap()
+    };
+    let (q, k, v) = (split(0), split(1), split(2));
+    let s = (q.matmul(&k.t().unwrap()).unwrap() * (1.0 / (dh as f64).sqrt())).unwrap();
+    let mut p = groundlab_worker::models::nn::softmax_last(&s).unwrap();
+    if let Some(m) = mask {
+        let vals = m.values(n * heads * l * l);
+        // The documented index order.
+        assert_eq!(
+            kernels::attention_mask_index(1, 2, 3, 4, heads, l),
+            ((heads + 2) * l + 3) * l + 4
+        );
+        p = (p * Tensor::from_vec(vals, (n, heads, l, l), &Device::Cpu).unwrap()).unwrap();
+    }
+    p.matmul(&v)
+        .unwrap()
+        .transpose(1, 2)
+        .unwrap()
+        .reshape((n, l, h))
+        .unwrap()
+}
+
+#[test]
+fn attention_with_and_without_dropout() {
+    let mut r = Seeded::new(5, 0);
+    for (n, l, h, heads) in [(3, 11, 16, 4), (2, 129, 32, 2), (5, 9, 8, 1)] {
+        let qkv = random(&mut r, &[n, l, 3 * h], -2.0, 2.0);
+        for mask in [None, Some(Mask { seed: 7, p: 0.1 })] {
+            agree(
+                &format!("attention {n}×{l}×{h}/{heads} mask={}", mask.is_some()),
+                &[&qkv],
+                || kernels::attention(qkv.as_tensor(), heads, mask).unwrap(),
+                || attention_composite(qkv.as_tensor(), heads, mask),
+                2e-5,
+                &mut r,
+            );
+        }
+    }
+}
+
+/// The recurrence from primitives, every step's output.
+fn lstm_composite(xi: &Tensor, whh: &Tensor) -> Tensor {
+    let (b, len, h4) = xi.dims3().unwrap();
+    let h = h4 / 4;
+    let sig = |t: &Tensor| groundlab_worker::models::nn::sigmoid(t).unwrap();
+    let mut hs = Tensor::zeros((b, h), xi.dtype(), xi.device()).unwrap();
+    let mut cs = hs.clone();
+    let mut outs = vec![];
+    for t in 0..len {
+        let g = (xi.narrow(1, t, 1).unwrap().squeeze(1).unwrap()
+            + hs.matmul(&whh.t().unwrap()).unwrap())
+        .unwrap();
+        let i = sig(&g.narrow(1, 0, h).unwrap());
+        let f = sig(&g.narrow(1, h, h).unwrap());
+        let gg = g.narrow(1, 2 * h, h).unwrap().tanh().unwrap();
+        let o = sig(&g.narrow(1, 3 * h, h).unwrap());
+        cs = ((f * &cs).unwrap() + (i * gg).unwrap()).unwrap();
+        hs = (o * cs.tanh().unwrap()).unwrap();
+        outs.push(hs.clone());
+    }
+    Tensor::stack(&outs, 1).unwrap()
+}
+
+#[test]
+fn lstm_recurrence() {
+    let mut r = Seeded::new(6, 0);
+    for (b, len, h) in [(3, 7, 5), (70, 12, 64), (1, 2, 3)] {
+        let xi = random(&mut r, &[b, len, 4 * h], -1.5, 1.5);
+        let whh = random(&mut r, &[4 * h, h], -0.5, 0.5);
+        agree(
+            &format!("lstm {b}×{len}×{h}"),
+            &[&xi, &whh],
+            || kernels::lstm_layer(xi.as_tensor(), whh.as_tensor()).unwrap(),
+            || lstm_composite(xi.as_tensor(), whh.as_tensor()),
+            2e-5,
+            &mut r,
+        );
+    }
+}
