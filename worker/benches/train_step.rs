@@ -9,10 +9,11 @@
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use candle_core::{Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use groundlab_shared::spec::{Arch, ModelConfig};
+use groundlab_worker::models::params::named;
 use groundlab_worker::models::{bce_loss, Mode, Model};
 use groundlab_worker::rng::{Seeded, Source};
+use groundlab_worker::train::adam::Adam;
 use std::time::Instant;
 
 fn arg(args: &[String], k: &str) -> Option<String> {
@@ -94,6 +95,9 @@ fn synthetic(
 fn main() -> anyhow::Result<()> {
     groundlab_worker::alloc::keep_freed_memory();
     let args: Vec<String> = std::env::args().collect();
+    if let Some(mnk) = arg(&args, "--gemm") {
+        return gemm_throughput(&mnk);
+    }
     let arch: Arch = arg(&args, "--arch")
         .unwrap_or("transformer_ut".into())
         .parse()
@@ -109,34 +113,38 @@ fn main() -> anyhow::Result<()> {
     let cfg = ModelConfig::new(arch, hidden, layers, heads);
     let model = Model::new(&cfg, 0, &dev)?;
     let (objs, body, descr, y) = synthetic(batch, cfg.vocab_size, &dev)?;
-    let mut opt = AdamW::new(
-        model.varmap.all_vars(),
-        ParamsAdamW {
-            lr: 1e-4,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )?;
+    // The optimizer training runs (PyTorch's Adam), as the twin uses `torch.optim.Adam`.
+    let mut opt = Adam::new(named(&model.varmap), 1e-4)?;
     let mut rng = Seeded::new(7, 0);
-    let mut step = || -> candle_core::Result<()> {
+    // Milliseconds in forward (with the loss), backward and the update, summed over steps.
+    let mut phases = [0f64; 3];
+    let mut step = |phases: &mut [f64; 3]| -> candle_core::Result<()> {
+        let t0 = Instant::now();
         if eval {
             let p = model.forward(&objs, &body, &descr, &mut Mode::Eval)?;
             let _ = p.sum_all()?.to_scalar::<f32>()?;
+            phases[0] += t0.elapsed().as_secs_f64() * 1e3;
         } else {
             let p = model.forward(&objs, &body, &descr, &mut Mode::Train(&mut rng))?;
             let loss = bce_loss(&p, &y)?;
-            opt.backward_step(&loss)?;
+            let t1 = Instant::now();
+            let grads = loss.backward()?;
+            let t2 = Instant::now();
+            opt.step(&grads)?;
+            phases[0] += (t1 - t0).as_secs_f64() * 1e3;
+            phases[1] += (t2 - t1).as_secs_f64() * 1e3;
+            phases[2] += t2.elapsed().as_secs_f64() * 1e3;
         }
         Ok(())
     };
     for _ in 0..warmup {
-        step()?;
+        step(&mut [0f64; 3])?;
     }
     let (c0, m0, w0) = (cpu_seconds(), machine_cpu_seconds(), Instant::now());
     let mut times = Vec::with_capacity(steps);
     for _ in 0..steps {
         let t = Instant::now();
-        step()?;
+        step(&mut phases)?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let wall = w0.elapsed().as_secs_f64();
@@ -152,6 +160,42 @@ fn main() -> anyhow::Result<()> {
             "samples_per_s": batch as f64 / median * 1e3, "cpu_seconds": cpu, "wall_seconds": wall,
             "cpu_per_wall": cpu / wall, "other_cpu_seconds": (machine - cpu).max(0.0),
             "threads": candle_core::utils::get_num_threads(), "params": model.parameter_count(),
+            "forward_ms": phases[0] / steps as f64, "backward_ms": phases[1] / steps as f64,
+            "update_ms": phases[2] / steps as f64,
+        })
+    );
+    Ok(())
+}
+
+/// `--gemm M,N,K`: GFLOP/s of candle's matmul (the GEMM the kernels call) on `[M,K]·[K,N]`,
+/// the yardstick for a training step's FLOP rate.
+fn gemm_throughput(mnk: &str) -> anyhow::Result<()> {
+    let d: Vec<usize> = mnk
+        .split(',')
+        .map(|x| x.parse())
+        .collect::<Result<_, _>>()?;
+    let [m, n, k] = d[..] else {
+        anyhow::bail!("--gemm wants M,N,K");
+    };
+    let dev = Device::Cpu;
+    let a = Tensor::ones((m, k), candle_core::DType::F32, &dev)?;
+    let b = Tensor::ones((k, n), candle_core::DType::F32, &dev)?;
+    let _ = a.matmul(&b)?;
+    let reps = ((4e10 / (2.0 * (m * n * k) as f64)) as usize).clamp(3, 1000);
+    let mut times = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let t = Instant::now();
+        let _ = a.matmul(&b)?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    times.sort_by(|a, b| a.total_cmp(b));
+    let med = times[reps / 2];
+    println!(
+        "{}",
+        serde_json::json!({
+            "impl": "groundlab-candle", "gemm": [m, n, k], "median_ms": med * 1e3,
+            "gflops": 2.0 * (m * n * k) as f64 / med / 1e9,
+            "threads": candle_core::utils::get_num_threads(),
         })
     );
     Ok(())

@@ -262,3 +262,17 @@ fn lstm_recurrence() {
         );
     }
 }
+
+#[test]
+fn the_vectorisable_exp_is_within_two_ulps_of_libm() {
+    let mut worst = 0f64;
+    let mut x = -87.0f32;
+    while x <= 88.0 {
+        let (a, b) = (kernels::exp(x) as f64, (x as f64).exp());
+        worst = worst.max(((a - b) / b).abs());
+        x += 0.001_3;
+    }
+    assert!(worst < 2.5e-7, "relative error {worst}");
+    assert!(kernels::exp(-1000.0) < 1e-37 && kernels::exp(-1000.0) >= 0.0);
+    assert_eq!(kernels::exp(0.0), 1.0);
+}

@@ -172,6 +172,103 @@ fn rows_per_task(width: usize) -> usize {
 }
 
 // ---------------------------------------------------------------------------------------
+// Vectorisable arithmetic
+//
+// The loops below are written so that LLVM can vectorise them (no libm calls, reductions
+// over independent lanes) and run under `simd`, which compiles them for AVX-512 or AVX2
+// when the CPU has it (pulp's run-time dispatch).
+
+/// Runs `f` with the best instruction set the CPU offers enabled for code inlined into it.
+#[inline(always)]
+fn simd<R>(f: impl FnOnce() -> R) -> R {
+    pulp::Arch::new().dispatch(f)
+}
+
+const LANES: usize = 16;
+
+/// `eˣ` to about one ulp (Cody–Waite reduction by ln 2, degree-7 Taylor polynomial on
+/// |r| ≤ ln2/2, scaling by 2ⁿ through the exponent bits); flushes below e⁻⁸⁷ to about 1e-38.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let x = x.clamp(-87.0, 88.0);
+    // Round to nearest through the 1.5·2²³ trick (vectorises, unlike `round`).
+    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0
+                        + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+#[inline(always)]
+fn lane_max(xs: &[f32]) -> f32 {
+    let mut m = [f32::NEG_INFINITY; LANES];
+    let chunks = xs.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for k in 0..LANES {
+            m[k] = if c[k] > m[k] { c[k] } else { m[k] };
+        }
+    }
+    let mut best = tail.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for v in m {
+        best = best.max(v);
+    }
+    best
+}
+
+#[inline(always)]
+fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut s = [0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..LANES {
+            s[k] += x[k] * y[k];
+        }
+    }
+    s.iter().sum::<f32>() + tail
+}
+
+#[inline(always)]
+fn lane_sum(a: &[f32]) -> f32 {
+    let mut s = [0f32; LANES];
+    let c = a.chunks_exact(LANES);
+    let tail: f32 = c.remainder().iter().sum();
+    for x in c {
+        for k in 0..LANES {
+            s[k] += x[k];
+        }
+    }
+    s.iter().sum::<f32>() + tail
+}
+
+/// Softmax of each `len`-wide row of `s`, in place.
+#[inline(always)]
+fn softmax_rows(s: &mut [f32], len: usize) {
+    for row in s.chunks_mut(len) {
+        let max = lane_max(row);
+        for v in row.iter_mut() {
+            *v = exp(*v - max);
+        }
+        let inv = 1.0 / lane_sum(row);
+        for v in row.iter_mut() {
+            *v *= inv;
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------
 // Dropout masks
 
 /// The keep-or-drop decision of element `i` under dropout seed `seed` (splitmix64 finaliser).
@@ -580,24 +677,17 @@ impl Attention {
             scale,
             gemm::Parallelism::None,
         );
-        for row in sc.s.chunks_mut(len) {
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0f32;
-            for v in row.iter_mut() {
-                *v = (*v - max).exp();
-                sum += *v;
-            }
-            let inv = 1.0 / sum;
-            row.iter_mut().for_each(|v| *v *= inv);
-        }
+        simd(|| softmax_rows(&mut sc.s, len));
         match self.mask {
             None => false,
             Some(m) => {
                 let (thr, scale) = (m.threshold(), m.scale());
                 let base = ((b * self.heads + hd) * len * len) as u64;
-                for (i, (p, &y)) in sc.p.iter_mut().zip(&sc.s).enumerate() {
-                    *p = y * m.at(base + i as u64, thr, scale);
-                }
+                simd(|| {
+                    for (i, (p, &y)) in sc.p.iter_mut().zip(&sc.s).enumerate() {
+                        *p = y * m.at(base + i as u64, thr, scale);
+                    }
+                });
                 true
             }
         }
@@ -732,17 +822,21 @@ impl CustomOp1 for Attention {
                                 if let Some(m) = self.mask {
                                     let (thr, ms) = (m.threshold(), m.scale());
                                     let base = ((b * heads + hd) * len * len) as u64;
-                                    for (i, x) in dp.iter_mut().enumerate() {
-                                        *x *= m.at(base + i as u64, thr, ms);
-                                    }
+                                    simd(|| {
+                                        for (i, x) in dp.iter_mut().enumerate() {
+                                            *x *= m.at(base + i as u64, thr, ms);
+                                        }
+                                    });
                                 }
                                 // ds = y ⊙ (dy − Σ dy ⊙ y), row by row
-                                for (dr, yr) in dp.chunks_mut(len).zip(sc.s.chunks(len)) {
-                                    let dot: f32 = dr.iter().zip(yr).map(|(a, b)| a * b).sum();
-                                    for (x, &y) in dr.iter_mut().zip(yr) {
-                                        *x = y * (*x - dot);
+                                simd(|| {
+                                    for (dr, yr) in dp.chunks_mut(len).zip(sc.s.chunks(len)) {
+                                        let dot = lane_dot(dr, yr);
+                                        for (x, &y) in dr.iter_mut().zip(yr) {
+                                            *x = y * (*x - dot);
+                                        }
                                     }
-                                }
+                                });
                                 // dq = ds k · scale, dk = dsᵀ q · scale
                                 gemm(db, q, false, dp, sq, qb, k, scale, gemm::Parallelism::None);
                                 gemm(
