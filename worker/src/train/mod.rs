@@ -242,7 +242,7 @@ pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<Run
             st.sampler_rng = sampler.rng().state();
             st.dropout_rng = dropout_rng.state();
             let mw = tensors_bytes(&model.state_dict()?)?;
-            let mo = tensors_bytes(&opt.state_tensors())?;
+            let mo = tensors_bytes(&opt.state_tensors()?)?;
             checkpoint::save(out, st.clone(), mw, mo)?;
         }
     }
