@@ -276,3 +276,81 @@ fn the_vectorisable_exp_is_within_two_ulps_of_libm() {
     assert!(kernels::exp(-1000.0) < 1e-37 && kernels::exp(-1000.0) >= 0.0);
     assert_eq!(kernels::exp(0.0), 1.0);
 }
+
+/// The fused encoder layer against the same layer from the separate kernels and candle
+/// ops (residuals, masks), in train mode and without dropout.
+#[test]
+fn encoder_layer_equals_its_parts() {
+    let mut r = Seeded::new(8, 0);
+    let (n, l, h, heads) = (3, 13, 16, 4);
+    let x = random(&mut r, &[n, l, h], -2.0, 2.0);
+    let w = |r: &mut Seeded, s: &[usize]| random(r, s, -0.4, 0.4);
+    let ps: Vec<Var> = vec![
+        w(&mut r, &[3 * h, h]),
+        w(&mut r, &[3 * h]),
+        w(&mut r, &[h, h]),
+        w(&mut r, &[h]),
+        w(&mut r, &[h, h]),
+        w(&mut r, &[h]),
+        w(&mut r, &[h, h]),
+        w(&mut r, &[h]),
+        random(&mut r, &[h], 0.5, 1.5),
+        w(&mut r, &[h]),
+        random(&mut r, &[h], 0.5, 1.5),
+        w(&mut r, &[h]),
+    ];
+    let t = |k: usize| ps[k].as_tensor();
+    let params = kernels::EncoderParams {
+        in_proj_weight: t(0),
+        in_proj_bias: t(1),
+        out_proj_weight: t(2),
+        out_proj_bias: t(3),
+        linear1_weight: t(4),
+        linear1_bias: t(5),
+        linear2_weight: t(6),
+        linear2_bias: t(7),
+        norm1_weight: t(8),
+        norm1_bias: t(9),
+        norm2_weight: t(10),
+        norm2_bias: t(11),
+    };
+    let lin = |x: &Tensor, k: usize, relu: bool| {
+        let y = kernels::linear(
+            &x.reshape((n * l, x.dim(2).unwrap())).unwrap(),
+            t(k),
+            t(k + 1),
+            relu,
+        )
+        .unwrap();
+        y.reshape((n, l, t(k).dim(0).unwrap())).unwrap()
+    };
+    let drop = |x: Tensor, m: Option<Mask>| match m {
+        Some(m) => kernels::dropout(&x, m).unwrap(),
+        None => x,
+    };
+    let mut inputs: Vec<&Var> = vec![&x];
+    inputs.extend(ps.iter());
+    for masks in [
+        None,
+        Some([11, 12, 13, 14].map(|seed| Mask { seed, p: 0.2 })),
+    ] {
+        let m = |k: usize| masks.map(|ms| ms[k]);
+        agree(
+            &format!("encoder layer masks={}", masks.is_some()),
+            &inputs,
+            || kernels::encoder_layer(x.as_tensor(), &params, heads, masks).unwrap(),
+            || {
+                let qkv = lin(x.as_tensor(), 0, false);
+                let o = kernels::attention(&qkv, heads, m(0)).unwrap();
+                let a = drop(lin(&o, 2, false), m(1));
+                let x1 =
+                    kernels::layer_norm(&(x.as_tensor() + a).unwrap(), t(8), t(9), 1e-5).unwrap();
+                let f = drop(lin(&x1, 4, true), m(2));
+                let f2 = drop(lin(&f, 6, false), m(3));
+                kernels::layer_norm(&(x1 + f2).unwrap(), t(10), t(11), 1e-5).unwrap()
+            },
+            2e-5,
+            &mut r,
+        );
+    }
+}

@@ -298,11 +298,55 @@ impl EncoderLayer {
     }
 
     fn forward(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        if kernels::applies(xs) {
+            return self.fused(xs, mode);
+        }
         let a = dropout(&self.attn.forward(xs, mode)?, self.dropout, mode)?;
         let x = self.norm1.forward(&(xs + a)?)?;
         let f = dropout(&self.linear1.forward_relu(&x)?, self.dropout, mode)?;
         let f = dropout(&self.linear2.forward(&f)?, self.dropout, mode)?;
         self.norm2.forward(&(x + f)?)
+    }
+}
+
+impl EncoderLayer {
+    /// The whole layer as one CPU op. The dropout seeds are drawn in the order the
+    /// composite form above draws them (attention, after attention, inside and after the
+    /// feed-forward), so both give the same masks.
+    fn fused(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let masks = match mode {
+            // One rate for all four (`EncoderLayer::new` gives the attention the layer's).
+            Mode::Train(rng) if self.dropout > 0.0 => Some([(); 4].map(|_| kernels::Mask {
+                seed: rng.next_u64(),
+                p: self.dropout,
+            })),
+            _ => None,
+        };
+        let bias = |l: &Linear| -> Result<Tensor> {
+            l.bias
+                .clone()
+                .ok_or_else(|| candle_core::Error::Msg("encoder linears have biases".into()))
+        };
+        let (ob, b1, b2) = (
+            bias(&self.attn.out_proj)?,
+            bias(&self.linear1)?,
+            bias(&self.linear2)?,
+        );
+        let p = kernels::EncoderParams {
+            in_proj_weight: &self.attn.in_proj_weight,
+            in_proj_bias: &self.attn.in_proj_bias,
+            out_proj_weight: &self.attn.out_proj.weight,
+            out_proj_bias: &ob,
+            linear1_weight: &self.linear1.weight,
+            linear1_bias: &b1,
+            linear2_weight: &self.linear2.weight,
+            linear2_bias: &b2,
+            norm1_weight: &self.norm1.weight,
+            norm1_bias: &self.norm1.bias,
+            norm2_weight: &self.norm2.weight,
+            norm2_bias: &self.norm2.bias,
+        };
+        kernels::encoder_layer(xs, &p, self.attn.heads, masks)
     }
 }
 

@@ -1,0 +1,180 @@
+//! The linear layer `act(x Wᵀ + b)`: bias written before the GEMM accumulates onto it,
+//! ReLU applied in place; backward by two GEMMs and a column sum.
+
+use super::*;
+
+/// `y [m, n] = act(x [m, k] · W [n, k]ᵀ + b [n])`.
+pub(super) fn forward(
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    (m, k, n): (usize, usize, usize),
+    relu: bool,
+) -> Vec<f32> {
+    let mut y = vec![0f32; m * n];
+    y.par_chunks_mut(rows_per_task(n) * n).for_each(|block| {
+        for row in block.chunks_mut(n) {
+            row.copy_from_slice(b);
+        }
+    });
+    gemm(
+        &mut y,
+        View::dense(0, m, n, n),
+        true,
+        x,
+        View::dense(0, m, k, k),
+        w,
+        View::dense(0, n, k, k).t(),
+        1.0,
+        threads_for(m, n, k),
+    );
+    if relu {
+        y.par_chunks_mut(16384)
+            .for_each(|c| simd(|| c.iter_mut().for_each(|v| *v = v.max(0.0))));
+    }
+    y
+}
+
+/// Zeroes `g` where the ReLU's output `y` is not positive.
+pub(super) fn relu_backward(g: &mut [f32], y: &[f32]) {
+    g.par_chunks_mut(16384)
+        .zip(y.par_chunks(16384))
+        .for_each(|(g, y)| {
+            simd(|| {
+                for (g, &y) in g.iter_mut().zip(y) {
+                    if y <= 0.0 {
+                        *g = 0.0;
+                    }
+                }
+            })
+        });
+}
+
+/// From `g = dL/dy` (already through the activation): `dx` written to (or, with
+/// `accumulate`, added to) `dx`, and `(dW, db)` returned.
+pub(super) fn backward(
+    g: &[f32],
+    x: &[f32],
+    w: &[f32],
+    (m, k, n): (usize, usize, usize),
+    dx: Option<(&mut [f32], bool)>,
+) -> (Vec<f32>, Vec<f32>) {
+    if let Some((dx, accumulate)) = dx {
+        gemm(
+            dx,
+            View::dense(0, m, k, k),
+            accumulate,
+            g,
+            View::dense(0, m, n, n),
+            w,
+            View::dense(0, n, k, k),
+            1.0,
+            threads_for(m, k, n),
+        );
+    }
+    let mut dw = vec![0f32; n * k];
+    gemm(
+        &mut dw,
+        View::dense(0, n, k, k),
+        false,
+        g,
+        View::dense(0, m, n, n).t(),
+        x,
+        View::dense(0, m, k, k),
+        1.0,
+        threads_for(n, k, m),
+    );
+    (dw, column_sums(g, n))
+}
+
+/// Sums of the columns of a row-major matrix `width` wide, in parallel over row blocks.
+pub(super) fn column_sums(g: &[f32], width: usize) -> Vec<f32> {
+    let rows = rows_per_task(width);
+    g.par_chunks(rows * width)
+        .map(|block| {
+            let mut s = vec![0f32; width];
+            simd(|| {
+                for row in block.chunks(width) {
+                    s.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
+                }
+            });
+            s
+        })
+        .reduce(
+            || vec![0f32; width],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+                a
+            },
+        )
+}
+
+struct Linear {
+    relu: bool,
+}
+
+impl CustomOp3 for Linear {
+    fn name(&self) -> &'static str {
+        "groundlab-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w, b) = (
+            cpu_f32(xs, xl, self.name())?,
+            cpu_f32(ws, wl, self.name())?,
+            cpu_f32(bs, bl, self.name())?,
+        );
+        let (m, k) = xl.shape().dims2()?;
+        let (n, k2) = wl.shape().dims2()?;
+        if k != k2 || b.len() != n {
+            candle_core::bail!(
+                "{}: shapes {:?} {:?} {:?}",
+                self.name(),
+                xl.dims(),
+                wl.dims(),
+                bl.dims()
+            );
+        }
+        let y = forward(x, w, b, (m, k, n), self.relu);
+        Ok((CpuStorage::F32(y), Shape::from((m, n))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (m, k) = x.dims2()?;
+        let n = w.dim(0)?;
+        let mut g = with_data(g, |g| g.to_vec())?;
+        if self.relu {
+            with_data(res, |y| relu_backward(&mut g, y))?;
+        }
+        let mut dx = vec![0f32; m * k];
+        let (dw, db) = with_data(w, |w| {
+            with_data(x, |x| backward(&g, x, w, (m, k, n), Some((&mut dx, false))))
+        })??;
+        Ok((
+            Some(Tensor::from_vec(dx, (m, k), x.device())?),
+            Some(Tensor::from_vec(dw, (n, k), x.device())?),
+            Some(Tensor::from_vec(db, n, x.device())?),
+        ))
+    }
+}
+
+/// `act(x Wᵀ + b)` for `x` `[m, k]`, `W` `[n, k]`, `b` `[n]`, ReLU when `relu`.
+pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, relu: bool) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, Linear { relu })
+}

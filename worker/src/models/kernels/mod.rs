@@ -1,0 +1,380 @@
+//! Fused CPU kernels with hand-written backward passes: the linear layer (bias and ReLU in
+//! the GEMM's epilogue), LayerNorm, dropout, the attention core and the LSTM recurrence.
+//!
+//! Why: candle runs every elementwise op, broadcast and reduction as its own single-threaded
+//! pass with a fresh output tensor, and its backward adds up the gradients of a tensor used
+//! twice in yet more passes. A Transformer step was two thirds such passes and one third GEMM.
+//! Each op here reads its inputs once, works on row blocks in parallel (rayon, the pool candle
+//! uses), calls the GEMM of the `gemm` crate (the one candle uses) on strided views instead
+//! of copying heads or time steps out, and keeps for backward no more than its inputs. The
+//! composite forms stay in `nn.rs` and `lstm.rs` for other devices; `tests/kernels.rs`
+//! checks every op against them, output and gradients.
+//!
+//! Dropout masks come from a counter-based hash of (seed, element index) so that backward
+//! regenerates them instead of storing them, and so that any chunking gives the same mask.
+#![allow(unsafe_code)]
+
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor,
+};
+use rayon::prelude::*;
+
+// ---------------------------------------------------------------------------------------
+// GEMM
+
+/// A row-major-or-strided matrix view: `rows × cols`, element `(r, c)` at `off + r·rs + c·cs`.
+#[derive(Clone, Copy)]
+pub(super) struct View {
+    pub off: usize,
+    pub rows: usize,
+    pub cols: usize,
+    pub rs: usize,
+    pub cs: usize,
+}
+
+impl View {
+    pub fn dense(off: usize, rows: usize, cols: usize, rs: usize) -> View {
+        View {
+            off,
+            rows,
+            cols,
+            rs,
+            cs: 1,
+        }
+    }
+    pub fn t(self) -> View {
+        View {
+            off: self.off,
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+        }
+    }
+    /// One past the last element the view touches (0 for an empty view).
+    fn end(&self) -> usize {
+        if self.rows == 0 || self.cols == 0 {
+            return self.off;
+        }
+        self.off + (self.rows - 1) * self.rs + (self.cols - 1) * self.cs + 1
+    }
+}
+
+/// Threads for one GEMM: the pool's size for large products, one for small ones (and always
+/// one inside an already parallel loop).
+pub(super) fn threads_for(m: usize, n: usize, k: usize) -> gemm::Parallelism {
+    let t = candle_core::utils::get_num_threads();
+    if t > 1 && m * n * k >= 1 << 21 {
+        gemm::Parallelism::Rayon(t)
+    } else {
+        gemm::Parallelism::None
+    }
+}
+
+/// `c = [c +] beta · a · b`, bounds-checked against the slices so that the unsafe call
+/// below only ever touches memory inside them.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn gemm(
+    c: &mut [f32],
+    cv: View,
+    accumulate: bool,
+    a: &[f32],
+    av: View,
+    b: &[f32],
+    bv: View,
+    beta: f32,
+    par: gemm::Parallelism,
+) {
+    assert!(
+        av.rows == cv.rows && bv.cols == cv.cols && av.cols == bv.rows,
+        "gemm shapes"
+    );
+    assert!(
+        cv.end() <= c.len() && av.end() <= a.len() && bv.end() <= b.len(),
+        "gemm bounds"
+    );
+    if cv.rows == 0 || cv.cols == 0 {
+        return;
+    }
+    if av.cols == 0 {
+        if !accumulate {
+            for r in 0..cv.rows {
+                for k in 0..cv.cols {
+                    c[cv.off + r * cv.rs + k * cv.cs] = 0.0;
+                }
+            }
+        }
+        return;
+    }
+    // SAFETY: every index the GEMM forms is `off + r·rs + k·cs` with r, k inside the view's
+    // shape, and `end()` (checked above) bounds the largest of them by each slice's length;
+    // `c` is borrowed mutably, so it aliases neither `a` nor `b`.
+    unsafe {
+        gemm::gemm(
+            cv.rows,
+            cv.cols,
+            av.cols,
+            c.as_mut_ptr().add(cv.off),
+            cv.cs as isize,
+            cv.rs as isize,
+            accumulate,
+            a.as_ptr().add(av.off),
+            av.cs as isize,
+            av.rs as isize,
+            b.as_ptr().add(bv.off),
+            bv.cs as isize,
+            bv.rs as isize,
+            1.0,
+            beta,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Access to tensor data
+
+pub(super) fn cpu_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(data) = storage else {
+        candle_core::bail!("{op}: f32 only");
+    };
+    let (start, end) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg(format!("{op}: contiguous input only")))?;
+    Ok(&data[start..end])
+}
+
+/// Runs `f` on the contiguous f32 data of a CPU tensor.
+pub(super) fn with_data<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    let t = t.contiguous()?;
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(cpu) = &*storage else {
+        candle_core::bail!("fused kernels run on the CPU only");
+    };
+    Ok(f(cpu_f32(cpu, layout, "kernel")?))
+}
+
+pub(super) fn tensor(v: Vec<f32>, like: &Tensor) -> Result<Tensor> {
+    Tensor::from_vec(v, like.shape(), like.device())
+}
+
+/// Whether the fused kernels apply: f32 on the CPU.
+pub fn applies(t: &Tensor) -> bool {
+    t.device().is_cpu() && t.dtype() == candle_core::DType::F32
+}
+
+/// Rows handed to one rayon task by the row-wise kernels.
+pub(super) fn rows_per_task(width: usize) -> usize {
+    (16384 / width.max(1)).max(1)
+}
+
+// ---------------------------------------------------------------------------------------
+// Vectorisable arithmetic
+//
+// The loops below are written so that LLVM can vectorise them (no libm calls, reductions
+// over independent lanes) and run under `simd`, which compiles them for AVX-512 or AVX2
+// when the CPU has it (pulp's run-time dispatch).
+
+/// Runs `f` with the best instruction set the CPU offers enabled for code inlined into it.
+#[inline(always)]
+pub(super) fn simd<R>(f: impl FnOnce() -> R) -> R {
+    pulp::Arch::new().dispatch(f)
+}
+
+pub(super) const LANES: usize = 16;
+
+/// `eˣ` to about one ulp (Cody–Waite reduction by ln 2, degree-7 Taylor polynomial on
+/// |r| ≤ ln2/2, scaling by 2ⁿ through the exponent bits); flushes below e⁻⁸⁷ to about 1e-38.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let x = x.clamp(-87.0, 88.0);
+    // Round to nearest through the 1.5·2²³ trick (vectorises, unlike `round`).
+    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0
+                        + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+#[inline(always)]
+pub(super) fn lane_max(xs: &[f32]) -> f32 {
+    let mut m = [f32::NEG_INFINITY; LANES];
+    let chunks = xs.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for k in 0..LANES {
+            m[k] = if c[k] > m[k] { c[k] } else { m[k] };
+        }
+    }
+    let mut best = tail.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for v in m {
+        best = best.max(v);
+    }
+    best
+}
+
+#[inline(always)]
+pub(super) fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut s = [0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..LANES {
+            s[k] += x[k] * y[k];
+        }
+    }
+    s.iter().sum::<f32>() + tail
+}
+
+#[inline(always)]
+pub(super) fn lane_sum(a: &[f32]) -> f32 {
+    let mut s = [0f32; LANES];
+    let c = a.chunks_exact(LANES);
+    let tail: f32 = c.remainder().iter().sum();
+    for x in c {
+        for k in 0..LANES {
+            s[k] += x[k];
+        }
+    }
+    s.iter().sum::<f32>() + tail
+}
+
+/// Softmax of each `len`-wide row of `s`, in place.
+#[inline(always)]
+pub(super) fn softmax_rows(s: &mut [f32], len: usize) {
+    for row in s.chunks_mut(len) {
+        let max = lane_max(row);
+        for v in row.iter_mut() {
+            *v = exp(*v - max);
+        }
+        let inv = 1.0 / lane_sum(row);
+        for v in row.iter_mut() {
+            *v *= inv;
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Dropout masks
+
+/// The keep-or-drop decision of element `i` under dropout seed `seed` (splitmix64 finaliser).
+#[inline]
+pub fn keep(seed: u64, i: u64, threshold: u32) -> bool {
+    let mut z = seed ^ i.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    ((z ^ (z >> 31)) >> 32) as u32 <= threshold
+}
+
+/// A dropout draw: the seed and the drop probability.
+#[derive(Clone, Copy, Debug)]
+pub struct Mask {
+    pub seed: u64,
+    pub p: f64,
+}
+
+impl Mask {
+    pub(super) fn threshold(&self) -> u32 {
+        (((1.0 - self.p) * 4294967296.0) as u64)
+            .saturating_sub(1)
+            .min(u32::MAX as u64) as u32
+    }
+    pub(super) fn scale(&self) -> f32 {
+        (1.0 / (1.0 - self.p)) as f32
+    }
+    /// The scaled mask value of element `i` (0 or 1/(1−p)).
+    #[inline]
+    pub(super) fn at(&self, i: u64, thr: u32, scale: f32) -> f32 {
+        if keep(self.seed, i, thr) {
+            scale
+        } else {
+            0.0
+        }
+    }
+    /// The scaled mask over `n` elements, for tests.
+    pub fn values(&self, n: usize) -> Vec<f32> {
+        let (thr, s) = (self.threshold(), self.scale());
+        (0..n as u64).map(|i| self.at(i, thr, s)).collect()
+    }
+}
+
+struct Dropout(Mask);
+
+impl CustomOp1 for Dropout {
+    fn name(&self) -> &'static str {
+        "groundlab-dropout"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_f32(s, l, self.name())?;
+        Ok((CpuStorage::F32(apply_mask(x, self.0)), l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let d = with_data(g, |g| apply_mask(g, self.0))?;
+        Ok(Some(tensor(d, g)?))
+    }
+}
+
+pub(super) fn apply_mask(x: &[f32], m: Mask) -> Vec<f32> {
+    const CHUNK: usize = 16384;
+    let (thr, scale) = (m.threshold(), m.scale());
+    let mut out = vec![0f32; x.len()];
+    out.par_chunks_mut(CHUNK)
+        .zip(x.par_chunks(CHUNK))
+        .enumerate()
+        .for_each(|(c, (o, x))| {
+            let base = (c * CHUNK) as u64;
+            for (k, (o, &x)) in o.iter_mut().zip(x).enumerate() {
+                *o = x * m.at(base + k as u64, thr, scale);
+            }
+        });
+    out
+}
+
+/// Inverted dropout with the hashed mask of `m`.
+pub fn dropout(x: &Tensor, m: Mask) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Dropout(m))
+}
+
+pub(super) fn cpu_f32_mut<'a>(
+    storage: &'a mut CpuStorage,
+    layout: &Layout,
+    op: &str,
+) -> Result<&'a mut [f32]> {
+    let CpuStorage::F32(data) = storage else {
+        candle_core::bail!("{op}: f32 only");
+    };
+    let (start, end) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg(format!("{op}: contiguous tensors only")))?;
+    Ok(&mut data[start..end])
+}
+
+mod adam;
+mod attention;
+mod encoder;
+mod linear;
+mod lstm;
+mod norm;
+
+pub use adam::adam_update;
+pub use attention::{attention, attention_mask_index};
+pub use encoder::{encoder_layer, EncoderParams, LayerMasks};
+pub use linear::linear;
+pub use lstm::lstm_layer;
+pub use norm::layer_norm;

@@ -1,0 +1,159 @@
+//! LayerNorm over the last axis (biased variance, eps inside the square root, as PyTorch).
+
+use super::*;
+
+/// Mean and 1/σ of one row (two passes).
+#[inline(always)]
+fn moments(row: &[f32], eps: f32) -> (f32, f32) {
+    let n = row.len() as f32;
+    let mean = lane_sum(row) / n;
+    let mut s = [0f32; LANES];
+    let c = row.chunks_exact(LANES);
+    let tail: f32 = c.remainder().iter().map(|v| (v - mean) * (v - mean)).sum();
+    for x in c {
+        for k in 0..LANES {
+            s[k] += (x[k] - mean) * (x[k] - mean);
+        }
+    }
+    let var = (s.iter().sum::<f32>() + tail) / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+/// `y = (x − mean) / σ · w + b`, row by row (`h = w.len()` wide).
+pub(super) fn forward(x: &[f32], w: &[f32], b: &[f32], eps: f32) -> Vec<f32> {
+    let h = w.len();
+    let rows = rows_per_task(h);
+    let mut y = vec![0f32; x.len()];
+    y.par_chunks_mut(rows * h)
+        .zip(x.par_chunks(rows * h))
+        .for_each(|(y, x)| {
+            simd(|| {
+                for (yr, xr) in y.chunks_mut(h).zip(x.chunks(h)) {
+                    let (mean, rstd) = moments(xr, eps);
+                    for j in 0..h {
+                        yr[j] = (xr[j] - mean) * rstd * w[j] + b[j];
+                    }
+                }
+            })
+        });
+    y
+}
+
+/// `(dx, dw, db)` from the input `x` and `g = dL/dy`; `dx` is written to (or, with
+/// `accumulate`, added to) `dx`.
+pub(super) fn backward(
+    x: &[f32],
+    g: &[f32],
+    w: &[f32],
+    eps: f32,
+    dx: &mut [f32],
+    accumulate: bool,
+) -> (Vec<f32>, Vec<f32>) {
+    let h = w.len();
+    let rows = rows_per_task(h);
+    dx.par_chunks_mut(rows * h)
+        .zip(x.par_chunks(rows * h).zip(g.par_chunks(rows * h)))
+        .map(|(dx, (x, g))| {
+            let (mut dw, mut db) = (vec![0f32; h], vec![0f32; h]);
+            let mut xhat = vec![0f32; h];
+            simd(|| {
+                for ((dxr, xr), gr) in dx.chunks_mut(h).zip(x.chunks(h)).zip(g.chunks(h)) {
+                    let (mean, rstd) = moments(xr, eps);
+                    let (mut s1, mut s2) = ([0f32; LANES], [0f32; LANES]);
+                    for j in 0..h {
+                        xhat[j] = (xr[j] - mean) * rstd;
+                        let d = gr[j] * w[j];
+                        s1[j % LANES] += d;
+                        s2[j % LANES] += d * xhat[j];
+                        dw[j] += gr[j] * xhat[j];
+                        db[j] += gr[j];
+                    }
+                    let m1 = s1.iter().sum::<f32>() / h as f32;
+                    let m2 = s2.iter().sum::<f32>() / h as f32;
+                    for j in 0..h {
+                        let d = rstd * (gr[j] * w[j] - m1 - xhat[j] * m2);
+                        dxr[j] = if accumulate { dxr[j] + d } else { d };
+                    }
+                }
+            });
+            (dw, db)
+        })
+        .reduce(
+            || (vec![0f32; h], vec![0f32; h]),
+            |(mut a, mut b), (c, d)| {
+                a.iter_mut().zip(&c).for_each(|(a, c)| *a += c);
+                b.iter_mut().zip(&d).for_each(|(b, d)| *b += d);
+                (a, b)
+            },
+        )
+}
+
+struct LayerNorm {
+    eps: f32,
+}
+
+impl CustomOp3 for LayerNorm {
+    fn name(&self) -> &'static str {
+        "groundlab-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w, b) = (
+            cpu_f32(xs, xl, self.name())?,
+            cpu_f32(ws, wl, self.name())?,
+            cpu_f32(bs, bl, self.name())?,
+        );
+        if x.len() % w.len().max(1) != 0 || b.len() != w.len() {
+            candle_core::bail!(
+                "{}: shapes {:?} {:?} {:?}",
+                self.name(),
+                xl.dims(),
+                wl.dims(),
+                bl.dims()
+            );
+        }
+        Ok((
+            CpuStorage::F32(forward(x, w, b, self.eps)),
+            xl.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let h = w.elem_count();
+        let mut dx = vec![0f32; x.elem_count()];
+        let (dw, db) = with_data(w, |w| {
+            with_data(x, |x| {
+                with_data(g, |g| backward(x, g, w, self.eps, &mut dx, false))
+            })
+        })???;
+        Ok((
+            Some(tensor(dx, x)?),
+            Some(tensor(dw, w)?),
+            Some(Tensor::from_vec(db, h, w.device())?),
+        ))
+    }
+}
+
+/// LayerNorm over the last axis with weight and bias.
+pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(
+        &w.contiguous()?,
+        &b.contiguous()?,
+        LayerNorm { eps: eps as f32 },
+    )
+}
