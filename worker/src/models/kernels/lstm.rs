@@ -1,18 +1,63 @@
 //! The LSTM recurrence and its backward through time.
+//!
+//! The state is kept feature-major (`[h][B]`, gates `[h][4][B]`): each step's GEMM then
+//! produces a tall `4h × B` block rather than a wide `B × 4h` one, which the GEMM runs
+//! about twice as fast at small batch sizes, and the four gates of one unit sit together,
+//! so row blocks of units can be updated in parallel. The rows of `W_hh` are permuted to
+//! that gate order once per call.
 
 use super::*;
+use std::sync::Mutex;
 
 /// One LSTM layer's recurrence: `xi [B, len, 4h]` (the input projections with both biases,
 /// gates i, f, g, o) and `W_hh [4h, h]` → every step's output `[B, len, h]`, from a zero
 /// state. The gate activations and cell states of the forward pass are kept for backward
 /// (in the op, which the graph owns and drops with itself).
 struct LstmRecurrence {
-    saved: std::sync::Mutex<Option<(Vec<f32>, Vec<f32>)>>,
+    saved: Mutex<Option<Saved>>,
 }
 
-#[inline]
+struct Saved {
+    /// `[len][h][4][B]`: i, f, g, o after their activations.
+    gates: Vec<f32>,
+    /// `[len][h][B]`: cell states.
+    cs: Vec<f32>,
+    /// `W_hh` with rows in unit-major gate order (`[h][4]` × h).
+    wp: Vec<f32>,
+}
+
+#[inline(always)]
 fn sigm(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    1.0 / (1.0 + exp(-x))
+}
+
+#[inline(always)]
+fn tanh(x: f32) -> f32 {
+    // 2σ(2x) − 1, through the vectorisable exp (|error| ~1e-7, as `f32::tanh`).
+    let e = exp(-2.0 * x.abs());
+    let t = (1.0 - e) / (1.0 + e);
+    if x < 0.0 {
+        -t
+    } else {
+        t
+    }
+}
+
+/// Units handed to one rayon task.
+fn units_per_task(bsz: usize) -> usize {
+    (4096 / (4 * bsz).max(1)).max(1)
+}
+
+/// `W_hh` rows reordered from gate-major (`q·h + j`) to unit-major (`j·4 + q`).
+fn permute_rows(whh: &[f32], h: usize) -> Vec<f32> {
+    let mut wp = vec![0f32; 4 * h * h];
+    for j in 0..h {
+        for q in 0..4 {
+            wp[(j * 4 + q) * h..(j * 4 + q + 1) * h]
+                .copy_from_slice(&whh[(q * h + j) * h..(q * h + j + 1) * h]);
+        }
+    }
+    wp
 }
 
 impl CustomOp2 for LstmRecurrence {
@@ -30,73 +75,92 @@ impl CustomOp2 for LstmRecurrence {
         let (xi, whh) = (cpu_f32(xs, xl, self.name())?, cpu_f32(ws, wl, self.name())?);
         let (bsz, len, h4) = xl.shape().dims3()?;
         let h = h4 / 4;
-        if wl.shape().dims2()? != (h4, h) {
+        if h4 % 4 != 0 || wl.shape().dims2()? != (h4, h) {
             candle_core::bail!("{}: W_hh {:?} for gates {h4}", self.name(), wl.dims());
         }
+        let wp = permute_rows(whh, h);
+        let step = h4 * bsz;
+        let mut gates = vec![0f32; len * step];
+        let mut cs = vec![0f32; len * h * bsz];
+        let mut ht = vec![0f32; h * bsz];
         let mut hs = vec![0f32; bsz * len * h];
-        let mut gates = vec![0f32; len * bsz * h4];
-        let mut cs = vec![0f32; len * bsz * h];
-        let mut hprev = vec![0f32; bsz * h];
-        let rows = rows_per_task(h4);
+        let units = units_per_task(bsz);
+        let zeros = vec![0f32; bsz];
         for t in 0..len {
-            let gt = &mut gates[t * bsz * h4..(t + 1) * bsz * h4];
-            for b in 0..bsz {
-                gt[b * h4..(b + 1) * h4]
-                    .copy_from_slice(&xi[(b * len + t) * h4..(b * len + t + 1) * h4]);
-            }
-            if t > 0 {
-                gemm(
-                    gt,
-                    View::dense(0, bsz, h4, h4),
-                    true,
-                    &hprev,
-                    View::dense(0, bsz, h, h),
-                    whh,
-                    View::dense(0, h4, h, h).t(),
-                    1.0,
-                    threads_for(bsz, h4, h),
-                );
-            }
-            let (cprev_all, cnow_all) = cs.split_at_mut(t * bsz * h);
-            let cprev = if t > 0 {
-                Some(&cprev_all[(t - 1) * bsz * h..])
-            } else {
-                None
-            };
-            let cnow = &mut cnow_all[..bsz * h];
-            gt.par_chunks_mut(rows * h4)
-                .zip(
-                    cnow.par_chunks_mut(rows * h)
-                        .zip(hprev.par_chunks_mut(rows * h)),
-                )
+            let gt = &mut gates[t * step..(t + 1) * step];
+            // The input projections of step t, transposed into [h][4][B].
+            // Reads run along the units of one sequence; writes stay inside the task's block.
+            gt.par_chunks_mut(units * 4 * bsz)
                 .enumerate()
-                .for_each(|(c, (g, (cn, hn)))| {
-                    for (r, ((g, cn), hn)) in g
-                        .chunks_mut(h4)
-                        .zip(cn.chunks_mut(h))
-                        .zip(hn.chunks_mut(h))
-                        .enumerate()
-                    {
-                        let b = c * rows + r;
-                        for j in 0..h {
-                            let i = sigm(g[j]);
-                            let f = sigm(g[h + j]);
-                            let gg = g[2 * h + j].tanh();
-                            let o = sigm(g[3 * h + j]);
-                            let cp = cprev.map_or(0.0, |cp| cp[b * h + j]);
-                            let c = f * cp + i * gg;
-                            (g[j], g[h + j], g[2 * h + j], g[3 * h + j]) = (i, f, gg, o);
-                            cn[j] = c;
-                            hn[j] = o * c.tanh();
+                .for_each(|(c, g)| {
+                    let (j0, nu) = (c * units, g.len() / (4 * bsz));
+                    for b in 0..bsz {
+                        let row = &xi[(b * len + t) * h4..(b * len + t + 1) * h4];
+                        for q in 0..4 {
+                            for u in 0..nu {
+                                g[(u * 4 + q) * bsz + b] = row[q * h + j0 + u];
+                            }
                         }
                     }
                 });
+            if t > 0 {
+                gemm(
+                    gt,
+                    View::dense(0, h4, bsz, bsz),
+                    true,
+                    &wp,
+                    View::dense(0, h4, h, h),
+                    &ht,
+                    View::dense(0, h, bsz, bsz),
+                    1.0,
+                    threads_for(h4, bsz, h),
+                );
+            }
+            let (before, now) = cs.split_at_mut(t * h * bsz);
+            let cprev = (t > 0).then(|| &before[(t - 1) * h * bsz..]);
+            let cnow = &mut now[..h * bsz];
+            gt.par_chunks_mut(units * 4 * bsz)
+                .zip(
+                    cnow.par_chunks_mut(units * bsz)
+                        .zip(ht.par_chunks_mut(units * bsz)),
+                )
+                .enumerate()
+                .for_each(|(c, (g, (cn, hn)))| {
+                    simd(|| {
+                        for (u, ((g, cn), hn)) in g
+                            .chunks_mut(4 * bsz)
+                            .zip(cn.chunks_mut(bsz))
+                            .zip(hn.chunks_mut(bsz))
+                            .enumerate()
+                        {
+                            let j = c * units + u;
+                            let (gi, rest) = g.split_at_mut(bsz);
+                            let (gf, rest) = rest.split_at_mut(bsz);
+                            let (gg, go) = rest.split_at_mut(bsz);
+                            // Every slice exactly bsz long, so the loop below vectorises.
+                            let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
+                            let (cp, cn, hn) = (&cp[..bsz], &mut cn[..bsz], &mut hn[..bsz]);
+                            for b in 0..bsz {
+                                let i = sigm(gi[b]);
+                                let f = sigm(gf[b]);
+                                let g = tanh(gg[b]);
+                                let o = sigm(go[b]);
+                                let c = f * cp[b] + i * g;
+                                (gi[b], gf[b], gg[b], go[b]) = (i, f, g, o);
+                                cn[b] = c;
+                                hn[b] = o * tanh(c);
+                            }
+                        }
+                    })
+                });
             for b in 0..bsz {
-                hs[(b * len + t) * h..(b * len + t + 1) * h]
-                    .copy_from_slice(&hprev[b * h..(b + 1) * h]);
+                let row = &mut hs[(b * len + t) * h..(b * len + t + 1) * h];
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v = ht[j * bsz + b];
+                }
             }
         }
-        *self.saved.lock().expect("lstm state") = Some((gates, cs));
+        *self.saved.lock().expect("lstm state") = Some(Saved { gates, cs, wp });
         Ok((CpuStorage::F32(hs), Shape::from((bsz, len, h))))
     }
 
@@ -110,98 +174,143 @@ impl CustomOp2 for LstmRecurrence {
         let (bsz, len, h4) = xi.dims3()?;
         let h = h4 / 4;
         let guard = self.saved.lock().expect("lstm state");
-        let Some((gates, cs)) = guard.as_ref() else {
+        let Some(s) = guard.as_ref() else {
             candle_core::bail!("lstm: backward without a forward pass");
         };
-        let g = g.contiguous()?;
-        let rows = rows_per_task(h4);
-        let (dxi, dw) = with_data(whh, |whh| {
-            with_data(&g, |g| {
-                with_data(res, |hs| {
-                    let mut dxi = vec![0f32; bsz * len * h4];
-                    let mut dh = vec![0f32; bsz * h];
-                    let mut dc = vec![0f32; bsz * h];
-                    let mut dgt = vec![0f32; bsz * h4];
-                    for t in (0..len).rev() {
-                        let gt = &gates[t * bsz * h4..(t + 1) * bsz * h4];
-                        let cnow = &cs[t * bsz * h..(t + 1) * bsz * h];
-                        let cprev = if t > 0 {
-                            Some(&cs[(t - 1) * bsz * h..t * bsz * h])
-                        } else {
-                            None
-                        };
-                        dgt.par_chunks_mut(rows * h4)
-                            .zip(dc.par_chunks_mut(rows * h).zip(dh.par_chunks(rows * h)))
-                            .enumerate()
-                            .for_each(|(c, (dg, (dcc, dhc)))| {
-                                for (r, ((dg, dcr), dhr)) in dg
-                                    .chunks_mut(h4)
-                                    .zip(dcc.chunks_mut(h))
-                                    .zip(dhc.chunks(h))
+        let units = units_per_task(bsz);
+        let step = h4 * bsz;
+        let zeros = vec![0f32; bsz];
+        // The permuted W_hh transposed once, so each step's GEMM reads it row-major.
+        let mut wpt = vec![0f32; h4 * h];
+        for (r, row) in s.wp.chunks(h).enumerate() {
+            for (c, &v) in row.iter().enumerate() {
+                wpt[c * h4 + r] = v;
+            }
+        }
+        let (dxi, dw) = with_data(g, |g| {
+            with_data(res, |hs| {
+                let mut dxi = vec![0f32; bsz * len * h4];
+                let mut dht = vec![0f32; h * bsz];
+                let mut dct = vec![0f32; h * bsz];
+                let mut dgt = vec![0f32; step];
+                for t in (0..len).rev() {
+                    let gt = &s.gates[t * step..(t + 1) * step];
+                    let cnow = &s.cs[t * h * bsz..(t + 1) * h * bsz];
+                    let cprev = (t > 0).then(|| &s.cs[(t - 1) * h * bsz..t * h * bsz]);
+                    dgt.par_chunks_mut(units * 4 * bsz)
+                        .zip(
+                            dct.par_chunks_mut(units * bsz)
+                                .zip(dht.par_chunks(units * bsz)),
+                        )
+                        .enumerate()
+                        .for_each(|(c, (dg, (dcc, dhc)))| {
+                            // This step's output gradients for the task's units, gathered
+                            // along each sequence's row first.
+                            let (j0, nu) = (c * units, dcc.len() / bsz);
+                            let mut go = vec![0f32; nu * bsz];
+                            for b in 0..bsz {
+                                let row = &g[(b * len + t) * h + j0..][..nu];
+                                for (u, &v) in row.iter().enumerate() {
+                                    go[u * bsz + b] = v;
+                                }
+                            }
+                            simd(|| {
+                                for (u, ((dg, dcr), dhr)) in dg
+                                    .chunks_mut(4 * bsz)
+                                    .zip(dcc.chunks_mut(bsz))
+                                    .zip(dhc.chunks(bsz))
                                     .enumerate()
                                 {
-                                    let b = c * rows + r;
-                                    let gr = &gt[b * h4..(b + 1) * h4];
-                                    let go = &g[(b * len + t) * h..(b * len + t + 1) * h];
-                                    for j in 0..h {
-                                        let (i, f, gg, o) =
-                                            (gr[j], gr[h + j], gr[2 * h + j], gr[3 * h + j]);
-                                        let tc = cnow[b * h + j].tanh();
-                                        let dhv = go[j] + dhr[j];
-                                        let dcv = dcr[j] + dhv * o * (1.0 - tc * tc);
-                                        let cp = cprev.map_or(0.0, |cp| cp[b * h + j]);
-                                        dg[j] = dcv * gg * i * (1.0 - i);
-                                        dg[h + j] = dcv * cp * f * (1.0 - f);
-                                        dg[2 * h + j] = dcv * i * (1.0 - gg * gg);
-                                        dg[3 * h + j] = dhv * tc * o * (1.0 - o);
-                                        dcr[j] = dcv * f;
+                                    let j = c * units + u;
+                                    let gr = &gt[j * 4 * bsz..(j + 1) * 4 * bsz];
+                                    // Every slice exactly bsz long, so the loop vectorises.
+                                    let (gi, gf) = (&gr[..bsz], &gr[bsz..2 * bsz]);
+                                    let (gg, gout) = (&gr[2 * bsz..3 * bsz], &gr[3 * bsz..]);
+                                    let cn = &cnow[j * bsz..(j + 1) * bsz];
+                                    let cp =
+                                        cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
+                                    let gor = &go[u * bsz..(u + 1) * bsz];
+                                    let (dgi, rest) = dg.split_at_mut(bsz);
+                                    let (dgf, rest) = rest.split_at_mut(bsz);
+                                    let (dgg, dgo) = rest.split_at_mut(bsz);
+                                    let (gout, cp, dcr, dhr, dgo) = (
+                                        &gout[..bsz],
+                                        &cp[..bsz],
+                                        &mut dcr[..bsz],
+                                        &dhr[..bsz],
+                                        &mut dgo[..bsz],
+                                    );
+                                    for b in 0..bsz {
+                                        let (i, f, gg, o) = (gi[b], gf[b], gg[b], gout[b]);
+                                        let tc = tanh(cn[b]);
+                                        let dhv = gor[b] + dhr[b];
+                                        let dcv = dcr[b] + dhv * o * (1.0 - tc * tc);
+                                        dgi[b] = dcv * gg * i * (1.0 - i);
+                                        dgf[b] = dcv * cp[b] * f * (1.0 - f);
+                                        dgg[b] = dcv * i * (1.0 - gg * gg);
+                                        dgo[b] = dhv * tc * o * (1.0 - o);
+                                        dcr[b] = dcv * f;
                                     }
                                 }
-                            });
-                        for b in 0..bsz {
-                            dxi[(b * len + t) * h4..(b * len + t + 1) * h4]
-                                .copy_from_slice(&dgt[b * h4..(b + 1) * h4]);
-                        }
-                        if t > 0 {
-                            gemm(
-                                &mut dh,
-                                View::dense(0, bsz, h, h),
-                                false,
-                                &dgt,
-                                View::dense(0, bsz, h4, h4),
-                                whh,
-                                View::dense(0, h4, h, h),
-                                1.0,
-                                threads_for(bsz, h, h4),
-                            );
-                        }
+                            })
+                        });
+                    // Back to the caller's layout, dxi[b, t, q·h + j], a tile of 16
+                    // sequences at a time so that reads of dgt stay along its rows.
+                    const TILE: usize = 16;
+                    dxi.par_chunks_mut(TILE * len * h4)
+                        .enumerate()
+                        .for_each(|(c, rows)| {
+                            let b0 = c * TILE;
+                            let nb = rows.len() / (len * h4);
+                            for j in 0..h {
+                                for q in 0..4 {
+                                    let src = &dgt[(j * 4 + q) * bsz + b0..][..nb];
+                                    for (bb, &v) in src.iter().enumerate() {
+                                        rows[(bb * len + t) * h4 + q * h + j] = v;
+                                    }
+                                }
+                            }
+                        });
+                    if t > 0 {
+                        // dh_{t−1} = W_hhᵀ dG_t, in the permuted row order of both.
+                        gemm(
+                            &mut dht,
+                            View::dense(0, h, bsz, bsz),
+                            false,
+                            &wpt,
+                            View::dense(0, h, h4, h4),
+                            &dgt,
+                            View::dense(0, h4, bsz, bsz),
+                            1.0,
+                            threads_for(h, bsz, h4),
+                        );
                     }
-                    // dW_hh = Σ_t dG_tᵀ h_{t−1}: one GEMM over every (sequence, step) pair,
-                    // against the outputs shifted by one step (zero before the first).
-                    let mut hshift = vec![0f32; bsz * len * h];
-                    for b in 0..bsz {
-                        for t in 1..len {
-                            hshift[(b * len + t) * h..(b * len + t + 1) * h]
-                                .copy_from_slice(&hs[(b * len + t - 1) * h..(b * len + t) * h]);
-                        }
+                }
+                // dW_hh = Σ_t dG_tᵀ h_{t−1}: one GEMM over every (sequence, step) pair,
+                // against the outputs shifted by one step (zero before the first).
+                let mut hshift = vec![0f32; bsz * len * h];
+                for b in 0..bsz {
+                    for t in 1..len {
+                        hshift[(b * len + t) * h..(b * len + t + 1) * h]
+                            .copy_from_slice(&hs[(b * len + t - 1) * h..(b * len + t) * h]);
                     }
-                    let mut dw = vec![0f32; h4 * h];
-                    let k = bsz * len;
-                    gemm(
-                        &mut dw,
-                        View::dense(0, h4, h, h),
-                        false,
-                        &dxi,
-                        View::dense(0, k, h4, h4).t(),
-                        &hshift,
-                        View::dense(0, k, h, h),
-                        1.0,
-                        threads_for(h4, h, k),
-                    );
-                    (dxi, dw)
-                })
+                }
+                let mut dw = vec![0f32; h4 * h];
+                let k = bsz * len;
+                gemm(
+                    &mut dw,
+                    View::dense(0, h4, h, h),
+                    false,
+                    &dxi,
+                    View::dense(0, k, h4, h4).t(),
+                    &hshift,
+                    View::dense(0, k, h, h),
+                    1.0,
+                    threads_for(h4, h, k),
+                );
+                (dxi, dw)
             })
-        })???;
+        })??;
         Ok((Some(tensor(dxi, xi)?), Some(tensor(dw, whh)?)))
     }
 }
@@ -211,7 +320,7 @@ pub fn lstm_layer(xi: &Tensor, whh: &Tensor) -> Result<Tensor> {
     xi.contiguous()?.apply_op2(
         &whh.contiguous()?,
         LstmRecurrence {
-            saved: std::sync::Mutex::new(None),
+            saved: Mutex::new(None),
         },
     )
 }
