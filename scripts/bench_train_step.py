@@ -6,6 +6,12 @@ folder are given or found) `torch_train_step.py` on the same configuration, alte
 prints a Markdown table with the ratios. Run it on an otherwise idle machine:
 
     python3 scripts/bench_train_step.py [--torch-python PY] [--twin ../shared/bench] [--out results.jsonl]
+                                        [--before OLD_TRAIN_STEP_EXE]
+
+`--before` times an older build of our bench binary in the same cells, alternately with the
+current one, for before/after figures from one run. The GEMM yardstick (candle's matmul on
+2048³) is measured at the start and at the end; the table gives each training step's GEMM
+FLOP rate as a share of it.
 """
 import argparse, glob, json, os, subprocess, sys
 
@@ -38,6 +44,7 @@ def main():
     ap.add_argument("--batches", default="64,512")
     ap.add_argument("--skip", default="", help="comma list of arch:batch:mode cells to skip")
     ap.add_argument("--no-eval", action="store_true", help="skip the eval-forward cells")
+    ap.add_argument("--before", default=None, help="an older train_step binary to time alongside")
     a = ap.parse_args()
     twin = os.path.join(a.twin, "torch_train_step.py")
     have_torch = os.path.exists(twin) and subprocess.run(
@@ -45,6 +52,7 @@ def main():
     if not have_torch:
         print(f"note: no PyTorch twin ({twin}) or no torch in {a.torch_python}: timing ours only", file=sys.stderr)
     exe = our_bench(root)
+    gemm = [run([exe, "--gemm", "2048,2048,2048"])]
     rows = []
     jobs = []
     for b in [int(x) for x in a.batches.split(",")]:
@@ -57,22 +65,29 @@ def main():
     for (arch, h, l, heads), b, ev in jobs:
         if f"{arch}:{b}:{'eval' if ev else 'train'}" in skip:
             continue
-        steps, warm = ("3", "1") if b <= 64 else ("2", "1")
+        # Large cells: the first steps of a process fault its memory in (minutes of system
+        # time on a VM whose host reclaims freed guest pages), so two warm-ups, median of 3.
+        steps, warm = ("3", "1") if b <= 64 else ("3", "2")
         common = ["--arch", arch, "--hidden", str(h), "--layers", str(l), "--heads", str(heads), "--batch", str(b),
                   "--steps", steps, "--warmup", warm] + (["--eval"] if ev else [])
+        before = run([a.before] + common) if a.before else None
         ours = run([exe] + common)
         theirs = run([a.torch_python, twin] + common + ["--threads", "2"]) if have_torch else None
-        rows.append((ours, theirs))
-        for r in (ours, theirs):
+        rows.append((ours, theirs, before))
+        for r in (before, ours, theirs):
             if r and a.out:
                 with open(a.out, "a") as f:
                     f.write(json.dumps(r) + "\n")
         ours.update(arch=arch, hidden=h, layers=l, heads=heads, batch=b, mode="eval" if ev else "train")
         print(f"done {arch} B={b} {'eval' if ev else 'train'}: ours {ours['median_ms']:.0f} ms"
               + (f", torch {theirs['median_ms']:.0f} ms" if theirs else ""), file=sys.stderr, flush=True)
-    print("| model | B | mode | ours ms | ours samples/s | ours cpu/wall | torch ms | torch samples/s | torch cpu/wall | ours / torch |")
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
-    for o, t in rows:
+    gemm.append(run([exe, "--gemm", "2048,2048,2048"]))
+    peak = sum(g.get("gflops", 0) for g in gemm) / len(gemm)
+    print(f"GEMM yardstick (candle matmul 2048³): {gemm[0].get('gflops', 0):.0f} GFLOP/s at the start, "
+          f"{gemm[1].get('gflops', 0):.0f} at the end")
+    print("| model | B | mode | before ms | before / torch | ours ms | ours samples/s | ours cpu/wall | GEMM GFLOP/s (share of yardstick) | torch ms | torch samples/s | torch cpu/wall | ours / torch |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for o, t, bf in rows:
         if "error" in o:
             ours = f"{o['error']} | – | –"
         else:
@@ -82,7 +97,12 @@ def main():
             tm = f"{t['median_ms']:.0f} | {t['samples_per_s']:.1f} | {t['cpu_per_wall']:.2f} | {ratio}"
         else:
             tm = (t or {}).get("error", "–") + " | – | – | –"
-        print(f"| {o['arch']} {o['hidden']}/{o['layers']}/{o['heads']} | {o['batch']} | {o['mode']} | {ours} | {tm} |")
+        if bf and "error" not in bf:
+            bft = f"{bf['median_ms']:.0f} | " + (f"{bf['median_ms'] / t['median_ms']:.2f}" if t and "error" not in t else "–")
+        else:
+            bft = (bf or {}).get("error", "–") + " | –"
+        rate = f"{o['gemm_gflops']:.0f} ({o['gemm_gflops'] / peak:.0%})" if "gemm_gflops" in o and peak else "–"
+        print(f"| {o['arch']} {o['hidden']}/{o['layers']}/{o['heads']} | {o['batch']} | {o['mode']} | {bft} | {ours} | {rate} | {tm} |")
 
 if __name__ == "__main__":
     main()

@@ -140,6 +140,7 @@ fn main() -> anyhow::Result<()> {
     for _ in 0..warmup {
         step(&mut [0f64; 3])?;
     }
+    let f0 = groundlab_worker::models::kernels::gemm_flops();
     let (c0, m0, w0) = (cpu_seconds(), machine_cpu_seconds(), Instant::now());
     let mut times = Vec::with_capacity(steps);
     for _ in 0..steps {
@@ -148,6 +149,9 @@ fn main() -> anyhow::Result<()> {
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let wall = w0.elapsed().as_secs_f64();
+    // Every GEMM of a step runs through the kernels (candle's matmul is not called on the
+    // CPU path), so this is the step's GEMM work, the attention's recomputed scores included.
+    let flops = (groundlab_worker::models::kernels::gemm_flops() - f0) as f64 / steps as f64;
     let (cpu, machine) = (cpu_seconds() - c0, machine_cpu_seconds() - m0);
     times.sort_by(|a, b| a.total_cmp(b));
     let median = times[times.len() / 2];
@@ -160,6 +164,7 @@ fn main() -> anyhow::Result<()> {
             "samples_per_s": batch as f64 / median * 1e3, "cpu_seconds": cpu, "wall_seconds": wall,
             "cpu_per_wall": cpu / wall, "other_cpu_seconds": (machine - cpu).max(0.0),
             "threads": candle_core::utils::get_num_threads(), "params": model.parameter_count(),
+            "gemm_gflop_per_step": flops / 1e9, "gemm_gflops": flops / median / 1e6,
             "forward_ms": phases[0] / steps as f64, "backward_ms": phases[1] / steps as f64,
             "update_ms": phases[2] / steps as f64,
         })

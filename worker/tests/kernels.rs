@@ -167,6 +167,10 @@ fn dropout_is_the_hashed_mask_and_keeps_about_one_minus_p() {
     );
     let kept = m.values(n).iter().filter(|&&v| v > 0.0).count() as f64 / n as f64;
     assert!((kept - 0.9).abs() < 0.01, "kept {kept}");
+    // Neighbouring elements are independent: both kept about 0.81 of the time.
+    let v = m.values(n);
+    let both = v.windows(2).filter(|w| w[0] > 0.0 && w[1] > 0.0).count() as f64 / (n - 1) as f64;
+    assert!((both - 0.81).abs() < 0.012, "neighbours both kept {both}");
     assert_ne!(m.values(64), Mask { seed: 100, p: 0.1 }.values(64));
 }
 

@@ -60,6 +60,15 @@ impl View {
     }
 }
 
+/// Floating-point operations issued by the kernels' GEMMs since the process started (one
+/// relaxed atomic add per call), for the benchmark's FLOP rate.
+static GEMM_FLOPS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// See [`GEMM_FLOPS`].
+pub fn gemm_flops() -> u64 {
+    GEMM_FLOPS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 /// Threads for one GEMM: the pool's size for large products, one for small ones (and always
 /// one inside an already parallel loop).
 pub(super) fn threads_for(m: usize, n: usize, k: usize) -> gemm::Parallelism {
@@ -96,6 +105,10 @@ pub(super) fn gemm(
     if cv.rows == 0 || cv.cols == 0 {
         return;
     }
+    GEMM_FLOPS.fetch_add(
+        2 * (cv.rows * cv.cols * av.cols) as u64,
+        std::sync::atomic::Ordering::Relaxed,
+    );
     if av.cols == 0 {
         if !accumulate {
             for r in 0..cv.rows {
@@ -271,13 +284,17 @@ pub(super) fn softmax_rows(s: &mut [f32], len: usize) {
 // ---------------------------------------------------------------------------------------
 // Dropout masks
 
-/// The keep-or-drop decision of element `i` under dropout seed `seed` (splitmix64 finaliser).
-#[inline]
+/// The keep-or-drop decision of element `i` under dropout seed `seed`: murmur3's 32-bit
+/// finaliser of the index mixed with the seed (two 32-bit multiplies, which vectorise, where
+/// a 64-bit mix costs six times as much per element in the attention's score loops).
+#[inline(always)]
 pub fn keep(seed: u64, i: u64, threshold: u32) -> bool {
-    let mut z = seed ^ i.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    ((z ^ (z >> 31)) >> 32) as u32 <= threshold
+    let hi = ((i >> 32) as u32).wrapping_mul(0x27D4_EB2D);
+    let mut z = (i as u32).wrapping_mul(0x9E37_79B9) ^ (seed as u32) ^ hi;
+    z = z.wrapping_add((seed >> 32) as u32);
+    z = (z ^ (z >> 16)).wrapping_mul(0x85EB_CA6B);
+    z = (z ^ (z >> 13)).wrapping_mul(0xC2B2_AE35);
+    (z ^ (z >> 16)) <= threshold
 }
 
 /// A dropout draw: the seed and the drop probability.
