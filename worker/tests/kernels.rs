@@ -1,7 +1,9 @@
 //! Every fused CPU kernel against the same function written with candle's differentiable
 //! primitives: outputs and the gradients of every input, on odd shapes.
 
+mod common;
 use candle_core::{Device, Tensor, Var, D};
+use common::max_abs;
 use groundlab_worker::models::kernels::{self, Mask};
 use groundlab_worker::rng::{Seeded, Source};
 
@@ -9,17 +11,6 @@ fn random(r: &mut Seeded, shape: &[usize], lo: f64, hi: f64) -> Var {
     let n = shape.iter().product();
     let v = (0..n).map(|_| r.range(lo, hi) as f32).collect();
     Var::from_tensor(&Tensor::from_vec(v, shape, &Device::Cpu).unwrap()).unwrap()
-}
-
-fn max_abs(t: &Tensor) -> f32 {
-    t.abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar()
-        .unwrap()
 }
 
 /// `f` (fused) and `g` (composite) agree in value and in the gradient of `Σ w ⊙ out` with

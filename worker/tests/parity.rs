@@ -1,7 +1,9 @@
 //! Parity with the PyTorch twin (fixtures/parity, format in its README): strict weight
 //! loading, eval-mode probabilities and loss, and every parameter's gradient.
 
+mod common;
 use candle_core::{Device, Tensor};
+use common::max_abs;
 use groundlab_shared::spec::{Arch, ModelConfig, SftVariant};
 use groundlab_worker::models::{bce_loss, Mode, Model};
 use std::collections::HashMap;
@@ -46,17 +48,6 @@ fn fixture(name: &str) -> (ModelConfig, HashMap<String, Tensor>) {
     };
     let tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
     (cfg, tensors)
-}
-
-fn max_abs(t: &Tensor) -> f32 {
-    t.abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 #[test]
