@@ -1,7 +1,9 @@
 //! Building blocks with gradients that are really there: linear layers, the MLP, LayerNorm,
 //! softmax, dropout with seeded masks, multi-head self-attention, the post-norm encoder
-//! stack and the sinusoidal table. Only differentiable candle ops are used (candle's fused
-//! `softmax_last_dim`, `layer_norm` and `sdpa` have no backward pass).
+//! stack and the sinusoidal table. On the CPU each block runs as one of our fused kernels
+//! with a hand-written backward (`kernels`); elsewhere it is built from candle's
+//! differentiable primitives (candle's own fused `softmax_last_dim`, `layer_norm` and `sdpa`
+//! have no backward pass, so they are never used).
 
 use super::kernels;
 use crate::rng::Seeded;
