@@ -1,14 +1,17 @@
-//! Fused CPU kernels with hand-written backward passes: the linear layer (bias and ReLU in
-//! the GEMM's epilogue), LayerNorm, dropout, the attention core and the LSTM recurrence.
+//! Fused CPU kernels with hand-written backward passes: the linear layer (bias and ReLU
+//! around the GEMM), LayerNorm, dropout, the attention core, a whole Transformer encoder
+//! layer, the LSTM recurrence, and Adam's update in place.
 //!
 //! Why: candle runs every elementwise op, broadcast and reduction as its own single-threaded
 //! pass with a fresh output tensor, and its backward adds up the gradients of a tensor used
 //! twice in yet more passes. A Transformer step was two thirds such passes and one third GEMM.
 //! Each op here reads its inputs once, works on row blocks in parallel (rayon, the pool candle
 //! uses), calls the GEMM of the `gemm` crate (the one candle uses) on strided views instead
-//! of copying heads or time steps out, and keeps for backward no more than its inputs. The
-//! composite forms stay in `nn.rs` and `lstm.rs` for other devices; `tests/kernels.rs`
-//! checks every op against them, output and gradients.
+//! of copying heads or time steps out, and keeps for backward only what it cannot cheaply
+//! recompute (attention scores are recomputed; the encoder layer keeps 8 h floats per token,
+//! the LSTM its gates and cells). The composite forms stay in `nn.rs` and `lstm.rs` for
+//! other devices; `tests/kernels.rs` checks every op against candle primitives, output and
+//! gradients.
 //!
 //! Dropout masks come from a counter-based hash of (seed, element index) so that backward
 //! regenerates them instead of storing them, and so that any chunking gives the same mask.
@@ -101,6 +104,14 @@ pub(super) fn gemm(
     assert!(
         cv.end() <= c.len() && av.end() <= a.len() && bv.end() <= b.len(),
         "gemm bounds"
+    );
+    // No two output elements may share memory: the GEMM writes them from several threads.
+    assert!(
+        cv.rows <= 1
+            || cv.cols <= 1
+            || (cv.cs >= 1 && cv.rs >= cv.cols * cv.cs)
+            || (cv.rs >= 1 && cv.cs >= cv.rows * cv.rs),
+        "gemm output view overlaps itself"
     );
     if cv.rows == 0 || cv.cols == 0 {
         return;
