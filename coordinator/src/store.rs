@@ -789,6 +789,38 @@ mod tests {
             .await
             .unwrap();
         assert_eq!(status, "completed");
+
+        // An ingest that fails half-way (here: a table gone after the guarded update) rolls
+        // back the update too, and leaves the connection usable for the next one.
+        sqlx::query(
+            "INSERT INTO jobs (id, spec, arch, hidden, layers, heads, lr, split, seed_slot, seed, created_at, status, attempts)
+             VALUES ('j2', '{}', 'lstm_flat', 8, 1, 1, 0.001, 'random', 1, 2, 0, 'running', 1)",
+        )
+        .execute(&st.pool)
+        .await
+        .unwrap();
+        sqlx::query("ALTER TABLE curves RENAME TO curves_away")
+            .execute(&st.pool)
+            .await
+            .unwrap();
+        assert!(st.ingest("j2", 1, &r).await.is_err());
+        let status: String = sqlx::query_scalar("SELECT status FROM jobs WHERE id = 'j2'")
+            .fetch_one(&st.pool)
+            .await
+            .unwrap();
+        assert_eq!(status, "running", "the update was rolled back");
+        assert_eq!(
+            count("group_results").await,
+            1,
+            "no rows of the failed ingest"
+        );
+        sqlx::query("ALTER TABLE curves_away RENAME TO curves")
+            .execute(&st.pool)
+            .await
+            .unwrap();
+        assert!(st.ingest("j2", 1, &r).await.unwrap());
+        assert_eq!(count("group_results").await, 2);
+        assert_eq!(count("curves").await, 2);
     }
 
     #[tokio::test]

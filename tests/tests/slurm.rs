@@ -165,7 +165,9 @@ fn a_task_killed_mid_run_is_retried_and_resumes_to_the_same_result() {
     if !cluster("a_task_killed_mid_run_is_retried_and_resumes_to_the_same_result") {
         return;
     }
-    let g = grid("slurmkill", &["lstm_flat"], 1, 600);
+    // Long enough that the kill lands mid-training: with the fused kernels 600 steps of this
+    // model take half a second, and the kill could arrive after training had ended.
+    let g = grid("slurmkill", &["lstm_flat"], 1, 4000);
     let reference = local_reference("slurm-kill-ref", &g);
     let env = Env::new("slurm-kill");
     let p = env.write("grid.toml", &g);
