@@ -2,7 +2,9 @@
 //! our seeded generator, gradients on every parameter in train mode, seeded dropout, and
 //! the state_dict round trip.
 
+mod common;
 use candle_core::{Device, Tensor};
+use common::max_abs;
 use groundlab_shared::spec::{Arch, ModelConfig, SftVariant};
 use groundlab_worker::models::params::named;
 use groundlab_worker::models::{bce_loss, Mode, Model};
@@ -185,15 +187,7 @@ fn every_parameter_gets_a_gradient_in_train_mode() {
                 let gr = g
                     .get(v.as_tensor())
                     .unwrap_or_else(|| panic!("{arch} {variant:?}: {k} has no gradient"));
-                let mx = gr
-                    .abs()
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .max(0)
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
+                let mx = max_abs(gr);
                 assert!(mx > 0.0, "{arch} {variant:?}: {k} has a zero gradient");
             }
         }

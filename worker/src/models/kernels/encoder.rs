@@ -86,19 +86,6 @@ fn residual(x: &[f32], a: &[f32], m: Option<Mask>) -> Vec<f32> {
     z
 }
 
-fn mask_in_place(x: &mut [f32], m: Mask) {
-    const CHUNK: usize = 16384;
-    let (thr, scale) = (m.threshold(), m.scale());
-    x.par_chunks_mut(CHUNK).enumerate().for_each(|(c, x)| {
-        let base = (c * CHUNK) as u64;
-        simd(|| {
-            for (k, v) in x.iter_mut().enumerate() {
-                *v *= m.at(base + k as u64, thr, scale);
-            }
-        })
-    });
-}
-
 /// Splits the packed parameters into their twelve slices.
 fn unpack(p: &[f32], h: usize) -> [&[f32]; 12] {
     let mut out: [&[f32]; 12] = [&[]; 12];

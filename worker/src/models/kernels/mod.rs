@@ -349,28 +349,33 @@ impl CustomOp1 for Dropout {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = cpu_f32(s, l, self.name())?;
-        Ok((CpuStorage::F32(apply_mask(x, self.0)), l.shape().clone()))
+        Ok((CpuStorage::F32(masked(x, self.0)), l.shape().clone()))
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
-        let d = with_data(g, |g| apply_mask(g, self.0))?;
+        let d = with_data(g, |g| masked(g, self.0))?;
         Ok(Some(tensor(d, g)?))
     }
 }
 
-pub(super) fn apply_mask(x: &[f32], m: Mask) -> Vec<f32> {
+/// `x ⊙ mask`, in place (element indices from 0, whatever the chunking).
+pub(super) fn mask_in_place(x: &mut [f32], m: Mask) {
     const CHUNK: usize = 16384;
     let (thr, scale) = (m.threshold(), m.scale());
-    let mut out = vec![0f32; x.len()];
-    out.par_chunks_mut(CHUNK)
-        .zip(x.par_chunks(CHUNK))
-        .enumerate()
-        .for_each(|(c, (o, x))| {
-            let base = (c * CHUNK) as u64;
-            for (k, (o, &x)) in o.iter_mut().zip(x).enumerate() {
-                *o = x * m.at(base + k as u64, thr, scale);
+    x.par_chunks_mut(CHUNK).enumerate().for_each(|(c, x)| {
+        let base = (c * CHUNK) as u64;
+        simd(|| {
+            for (k, v) in x.iter_mut().enumerate() {
+                *v *= m.at(base + k as u64, thr, scale);
             }
-        });
+        })
+    });
+}
+
+/// `x ⊙ mask` as a new buffer.
+fn masked(x: &[f32], m: Mask) -> Vec<f32> {
+    let mut out = x.to_vec();
+    mask_in_place(&mut out, m);
     out
 }
 
