@@ -4,7 +4,7 @@
 mod common;
 use candle_core::{Device, Tensor, Var, D};
 use common::max_abs;
-use groundlab_worker::models::kernels::{self, Mask};
+use groundlab_worker::models::kernels::{self, Mask, Rows};
 use groundlab_worker::rng::{Seeded, Source};
 
 fn random(r: &mut Seeded, shape: &[usize], lo: f64, hi: f64) -> Var {
@@ -333,7 +333,7 @@ fn encoder_layer_equals_its_parts() {
         agree(
             &format!("encoder layer masks={}", masks.is_some()),
             &inputs,
-            || kernels::encoder_layer(x.as_tensor(), &params, heads, masks).unwrap(),
+            || kernels::encoder_layer(x.as_tensor(), &params, heads, masks, Rows::All).unwrap(),
             || {
                 let qkv = lin(x.as_tensor(), 0, false);
                 let o = kernels::attention(&qkv, heads, m(0)).unwrap();
@@ -343,6 +343,21 @@ fn encoder_layer_equals_its_parts() {
                 let f = drop(lin(&x1, 4, true), m(2));
                 let f2 = drop(lin(&f, 6, false), m(3));
                 kernels::layer_norm(&(x1 + f2).unwrap(), t(10), t(11), 1e-5).unwrap()
+            },
+            2e-5,
+            &mut r,
+        );
+        // The last position alone (what `reduce` reads) equals the full layer's last row,
+        // masks included, and so do the gradients flowing back from it.
+        agree(
+            &format!("last-position layer masks={}", masks.is_some()),
+            &inputs,
+            || kernels::encoder_layer(x.as_tensor(), &params, heads, masks, Rows::Last).unwrap(),
+            || {
+                kernels::encoder_layer(x.as_tensor(), &params, heads, masks, Rows::All)
+                    .unwrap()
+                    .narrow(1, l - 1, 1)
+                    .unwrap()
             },
             2e-5,
             &mut r,

@@ -1,9 +1,14 @@
 //! One training run end to end at toy scale: determinism, resume, learning on a step budget,
 //! failure and collapse as data, outputs, and config errors.
 
+use candle_core::Device;
 use groundlab_shared::run::{RunSpec, RunStatus};
 use groundlab_shared::spec::{Arch, DataConfig, ModelConfig};
-use groundlab_worker::train::{train, Observer, Quiet};
+use groundlab_worker::data::Sampler;
+use groundlab_worker::grammar::Vocab;
+use groundlab_worker::models::{Model, Net};
+use groundlab_worker::train::eval::Evaluator;
+use groundlab_worker::train::{dataset_for, train, Observer, Quiet};
 use groundlab_worker::train_cli::read_spec;
 use std::ops::ControlFlow;
 use std::path::PathBuf;
@@ -177,6 +182,63 @@ fn failure_and_collapse_are_data() {
     c.eval_every = 40;
     let r = train(&c, false, &mut Quiet).unwrap();
     assert_eq!(r.status, RunStatus::Collapsed, "{:?}", r.reason);
+}
+
+/// LSTM evaluation summarises each distinct trace and description once and runs only the
+/// head per pair: its probabilities equal one full forward per pair, for both LSTMs.
+#[test]
+fn lstm_evaluation_with_shared_summaries_equals_forwards() {
+    for arch in [Arch::LstmFlat, Arch::LstmFactored] {
+        let mut s = spec("shared-eval", arch);
+        s.eval.batch_size = 100; // several batches, so that rows cross batch boundaries
+        let ds = dataset_for(&s).unwrap();
+        let vocab = Vocab::new(s.data.vocab);
+        let model = Model::new(&s.model, 5, &Device::Cpu).unwrap();
+        let one_hot = Sampler::new(&ds, &vocab, 0.5, 1).one_hot();
+        let ev = Evaluator {
+            ds: &ds,
+            spec: &s.eval,
+            one_hot: &one_hot,
+            vocab_size: vocab.size(),
+            device: &Device::Cpu,
+        };
+        let pairs = ev.pairs_of(&ds.split.tests[0].ids);
+        let distinct: std::collections::HashSet<u32> = pairs.iter().map(|p| p.1).collect();
+        assert!(
+            distinct.len() * 2 < pairs.len(),
+            "traces repeat across descriptions"
+        );
+        let a = ev.probabilities(&model, &ds.traces, &pairs).unwrap();
+        let Net::Lstm(l) = &model.net else {
+            unreachable!()
+        };
+        let b = ev.probabilities_shared(l, &ds.traces, &pairs).unwrap();
+        assert_eq!(a.len(), pairs.len());
+        assert_eq!(b.len(), pairs.len());
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        let spread =
+            a.iter().fold(f32::MIN, |m, &x| m.max(x)) - a.iter().fold(f32::MAX, |m, &x| m.min(x));
+        eprintln!(
+            "{}: {} pairs, {} traces, worst {worst:e}, spread {spread:e}",
+            arch.name(),
+            pairs.len(),
+            distinct.len()
+        );
+        assert!(
+            worst <= 1e-6,
+            "{}: shared summaries differ by {worst}",
+            arch.name()
+        );
+        assert!(
+            spread > 1e-3,
+            "{}: the probabilities vary ({spread})",
+            arch.name()
+        );
+    }
 }
 
 /// Learning, asserted on a step budget (never on time): an LSTM trained for 1,200 steps

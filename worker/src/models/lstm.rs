@@ -130,36 +130,49 @@ impl LstmModel {
 
     /// `objs [B,T,N,39]`, `body [B,T,1,3]`, `descr [B,S,V]` → `prob [B,1]`.
     pub fn forward(&self, objs: &Tensor, body: &Tensor, descr: &Tensor) -> Result<Tensor> {
+        self.head(&self.scene(objs, body)?, &self.sentence(descr)?)
+    }
+
+    /// The scene summary the head reads, from the trace alone: `[B, h]` (flat) or
+    /// `[B, 4h]` (factored: obj0, obj1, obj2, body).
+    pub fn scene(&self, objs: &Tensor, body: &Tensor) -> Result<Tensor> {
         let (b, t, n, f) = objs.dims4()?;
         match self {
-            LstmModel::Flat {
-                lstm_scene,
-                lstm,
-                fc_out,
-            } => {
+            LstmModel::Flat { lstm_scene, .. } => {
                 let scene = Tensor::cat(
                     &[&objs.reshape((b, t, n * f))?, &body.reshape((b, t, 3))?],
                     2,
                 )?;
-                let hs = lstm_scene.last(&scene)?;
-                let hl = lstm.last(descr)?;
-                sigmoid(&fc_out.forward(&Tensor::cat(&[&hs, &hl], 1)?)?)
+                lstm_scene.last(&scene)
             }
             LstmModel::Factored {
                 object_proj,
                 body_proj,
                 lstm_obj,
-                lstm_lang,
-                fc_out,
+                ..
             } => {
                 let x = Tensor::cat(&[&object_proj.forward(objs)?, &body_proj.forward(body)?], 2)?; // [B,T,E,h]
                 let e = n + 1;
                 let h = x.dim(3)?;
                 let seqs = x.permute((0, 2, 1, 3))?.reshape((b * e, t, h))?;
-                let he = lstm_obj.last(&seqs)?.reshape((b, e * h))?; // obj0, obj1, obj2, body
-                let hl = lstm_lang.last(descr)?;
-                sigmoid(&fc_out.forward(&Tensor::cat(&[&he, &hl], 1)?)?)
+                lstm_obj.last(&seqs)?.reshape((b, e * h))
             }
         }
+    }
+
+    /// The sentence summary, from the words alone: `[B, h]`.
+    pub fn sentence(&self, descr: &Tensor) -> Result<Tensor> {
+        match self {
+            LstmModel::Flat { lstm, .. } => lstm.last(descr),
+            LstmModel::Factored { lstm_lang, .. } => lstm_lang.last(descr),
+        }
+    }
+
+    /// The probability from paired summaries (row k of each).
+    pub fn head(&self, scene: &Tensor, sentence: &Tensor) -> Result<Tensor> {
+        let fc_out = match self {
+            LstmModel::Flat { fc_out, .. } | LstmModel::Factored { fc_out, .. } => fc_out,
+        };
+        sigmoid(&fc_out.forward(&Tensor::cat(&[scene, sentence], 1)?)?)
     }
 }

@@ -301,7 +301,7 @@ impl EncoderLayer {
 
     fn forward(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
         if kernels::applies(xs) {
-            return self.fused(xs, mode);
+            return self.fused(xs, mode, kernels::Rows::All);
         }
         let a = dropout(&self.attn.forward(xs, mode)?, self.dropout, mode)?;
         let x = self.norm1.forward(&(xs + a)?)?;
@@ -314,8 +314,9 @@ impl EncoderLayer {
 impl EncoderLayer {
     /// The whole layer as one CPU op. The dropout seeds are drawn in the order the
     /// composite form above draws them (attention, after attention, inside and after the
-    /// feed-forward), so both give the same masks.
-    fn fused(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+    /// feed-forward), so both give the same masks. `Rows::Last` computes only the last
+    /// position's output (`[n, 1, h]`).
+    fn fused(&self, xs: &Tensor, mode: &mut Mode, rows: kernels::Rows) -> Result<Tensor> {
         let masks = match mode {
             // One rate for all four (`EncoderLayer::new` gives the attention the layer's).
             Mode::Train(rng) if self.dropout > 0.0 => Some([(); 4].map(|_| kernels::Mask {
@@ -348,7 +349,7 @@ impl EncoderLayer {
             norm2_weight: &self.norm2.weight,
             norm2_bias: &self.norm2.bias,
         };
-        kernels::encoder_layer(xs, &p, self.attn.heads, masks)
+        kernels::encoder_layer(xs, &p, self.attn.heads, masks, rows)
     }
 }
 
@@ -388,6 +389,16 @@ impl Stack {
 
     /// The output at the last position: `[n_seq, h]`.
     pub fn reduce(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        if let (true, Some((last, rest))) = (kernels::applies(xs), self.layers.split_last()) {
+            // Only the last position is read: the last layer computes it alone (the final
+            // LayerNorm is per position, so it can follow the narrowing).
+            let mut x = xs.clone();
+            for l in rest {
+                x = l.forward(&x, mode)?;
+            }
+            let y = last.fused(&x, mode, kernels::Rows::Last)?;
+            return self.norm.forward(&y)?.squeeze(1);
+        }
         let y = self.forward(xs, mode)?;
         let l = y.dim(1)?;
         y.narrow(1, l - 1, 1)?.squeeze(1)

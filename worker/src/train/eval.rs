@@ -7,11 +7,12 @@ use super::metrics::{mean_nan_as_zero, nanmean, Counts};
 use crate::data::sampler::fill;
 use crate::data::{Batch, Dataset, Traces};
 use crate::grammar::{descriptions, DescrId};
-use crate::models::{Mode, Model};
+use crate::models::lstm::LstmModel;
+use crate::models::{Mode, Model, Net};
 use candle_core::{Device, Tensor};
 use groundlab_shared::run::{DescrMetrics, EvalSpec, TestSetResult};
 use groundlab_shared::spec::SplitSpec;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 
 /// One description's evaluation samples.
 struct Item {
@@ -36,21 +37,126 @@ impl Evaluator<'_> {
         traces: &Traces,
         pairs: &[(DescrId, u32, bool)],
     ) -> candle_core::Result<Vec<bool>> {
+        let p = match &model.net {
+            Net::Lstm(l) => self.probabilities_shared(l, traces, pairs)?,
+            Net::Transformer(_) => self.probabilities(model, traces, pairs)?,
+        };
+        Ok(p.iter().map(|&x| x > 0.5).collect())
+    }
+
+    /// Probabilities from one forward per pair, in batches.
+    pub fn probabilities(
+        &self,
+        model: &Model,
+        traces: &Traces,
+        pairs: &[(DescrId, u32, bool)],
+    ) -> candle_core::Result<Vec<f32>> {
         let mut out = Vec::with_capacity(pairs.len());
         let mut batch = Batch::default();
         for chunk in pairs.chunks(self.spec.batch_size) {
             fill(traces, self.one_hot, self.vocab_size, chunk, &mut batch);
-            let b = chunk.len();
-            let objs = Tensor::from_slice(&batch.objs, (b, traces.t, 3, 39), self.device)?;
-            let body = Tensor::from_slice(&batch.body, (b, traces.t, 1, 3), self.device)?;
-            let descr = Tensor::from_slice(&batch.descr, (b, 8, self.vocab_size), self.device)?;
-            let p: Vec<f32> = model
-                .forward(&objs, &body, &descr, &mut Mode::Eval)?
-                .flatten_all()?
-                .to_vec1()?;
-            out.extend(p.iter().map(|&x| x > 0.5));
+            let [objs, body, descr] = self.inputs(&batch, traces)?;
+            let p = model.forward(&objs, &body, &descr, &mut Mode::Eval)?;
+            out.extend(p.flatten_all()?.to_vec1::<f32>()?);
         }
         Ok(out)
+    }
+
+    /// The same probabilities for an LSTM, whose scene and sentence summaries meet only in
+    /// the head (MODELS.md §6): every distinct trace and description of the pairs is
+    /// summarised once, then the head runs per pair. A test set pairs each description with
+    /// its first traces, so the traces repeat across descriptions: at the paper's sizes
+    /// this does a few hundredth of the recurrent work.
+    pub fn probabilities_shared(
+        &self,
+        model: &LstmModel,
+        traces: &Traces,
+        pairs: &[(DescrId, u32, bool)],
+    ) -> candle_core::Result<Vec<f32>> {
+        // Rows of the summary tables, in first-seen order.
+        let mut trace_row: HashMap<u32, u32> = HashMap::new();
+        let mut descr_row: HashMap<DescrId, u32> = HashMap::new();
+        let (mut ts, mut ds) = (Vec::new(), Vec::new());
+        for &(d, t, _) in pairs {
+            trace_row.entry(t).or_insert_with(|| {
+                ts.push((d, t, false));
+                (ts.len() - 1) as u32
+            });
+            descr_row.entry(d).or_insert_with(|| {
+                ds.push((d, t, false));
+                (ds.len() - 1) as u32
+            });
+        }
+        let bs = self.spec.batch_size;
+        let mut batch = Batch::default();
+        let mut summarise = |items: &[(DescrId, u32, bool)], scene: bool| {
+            let mut parts = Vec::new();
+            for chunk in items.chunks(bs) {
+                fill(traces, self.one_hot, self.vocab_size, chunk, &mut batch);
+                let [objs, body, descr] = self.inputs(&batch, traces)?;
+                parts.push(if scene {
+                    model.scene(&objs, &body)?
+                } else {
+                    model.sentence(&descr)?
+                });
+            }
+            if parts.is_empty() {
+                return Ok(None);
+            }
+            Tensor::cat(&parts, 0).map(Some)
+        };
+        let (Some(scenes), Some(sentences)) = (summarise(&ts, true)?, summarise(&ds, false)?)
+        else {
+            return Ok(Vec::new());
+        };
+        let mut out = Vec::with_capacity(pairs.len());
+        for chunk in pairs.chunks(bs) {
+            let rows = |f: &dyn Fn(&(DescrId, u32, bool)) -> u32| {
+                Tensor::from_vec(
+                    chunk.iter().map(f).collect::<Vec<u32>>(),
+                    chunk.len(),
+                    self.device,
+                )
+            };
+            let si = rows(&|&(_, t, _)| trace_row[&t])?;
+            let di = rows(&|&(d, _, _)| descr_row[&d])?;
+            let p = model.head(
+                &scenes.index_select(&si, 0)?,
+                &sentences.index_select(&di, 0)?,
+            )?;
+            out.extend(p.flatten_all()?.to_vec1::<f32>()?);
+        }
+        Ok(out)
+    }
+
+    fn inputs(&self, batch: &Batch, traces: &Traces) -> candle_core::Result<[Tensor; 3]> {
+        let b = batch.size;
+        Ok([
+            Tensor::from_slice(&batch.objs, (b, traces.t, 3, 39), self.device)?,
+            Tensor::from_slice(&batch.body, (b, traces.t, 1, 3), self.device)?,
+            Tensor::from_slice(&batch.descr, (b, 8, self.vocab_size), self.device)?,
+        ])
+    }
+
+    /// The (description, trace, label) pairs of every description of `ids`, as a test set
+    /// of `traces` pairs them: for tests and benchmarks of the prediction paths.
+    pub fn pairs_of(&self, ids: &[DescrId]) -> Vec<(DescrId, u32, bool)> {
+        let items = standard_items(
+            &self.ds.traces,
+            &self.ds.positives,
+            ids.iter().copied(),
+            self.spec.test_size,
+            self.spec.test_pos_proportion,
+        );
+        items
+            .iter()
+            .flat_map(|it| {
+                it.pos
+                    .iter()
+                    .map(|&t| (it.d, t, true))
+                    .chain(it.neg.iter().map(|&t| (it.d, t, false)))
+            })
+            .collect()
     }
 
     fn run_set(

@@ -231,6 +231,11 @@ pub fn attention(qkv: &Tensor, heads: usize, mask: Option<Mask>) -> Result<Tenso
     qkv.contiguous()?.apply_op1(Attention { heads, mask })
 }
 
+/// The mask index of the first probability of row `row` of head `head` in sequence `seq`.
+pub(super) fn mask_base(seq: usize, head: usize, row: usize, heads: usize, l: usize) -> u64 {
+    (((seq * heads + head) * l + row) * l) as u64
+}
+
 /// The mask index of a probability, for tests: `((seq · heads + head) · l + row) · l + col`.
 pub fn attention_mask_index(
     seq: usize,

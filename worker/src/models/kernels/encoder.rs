@@ -57,8 +57,24 @@ fn sizes(h: usize) -> [usize; 12] {
 /// feed-forward, after the feed-forward (the order the composite layer draws them in).
 pub type LayerMasks = [Mask; 4];
 
+/// Which positions a layer computes. `reduce` reads only the last position of its stack, and
+/// in the last layer everything after the key/value projection is per position: with
+/// `Last` that layer projects queries, attends, normalises and feeds forward for the last
+/// position alone (the keys and values of every position are still needed), about a third
+/// of the full layer's work. Its dropout masks are indexed as in the full layer, so both give
+/// the same values at that position.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub enum Rows {
+    All,
+    Last,
+}
+
 struct Saved {
-    qkv: Vec<f32>,
+    /// `All`: the packed projection `[m, 3h]`; `Last`: keys and values `[m, 2h]`.
+    proj: Vec<f32>,
+    /// `Last` only: the last position's queries `[n, h]` and softmax `[n, heads, l]`.
+    q: Vec<f32>,
+    probs: Vec<f32>,
     o: Vec<f32>,
     z1: Vec<f32>,
     x1: Vec<f32>,
@@ -69,22 +85,11 @@ struct Saved {
 struct EncoderLayer {
     heads: usize,
     masks: Option<LayerMasks>,
+    rows: Rows,
     saved: Mutex<Option<Saved>>,
 }
 
 const EPS: f32 = 1e-5;
-
-/// `x + a ⊙ mask` (or `x + a`).
-fn residual(x: &[f32], a: &[f32], m: Option<Mask>) -> Vec<f32> {
-    let mut z = a.to_vec();
-    if let Some(m) = m {
-        mask_in_place(&mut z, m);
-    }
-    z.par_chunks_mut(16384)
-        .zip(x.par_chunks(16384))
-        .for_each(|(z, x)| simd(|| z.iter_mut().zip(x).for_each(|(z, x)| *z += x)));
-    z
-}
 
 /// Splits the packed parameters into their twelve slices.
 fn unpack(p: &[f32], h: usize) -> [&[f32]; 12] {
@@ -98,10 +103,222 @@ fn unpack(p: &[f32], h: usize) -> [&[f32]; 12] {
     out
 }
 
+/// The last position's rows of `x [n, l, h]`: `[n, h]`.
+fn last_rows(x: &[f32], len: usize, h: usize) -> Vec<f32> {
+    x.chunks(len * h)
+        .flat_map(|s| &s[(len - 1) * h..])
+        .copied()
+        .collect()
+}
+
 impl EncoderLayer {
     fn mask(&self, k: usize) -> Option<Mask> {
         self.masks.map(|m| m[k])
     }
+
+    /// `x ⊙ mask k` in place for an `[rows, h]` buffer of the positions `self.rows` computes
+    /// (row r of a `Last` buffer is position `l − 1` of sequence r).
+    fn apply_mask(&self, x: &mut [f32], k: usize, len: usize, h: usize) {
+        let Some(m) = self.mask(k) else { return };
+        match self.rows {
+            Rows::All => mask_in_place(x, m),
+            Rows::Last => {
+                let (thr, scale) = (m.threshold(), m.scale());
+                x.par_chunks_mut(h).enumerate().for_each(|(r, row)| {
+                    let base = ((r * len + len - 1) * h) as u64;
+                    simd(|| {
+                        for (c, v) in row.iter_mut().enumerate() {
+                            *v *= m.at(base + c as u64, thr, scale);
+                        }
+                    })
+                });
+            }
+        }
+    }
+
+    /// `x + a ⊙ mask k`.
+    fn residual(&self, x: &[f32], a: &[f32], k: usize, len: usize, h: usize) -> Vec<f32> {
+        let mut z = a.to_vec();
+        self.apply_mask(&mut z, k, len, h);
+        z.par_chunks_mut(16384)
+            .zip(x.par_chunks(16384))
+            .for_each(|(z, x)| simd(|| z.iter_mut().zip(x).for_each(|(z, x)| *z += x)));
+        z
+    }
+
+    /// Everything after the attention core, for `rows` positions: the output projection,
+    /// both residuals and LayerNorms, the feed-forward. `xr` is the layer input at those
+    /// positions. Returns `y` and the intermediates backward needs.
+    #[allow(clippy::type_complexity)]
+    fn tail_forward(
+        &self,
+        o: &[f32],
+        xr: &[f32],
+        p: &[&[f32]; 12],
+        (len, h): (usize, usize),
+    ) -> (Vec<f32>, [Vec<f32>; 4]) {
+        let [_, _, out_w, out_b, l1_w, l1_b, l2_w, l2_b, n1_w, n1_b, n2_w, n2_b] = *p;
+        let rows = xr.len() / h;
+        let a = linear::forward(o, out_w, out_b, (rows, h, h), false);
+        let z1 = self.residual(xr, &a, 1, len, h);
+        drop(a);
+        let x1 = norm::forward(&z1, n1_w, n1_b, EPS);
+        let f = linear::forward(&x1, l1_w, l1_b, (rows, h, h), true);
+        let mut fd = f.clone();
+        self.apply_mask(&mut fd, 2, len, h);
+        let f2 = linear::forward(&fd, l2_w, l2_b, (rows, h, h), false);
+        drop(fd);
+        let z2 = self.residual(&x1, &f2, 3, len, h);
+        drop(f2);
+        let y = norm::forward(&z2, n2_w, n2_b, EPS);
+        (y, [z1, x1, f, z2])
+    }
+
+    /// Backward through `tail_forward`: `(d o, d xr, [d out_w, d out_b, d l1_w, d l1_b,
+    /// d l2_w, d l2_b, d n1_w, d n1_b, d n2_w, d n2_b])`.
+    fn tail_backward(
+        &self,
+        s: &Saved,
+        g: &[f32],
+        p: &[&[f32]; 12],
+        (len, h): (usize, usize),
+    ) -> (Vec<f32>, Vec<f32>, [Vec<f32>; 10]) {
+        let [_, _, out_w, _, l1_w, _, l2_w, _, n1_w, _, n2_w, _] = *p;
+        let rows = g.len() / h;
+        // y = LN₂(z2)
+        let mut dz2 = vec![0f32; rows * h];
+        let (dn2_w, dn2_b) = norm::backward(&s.z2, g, n2_w, EPS, &mut dz2, false);
+        // z2 = x1 + drop₃(f2): dx1 starts as dz2, df2 = dz2 ⊙ mask₃.
+        let mut dx1 = dz2.clone();
+        let mut df2 = dz2;
+        self.apply_mask(&mut df2, 3, len, h);
+        // f2 = W₂ fd + b₂, fd = drop₂(f)
+        let mut fd = s.f.clone();
+        self.apply_mask(&mut fd, 2, len, h);
+        let mut df = vec![0f32; rows * h];
+        let (dl2_w, dl2_b) =
+            linear::backward(&df2, &fd, l2_w, (rows, h, h), Some((&mut df, false)));
+        drop((fd, df2));
+        self.apply_mask(&mut df, 2, len, h);
+        // f = relu(W₁ x1 + b₁)
+        linear::relu_backward(&mut df, &s.f);
+        let (dl1_w, dl1_b) =
+            linear::backward(&df, &s.x1, l1_w, (rows, h, h), Some((&mut dx1, true)));
+        drop(df);
+        // x1 = LN₁(z1)
+        let mut dz1 = vec![0f32; rows * h];
+        let (dn1_w, dn1_b) = norm::backward(&s.z1, &dx1, n1_w, EPS, &mut dz1, false);
+        drop(dx1);
+        // z1 = xr + drop₁(a): d xr = dz1, da = dz1 ⊙ mask₁.
+        let dxr = dz1.clone();
+        let mut da = dz1;
+        self.apply_mask(&mut da, 1, len, h);
+        // a = W_out o + b_out
+        let mut d_o = vec![0f32; rows * h];
+        let (dout_w, dout_b) =
+            linear::backward(&da, &s.o, out_w, (rows, h, h), Some((&mut d_o, false)));
+        (
+            d_o,
+            dxr,
+            [
+                dout_w, dout_b, dl1_w, dl1_b, dl2_w, dl2_b, dn1_w, dn1_b, dn2_w, dn2_b,
+            ],
+        )
+    }
+}
+
+/// Attention of the last position only: `q [n, h]` (its queries), `kv [n·l, 2h]` (every
+/// position's keys and values) → `o [n, h]` and the softmax `[n, heads, l]` before dropout.
+fn last_attention(q: &[f32], kv: &[f32], d: attention::Dims, mask: Option<Mask>) -> [Vec<f32>; 2] {
+    let (len, h, heads) = (d.len, d.h, d.heads);
+    let dh = h / heads;
+    let scale = 1.0 / (dh as f32).sqrt();
+    let mut o = vec![0f32; d.n * h];
+    let mut probs = vec![0f32; d.n * heads * len];
+    o.par_chunks_mut(h)
+        .zip(probs.par_chunks_mut(heads * len))
+        .enumerate()
+        .for_each(|(b, (ob, pb))| {
+            let kvb = &kv[b * len * 2 * h..(b + 1) * len * 2 * h];
+            let qb = &q[b * h..(b + 1) * h];
+            simd(|| {
+                for hd in 0..heads {
+                    let y = &mut pb[hd * len..(hd + 1) * len];
+                    let qh = &qb[hd * dh..(hd + 1) * dh];
+                    for (j, yj) in y.iter_mut().enumerate() {
+                        *yj = scale * lane_dot(qh, &kvb[j * 2 * h + hd * dh..][..dh]);
+                    }
+                    softmax_rows(y, len);
+                    let oh = &mut ob[hd * dh..(hd + 1) * dh];
+                    let base = attention::mask_base(b, hd, len - 1, heads, len);
+                    for (j, &yj) in y.iter().enumerate() {
+                        let pj = match mask {
+                            Some(m) => yj * m.at(base + j as u64, m.threshold(), m.scale()),
+                            None => yj,
+                        };
+                        let v = &kvb[j * 2 * h + h + hd * dh..][..dh];
+                        oh.iter_mut().zip(v).for_each(|(o, &v)| *o += pj * v);
+                    }
+                }
+            })
+        });
+    [o, probs]
+}
+
+/// Backward of `last_attention`: `(d q [n, h], d kv [n·l, 2h])` from `g = dL/do [n, h]`.
+fn last_attention_backward(
+    q: &[f32],
+    kv: &[f32],
+    probs: &[f32],
+    g: &[f32],
+    d: attention::Dims,
+    mask: Option<Mask>,
+) -> [Vec<f32>; 2] {
+    let (len, h, heads) = (d.len, d.h, d.heads);
+    let dh = h / heads;
+    let scale = 1.0 / (dh as f32).sqrt();
+    let mut dq = vec![0f32; d.n * h];
+    let mut dkv = vec![0f32; d.n * len * 2 * h];
+    dq.par_chunks_mut(h)
+        .zip(dkv.par_chunks_mut(len * 2 * h))
+        .enumerate()
+        .for_each_init(
+            || vec![0f32; len],
+            |dy, (b, (dqb, dkvb))| {
+                let kvb = &kv[b * len * 2 * h..(b + 1) * len * 2 * h];
+                let (qb, gb) = (&q[b * h..(b + 1) * h], &g[b * h..(b + 1) * h]);
+                simd(|| {
+                    for hd in 0..heads {
+                        let y = &probs[(b * heads + hd) * len..][..len];
+                        let (qh, go) = (&qb[hd * dh..][..dh], &gb[hd * dh..][..dh]);
+                        let base = attention::mask_base(b, hd, len - 1, heads, len);
+                        // dv_j = p_j g, dy_j = (g · v_j) ⊙ mask_j
+                        for j in 0..len {
+                            let mj = match mask {
+                                Some(m) => m.at(base + j as u64, m.threshold(), m.scale()),
+                                None => 1.0,
+                            };
+                            let v = &kvb[j * 2 * h + h + hd * dh..][..dh];
+                            dy[j] = lane_dot(go, v) * mj;
+                            let pj = y[j] * mj;
+                            let dv = &mut dkvb[j * 2 * h + h + hd * dh..][..dh];
+                            dv.iter_mut().zip(go).for_each(|(d, &g)| *d = pj * g);
+                        }
+                        // ds = y ⊙ (dy − Σ dy ⊙ y); dq = scale Σ ds_j k_j, dk_j = scale ds_j q
+                        let dot = lane_dot(dy, y);
+                        let dqh = &mut dqb[hd * dh..][..dh];
+                        for j in 0..len {
+                            let ds = scale * y[j] * (dy[j] - dot);
+                            let k = &kvb[j * 2 * h + hd * dh..][..dh];
+                            dqh.iter_mut().zip(k).for_each(|(d, &k)| *d += ds * k);
+                            let dk = &mut dkvb[j * 2 * h + hd * dh..][..dh];
+                            dk.iter_mut().zip(qh).for_each(|(d, &q)| *d = ds * q);
+                        }
+                    }
+                })
+            },
+        );
+    [dq, dkv]
 }
 
 impl CustomOp2 for EncoderLayer {
@@ -118,51 +335,63 @@ impl CustomOp2 for EncoderLayer {
     ) -> Result<(CpuStorage, Shape)> {
         let (x, p) = (cpu_f32(xs, xl, self.name())?, cpu_f32(ps, pl, self.name())?);
         let (n, len, h) = xl.shape().dims3()?;
-        if p.len() != sizes(h).iter().sum::<usize>() || h % self.heads != 0 {
+        if p.len() != sizes(h).iter().sum::<usize>() || h % self.heads != 0 || len == 0 {
             candle_core::bail!(
-                "{}: {} packed parameters for h = {h}, {} heads",
+                "{}: {} packed parameters for h = {h}, {} heads, length {len}",
                 self.name(),
                 p.len(),
                 self.heads
             );
         }
-        let [in_w, in_b, out_w, out_b, l1_w, l1_b, l2_w, l2_b, n1_w, n1_b, n2_w, n2_b] =
-            unpack(p, h);
+        let p = unpack(p, h);
+        let (in_w, in_b) = (p[0], p[1]);
         let m = n * len;
-        let qkv = linear::forward(x, in_w, in_b, (m, h, 3 * h), false);
-        let o = attention::forward(
-            &qkv,
-            attention::Dims {
-                n,
-                len,
-                h,
-                heads: self.heads,
-            },
-            self.mask(0),
-        );
-        let a = linear::forward(&o, out_w, out_b, (m, h, h), false);
-        let z1 = residual(x, &a, self.mask(1));
-        drop(a);
-        let x1 = norm::forward(&z1, n1_w, n1_b, EPS);
-        let f = linear::forward(&x1, l1_w, l1_b, (m, h, h), true);
-        let mut fd = f.clone();
-        if let Some(mk) = self.mask(2) {
-            mask_in_place(&mut fd, mk);
-        }
-        let f2 = linear::forward(&fd, l2_w, l2_b, (m, h, h), false);
-        drop(fd);
-        let z2 = residual(&x1, &f2, self.mask(3));
-        drop(f2);
-        let y = norm::forward(&z2, n2_w, n2_b, EPS);
-        *self.saved.lock().expect("encoder state") = Some(Saved {
-            qkv,
-            o,
-            z1,
-            x1,
-            f,
-            z2,
-        });
-        Ok((CpuStorage::F32(y), xl.shape().clone()))
+        let dims = attention::Dims {
+            n,
+            len,
+            h,
+            heads: self.heads,
+        };
+        let (y, saved, shape) = match self.rows {
+            Rows::All => {
+                let qkv = linear::forward(x, in_w, in_b, (m, h, 3 * h), false);
+                let o = attention::forward(&qkv, dims, self.mask(0));
+                let (y, [z1, x1, f, z2]) = self.tail_forward(&o, x, &p, (len, h));
+                let s = Saved {
+                    proj: qkv,
+                    q: Vec::new(),
+                    probs: Vec::new(),
+                    o,
+                    z1,
+                    x1,
+                    f,
+                    z2,
+                };
+                (y, s, xl.shape().clone())
+            }
+            Rows::Last => {
+                // W_in's rows are [W_q; W_k; W_v]: keys and values for every position,
+                // queries for the last.
+                let kv = linear::forward(x, &in_w[h * h..], &in_b[h..], (m, h, 2 * h), false);
+                let xr = last_rows(x, len, h);
+                let q = linear::forward(&xr, &in_w[..h * h], &in_b[..h], (n, h, h), false);
+                let [o, probs] = last_attention(&q, &kv, dims, self.mask(0));
+                let (y, [z1, x1, f, z2]) = self.tail_forward(&o, &xr, &p, (len, h));
+                let s = Saved {
+                    proj: kv,
+                    q,
+                    probs,
+                    o,
+                    z1,
+                    x1,
+                    f,
+                    z2,
+                };
+                (y, s, Shape::from((n, 1, h)))
+            }
+        };
+        *self.saved.lock().expect("encoder state") = Some(saved);
+        Ok((CpuStorage::F32(y), shape))
     }
 
     fn bwd(
@@ -178,66 +407,71 @@ impl CustomOp2 for EncoderLayer {
         let Some(s) = guard.as_ref() else {
             candle_core::bail!("{}: backward without a forward pass", self.name());
         };
+        let dims = attention::Dims {
+            n,
+            len,
+            h,
+            heads: self.heads,
+        };
         let (dx, dp) = with_data(x, |x| {
             with_data(packed, |p| {
                 with_data(g, |g| {
-                    let [in_w, _, out_w, _, l1_w, _, l2_w, _, n1_w, _, n2_w, _] = unpack(p, h);
-                    // y = LN₂(z2)
-                    let mut dz2 = vec![0f32; m * h];
-                    let (dn2_w, dn2_b) = norm::backward(&s.z2, g, n2_w, EPS, &mut dz2, false);
-                    // z2 = x1 + drop₃(f2): dx1 starts as dz2, df2 = dz2 ⊙ mask₃.
-                    let mut dx1 = dz2.clone();
-                    let mut df2 = dz2;
-                    if let Some(mk) = self.mask(3) {
-                        mask_in_place(&mut df2, mk);
-                    }
-                    // f2 = W₂ fd + b₂, fd = drop₂(f)
-                    let mut fd = s.f.clone();
-                    if let Some(mk) = self.mask(2) {
-                        mask_in_place(&mut fd, mk);
-                    }
-                    let mut df = vec![0f32; m * h];
-                    let (dl2_w, dl2_b) =
-                        linear::backward(&df2, &fd, l2_w, (m, h, h), Some((&mut df, false)));
-                    drop((fd, df2));
-                    if let Some(mk) = self.mask(2) {
-                        mask_in_place(&mut df, mk);
-                    }
-                    // f = relu(W₁ x1 + b₁)
-                    linear::relu_backward(&mut df, &s.f);
-                    let (dl1_w, dl1_b) =
-                        linear::backward(&df, &s.x1, l1_w, (m, h, h), Some((&mut dx1, true)));
-                    drop(df);
-                    // x1 = LN₁(z1)
-                    let mut dz1 = vec![0f32; m * h];
-                    let (dn1_w, dn1_b) = norm::backward(&s.z1, &dx1, n1_w, EPS, &mut dz1, false);
-                    drop(dx1);
-                    // z1 = x + drop₁(a): dx starts as dz1, da = dz1 ⊙ mask₁.
-                    let mut dx = dz1.clone();
-                    let mut da = dz1;
-                    if let Some(mk) = self.mask(1) {
-                        mask_in_place(&mut da, mk);
-                    }
-                    // a = W_out o + b_out
-                    let mut d_o = vec![0f32; m * h];
-                    let (dout_w, dout_b) =
-                        linear::backward(&da, &s.o, out_w, (m, h, h), Some((&mut d_o, false)));
-                    drop(da);
-                    let dqkv = attention::backward(
-                        &s.qkv,
-                        &d_o,
-                        attention::Dims {
-                            n,
-                            len,
-                            h,
-                            heads: self.heads,
-                        },
-                        self.mask(0),
-                    );
-                    drop(d_o);
-                    let (din_w, din_b) =
-                        linear::backward(&dqkv, x, in_w, (m, h, 3 * h), Some((&mut dx, true)));
-                    let mut dp = Vec::with_capacity(p.len());
+                    let p = unpack(p, h);
+                    let in_w = p[0];
+                    let (d_o, dxr, tail) = self.tail_backward(s, g, &p, (len, h));
+                    let (dx, din_w, din_b) = match self.rows {
+                        Rows::All => {
+                            let dqkv = attention::backward(&s.proj, &d_o, dims, self.mask(0));
+                            drop(d_o);
+                            let mut dx = dxr;
+                            let (dw, db) = linear::backward(
+                                &dqkv,
+                                x,
+                                in_w,
+                                (m, h, 3 * h),
+                                Some((&mut dx, true)),
+                            );
+                            (dx, dw, db)
+                        }
+                        Rows::Last => {
+                            let [dq, dkv] = last_attention_backward(
+                                &s.q,
+                                &s.proj,
+                                &s.probs,
+                                &d_o,
+                                dims,
+                                self.mask(0),
+                            );
+                            drop(d_o);
+                            let mut dx = vec![0f32; m * h];
+                            let (dw_kv, db_kv) = linear::backward(
+                                &dkv,
+                                x,
+                                &in_w[h * h..],
+                                (m, h, 2 * h),
+                                Some((&mut dx, false)),
+                            );
+                            let xr = last_rows(x, len, h);
+                            let mut dxr = dxr;
+                            let (dw_q, db_q) = linear::backward(
+                                &dq,
+                                &xr,
+                                &in_w[..h * h],
+                                (n, h, h),
+                                Some((&mut dxr, true)),
+                            );
+                            for (s, d) in dx.chunks_mut(len * h).zip(dxr.chunks(h)) {
+                                s[(len - 1) * h..]
+                                    .iter_mut()
+                                    .zip(d)
+                                    .for_each(|(s, &d)| *s += d);
+                            }
+                            (dx, [dw_q, dw_kv].concat(), [db_q, db_kv].concat())
+                        }
+                    };
+                    let [dout_w, dout_b, dl1_w, dl1_b, dl2_w, dl2_b, dn1_w, dn1_b, dn2_w, dn2_b] =
+                        tail;
+                    let mut dp = Vec::with_capacity(p.iter().map(|s| s.len()).sum());
                     for part in [
                         din_w, din_b, dout_w, dout_b, dl1_w, dl1_b, dl2_w, dl2_b, dn1_w, dn1_b,
                         dn2_w, dn2_b,
@@ -252,12 +486,14 @@ impl CustomOp2 for EncoderLayer {
     }
 }
 
-/// One encoder layer on `x [n, l, h]`; `masks` in train mode.
+/// One encoder layer on `x [n, l, h]` → `[n, l, h]` (`Rows::All`) or `[n, 1, h]` (`Rows::Last`);
+/// `masks` in train mode.
 pub fn encoder_layer(
     x: &Tensor,
     p: &EncoderParams,
     heads: usize,
     masks: Option<LayerMasks>,
+    rows: Rows,
 ) -> Result<Tensor> {
     let flat = p
         .all()
@@ -270,6 +506,7 @@ pub fn encoder_layer(
         EncoderLayer {
             heads,
             masks,
+            rows,
             saved: Mutex::new(None),
         },
     )

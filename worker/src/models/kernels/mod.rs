@@ -407,7 +407,7 @@ mod norm;
 
 pub use adam::adam_update;
 pub use attention::{attention, attention_mask_index};
-pub use encoder::{encoder_layer, EncoderParams, LayerMasks};
+pub use encoder::{encoder_layer, EncoderParams, LayerMasks, Rows};
 pub use linear::linear;
 pub use lstm::lstm_layer;
 pub use norm::layer_norm;
