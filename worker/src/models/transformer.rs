@@ -11,6 +11,7 @@
 //! Internally every sequence is batch-first (`[n_seq, len, h]`); the token orders are those
 //! of the reference, so results differ from PyTorch only by float rounding.
 
+use super::kernels;
 use super::nn::{dropout, positional_table, sigmoid, Linear, Mlp, Mode, Stack};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -91,6 +92,21 @@ impl Transformer {
 
     /// Appends the modality flag and applies the shared projection (h + 2 → h).
     fn tag(&self, xs: &Tensor, sensory: bool) -> Result<Tensor> {
+        let proj = &self.dim_adjust_proj;
+        if let (true, Some(bias)) = (kernels::applies(xs), &proj.bias) {
+            // [x, flag] Wᵀ + b = x W[:, :h]ᵀ + (b + W[:, h + k]) for the flag's hot column k:
+            // no concatenated copy of every token, and a GEMM of depth h instead of h + 2.
+            let h = self.h;
+            let col = proj
+                .weight
+                .narrow(1, h + usize::from(!sensory), 1)?
+                .squeeze(1)?;
+            let folded = Linear {
+                weight: proj.weight.narrow(1, 0, h)?.contiguous()?,
+                bias: Some((bias + col)?),
+            };
+            return folded.forward(xs);
+        }
         let mut shape = xs.dims().to_vec();
         *shape.last_mut().expect("rank") = 2;
         let flag = Tensor::new(
