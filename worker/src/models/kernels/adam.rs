@@ -34,12 +34,15 @@ impl candle_core::InplaceOp2 for Moment {
         m.par_chunks_mut(16384)
             .zip(g.par_chunks(16384))
             .for_each(|(m, g)| {
-                simd(|| {
-                    for (m, &g) in m.iter_mut().zip(g) {
-                        let g = if self.square { g * g } else { g };
-                        *m = *m * b + g * c;
-                    }
-                })
+                simd(
+                    #[inline(always)]
+                    || {
+                        for (m, &g) in m.iter_mut().zip(g) {
+                            let g = if self.square { g * g } else { g };
+                            *m = *m * b + g * c;
+                        }
+                    },
+                )
             });
         Ok(())
     }
@@ -74,11 +77,14 @@ impl candle_core::InplaceOp3 for AdamStep {
         p.par_chunks_mut(16384)
             .zip(m.par_chunks(16384).zip(v.par_chunks(16384)))
             .for_each(|(p, (m, v))| {
-                simd(|| {
-                    for ((p, &m), &v) in p.iter_mut().zip(m).zip(v) {
-                        *p -= self.step_size * (m / (v.sqrt() / self.sqrt_bc2 + self.eps));
-                    }
-                })
+                simd(
+                    #[inline(always)]
+                    || {
+                        for ((p, &m), &v) in p.iter_mut().zip(m).zip(v) {
+                            *p -= self.step_size * (m / (v.sqrt() / self.sqrt_bc2 + self.eps));
+                        }
+                    },
+                )
             });
         Ok(())
     }

@@ -93,17 +93,23 @@ fn probabilities(
         scale,
         gemm::Parallelism::None,
     );
-    simd(|| softmax_rows(&mut sc.s, len));
+    simd(
+        #[inline(always)]
+        || softmax_rows(&mut sc.s, len),
+    );
     let Some(m) = mask else {
         return false;
     };
     let (thr, ms) = (m.threshold(), m.scale());
     let base = ((b * d.heads + hd) * len * len) as u64;
-    simd(|| {
-        for (i, (p, &y)) in sc.p.iter_mut().zip(&sc.s).enumerate() {
-            *p = y * m.at(base + i as u64, thr, ms);
-        }
-    });
+    simd(
+        #[inline(always)]
+        || {
+            for (i, (p, &y)) in sc.p.iter_mut().zip(&sc.s).enumerate() {
+                *p = y * m.at(base + i as u64, thr, ms);
+            }
+        },
+    );
     true
 }
 
@@ -162,21 +168,27 @@ pub(super) fn backward(qkv: &[f32], g: &[f32], d: Dims, mask: Option<Mask>) -> V
                     if let Some(m) = mask {
                         let (thr, ms) = (m.threshold(), m.scale());
                         let base = ((b * d.heads + hd) * len * len) as u64;
-                        simd(|| {
-                            for (i, x) in sc.dp.iter_mut().enumerate() {
-                                *x *= m.at(base + i as u64, thr, ms);
-                            }
-                        });
+                        simd(
+                            #[inline(always)]
+                            || {
+                                for (i, x) in sc.dp.iter_mut().enumerate() {
+                                    *x *= m.at(base + i as u64, thr, ms);
+                                }
+                            },
+                        );
                     }
                     // ds = y ⊙ (dy − Σ dy ⊙ y), row by row
-                    simd(|| {
-                        for (dr, yr) in sc.dp.chunks_mut(len).zip(sc.s.chunks(len)) {
-                            let dot = lane_dot(dr, yr);
-                            for (x, &y) in dr.iter_mut().zip(yr) {
-                                *x = y * (*x - dot);
+                    simd(
+                        #[inline(always)]
+                        || {
+                            for (dr, yr) in sc.dp.chunks_mut(len).zip(sc.s.chunks(len)) {
+                                let dot = lane_dot(dr, yr);
+                                for (x, &y) in dr.iter_mut().zip(yr) {
+                                    *x = y * (*x - dot);
+                                }
                             }
-                        }
-                    });
+                        },
+                    );
                     // dq = ds k · scale, dk = dsᵀ q · scale
                     gemm(db, q, false, &sc.dp, sq, qb, k, scale, none);
                     gemm(db, k, false, &sc.dp, sq.t(), qb, q, scale, none);

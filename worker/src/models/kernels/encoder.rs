@@ -126,11 +126,14 @@ impl EncoderLayer {
                 let (thr, scale) = (m.threshold(), m.scale());
                 x.par_chunks_mut(h).enumerate().for_each(|(r, row)| {
                     let base = ((r * len + len - 1) * h) as u64;
-                    simd(|| {
-                        for (c, v) in row.iter_mut().enumerate() {
-                            *v *= m.at(base + c as u64, thr, scale);
-                        }
-                    })
+                    simd(
+                        #[inline(always)]
+                        || {
+                            for (c, v) in row.iter_mut().enumerate() {
+                                *v *= m.at(base + c as u64, thr, scale);
+                            }
+                        },
+                    )
                 });
             }
         }
@@ -142,7 +145,12 @@ impl EncoderLayer {
         self.apply_mask(&mut z, k, len, h);
         z.par_chunks_mut(16384)
             .zip(x.par_chunks(16384))
-            .for_each(|(z, x)| simd(|| z.iter_mut().zip(x).for_each(|(z, x)| *z += x)));
+            .for_each(|(z, x)| {
+                simd(
+                    #[inline(always)]
+                    || z.iter_mut().zip(x).for_each(|(z, x)| *z += x),
+                )
+            });
         z
     }
 
@@ -241,26 +249,29 @@ fn last_attention(q: &[f32], kv: &[f32], d: attention::Dims, mask: Option<Mask>)
         .for_each(|(b, (ob, pb))| {
             let kvb = &kv[b * len * 2 * h..(b + 1) * len * 2 * h];
             let qb = &q[b * h..(b + 1) * h];
-            simd(|| {
-                for hd in 0..heads {
-                    let y = &mut pb[hd * len..(hd + 1) * len];
-                    let qh = &qb[hd * dh..(hd + 1) * dh];
-                    for (j, yj) in y.iter_mut().enumerate() {
-                        *yj = scale * lane_dot(qh, &kvb[j * 2 * h + hd * dh..][..dh]);
+            simd(
+                #[inline(always)]
+                || {
+                    for hd in 0..heads {
+                        let y = &mut pb[hd * len..(hd + 1) * len];
+                        let qh = &qb[hd * dh..(hd + 1) * dh];
+                        for (j, yj) in y.iter_mut().enumerate() {
+                            *yj = scale * lane_dot(qh, &kvb[j * 2 * h + hd * dh..][..dh]);
+                        }
+                        softmax_rows(y, len);
+                        let oh = &mut ob[hd * dh..(hd + 1) * dh];
+                        let base = attention::mask_base(b, hd, len - 1, heads, len);
+                        for (j, &yj) in y.iter().enumerate() {
+                            let pj = match mask {
+                                Some(m) => yj * m.at(base + j as u64, m.threshold(), m.scale()),
+                                None => yj,
+                            };
+                            let v = &kvb[j * 2 * h + h + hd * dh..][..dh];
+                            oh.iter_mut().zip(v).for_each(|(o, &v)| *o += pj * v);
+                        }
                     }
-                    softmax_rows(y, len);
-                    let oh = &mut ob[hd * dh..(hd + 1) * dh];
-                    let base = attention::mask_base(b, hd, len - 1, heads, len);
-                    for (j, &yj) in y.iter().enumerate() {
-                        let pj = match mask {
-                            Some(m) => yj * m.at(base + j as u64, m.threshold(), m.scale()),
-                            None => yj,
-                        };
-                        let v = &kvb[j * 2 * h + h + hd * dh..][..dh];
-                        oh.iter_mut().zip(v).for_each(|(o, &v)| *o += pj * v);
-                    }
-                }
-            })
+                },
+            )
         });
     [o, probs]
 }
@@ -287,35 +298,38 @@ fn last_attention_backward(
             |dy, (b, (dqb, dkvb))| {
                 let kvb = &kv[b * len * 2 * h..(b + 1) * len * 2 * h];
                 let (qb, gb) = (&q[b * h..(b + 1) * h], &g[b * h..(b + 1) * h]);
-                simd(|| {
-                    for hd in 0..heads {
-                        let y = &probs[(b * heads + hd) * len..][..len];
-                        let (qh, go) = (&qb[hd * dh..][..dh], &gb[hd * dh..][..dh]);
-                        let base = attention::mask_base(b, hd, len - 1, heads, len);
-                        // dv_j = p_j g, dy_j = (g · v_j) ⊙ mask_j
-                        for j in 0..len {
-                            let mj = match mask {
-                                Some(m) => m.at(base + j as u64, m.threshold(), m.scale()),
-                                None => 1.0,
-                            };
-                            let v = &kvb[j * 2 * h + h + hd * dh..][..dh];
-                            dy[j] = lane_dot(go, v) * mj;
-                            let pj = y[j] * mj;
-                            let dv = &mut dkvb[j * 2 * h + h + hd * dh..][..dh];
-                            dv.iter_mut().zip(go).for_each(|(d, &g)| *d = pj * g);
+                simd(
+                    #[inline(always)]
+                    || {
+                        for hd in 0..heads {
+                            let y = &probs[(b * heads + hd) * len..][..len];
+                            let (qh, go) = (&qb[hd * dh..][..dh], &gb[hd * dh..][..dh]);
+                            let base = attention::mask_base(b, hd, len - 1, heads, len);
+                            // dv_j = p_j g, dy_j = (g · v_j) ⊙ mask_j
+                            for j in 0..len {
+                                let mj = match mask {
+                                    Some(m) => m.at(base + j as u64, m.threshold(), m.scale()),
+                                    None => 1.0,
+                                };
+                                let v = &kvb[j * 2 * h + h + hd * dh..][..dh];
+                                dy[j] = lane_dot(go, v) * mj;
+                                let pj = y[j] * mj;
+                                let dv = &mut dkvb[j * 2 * h + h + hd * dh..][..dh];
+                                dv.iter_mut().zip(go).for_each(|(d, &g)| *d = pj * g);
+                            }
+                            // ds = y ⊙ (dy − Σ dy ⊙ y); dq = scale Σ ds_j k_j, dk_j = scale ds_j q
+                            let dot = lane_dot(dy, y);
+                            let dqh = &mut dqb[hd * dh..][..dh];
+                            for j in 0..len {
+                                let ds = scale * y[j] * (dy[j] - dot);
+                                let k = &kvb[j * 2 * h + hd * dh..][..dh];
+                                dqh.iter_mut().zip(k).for_each(|(d, &k)| *d += ds * k);
+                                let dk = &mut dkvb[j * 2 * h + hd * dh..][..dh];
+                                dk.iter_mut().zip(qh).for_each(|(d, &q)| *d = ds * q);
+                            }
                         }
-                        // ds = y ⊙ (dy − Σ dy ⊙ y); dq = scale Σ ds_j k_j, dk_j = scale ds_j q
-                        let dot = lane_dot(dy, y);
-                        let dqh = &mut dqb[hd * dh..][..dh];
-                        for j in 0..len {
-                            let ds = scale * y[j] * (dy[j] - dot);
-                            let k = &kvb[j * 2 * h + hd * dh..][..dh];
-                            dqh.iter_mut().zip(k).for_each(|(d, &k)| *d += ds * k);
-                            let dk = &mut dkvb[j * 2 * h + hd * dh..][..dh];
-                            dk.iter_mut().zip(qh).for_each(|(d, &q)| *d = ds * q);
-                        }
-                    }
-                })
+                    },
+                )
             },
         );
     [dq, dkv]

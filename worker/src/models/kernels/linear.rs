@@ -29,8 +29,12 @@ pub(super) fn forward(
         threads_for(m, n, k),
     );
     if relu {
-        y.par_chunks_mut(16384)
-            .for_each(|c| simd(|| c.iter_mut().for_each(|v| *v = v.max(0.0))));
+        y.par_chunks_mut(16384).for_each(|c| {
+            simd(
+                #[inline(always)]
+                || c.iter_mut().for_each(|v| *v = v.max(0.0)),
+            )
+        });
     }
     y
 }
@@ -40,13 +44,16 @@ pub(super) fn relu_backward(g: &mut [f32], y: &[f32]) {
     g.par_chunks_mut(16384)
         .zip(y.par_chunks(16384))
         .for_each(|(g, y)| {
-            simd(|| {
-                for (g, &y) in g.iter_mut().zip(y) {
-                    if y <= 0.0 {
-                        *g = 0.0;
+            simd(
+                #[inline(always)]
+                || {
+                    for (g, &y) in g.iter_mut().zip(y) {
+                        if y <= 0.0 {
+                            *g = 0.0;
+                        }
                     }
-                }
-            })
+                },
+            )
         });
 }
 
@@ -93,11 +100,14 @@ pub(super) fn column_sums(g: &[f32], width: usize) -> Vec<f32> {
     g.par_chunks(rows * width)
         .map(|block| {
             let mut s = vec![0f32; width];
-            simd(|| {
-                for row in block.chunks(width) {
-                    s.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
-                }
-            });
+            simd(
+                #[inline(always)]
+                || {
+                    for row in block.chunks(width) {
+                        s.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
+                    }
+                },
+            );
             s
         })
         .reduce(

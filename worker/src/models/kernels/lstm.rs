@@ -126,32 +126,35 @@ impl CustomOp2 for LstmRecurrence {
                 )
                 .enumerate()
                 .for_each(|(c, (g, (cn, hn)))| {
-                    simd(|| {
-                        for (u, ((g, cn), hn)) in g
-                            .chunks_mut(4 * bsz)
-                            .zip(cn.chunks_mut(bsz))
-                            .zip(hn.chunks_mut(bsz))
-                            .enumerate()
-                        {
-                            let j = c * units + u;
-                            let (gi, rest) = g.split_at_mut(bsz);
-                            let (gf, rest) = rest.split_at_mut(bsz);
-                            let (gg, go) = rest.split_at_mut(bsz);
-                            // Every slice exactly bsz long, so the loop below vectorises.
-                            let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
-                            let (cp, cn, hn) = (&cp[..bsz], &mut cn[..bsz], &mut hn[..bsz]);
-                            for b in 0..bsz {
-                                let i = sigm(gi[b]);
-                                let f = sigm(gf[b]);
-                                let g = tanh(gg[b]);
-                                let o = sigm(go[b]);
-                                let c = f * cp[b] + i * g;
-                                (gi[b], gf[b], gg[b], go[b]) = (i, f, g, o);
-                                cn[b] = c;
-                                hn[b] = o * tanh(c);
+                    simd(
+                        #[inline(always)]
+                        || {
+                            for (u, ((g, cn), hn)) in g
+                                .chunks_mut(4 * bsz)
+                                .zip(cn.chunks_mut(bsz))
+                                .zip(hn.chunks_mut(bsz))
+                                .enumerate()
+                            {
+                                let j = c * units + u;
+                                let (gi, rest) = g.split_at_mut(bsz);
+                                let (gf, rest) = rest.split_at_mut(bsz);
+                                let (gg, go) = rest.split_at_mut(bsz);
+                                // Every slice exactly bsz long, so the loop below vectorises.
+                                let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
+                                let (cp, cn, hn) = (&cp[..bsz], &mut cn[..bsz], &mut hn[..bsz]);
+                                for b in 0..bsz {
+                                    let i = sigm(gi[b]);
+                                    let f = sigm(gf[b]);
+                                    let g = tanh(gg[b]);
+                                    let o = sigm(go[b]);
+                                    let c = f * cp[b] + i * g;
+                                    (gi[b], gf[b], gg[b], go[b]) = (i, f, g, o);
+                                    cn[b] = c;
+                                    hn[b] = o * tanh(c);
+                                }
                             }
-                        }
-                    })
+                        },
+                    )
                 });
             for b in 0..bsz {
                 let row = &mut hs[(b * len + t) * h..(b * len + t + 1) * h];
@@ -214,45 +217,48 @@ impl CustomOp2 for LstmRecurrence {
                                     go[u * bsz + b] = v;
                                 }
                             }
-                            simd(|| {
-                                for (u, ((dg, dcr), dhr)) in dg
-                                    .chunks_mut(4 * bsz)
-                                    .zip(dcc.chunks_mut(bsz))
-                                    .zip(dhc.chunks(bsz))
-                                    .enumerate()
-                                {
-                                    let j = c * units + u;
-                                    let gr = &gt[j * 4 * bsz..(j + 1) * 4 * bsz];
-                                    // Every slice exactly bsz long, so the loop vectorises.
-                                    let (gi, gf) = (&gr[..bsz], &gr[bsz..2 * bsz]);
-                                    let (gg, gout) = (&gr[2 * bsz..3 * bsz], &gr[3 * bsz..]);
-                                    let cn = &cnow[j * bsz..(j + 1) * bsz];
-                                    let cp =
-                                        cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
-                                    let gor = &go[u * bsz..(u + 1) * bsz];
-                                    let (dgi, rest) = dg.split_at_mut(bsz);
-                                    let (dgf, rest) = rest.split_at_mut(bsz);
-                                    let (dgg, dgo) = rest.split_at_mut(bsz);
-                                    let (gout, cp, dcr, dhr, dgo) = (
-                                        &gout[..bsz],
-                                        &cp[..bsz],
-                                        &mut dcr[..bsz],
-                                        &dhr[..bsz],
-                                        &mut dgo[..bsz],
-                                    );
-                                    for b in 0..bsz {
-                                        let (i, f, gg, o) = (gi[b], gf[b], gg[b], gout[b]);
-                                        let tc = tanh(cn[b]);
-                                        let dhv = gor[b] + dhr[b];
-                                        let dcv = dcr[b] + dhv * o * (1.0 - tc * tc);
-                                        dgi[b] = dcv * gg * i * (1.0 - i);
-                                        dgf[b] = dcv * cp[b] * f * (1.0 - f);
-                                        dgg[b] = dcv * i * (1.0 - gg * gg);
-                                        dgo[b] = dhv * tc * o * (1.0 - o);
-                                        dcr[b] = dcv * f;
+                            simd(
+                                #[inline(always)]
+                                || {
+                                    for (u, ((dg, dcr), dhr)) in dg
+                                        .chunks_mut(4 * bsz)
+                                        .zip(dcc.chunks_mut(bsz))
+                                        .zip(dhc.chunks(bsz))
+                                        .enumerate()
+                                    {
+                                        let j = c * units + u;
+                                        let gr = &gt[j * 4 * bsz..(j + 1) * 4 * bsz];
+                                        // Every slice exactly bsz long, so the loop vectorises.
+                                        let (gi, gf) = (&gr[..bsz], &gr[bsz..2 * bsz]);
+                                        let (gg, gout) = (&gr[2 * bsz..3 * bsz], &gr[3 * bsz..]);
+                                        let cn = &cnow[j * bsz..(j + 1) * bsz];
+                                        let cp = cprev
+                                            .map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
+                                        let gor = &go[u * bsz..(u + 1) * bsz];
+                                        let (dgi, rest) = dg.split_at_mut(bsz);
+                                        let (dgf, rest) = rest.split_at_mut(bsz);
+                                        let (dgg, dgo) = rest.split_at_mut(bsz);
+                                        let (gout, cp, dcr, dhr, dgo) = (
+                                            &gout[..bsz],
+                                            &cp[..bsz],
+                                            &mut dcr[..bsz],
+                                            &dhr[..bsz],
+                                            &mut dgo[..bsz],
+                                        );
+                                        for b in 0..bsz {
+                                            let (i, f, gg, o) = (gi[b], gf[b], gg[b], gout[b]);
+                                            let tc = tanh(cn[b]);
+                                            let dhv = gor[b] + dhr[b];
+                                            let dcv = dcr[b] + dhv * o * (1.0 - tc * tc);
+                                            dgi[b] = dcv * gg * i * (1.0 - i);
+                                            dgf[b] = dcv * cp[b] * f * (1.0 - f);
+                                            dgg[b] = dcv * i * (1.0 - gg * gg);
+                                            dgo[b] = dhv * tc * o * (1.0 - o);
+                                            dcr[b] = dcv * f;
+                                        }
                                     }
-                                }
-                            })
+                                },
+                            )
                         });
                     // Back to the caller's layout, dxi[b, t, q·h + j], a tile of 16
                     // sequences at a time so that reads of dgt stay along its rows.

@@ -203,6 +203,8 @@ pub(super) fn rows_per_task(width: usize) -> usize {
 // when the CPU has it (pulp's run-time dispatch).
 
 /// Runs `f` with the best instruction set the CPU offers enabled for code inlined into it.
+/// Pass the closure as `#[inline(always)] || …`: a closure that is not inlined into pulp's
+/// dispatch is compiled for the baseline target (SSE2) whatever the CPU has.
 #[inline(always)]
 pub(super) fn simd<R>(f: impl FnOnce() -> R) -> R {
     pulp::Arch::new().dispatch(f)
@@ -217,8 +219,10 @@ pub fn exp(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     let x = x.clamp(-87.0, 88.0);
-    // Round to nearest through the 1.5·2²³ trick (vectorises, unlike `round`).
-    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+    // Round to nearest through the 1.5·2²³ trick (vectorises, unlike `round`): t's low
+    // mantissa bits then hold n in two's complement.
+    let t = x * std::f32::consts::LOG2_E + 12_582_912.0;
+    let n = t - 12_582_912.0;
     let r = (x - n * LN2_HI) - n * LN2_LO;
     let p = 1.0
         + r * (1.0
@@ -226,7 +230,9 @@ pub fn exp(x: f32) -> f32 {
                 + r * (1.0 / 6.0
                     + r * (1.0 / 24.0
                         + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // 2ⁿ from those bits (a float-to-int `as` saturates and checks for NaN per lane, which
+    // kept this loop scalar).
+    p * f32::from_bits(t.to_bits().wrapping_sub(0x4B40_0000).wrapping_add(127) << 23)
 }
 
 #[inline(always)]
@@ -316,16 +322,18 @@ pub struct Mask {
 }
 
 impl Mask {
+    #[inline(always)]
     pub(super) fn threshold(&self) -> u32 {
         (((1.0 - self.p) * 4294967296.0) as u64)
             .saturating_sub(1)
             .min(u32::MAX as u64) as u32
     }
+    #[inline(always)]
     pub(super) fn scale(&self) -> f32 {
         (1.0 / (1.0 - self.p)) as f32
     }
     /// The scaled mask value of element `i` (0 or 1/(1−p)).
-    #[inline]
+    #[inline(always)]
     pub(super) fn at(&self, i: u64, thr: u32, scale: f32) -> f32 {
         if keep(self.seed, i, thr) {
             scale
@@ -364,11 +372,14 @@ pub(super) fn mask_in_place(x: &mut [f32], m: Mask) {
     let (thr, scale) = (m.threshold(), m.scale());
     x.par_chunks_mut(CHUNK).enumerate().for_each(|(c, x)| {
         let base = (c * CHUNK) as u64;
-        simd(|| {
-            for (k, v) in x.iter_mut().enumerate() {
-                *v *= m.at(base + k as u64, thr, scale);
-            }
-        })
+        simd(
+            #[inline(always)]
+            || {
+                for (k, v) in x.iter_mut().enumerate() {
+                    *v *= m.at(base + k as u64, thr, scale);
+                }
+            },
+        )
     });
 }
 

@@ -27,14 +27,17 @@ pub(super) fn forward(x: &[f32], w: &[f32], b: &[f32], eps: f32) -> Vec<f32> {
     y.par_chunks_mut(rows * h)
         .zip(x.par_chunks(rows * h))
         .for_each(|(y, x)| {
-            simd(|| {
-                for (yr, xr) in y.chunks_mut(h).zip(x.chunks(h)) {
-                    let (mean, rstd) = moments(xr, eps);
-                    for j in 0..h {
-                        yr[j] = (xr[j] - mean) * rstd * w[j] + b[j];
+            simd(
+                #[inline(always)]
+                || {
+                    for (yr, xr) in y.chunks_mut(h).zip(x.chunks(h)) {
+                        let (mean, rstd) = moments(xr, eps);
+                        for j in 0..h {
+                            yr[j] = (xr[j] - mean) * rstd * w[j] + b[j];
+                        }
                     }
-                }
-            })
+                },
+            )
         });
     y
 }
@@ -56,26 +59,29 @@ pub(super) fn backward(
         .map(|(dx, (x, g))| {
             let (mut dw, mut db) = (vec![0f32; h], vec![0f32; h]);
             let mut xhat = vec![0f32; h];
-            simd(|| {
-                for ((dxr, xr), gr) in dx.chunks_mut(h).zip(x.chunks(h)).zip(g.chunks(h)) {
-                    let (mean, rstd) = moments(xr, eps);
-                    let (mut s1, mut s2) = ([0f32; LANES], [0f32; LANES]);
-                    for j in 0..h {
-                        xhat[j] = (xr[j] - mean) * rstd;
-                        let d = gr[j] * w[j];
-                        s1[j % LANES] += d;
-                        s2[j % LANES] += d * xhat[j];
-                        dw[j] += gr[j] * xhat[j];
-                        db[j] += gr[j];
+            simd(
+                #[inline(always)]
+                || {
+                    for ((dxr, xr), gr) in dx.chunks_mut(h).zip(x.chunks(h)).zip(g.chunks(h)) {
+                        let (mean, rstd) = moments(xr, eps);
+                        let (mut s1, mut s2) = ([0f32; LANES], [0f32; LANES]);
+                        for j in 0..h {
+                            xhat[j] = (xr[j] - mean) * rstd;
+                            let d = gr[j] * w[j];
+                            s1[j % LANES] += d;
+                            s2[j % LANES] += d * xhat[j];
+                            dw[j] += gr[j] * xhat[j];
+                            db[j] += gr[j];
+                        }
+                        let m1 = s1.iter().sum::<f32>() / h as f32;
+                        let m2 = s2.iter().sum::<f32>() / h as f32;
+                        for j in 0..h {
+                            let d = rstd * (gr[j] * w[j] - m1 - xhat[j] * m2);
+                            dxr[j] = if accumulate { dxr[j] + d } else { d };
+                        }
                     }
-                    let m1 = s1.iter().sum::<f32>() / h as f32;
-                    let m2 = s2.iter().sum::<f32>() / h as f32;
-                    for j in 0..h {
-                        let d = rstd * (gr[j] * w[j] - m1 - xhat[j] * m2);
-                        dxr[j] = if accumulate { dxr[j] + d } else { d };
-                    }
-                }
-            });
+                },
+            );
             (dw, db)
         })
         .reduce(
