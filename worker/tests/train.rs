@@ -241,10 +241,28 @@ fn lstm_evaluation_with_shared_summaries_equals_forwards() {
     }
 }
 
+/// The basic-category F1 of a test set and, on the same descriptions and samples, that of
+/// a constant "always true" predictor (2p / (1 + p) per description, p its positive share).
+fn basic_f1_and_constant(set: &groundlab_shared::run::TestSetResult) -> (f64, f64) {
+    let constant: Vec<f64> = set
+        .descriptions
+        .iter()
+        .filter(|m| m.category == groundlab_shared::spec::DescrCategory::Basic)
+        .map(|m| {
+            let p = m.n_pos as f64 / (m.n_pos + m.n_neg) as f64;
+            2.0 * p / (1.0 + p)
+        })
+        .collect();
+    assert!(!constant.is_empty(), "{}: no basic description", set.name);
+    (
+        set.by_group["basic"],
+        constant.iter().sum::<f64>() / constant.len() as f64,
+    )
+}
+
 /// Learning, asserted on a step budget (never on time): an LSTM trained for 1,200 steps
 /// at B = 64 (half the pairs positive, to learn quickly) scores a basic-category F1 on
 /// held-out descriptions far above a constant "always true" predictor on the same sets.
-/// (A small Transformer needs more steps than a CI run affords at today's step speed.)
 #[test]
 fn a_small_lstm_learns() {
     let arch = Arch::LstmFlat;
@@ -260,25 +278,57 @@ fn a_small_lstm_learns() {
     s.eval.test_size = 50;
     let r = train(&s, false, &mut Quiet).unwrap();
     let set = &r.final_eval().unwrap().test_sets[0];
-    let basic = set.by_group["basic"];
-    let constant: Vec<f64> = set
-        .descriptions
-        .iter()
-        .filter(|m| m.category == groundlab_shared::spec::DescrCategory::Basic)
-        .map(|m| {
-            let p = m.n_pos as f64 / (m.n_pos + m.n_neg) as f64;
-            2.0 * p / (1.0 + p)
-        })
-        .collect();
-    let constant = constant.iter().sum::<f64>() / constant.len() as f64;
+    let (basic, constant) = basic_f1_and_constant(set);
     eprintln!(
-        "basic F1 {basic:.3} vs always-true {constant:.3}; groups {:?}",
+        "LSTM: basic F1 {basic:.3} vs always-true {constant:.3}; groups {:?}",
         set.by_group
     );
     assert!(
         basic > 1.6 * constant,
         "basic F1 {basic} vs constant predictor {constant}"
     );
+}
+
+/// Likewise a Transformer: a UT 64/1/4 trained for 3,000 steps at B = 64 beats the constant
+/// predictor's basic F1 by a wide margin on the held-out descriptions of the random split
+/// and on the new-observation test (the training descriptions on fresh traces). At this
+/// scale a Transformer learns far more slowly than the LSTM (BENCHMARKS.md, "Small
+/// Transformers"): h = 32 needs about three times the steps, so the test uses h = 64. This
+/// run reaches 1.52× and 1.57× the constant predictor; runs of other seeds (or of builds that
+/// round differently) gave 1.3–1.9× at 3,000 steps, hence the bound of 1.3×, not the LSTM's 1.6×.
+#[test]
+fn a_small_transformer_learns() {
+    let arch = Arch::TransformerUt;
+    let mut s = spec("learn-ut", arch);
+    s.model = ModelConfig::new(arch, 64, 1, 4);
+    s.steps = 3000;
+    s.batch_size = 64;
+    s.eval_every = 3000;
+    s.checkpoint_every = 0;
+    s.log_every = 500;
+    s.lr = 1e-3;
+    s.positive_ratio = 0.5;
+    s.eval.test_size = 50;
+    s.eval.obs_test = true;
+    s.eval.obs_test_size = 50;
+    let r = train(&s, false, &mut Quiet).unwrap();
+    let sets = &r.final_eval().unwrap().test_sets;
+    assert_eq!(
+        sets.iter().map(|t| t.name.as_str()).collect::<Vec<_>>(),
+        ["random", "obs"]
+    );
+    for set in sets {
+        let (basic, constant) = basic_f1_and_constant(set);
+        eprintln!(
+            "UT, {}: basic F1 {basic:.3} vs always-true {constant:.3}; groups {:?}",
+            set.name, set.by_group
+        );
+        assert!(
+            basic > 1.3 * constant,
+            "{}: basic F1 {basic} vs constant predictor {constant}",
+            set.name
+        );
+    }
 }
 
 #[test]
