@@ -8,6 +8,10 @@ prints a Markdown table with the ratios. Run it on an otherwise idle machine:
     python3 scripts/bench_train_step.py [--torch-python PY] [--twin ../shared/bench] [--out results.jsonl]
                                         [--before OLD_TRAIN_STEP_EXE]
 
+`--procs N` instead runs N one-thread processes of each side at once (the sweep's layout:
+one compute thread per worker, a worker per core) and reports the time per step divided by
+N, i.e. the machine's training throughput, for the cells given.
+
 `--before` times an older build of our bench binary in the same cells, alternately with the
 current one, for before/after figures from one run. The GEMM yardstick (candle's matmul on
 2048³) is measured at the start and at the end; the table gives each training step's GEMM
@@ -35,6 +39,29 @@ def run(cmd):
         return {"error": why, "median_ms": float("nan")}
     return json.loads(p.stdout.strip().splitlines()[-1])
 
+def run_together(cmds, env):
+    """Starts the commands at once, waits for all; each one's timing dict."""
+    ps = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env) for c in cmds]
+    out = []
+    for p in ps:
+        so, _ = p.communicate()
+        out.append(json.loads(so.strip().splitlines()[-1]) if p.returncode == 0 else {"error": f"exit {p.returncode}"})
+    return out
+
+def throughput(exe, torch, twin, cells, n):
+    """`n` one-thread processes per side at once, ours then PyTorch's, cell by cell."""
+    env1 = dict(os.environ, RAYON_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    print(f"| model | B | ours: {n} × 1 thread, ms per step / {n} | PyTorch: {n} × 1 thread, ms / {n} | ours / PyTorch |")
+    print("|---|---:|---:|---:|---:|")
+    for (arch, h, l, heads), b in cells:
+        common = ["--arch", arch, "--hidden", str(h), "--layers", str(l), "--heads", str(heads), "--batch", str(b),
+                  "--steps", "3", "--warmup", "1" if b <= 64 else "2"]
+        ours = run_together([[exe] + common] * n, env1)
+        theirs = run_together([[torch, twin] + common + ["--threads", "1"]] * n, env1) if torch else []
+        med = lambda rs: sum(r["median_ms"] for r in rs) / len(rs) / n if rs and all("error" not in r for r in rs) else float("nan")
+        o, t = med(ours), med(theirs)
+        print(f"| {arch} {h}/{l}/{heads} | {b} | {o:.0f} | {t:.0f} | {o / t:.2f} |", flush=True)
+
 def main():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     ap = argparse.ArgumentParser()
@@ -45,6 +72,8 @@ def main():
     ap.add_argument("--skip", default="", help="comma list of arch:batch:mode cells to skip")
     ap.add_argument("--no-eval", action="store_true", help="skip the eval-forward cells")
     ap.add_argument("--before", default=None, help="an older train_step binary to time alongside")
+    ap.add_argument("--procs", type=int, default=0,
+                    help="run this many one-thread processes per side at once; report ms per step / procs")
     a = ap.parse_args()
     twin = os.path.join(a.twin, "torch_train_step.py")
     have_torch = os.path.exists(twin) and subprocess.run(
@@ -52,6 +81,10 @@ def main():
     if not have_torch:
         print(f"note: no PyTorch twin ({twin}) or no torch in {a.torch_python}: timing ours only", file=sys.stderr)
     exe = our_bench(root)
+    if a.procs:
+        cells = [(c, int(b)) for b in a.batches.split(",") for c in CELLS]
+        throughput(exe, a.torch_python if have_torch else None, twin, cells, a.procs)
+        return
     gemm = [run([exe, "--gemm", "2048,2048,2048"])]
     rows = []
     jobs = []
