@@ -189,8 +189,7 @@ fn failure_and_collapse_are_data() {
 #[test]
 fn lstm_evaluation_with_shared_summaries_equals_forwards() {
     for arch in [Arch::LstmFlat, Arch::LstmFactored] {
-        let mut s = spec("shared-eval", arch);
-        s.eval.batch_size = 100; // several batches, so that rows cross batch boundaries
+        let s = spec("shared-eval", arch);
         let ds = dataset_for(&s).unwrap();
         let vocab = Vocab::new(s.data.vocab);
         let model = Model::new(&s.model, 5, &Device::Cpu).unwrap();
@@ -212,27 +211,36 @@ fn lstm_evaluation_with_shared_summaries_equals_forwards() {
         let Net::Lstm(l) = &model.net else {
             unreachable!()
         };
-        let b = ev.probabilities_shared(l, &ds.traces, &pairs).unwrap();
         assert_eq!(a.len(), pairs.len());
-        assert_eq!(b.len(), pairs.len());
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0f32, f32::max);
+        // Summaries in several batches (rows cross batch boundaries) and in a single one.
+        for batch_size in [100, 100_000] {
+            let es = groundlab_shared::run::EvalSpec {
+                batch_size,
+                ..s.eval.clone()
+            };
+            let b = Evaluator { spec: &es, ..ev }
+                .probabilities_shared(l, &ds.traces, &pairs)
+                .unwrap();
+            assert_eq!(b.len(), pairs.len());
+            let worst = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max);
+            eprintln!(
+                "{}: {} pairs, {} traces, batches of {batch_size}: worst {worst:e}",
+                arch.name(),
+                pairs.len(),
+                distinct.len()
+            );
+            assert!(
+                worst <= 1e-6,
+                "{}, batches of {batch_size}: shared summaries differ by {worst}",
+                arch.name()
+            );
+        }
         let spread =
             a.iter().fold(f32::MIN, |m, &x| m.max(x)) - a.iter().fold(f32::MAX, |m, &x| m.min(x));
-        eprintln!(
-            "{}: {} pairs, {} traces, worst {worst:e}, spread {spread:e}",
-            arch.name(),
-            pairs.len(),
-            distinct.len()
-        );
-        assert!(
-            worst <= 1e-6,
-            "{}: shared summaries differ by {worst}",
-            arch.name()
-        );
         assert!(
             spread > 1e-3,
             "{}: the probabilities vary ({spread})",

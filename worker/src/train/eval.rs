@@ -94,16 +94,19 @@ impl Evaluator<'_> {
             for chunk in items.chunks(bs) {
                 fill(traces, self.one_hot, self.vocab_size, chunk, &mut batch);
                 let [objs, body, descr] = self.inputs(&batch, traces)?;
+                // Detached: a kept summary would otherwise keep its whole forward graph
+                // (the recurrence's saved gates, hundreds of MB per batch at paper size).
                 parts.push(if scene {
-                    model.scene(&objs, &body)?
+                    model.scene(&objs, &body)?.detach()
                 } else {
-                    model.sentence(&descr)?
+                    model.sentence(&descr)?.detach()
                 });
             }
             if parts.is_empty() {
                 return Ok(None);
             }
-            Tensor::cat(&parts, 0).map(Some)
+            // (`cat` of one part returns it as is: a strided view, which index_select refuses.)
+            Tensor::cat(&parts, 0)?.contiguous().map(Some)
         };
         let (Some(scenes), Some(sentences)) = (summarise(&ts, true)?, summarise(&ds, false)?)
         else {
