@@ -225,3 +225,71 @@ fn models_lists_parameter_counts() {
     );
     assert_eq!(text.lines().count(), 9);
 }
+
+/// Same spec → same numbers on the CPU whatever the thread count: one run spec trained by
+/// separate processes with one and with two compute threads (and twice with two, where
+/// work stealing could reorder a parallel sum) gives byte-identical training curves and
+/// metrics. Sizes are chosen so that the parallel paths run: GEMMs above the threshold for
+/// threaded products and gradient column sums over many row blocks.
+#[test]
+fn training_gives_the_same_numbers_whatever_the_thread_count() {
+    let root = std::env::temp_dir().join(format!("groundlab-threads-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    for (arch, hidden, layers) in [("transformer_ut", 64, 2), ("lstm_flat", 64, 2)] {
+        let spec = root.join(format!("{arch}.toml"));
+        std::fs::write(
+            &spec,
+            format!(
+                "steps = 12\nbatch_size = 64\neval_every = 12\ncheckpoint_every = 0\nlog_every = 4\n\
+                 lr = 1e-3\npositive_ratio = 0.5\ndata_cache = \"{}\"\n\
+                 [model]\narch = \"{arch}\"\nhidden = {hidden}\nlayers = {layers}\nheads = 4\n\
+                 [data]\nmin_positives = 2\nobs_test_traces = 100\n\
+                 [eval]\ntest_size = 10\nobs_test = false\nhard_negatives = false\n",
+                root.join("data").display()
+            ),
+        )
+        .unwrap();
+        let mut outputs = Vec::new();
+        for (k, threads) in ["1", "2", "2"].into_iter().enumerate() {
+            let out = root.join(format!("{arch}-{k}"));
+            let r = Command::new(bin("worker"))
+                .args(["train", "--config"])
+                .arg(&spec)
+                .arg("--set")
+                .arg(format!("out_dir={}", out.display()))
+                .env("RAYON_NUM_THREADS", threads)
+                .output()
+                .unwrap();
+            assert!(
+                r.status.success(),
+                "{arch}: {}",
+                String::from_utf8_lossy(&r.stderr)
+            );
+            let curve = std::fs::read_to_string(out.join("train_curve.csv")).unwrap();
+            let result: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(out.join("result.json")).unwrap()).unwrap();
+            // Everything but the timings.
+            let evals: Vec<_> = result["evals"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|e| e["test_sets"].clone())
+                .collect();
+            outputs.push((threads, curve, serde_json::to_string(&evals).unwrap()));
+        }
+        for o in &outputs[1..] {
+            assert_eq!(
+                o.1, outputs[0].1,
+                "{arch}: training curve, {} threads vs {}",
+                o.0, outputs[0].0
+            );
+            assert!(
+                o.2 == outputs[0].2,
+                "{arch}: evaluation metrics differ, {} threads vs {}",
+                o.0,
+                outputs[0].0
+            );
+        }
+    }
+}

@@ -97,7 +97,8 @@ pub(super) fn backward(
 /// Sums of the columns of a row-major matrix `width` wide, in parallel over row blocks.
 pub(super) fn column_sums(g: &[f32], width: usize) -> Vec<f32> {
     let rows = rows_per_task(width);
-    g.par_chunks(rows * width)
+    let partials: Vec<Vec<f32>> = g
+        .par_chunks(rows * width)
         .map(|block| {
             let mut s = vec![0f32; width];
             simd(
@@ -110,13 +111,20 @@ pub(super) fn column_sums(g: &[f32], width: usize) -> Vec<f32> {
             );
             s
         })
-        .reduce(
-            || vec![0f32; width],
-            |mut a, b| {
-                a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
-                a
-            },
-        )
+        .collect();
+    sum_in_order(partials, width)
+}
+
+/// The sum of per-block partial vectors, added in block order. Rayon's `reduce` would add
+/// them in a tree whose shape depends on the thread count and on work stealing, and float
+/// addition is not associative: the same step would differ in its last bits from run to
+/// run. Blocks have a fixed size, so this order is the same whatever the threads.
+pub(super) fn sum_in_order(partials: Vec<Vec<f32>>, width: usize) -> Vec<f32> {
+    let mut total = vec![0f32; width];
+    for p in partials {
+        total.iter_mut().zip(&p).for_each(|(a, b)| *a += b);
+    }
+    total
 }
 
 struct Linear {

@@ -54,7 +54,8 @@ pub(super) fn backward(
 ) -> (Vec<f32>, Vec<f32>) {
     let h = w.len();
     let rows = rows_per_task(h);
-    dx.par_chunks_mut(rows * h)
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
+        .par_chunks_mut(rows * h)
         .zip(x.par_chunks(rows * h).zip(g.par_chunks(rows * h)))
         .map(|(dx, (x, g))| {
             let (mut dw, mut db) = (vec![0f32; h], vec![0f32; h]);
@@ -84,14 +85,10 @@ pub(super) fn backward(
             );
             (dw, db)
         })
-        .reduce(
-            || (vec![0f32; h], vec![0f32; h]),
-            |(mut a, mut b), (c, d)| {
-                a.iter_mut().zip(&c).for_each(|(a, c)| *a += c);
-                b.iter_mut().zip(&d).for_each(|(b, d)| *b += d);
-                (a, b)
-            },
-        )
+        .collect();
+    // Added in block order, not rayon's thread-dependent tree (see `linear::sum_in_order`).
+    let (dw, db): (Vec<_>, Vec<_>) = partials.into_iter().unzip();
+    (linear::sum_in_order(dw, h), linear::sum_in_order(db, h))
 }
 
 struct LayerNorm {
