@@ -268,22 +268,33 @@ fn basic_f1_and_constant(set: &groundlab_shared::run::TestSetResult) -> (f64, f6
     )
 }
 
+/// A learning test's run: B = 64, half the pairs positive (to learn quickly), one evaluation
+/// at the end with 50 samples per description.
+fn learning_spec(name: &str, model: ModelConfig, steps: usize, lr: f64) -> RunSpec {
+    let mut s = spec(name, model.arch);
+    s.model = model;
+    s.steps = steps;
+    s.batch_size = 64;
+    s.eval_every = steps;
+    s.checkpoint_every = 0;
+    s.log_every = steps / 4;
+    s.lr = lr;
+    s.positive_ratio = 0.5;
+    s.eval.test_size = 50;
+    s
+}
+
 /// Learning, asserted on a step budget (never on time): an LSTM trained for 1,200 steps
 /// at B = 64 (half the pairs positive, to learn quickly) scores a basic-category F1 on
 /// held-out descriptions far above a constant "always true" predictor on the same sets.
 #[test]
 fn a_small_lstm_learns() {
-    let arch = Arch::LstmFlat;
-    let mut s = spec("learn-lstm", arch);
-    s.model = ModelConfig::new(arch, 32, 1, 1);
-    s.steps = 1200;
-    s.batch_size = 64;
-    s.eval_every = 1200;
-    s.checkpoint_every = 0;
-    s.log_every = 300;
-    s.lr = 3e-3;
-    s.positive_ratio = 0.5;
-    s.eval.test_size = 50;
+    let s = learning_spec(
+        "learn-lstm",
+        ModelConfig::new(Arch::LstmFlat, 32, 1, 1),
+        1200,
+        3e-3,
+    );
     let r = train(&s, false, &mut Quiet).unwrap();
     let set = &r.final_eval().unwrap().test_sets[0];
     let (basic, constant) = basic_f1_and_constant(set);
@@ -307,17 +318,8 @@ fn a_small_lstm_learns() {
 /// 1.6×: a small Transformer's F1 still swings by ±0.2× from one evaluation to the next.
 #[test]
 fn a_small_transformer_learns() {
-    let arch = Arch::TransformerUt;
-    let mut s = spec("learn-ut", arch);
-    s.model = ModelConfig::new(arch, 64, 1, 4);
-    s.steps = 3000;
-    s.batch_size = 64;
-    s.eval_every = 3000;
-    s.checkpoint_every = 0;
-    s.log_every = 500;
-    s.lr = 1e-3;
-    s.positive_ratio = 0.5;
-    s.eval.test_size = 50;
+    let model = ModelConfig::new(Arch::TransformerUt, 64, 1, 4);
+    let mut s = learning_spec("learn-ut", model, 3000, 1e-3);
     s.eval.obs_test = true;
     s.eval.obs_test_size = 50;
     let r = train(&s, false, &mut Quiet).unwrap();

@@ -65,8 +65,8 @@ impl Evaluator<'_> {
     /// The same probabilities for an LSTM, whose scene and sentence summaries meet only in
     /// the head (MODELS.md §6): every distinct trace and description of the pairs is
     /// summarised once, then the head runs per pair. A test set pairs each description with
-    /// its first traces, so the traces repeat across descriptions: at the paper's sizes
-    /// this does a few hundredth of the recurrent work.
+    /// its first traces, so the traces repeat across descriptions: at the paper's sizes the
+    /// recurrences run for at most the 36k traces of the dataset instead of 3.19 M pairs.
     pub fn probabilities_shared(
         &self,
         model: &LstmModel,
