@@ -716,13 +716,24 @@ mod tests {
         use groundlab_shared::spec::DescrCategory;
         let p = temp_db("ingest");
         let st = Store::open_writer(&p).await.unwrap();
-        sqlx::query(
-            "INSERT INTO jobs (id, spec, arch, hidden, layers, heads, lr, split, seed_slot, seed, created_at, status, attempts)
-             VALUES ('j1', '{}', 'lstm_flat', 8, 1, 1, 0.001, 'random', 0, 1, 0, 'running', 2)",
-        )
-        .execute(&st.pool)
-        .await
-        .unwrap();
+        // A job in attempt `attempts`, running.
+        let running_job = |id: &'static str, slot: i64, attempts: i64| {
+            let pool = st.pool.clone();
+            async move {
+                sqlx::query(
+                    "INSERT INTO jobs (id, spec, arch, hidden, layers, heads, lr, split, seed_slot, seed, created_at, status, attempts)
+                     VALUES (?, '{}', 'lstm_flat', 8, 1, 1, 0.001, 'random', ?, ?, 0, 'running', ?)",
+                )
+                .bind(id)
+                .bind(slot)
+                .bind(slot + 1)
+                .bind(attempts)
+                .execute(&pool)
+                .await
+                .unwrap();
+            }
+        };
+        running_job("j1", 0, 2).await;
         let r = RunResult {
             status: RunStatus::Completed,
             reason: None,
@@ -792,13 +803,7 @@ mod tests {
 
         // An ingest that fails half-way (here: a table gone after the guarded update) rolls
         // back the update too, and leaves the connection usable for the next one.
-        sqlx::query(
-            "INSERT INTO jobs (id, spec, arch, hidden, layers, heads, lr, split, seed_slot, seed, created_at, status, attempts)
-             VALUES ('j2', '{}', 'lstm_flat', 8, 1, 1, 0.001, 'random', 1, 2, 0, 'running', 1)",
-        )
-        .execute(&st.pool)
-        .await
-        .unwrap();
+        running_job("j2", 1, 1).await;
         sqlx::query("ALTER TABLE curves RENAME TO curves_away")
             .execute(&st.pool)
             .await

@@ -77,15 +77,20 @@ impl Evaluator<'_> {
         let mut trace_row: HashMap<u32, u32> = HashMap::new();
         let mut descr_row: HashMap<DescrId, u32> = HashMap::new();
         let (mut ts, mut ds) = (Vec::new(), Vec::new());
+        // Each pair's rows in the two tables.
+        let (mut si, mut di) = (
+            Vec::with_capacity(pairs.len()),
+            Vec::with_capacity(pairs.len()),
+        );
         for &(d, t, _) in pairs {
-            trace_row.entry(t).or_insert_with(|| {
+            si.push(*trace_row.entry(t).or_insert_with(|| {
                 ts.push((d, t, false));
                 (ts.len() - 1) as u32
-            });
-            descr_row.entry(d).or_insert_with(|| {
+            }));
+            di.push(*descr_row.entry(d).or_insert_with(|| {
                 ds.push((d, t, false));
                 (ds.len() - 1) as u32
-            });
+            }));
         }
         let bs = self.spec.batch_size;
         let mut batch = Batch::default();
@@ -113,19 +118,11 @@ impl Evaluator<'_> {
             return Ok(Vec::new());
         };
         let mut out = Vec::with_capacity(pairs.len());
-        for chunk in pairs.chunks(bs) {
-            let rows = |f: &dyn Fn(&(DescrId, u32, bool)) -> u32| {
-                Tensor::from_vec(
-                    chunk.iter().map(f).collect::<Vec<u32>>(),
-                    chunk.len(),
-                    self.device,
-                )
-            };
-            let si = rows(&|&(_, t, _)| trace_row[&t])?;
-            let di = rows(&|&(d, _, _)| descr_row[&d])?;
+        for (sc, dc) in si.chunks(bs).zip(di.chunks(bs)) {
+            let rows = |r: &[u32]| Tensor::from_slice(r, r.len(), self.device);
             let p = model.head(
-                &scenes.index_select(&si, 0)?,
-                &sentences.index_select(&di, 0)?,
+                &scenes.index_select(&rows(sc)?, 0)?,
+                &sentences.index_select(&rows(dc)?, 0)?,
             )?;
             out.extend(p.flatten_all()?.to_vec1::<f32>()?);
         }
@@ -151,15 +148,7 @@ impl Evaluator<'_> {
             self.spec.test_size,
             self.spec.test_pos_proportion,
         );
-        items
-            .iter()
-            .flat_map(|it| {
-                it.pos
-                    .iter()
-                    .map(|&t| (it.d, t, true))
-                    .chain(it.neg.iter().map(|&t| (it.d, t, false)))
-            })
-            .collect()
+        pairs_of_items(&items)
     }
 
     fn run_set(
@@ -171,11 +160,7 @@ impl Evaluator<'_> {
         grouping: Grouping,
     ) -> candle_core::Result<TestSetResult> {
         let d = descriptions();
-        let mut pairs = Vec::new();
-        for it in &items {
-            pairs.extend(it.pos.iter().map(|&t| (it.d, t, true)));
-            pairs.extend(it.neg.iter().map(|&t| (it.d, t, false)));
-        }
+        let pairs = pairs_of_items(&items);
         let preds = self.predict(model, traces, &pairs)?;
         let mut k = 0;
         let mut out = Vec::with_capacity(items.len());
@@ -287,6 +272,16 @@ impl Evaluator<'_> {
         }
         Ok(out)
     }
+}
+
+/// Every item's (description, trace, label) pairs: its positives, then its negatives.
+fn pairs_of_items(items: &[Item]) -> Vec<(DescrId, u32, bool)> {
+    let mut pairs = Vec::new();
+    for it in items {
+        pairs.extend(it.pos.iter().map(|&t| (it.d, t, true)));
+        pairs.extend(it.neg.iter().map(|&t| (it.d, t, false)));
+    }
+    pairs
 }
 
 /// The §6.2 samples of each description: its first positives and first negatives.

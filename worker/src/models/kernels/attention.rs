@@ -101,7 +101,7 @@ fn probabilities(
         return false;
     };
     let (thr, ms) = (m.threshold(), m.scale());
-    let base = ((b * d.heads + hd) * len * len) as u64;
+    let base = mask_base(b, hd, 0, d.heads, len);
     simd(
         #[inline(always)]
         || {
@@ -166,16 +166,7 @@ pub(super) fn backward(qkv: &[f32], g: &[f32], d: Dims, mask: Option<Mask>) -> V
                     // dp = g vᵀ, then through the mask
                     gemm(&mut sc.dp, sq, false, gb, go, qb, v.t(), 1.0, none);
                     if let Some(m) = mask {
-                        let (thr, ms) = (m.threshold(), m.scale());
-                        let base = ((b * d.heads + hd) * len * len) as u64;
-                        simd(
-                            #[inline(always)]
-                            || {
-                                for (i, x) in sc.dp.iter_mut().enumerate() {
-                                    *x *= m.at(base + i as u64, thr, ms);
-                                }
-                            },
-                        );
+                        mask_from(&mut sc.dp, m, mask_base(b, hd, 0, d.heads, len));
                     }
                     // ds = y ⊙ (dy − Σ dy ⊙ y), row by row
                     simd(
@@ -257,5 +248,5 @@ pub fn attention_mask_index(
     heads: usize,
     l: usize,
 ) -> usize {
-    ((seq * heads + head) * l + row) * l + col
+    mask_base(seq, head, row, heads, l) as usize + col
 }

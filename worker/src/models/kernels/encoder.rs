@@ -122,20 +122,10 @@ impl EncoderLayer {
         let Some(m) = self.mask(k) else { return };
         match self.rows {
             Rows::All => mask_in_place(x, m),
-            Rows::Last => {
-                let (thr, scale) = (m.threshold(), m.scale());
-                x.par_chunks_mut(h).enumerate().for_each(|(r, row)| {
-                    let base = ((r * len + len - 1) * h) as u64;
-                    simd(
-                        #[inline(always)]
-                        || {
-                            for (c, v) in row.iter_mut().enumerate() {
-                                *v *= m.at(base + c as u64, thr, scale);
-                            }
-                        },
-                    )
-                });
-            }
+            Rows::Last => x
+                .par_chunks_mut(h)
+                .enumerate()
+                .for_each(|(r, row)| mask_from(row, m, ((r * len + len - 1) * h) as u64)),
         }
     }
 
@@ -238,6 +228,7 @@ impl EncoderLayer {
 /// Attention of the last position only: `q [n, h]` (its queries), `kv [n·l, 2h]` (every
 /// position's keys and values) → `o [n, h]` and the softmax `[n, heads, l]` before dropout.
 fn last_attention(q: &[f32], kv: &[f32], d: attention::Dims, mask: Option<Mask>) -> [Vec<f32>; 2] {
+    let mask = mask.map(|m| (m, m.threshold(), m.scale()));
     let (len, h, heads) = (d.len, d.h, d.heads);
     let dh = h / heads;
     let scale = 1.0 / (dh as f32).sqrt();
@@ -263,7 +254,7 @@ fn last_attention(q: &[f32], kv: &[f32], d: attention::Dims, mask: Option<Mask>)
                         let base = attention::mask_base(b, hd, len - 1, heads, len);
                         for (j, &yj) in y.iter().enumerate() {
                             let pj = match mask {
-                                Some(m) => yj * m.at(base + j as u64, m.threshold(), m.scale()),
+                                Some((m, thr, ms)) => yj * m.at(base + j as u64, thr, ms),
                                 None => yj,
                             };
                             let v = &kvb[j * 2 * h + h + hd * dh..][..dh];
@@ -285,6 +276,7 @@ fn last_attention_backward(
     d: attention::Dims,
     mask: Option<Mask>,
 ) -> [Vec<f32>; 2] {
+    let mask = mask.map(|m| (m, m.threshold(), m.scale()));
     let (len, h, heads) = (d.len, d.h, d.heads);
     let dh = h / heads;
     let scale = 1.0 / (dh as f32).sqrt();
@@ -308,7 +300,7 @@ fn last_attention_backward(
                             // dv_j = p_j g, dy_j = (g · v_j) ⊙ mask_j
                             for j in 0..len {
                                 let mj = match mask {
-                                    Some(m) => m.at(base + j as u64, m.threshold(), m.scale()),
+                                    Some((m, thr, ms)) => m.at(base + j as u64, thr, ms),
                                     None => 1.0,
                                 };
                                 let v = &kvb[j * 2 * h + h + hd * dh..][..dh];

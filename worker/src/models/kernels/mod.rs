@@ -369,18 +369,22 @@ impl CustomOp1 for Dropout {
 /// `x ⊙ mask`, in place (element indices from 0, whatever the chunking).
 pub(super) fn mask_in_place(x: &mut [f32], m: Mask) {
     const CHUNK: usize = 16384;
+    x.par_chunks_mut(CHUNK)
+        .enumerate()
+        .for_each(|(c, x)| mask_from(x, m, (c * CHUNK) as u64));
+}
+
+/// `x ⊙ mask` in place on one thread, for a slice whose element k has mask index `base + k`.
+pub(super) fn mask_from(x: &mut [f32], m: Mask, base: u64) {
     let (thr, scale) = (m.threshold(), m.scale());
-    x.par_chunks_mut(CHUNK).enumerate().for_each(|(c, x)| {
-        let base = (c * CHUNK) as u64;
-        simd(
-            #[inline(always)]
-            || {
-                for (k, v) in x.iter_mut().enumerate() {
-                    *v *= m.at(base + k as u64, thr, scale);
-                }
-            },
-        )
-    });
+    simd(
+        #[inline(always)]
+        || {
+            for (k, v) in x.iter_mut().enumerate() {
+                *v *= m.at(base + k as u64, thr, scale);
+            }
+        },
+    )
 }
 
 /// `x ⊙ mask` as a new buffer.
