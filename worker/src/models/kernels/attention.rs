@@ -115,7 +115,7 @@ fn probabilities(
 
 pub(super) fn forward(qkv: &[f32], d: Dims, mask: Option<Mask>) -> Vec<f32> {
     let (len, h) = (d.len, d.h);
-    let mut o = vec![0f32; d.n * len * h];
+    let mut o = zeroed(d.n * len * h);
     o.par_chunks_mut(len * h)
         .zip(qkv.par_chunks(len * 3 * h))
         .enumerate()
@@ -147,7 +147,7 @@ pub(super) fn forward(qkv: &[f32], d: Dims, mask: Option<Mask>) -> Vec<f32> {
 pub(super) fn backward(qkv: &[f32], g: &[f32], d: Dims, mask: Option<Mask>) -> Vec<f32> {
     let (len, h) = (d.len, d.h);
     let scale = 1.0 / (d.dh() as f32).sqrt();
-    let mut dqkv = vec![0f32; d.n * len * 3 * h];
+    let mut dqkv = zeroed(d.n * len * 3 * h);
     dqkv.par_chunks_mut(len * 3 * h)
         .zip(qkv.par_chunks(len * 3 * h).zip(g.par_chunks(len * h)))
         .enumerate()

@@ -131,7 +131,7 @@ impl EncoderLayer {
 
     /// `x + a ⊙ mask k`.
     fn residual(&self, x: &[f32], a: &[f32], k: usize, len: usize, h: usize) -> Vec<f32> {
-        let mut z = a.to_vec();
+        let mut z = copied(a);
         self.apply_mask(&mut z, k, len, h);
         z.par_chunks_mut(16384)
             .zip(x.par_chunks(16384))
@@ -162,7 +162,7 @@ impl EncoderLayer {
         drop(a);
         let x1 = norm::forward(&z1, n1_w, n1_b, EPS);
         let f = linear::forward(&x1, l1_w, l1_b, (rows, h, h), true);
-        let mut fd = f.clone();
+        let mut fd = copied(&f);
         self.apply_mask(&mut fd, 2, len, h);
         let f2 = linear::forward(&fd, l2_w, l2_b, (rows, h, h), false);
         drop(fd);
@@ -184,16 +184,16 @@ impl EncoderLayer {
         let [_, _, out_w, _, l1_w, _, l2_w, _, n1_w, _, n2_w, _] = *p;
         let rows = g.len() / h;
         // y = LN₂(z2)
-        let mut dz2 = vec![0f32; rows * h];
+        let mut dz2 = zeroed(rows * h);
         let (dn2_w, dn2_b) = norm::backward(&s.z2, g, n2_w, EPS, &mut dz2, false);
         // z2 = x1 + drop₃(f2): dx1 starts as dz2, df2 = dz2 ⊙ mask₃.
-        let mut dx1 = dz2.clone();
+        let mut dx1 = copied(&dz2);
         let mut df2 = dz2;
         self.apply_mask(&mut df2, 3, len, h);
         // f2 = W₂ fd + b₂, fd = drop₂(f)
-        let mut fd = s.f.clone();
+        let mut fd = copied(&s.f);
         self.apply_mask(&mut fd, 2, len, h);
-        let mut df = vec![0f32; rows * h];
+        let mut df = zeroed(rows * h);
         let (dl2_w, dl2_b) =
             linear::backward(&df2, &fd, l2_w, (rows, h, h), Some((&mut df, false)));
         drop((fd, df2));
@@ -204,15 +204,15 @@ impl EncoderLayer {
             linear::backward(&df, &s.x1, l1_w, (rows, h, h), Some((&mut dx1, true)));
         drop(df);
         // x1 = LN₁(z1)
-        let mut dz1 = vec![0f32; rows * h];
+        let mut dz1 = zeroed(rows * h);
         let (dn1_w, dn1_b) = norm::backward(&s.z1, &dx1, n1_w, EPS, &mut dz1, false);
         drop(dx1);
         // z1 = xr + drop₁(a): d xr = dz1, da = dz1 ⊙ mask₁.
-        let dxr = dz1.clone();
+        let dxr = copied(&dz1);
         let mut da = dz1;
         self.apply_mask(&mut da, 1, len, h);
         // a = W_out o + b_out
-        let mut d_o = vec![0f32; rows * h];
+        let mut d_o = zeroed(rows * h);
         let (dout_w, dout_b) =
             linear::backward(&da, &s.o, out_w, (rows, h, h), Some((&mut d_o, false)));
         (
@@ -232,8 +232,8 @@ fn last_attention(q: &[f32], kv: &[f32], d: attention::Dims, mask: Option<Mask>)
     let (len, h, heads) = (d.len, d.h, d.heads);
     let dh = h / heads;
     let scale = 1.0 / (dh as f32).sqrt();
-    let mut o = vec![0f32; d.n * h];
-    let mut probs = vec![0f32; d.n * heads * len];
+    let mut o = zeroed(d.n * h);
+    let mut probs = zeroed(d.n * heads * len);
     o.par_chunks_mut(h)
         .zip(probs.par_chunks_mut(heads * len))
         .enumerate()
@@ -280,8 +280,8 @@ fn last_attention_backward(
     let (len, h, heads) = (d.len, d.h, d.heads);
     let dh = h / heads;
     let scale = 1.0 / (dh as f32).sqrt();
-    let mut dq = vec![0f32; d.n * h];
-    let mut dkv = vec![0f32; d.n * len * 2 * h];
+    let mut dq = zeroed(d.n * h);
+    let mut dkv = zeroed(d.n * len * 2 * h);
     dq.par_chunks_mut(h)
         .zip(dkv.par_chunks_mut(len * 2 * h))
         .enumerate()

@@ -11,7 +11,7 @@ pub(super) fn forward(
     (m, k, n): (usize, usize, usize),
     relu: bool,
 ) -> Vec<f32> {
-    let mut y = vec![0f32; m * n];
+    let mut y = zeroed(m * n);
     y.par_chunks_mut(rows_per_task(n) * n).for_each(|block| {
         for row in block.chunks_mut(n) {
             row.copy_from_slice(b);
@@ -79,7 +79,7 @@ pub(super) fn backward(
             threads_for(m, k, n),
         );
     }
-    let mut dw = vec![0f32; n * k];
+    let mut dw = zeroed(n * k);
     gemm(
         &mut dw,
         View::dense(0, n, k, k),
@@ -175,14 +175,20 @@ impl CustomOp3 for Linear {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (m, k) = x.dims2()?;
         let n = w.dim(0)?;
-        let mut g = with_data(g, |g| g.to_vec())?;
-        if self.relu {
+        let mut dx = zeroed(m * k);
+        // The incoming gradient is copied only to pass it back through the ReLU.
+        let mut through = |g: &[f32]| -> Result<(Vec<f32>, Vec<f32>)> {
+            with_data(w, |w| {
+                with_data(x, |x| backward(g, x, w, (m, k, n), Some((&mut dx, false))))
+            })?
+        };
+        let (dw, db) = if self.relu {
+            let mut g = with_data(g, copied)?;
             with_data(res, |y| relu_backward(&mut g, y))?;
-        }
-        let mut dx = vec![0f32; m * k];
-        let (dw, db) = with_data(w, |w| {
-            with_data(x, |x| backward(&g, x, w, (m, k, n), Some((&mut dx, false))))
-        })??;
+            through(&g)?
+        } else {
+            with_data(g, through)??
+        };
         Ok((
             Some(Tensor::from_vec(dx, (m, k), x.device())?),
             Some(Tensor::from_vec(dw, (n, k), x.device())?),

@@ -2,9 +2,13 @@
 //!
 //! The state is kept feature-major (`[h][B]`, gates `[h][4][B]`): each step's GEMM then
 //! produces a tall `4h × B` block rather than a wide `B × 4h` one, which the GEMM runs
-//! about twice as fast at small batch sizes, and the four gates of one unit sit together,
-//! so row blocks of units can be updated in parallel. The rows of `W_hh` are permuted to
-//! that gate order once per call.
+//! about twice as fast at small batch sizes, and the four gates of one unit sit together.
+//! The rows of `W_hh` are permuted to that gate order once per call.
+//!
+//! The batch is cut into groups of `SEQS` sequences that run forward and backward through
+//! time as independent single-threaded tasks: sequences never interact in the recurrence,
+//! so this needs no synchronisation per time step (a fork and join per step and phase had
+//! left one of two cores idle for about a sixth of an LSTM training step).
 
 use super::*;
 use std::sync::Mutex;
@@ -18,13 +22,22 @@ struct LstmRecurrence {
 }
 
 struct Saved {
-    /// `[len][h][4][B]`: i, f, g, o after their activations.
-    gates: Vec<f32>,
-    /// `[len][h][B]`: cell states.
-    cs: Vec<f32>,
+    /// One per group of `SEQS` sequences, in batch order.
+    chunks: Vec<Chunk>,
     /// `W_hh` with rows in unit-major gate order (`[h][4]` × h).
     wp: Vec<f32>,
 }
+
+/// What one group of `bsz` sequences keeps for backward.
+struct Chunk {
+    /// `[len][h][4][bsz]`: i, f, g, o after their activations.
+    gates: Vec<f32>,
+    /// `[len][h][bsz]`: cell states.
+    cs: Vec<f32>,
+}
+
+/// Sequences per independent group of the recurrence.
+const SEQS: usize = 16;
 
 #[inline(always)]
 fn sigm(x: f32) -> f32 {
@@ -43,8 +56,8 @@ fn tanh(x: f32) -> f32 {
     }
 }
 
-/// Units handed to one rayon task.
-fn units_per_task(bsz: usize) -> usize {
+/// Units per block of the gate loops (a block of gates and its gathered gradients stay in cache).
+fn units_per_block(bsz: usize) -> usize {
     (4096 / (4 * bsz).max(1)).max(1)
 }
 
@@ -58,6 +71,199 @@ fn permute_rows(whh: &[f32], h: usize) -> Vec<f32> {
         }
     }
     wp
+}
+
+/// The forward recurrence of one group of sequences, single-threaded: `xi [bsz, len, 4h]`
+/// → `hs [bsz, len, h]` (written in place) and the gates and cells backward needs.
+fn forward_chunk(xi: &[f32], wp: &[f32], hs: &mut [f32], (len, h): (usize, usize)) -> Chunk {
+    let h4 = 4 * h;
+    let bsz = hs.len() / (len * h);
+    let step = h4 * bsz;
+    let mut gates = vec![0f32; len * step];
+    let mut cs = vec![0f32; len * h * bsz];
+    let mut ht = vec![0f32; h * bsz];
+    let units = units_per_block(bsz);
+    let zeros = vec![0f32; bsz];
+    for t in 0..len {
+        let gt = &mut gates[t * step..(t + 1) * step];
+        // The input projections of step t, transposed into [h][4][B].
+        // Reads run along the units of one sequence; writes stay inside the block.
+        gt.chunks_mut(units * 4 * bsz)
+            .enumerate()
+            .for_each(|(c, g)| {
+                let (j0, nu) = (c * units, g.len() / (4 * bsz));
+                for b in 0..bsz {
+                    let row = &xi[(b * len + t) * h4..(b * len + t + 1) * h4];
+                    for q in 0..4 {
+                        for u in 0..nu {
+                            g[(u * 4 + q) * bsz + b] = row[q * h + j0 + u];
+                        }
+                    }
+                }
+            });
+        if t > 0 {
+            gemm(
+                gt,
+                View::dense(0, h4, bsz, bsz),
+                true,
+                wp,
+                View::dense(0, h4, h, h),
+                &ht,
+                View::dense(0, h, bsz, bsz),
+                1.0,
+                gemm::Parallelism::None,
+            );
+        }
+        let (before, now) = cs.split_at_mut(t * h * bsz);
+        let cprev = (t > 0).then(|| &before[(t - 1) * h * bsz..]);
+        let cnow = &mut now[..h * bsz];
+        gt.chunks_mut(units * 4 * bsz)
+            .zip(cnow.chunks_mut(units * bsz).zip(ht.chunks_mut(units * bsz)))
+            .enumerate()
+            .for_each(|(c, (g, (cn, hn)))| {
+                simd(
+                    #[inline(always)]
+                    || {
+                        for (u, ((g, cn), hn)) in g
+                            .chunks_mut(4 * bsz)
+                            .zip(cn.chunks_mut(bsz))
+                            .zip(hn.chunks_mut(bsz))
+                            .enumerate()
+                        {
+                            let j = c * units + u;
+                            let (gi, rest) = g.split_at_mut(bsz);
+                            let (gf, rest) = rest.split_at_mut(bsz);
+                            let (gg, go) = rest.split_at_mut(bsz);
+                            // Every slice exactly bsz long, so the loop below vectorises.
+                            let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
+                            let (cp, cn, hn) = (&cp[..bsz], &mut cn[..bsz], &mut hn[..bsz]);
+                            for b in 0..bsz {
+                                let i = sigm(gi[b]);
+                                let f = sigm(gf[b]);
+                                let g = tanh(gg[b]);
+                                let o = sigm(go[b]);
+                                let c = f * cp[b] + i * g;
+                                (gi[b], gf[b], gg[b], go[b]) = (i, f, g, o);
+                                cn[b] = c;
+                                hn[b] = o * tanh(c);
+                            }
+                        }
+                    },
+                )
+            });
+        for b in 0..bsz {
+            let row = &mut hs[(b * len + t) * h..(b * len + t + 1) * h];
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = ht[j * bsz + b];
+            }
+        }
+    }
+    Chunk { gates, cs }
+}
+
+/// Backward through time for one group of `bsz` sequences, single-threaded: `g [bsz, len,
+/// h]` (dL/d outputs) → `dxi [bsz, len, 4h]`, written in place.
+fn backward_chunk(c: &Chunk, wpt: &[f32], g: &[f32], dxi: &mut [f32], (len, h): (usize, usize)) {
+    let h4 = 4 * h;
+    let bsz = g.len() / (len * h);
+    let units = units_per_block(bsz);
+    let step = h4 * bsz;
+    let zeros = vec![0f32; bsz];
+    let mut dht = vec![0f32; h * bsz];
+    let mut dct = vec![0f32; h * bsz];
+    let mut dgt = vec![0f32; step];
+    for t in (0..len).rev() {
+        let gt = &c.gates[t * step..(t + 1) * step];
+        let cnow = &c.cs[t * h * bsz..(t + 1) * h * bsz];
+        let cprev = (t > 0).then(|| &c.cs[(t - 1) * h * bsz..t * h * bsz]);
+        dgt.chunks_mut(units * 4 * bsz)
+            .zip(dct.chunks_mut(units * bsz).zip(dht.chunks(units * bsz)))
+            .enumerate()
+            .for_each(|(c, (dg, (dcc, dhc)))| {
+                // This step's output gradients for the block's units, gathered
+                // along each sequence's row first.
+                let (j0, nu) = (c * units, dcc.len() / bsz);
+                let mut go = vec![0f32; nu * bsz];
+                for b in 0..bsz {
+                    let row = &g[(b * len + t) * h + j0..][..nu];
+                    for (u, &v) in row.iter().enumerate() {
+                        go[u * bsz + b] = v;
+                    }
+                }
+                simd(
+                    #[inline(always)]
+                    || {
+                        for (u, ((dg, dcr), dhr)) in dg
+                            .chunks_mut(4 * bsz)
+                            .zip(dcc.chunks_mut(bsz))
+                            .zip(dhc.chunks(bsz))
+                            .enumerate()
+                        {
+                            let j = c * units + u;
+                            let gr = &gt[j * 4 * bsz..(j + 1) * 4 * bsz];
+                            // Every slice exactly bsz long, so the loop vectorises.
+                            let (gi, gf) = (&gr[..bsz], &gr[bsz..2 * bsz]);
+                            let (gg, gout) = (&gr[2 * bsz..3 * bsz], &gr[3 * bsz..]);
+                            let cn = &cnow[j * bsz..(j + 1) * bsz];
+                            let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
+                            let gor = &go[u * bsz..(u + 1) * bsz];
+                            let (dgi, rest) = dg.split_at_mut(bsz);
+                            let (dgf, rest) = rest.split_at_mut(bsz);
+                            let (dgg, dgo) = rest.split_at_mut(bsz);
+                            let (gout, cp, dcr, dhr, dgo) = (
+                                &gout[..bsz],
+                                &cp[..bsz],
+                                &mut dcr[..bsz],
+                                &dhr[..bsz],
+                                &mut dgo[..bsz],
+                            );
+                            for b in 0..bsz {
+                                let (i, f, gg, o) = (gi[b], gf[b], gg[b], gout[b]);
+                                let tc = tanh(cn[b]);
+                                let dhv = gor[b] + dhr[b];
+                                let dcv = dcr[b] + dhv * o * (1.0 - tc * tc);
+                                dgi[b] = dcv * gg * i * (1.0 - i);
+                                dgf[b] = dcv * cp[b] * f * (1.0 - f);
+                                dgg[b] = dcv * i * (1.0 - gg * gg);
+                                dgo[b] = dhv * tc * o * (1.0 - o);
+                                dcr[b] = dcv * f;
+                            }
+                        }
+                    },
+                )
+            });
+        // Back to the caller's layout, dxi[b, t, q·h + j], a tile of 16
+        // sequences at a time so that reads of dgt stay along its rows.
+        const TILE: usize = 16;
+        dxi.chunks_mut(TILE * len * h4)
+            .enumerate()
+            .for_each(|(c, rows)| {
+                let b0 = c * TILE;
+                let nb = rows.len() / (len * h4);
+                for j in 0..h {
+                    for q in 0..4 {
+                        let src = &dgt[(j * 4 + q) * bsz + b0..][..nb];
+                        for (bb, &v) in src.iter().enumerate() {
+                            rows[(bb * len + t) * h4 + q * h + j] = v;
+                        }
+                    }
+                }
+            });
+        if t > 0 {
+            // dh_{t−1} = W_hhᵀ dG_t, in the permuted row order of both.
+            gemm(
+                &mut dht,
+                View::dense(0, h, bsz, bsz),
+                false,
+                wpt,
+                View::dense(0, h, h4, h4),
+                &dgt,
+                View::dense(0, h4, bsz, bsz),
+                1.0,
+                gemm::Parallelism::None,
+            );
+        }
+    }
 }
 
 impl CustomOp2 for LstmRecurrence {
@@ -79,91 +285,16 @@ impl CustomOp2 for LstmRecurrence {
             candle_core::bail!("{}: W_hh {:?} for gates {h4}", self.name(), wl.dims());
         }
         let wp = permute_rows(whh, h);
-        let step = h4 * bsz;
-        let mut gates = vec![0f32; len * step];
-        let mut cs = vec![0f32; len * h * bsz];
-        let mut ht = vec![0f32; h * bsz];
-        let mut hs = vec![0f32; bsz * len * h];
-        let units = units_per_task(bsz);
-        let zeros = vec![0f32; bsz];
-        for t in 0..len {
-            let gt = &mut gates[t * step..(t + 1) * step];
-            // The input projections of step t, transposed into [h][4][B].
-            // Reads run along the units of one sequence; writes stay inside the task's block.
-            gt.par_chunks_mut(units * 4 * bsz)
-                .enumerate()
-                .for_each(|(c, g)| {
-                    let (j0, nu) = (c * units, g.len() / (4 * bsz));
-                    for b in 0..bsz {
-                        let row = &xi[(b * len + t) * h4..(b * len + t + 1) * h4];
-                        for q in 0..4 {
-                            for u in 0..nu {
-                                g[(u * 4 + q) * bsz + b] = row[q * h + j0 + u];
-                            }
-                        }
-                    }
-                });
-            if t > 0 {
-                gemm(
-                    gt,
-                    View::dense(0, h4, bsz, bsz),
-                    true,
-                    &wp,
-                    View::dense(0, h4, h, h),
-                    &ht,
-                    View::dense(0, h, bsz, bsz),
-                    1.0,
-                    threads_for(h4, bsz, h),
-                );
-            }
-            let (before, now) = cs.split_at_mut(t * h * bsz);
-            let cprev = (t > 0).then(|| &before[(t - 1) * h * bsz..]);
-            let cnow = &mut now[..h * bsz];
-            gt.par_chunks_mut(units * 4 * bsz)
-                .zip(
-                    cnow.par_chunks_mut(units * bsz)
-                        .zip(ht.par_chunks_mut(units * bsz)),
-                )
-                .enumerate()
-                .for_each(|(c, (g, (cn, hn)))| {
-                    simd(
-                        #[inline(always)]
-                        || {
-                            for (u, ((g, cn), hn)) in g
-                                .chunks_mut(4 * bsz)
-                                .zip(cn.chunks_mut(bsz))
-                                .zip(hn.chunks_mut(bsz))
-                                .enumerate()
-                            {
-                                let j = c * units + u;
-                                let (gi, rest) = g.split_at_mut(bsz);
-                                let (gf, rest) = rest.split_at_mut(bsz);
-                                let (gg, go) = rest.split_at_mut(bsz);
-                                // Every slice exactly bsz long, so the loop below vectorises.
-                                let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
-                                let (cp, cn, hn) = (&cp[..bsz], &mut cn[..bsz], &mut hn[..bsz]);
-                                for b in 0..bsz {
-                                    let i = sigm(gi[b]);
-                                    let f = sigm(gf[b]);
-                                    let g = tanh(gg[b]);
-                                    let o = sigm(go[b]);
-                                    let c = f * cp[b] + i * g;
-                                    (gi[b], gf[b], gg[b], go[b]) = (i, f, g, o);
-                                    cn[b] = c;
-                                    hn[b] = o * tanh(c);
-                                }
-                            }
-                        },
-                    )
-                });
-            for b in 0..bsz {
-                let row = &mut hs[(b * len + t) * h..(b * len + t + 1) * h];
-                for (j, v) in row.iter_mut().enumerate() {
-                    *v = ht[j * bsz + b];
-                }
-            }
-        }
-        *self.saved.lock().expect("lstm state") = Some(Saved { gates, cs, wp });
+        let mut hs = zeroed(bsz * len * h);
+        // Groups of sequences run their whole recurrence as independent tasks: no fork and
+        // join per time step, one single-threaded GEMM per step and group. The group size is
+        // fixed (not the thread count's share), so results do not depend on the thread count.
+        let chunks: Vec<Chunk> = hs
+            .par_chunks_mut(SEQS * len * h)
+            .zip(xi.par_chunks(SEQS * len * h4))
+            .map(|(hs, xi)| forward_chunk(xi, &wp, hs, (len, h)))
+            .collect();
+        *self.saved.lock().expect("lstm state") = Some(Saved { chunks, wp });
         Ok((CpuStorage::F32(hs), Shape::from((bsz, len, h))))
     }
 
@@ -180,128 +311,29 @@ impl CustomOp2 for LstmRecurrence {
         let Some(s) = guard.as_ref() else {
             candle_core::bail!("lstm: backward without a forward pass");
         };
-        let units = units_per_task(bsz);
-        let step = h4 * bsz;
-        let zeros = vec![0f32; bsz];
         // The permuted W_hh transposed once, so each step's GEMM reads it row-major.
-        let mut wpt = vec![0f32; h4 * h];
-        for (r, row) in s.wp.chunks(h).enumerate() {
-            for (c, &v) in row.iter().enumerate() {
-                wpt[c * h4 + r] = v;
+        let mut wpt = zeroed(h4 * h);
+        wpt.par_chunks_mut(h4).enumerate().for_each(|(c, col)| {
+            for (r, v) in col.iter_mut().enumerate() {
+                *v = s.wp[r * h + c];
             }
-        }
+        });
         let (dxi, dw) = with_data(g, |g| {
             with_data(res, |hs| {
-                let mut dxi = vec![0f32; bsz * len * h4];
-                let mut dht = vec![0f32; h * bsz];
-                let mut dct = vec![0f32; h * bsz];
-                let mut dgt = vec![0f32; step];
-                for t in (0..len).rev() {
-                    let gt = &s.gates[t * step..(t + 1) * step];
-                    let cnow = &s.cs[t * h * bsz..(t + 1) * h * bsz];
-                    let cprev = (t > 0).then(|| &s.cs[(t - 1) * h * bsz..t * h * bsz]);
-                    dgt.par_chunks_mut(units * 4 * bsz)
-                        .zip(
-                            dct.par_chunks_mut(units * bsz)
-                                .zip(dht.par_chunks(units * bsz)),
-                        )
-                        .enumerate()
-                        .for_each(|(c, (dg, (dcc, dhc)))| {
-                            // This step's output gradients for the task's units, gathered
-                            // along each sequence's row first.
-                            let (j0, nu) = (c * units, dcc.len() / bsz);
-                            let mut go = vec![0f32; nu * bsz];
-                            for b in 0..bsz {
-                                let row = &g[(b * len + t) * h + j0..][..nu];
-                                for (u, &v) in row.iter().enumerate() {
-                                    go[u * bsz + b] = v;
-                                }
-                            }
-                            simd(
-                                #[inline(always)]
-                                || {
-                                    for (u, ((dg, dcr), dhr)) in dg
-                                        .chunks_mut(4 * bsz)
-                                        .zip(dcc.chunks_mut(bsz))
-                                        .zip(dhc.chunks(bsz))
-                                        .enumerate()
-                                    {
-                                        let j = c * units + u;
-                                        let gr = &gt[j * 4 * bsz..(j + 1) * 4 * bsz];
-                                        // Every slice exactly bsz long, so the loop vectorises.
-                                        let (gi, gf) = (&gr[..bsz], &gr[bsz..2 * bsz]);
-                                        let (gg, gout) = (&gr[2 * bsz..3 * bsz], &gr[3 * bsz..]);
-                                        let cn = &cnow[j * bsz..(j + 1) * bsz];
-                                        let cp = cprev
-                                            .map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
-                                        let gor = &go[u * bsz..(u + 1) * bsz];
-                                        let (dgi, rest) = dg.split_at_mut(bsz);
-                                        let (dgf, rest) = rest.split_at_mut(bsz);
-                                        let (dgg, dgo) = rest.split_at_mut(bsz);
-                                        let (gout, cp, dcr, dhr, dgo) = (
-                                            &gout[..bsz],
-                                            &cp[..bsz],
-                                            &mut dcr[..bsz],
-                                            &dhr[..bsz],
-                                            &mut dgo[..bsz],
-                                        );
-                                        for b in 0..bsz {
-                                            let (i, f, gg, o) = (gi[b], gf[b], gg[b], gout[b]);
-                                            let tc = tanh(cn[b]);
-                                            let dhv = gor[b] + dhr[b];
-                                            let dcv = dcr[b] + dhv * o * (1.0 - tc * tc);
-                                            dgi[b] = dcv * gg * i * (1.0 - i);
-                                            dgf[b] = dcv * cp[b] * f * (1.0 - f);
-                                            dgg[b] = dcv * i * (1.0 - gg * gg);
-                                            dgo[b] = dhv * tc * o * (1.0 - o);
-                                            dcr[b] = dcv * f;
-                                        }
-                                    }
-                                },
-                            )
-                        });
-                    // Back to the caller's layout, dxi[b, t, q·h + j], a tile of 16
-                    // sequences at a time so that reads of dgt stay along its rows.
-                    const TILE: usize = 16;
-                    dxi.par_chunks_mut(TILE * len * h4)
-                        .enumerate()
-                        .for_each(|(c, rows)| {
-                            let b0 = c * TILE;
-                            let nb = rows.len() / (len * h4);
-                            for j in 0..h {
-                                for q in 0..4 {
-                                    let src = &dgt[(j * 4 + q) * bsz + b0..][..nb];
-                                    for (bb, &v) in src.iter().enumerate() {
-                                        rows[(bb * len + t) * h4 + q * h + j] = v;
-                                    }
-                                }
-                            }
-                        });
-                    if t > 0 {
-                        // dh_{t−1} = W_hhᵀ dG_t, in the permuted row order of both.
-                        gemm(
-                            &mut dht,
-                            View::dense(0, h, bsz, bsz),
-                            false,
-                            &wpt,
-                            View::dense(0, h, h4, h4),
-                            &dgt,
-                            View::dense(0, h4, bsz, bsz),
-                            1.0,
-                            threads_for(h, bsz, h4),
-                        );
-                    }
-                }
+                let mut dxi = zeroed(bsz * len * h4);
+                // Each group of sequences back through time on its own, as in forward.
+                dxi.par_chunks_mut(SEQS * len * h4)
+                    .zip(g.par_chunks(SEQS * len * h))
+                    .zip(s.chunks.par_iter())
+                    .for_each(|((dxi, g), c)| backward_chunk(c, &wpt, g, dxi, (len, h)));
                 // dW_hh = Σ_t dG_tᵀ h_{t−1}: one GEMM over every (sequence, step) pair,
                 // against the outputs shifted by one step (zero before the first).
-                let mut hshift = vec![0f32; bsz * len * h];
-                for b in 0..bsz {
-                    for t in 1..len {
-                        hshift[(b * len + t) * h..(b * len + t + 1) * h]
-                            .copy_from_slice(&hs[(b * len + t - 1) * h..(b * len + t) * h]);
-                    }
-                }
-                let mut dw = vec![0f32; h4 * h];
+                let mut hshift = zeroed(bsz * len * h);
+                hshift
+                    .par_chunks_mut(len * h)
+                    .zip(hs.par_chunks(len * h))
+                    .for_each(|(d, s)| d[h..].copy_from_slice(&s[..(len - 1) * h]));
+                let mut dw = zeroed(h4 * h);
                 let k = bsz * len;
                 gemm(
                     &mut dw,

@@ -159,6 +159,33 @@ pub(super) fn gemm(
 }
 
 // ---------------------------------------------------------------------------------------
+// Buffers
+
+/// Elements below which a buffer is filled on the calling thread.
+const PAR_FILL: usize = 1 << 16;
+
+/// A zeroed buffer of `n` floats, filled by the pool when it is large: zeroing a fresh
+/// output on the calling thread, between two parallel kernels, left the other core idle.
+pub(super) fn zeroed(n: usize) -> Vec<f32> {
+    if n < PAR_FILL {
+        return vec![0f32; n];
+    }
+    let mut v = Vec::with_capacity(n);
+    v.par_extend(rayon::iter::repeat_n(0f32, n));
+    v
+}
+
+/// A copy of `x`, made by the pool when it is large (as [`zeroed`]).
+pub(super) fn copied(x: &[f32]) -> Vec<f32> {
+    if x.len() < PAR_FILL {
+        return x.to_vec();
+    }
+    let mut v = Vec::with_capacity(x.len());
+    v.par_extend(x.par_iter().copied());
+    v
+}
+
+// ---------------------------------------------------------------------------------------
 // Access to tensor data
 
 pub(super) fn cpu_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
@@ -389,7 +416,7 @@ pub(super) fn mask_from(x: &mut [f32], m: Mask, base: u64) {
 
 /// `x ⊙ mask` as a new buffer.
 fn masked(x: &[f32], m: Mask) -> Vec<f32> {
-    let mut out = x.to_vec();
+    let mut out = copied(x);
     mask_in_place(&mut out, m);
     out
 }

@@ -23,7 +23,7 @@ fn moments(row: &[f32], eps: f32) -> (f32, f32) {
 pub(super) fn forward(x: &[f32], w: &[f32], b: &[f32], eps: f32) -> Vec<f32> {
     let h = w.len();
     let rows = rows_per_task(h);
-    let mut y = vec![0f32; x.len()];
+    let mut y = zeroed(x.len());
     y.par_chunks_mut(rows * h)
         .zip(x.par_chunks(rows * h))
         .for_each(|(y, x)| {
@@ -138,7 +138,7 @@ impl CustomOp3 for LayerNorm {
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let h = w.elem_count();
-        let mut dx = vec![0f32; x.elem_count()];
+        let mut dx = zeroed(x.elem_count());
         let (dw, db) = with_data(w, |w| {
             with_data(x, |x| {
                 with_data(g, |g| backward(x, g, w, self.eps, &mut dx, false))
