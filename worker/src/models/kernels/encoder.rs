@@ -129,19 +129,23 @@ impl EncoderLayer {
         }
     }
 
-    /// `x + a ⊙ mask k`.
-    fn residual(&self, x: &[f32], a: &[f32], k: usize, len: usize, h: usize) -> Vec<f32> {
-        let mut z = copied(a);
-        self.apply_mask(&mut z, k, len, h);
-        z.par_chunks_mut(16384)
-            .zip(x.par_chunks(16384))
-            .for_each(|(z, x)| {
-                simd(
-                    #[inline(always)]
-                    || z.iter_mut().zip(x).for_each(|(z, x)| *z += x),
-                )
-            });
-        z
+    /// `x + a ⊙ mask k`, in `a`'s buffer, in one pass.
+    fn residual(&self, x: &[f32], mut a: Vec<f32>, k: usize, len: usize, h: usize) -> Vec<f32> {
+        const CHUNK: usize = 16384;
+        let m = self.mask(k);
+        match self.rows {
+            Rows::All => a
+                .par_chunks_mut(CHUNK)
+                .zip(x.par_chunks(CHUNK))
+                .enumerate()
+                .for_each(|(c, (a, x))| add_masked(a, x, m, (c * CHUNK) as u64)),
+            Rows::Last => a
+                .par_chunks_mut(h)
+                .zip(x.par_chunks(h))
+                .enumerate()
+                .for_each(|(r, (a, x))| add_masked(a, x, m, ((r * len + len - 1) * h) as u64)),
+        }
+        a
     }
 
     /// Everything after the attention core, for `rows` positions: the output projection,
@@ -158,16 +162,19 @@ impl EncoderLayer {
         let [_, _, out_w, out_b, l1_w, l1_b, l2_w, l2_b, n1_w, n1_b, n2_w, n2_b] = *p;
         let rows = xr.len() / h;
         let a = linear::forward(o, out_w, out_b, (rows, h, h), false);
-        let z1 = self.residual(xr, &a, 1, len, h);
-        drop(a);
+        let z1 = self.residual(xr, a, 1, len, h);
         let x1 = norm::forward(&z1, n1_w, n1_b, EPS);
         let f = linear::forward(&x1, l1_w, l1_b, (rows, h, h), true);
-        let mut fd = copied(&f);
-        self.apply_mask(&mut fd, 2, len, h);
-        let f2 = linear::forward(&fd, l2_w, l2_b, (rows, h, h), false);
-        drop(fd);
-        let z2 = self.residual(&x1, &f2, 3, len, h);
-        drop(f2);
+        // The feed-forward's dropout on a copy (f is kept for backward), none in eval.
+        let f2 = match self.mask(2) {
+            Some(_) => {
+                let mut fd = copied(&f);
+                self.apply_mask(&mut fd, 2, len, h);
+                linear::forward(&fd, l2_w, l2_b, (rows, h, h), false)
+            }
+            None => linear::forward(&f, l2_w, l2_b, (rows, h, h), false),
+        };
+        let z2 = self.residual(&x1, f2, 3, len, h);
         let y = norm::forward(&z2, n2_w, n2_b, EPS);
         (y, [z1, x1, f, z2])
     }

@@ -61,6 +61,82 @@ fn units_per_block(bsz: usize) -> usize {
     (4096 / (4 * bsz).max(1)).max(1)
 }
 
+/// Calls `f` on the lane blocks of a batch of `bsz`: eight sequences at a time, then the rest.
+/// (A plain loop over a 16-sequence group fell entirely into the scalar remainder of LLVM's
+/// vectorised loop.)
+#[inline(always)]
+fn by_lanes(bsz: usize, mut f: impl FnMut(std::ops::Range<usize>)) {
+    for b0 in (0..bsz).step_by(LANES8) {
+        f(b0..bsz.min(b0 + LANES8));
+    }
+}
+
+/// Lanes per block of the cell loops: the loops below run on local arrays of this width, so
+/// they vectorise without the run-time alias checks LLVM will not pay for a short loop over
+/// the caller's slices.
+const LANES8: usize = 8;
+
+/// `dst[..n] ← src[..n]` into a zero-padded block.
+#[inline(always)]
+fn block(src: &[f32]) -> [f32; LANES8] {
+    let mut x = [0f32; LANES8];
+    x[..src.len()].copy_from_slice(src);
+    x
+}
+
+/// One step of the cell for at most eight sequences: the pre-activations `g` (i, f, g, o)
+/// become the activations, `cn = f ⊙ cp + i ⊙ g`, `hn = o ⊙ tanh(cn)`.
+#[inline(always)]
+fn cell_forward(g: [&mut [f32]; 4], cp: &[f32], cn: &mut [f32], hn: &mut [f32]) {
+    let n = cn.len();
+    let (mut i, mut f) = (block(&g[0][..n]), block(&g[1][..n]));
+    let (mut gg, mut o) = (block(&g[2][..n]), block(&g[3][..n]));
+    let cp = block(&cp[..n]);
+    let (mut c, mut hv) = ([0f32; LANES8], [0f32; LANES8]);
+    for b in 0..LANES8 {
+        (i[b], f[b], gg[b], o[b]) = (sigm(i[b]), sigm(f[b]), tanh(gg[b]), sigm(o[b]));
+        c[b] = f[b] * cp[b] + i[b] * gg[b];
+        hv[b] = o[b] * tanh(c[b]);
+    }
+    for (dst, src) in g.into_iter().zip([i, f, gg, o]) {
+        dst[..n].copy_from_slice(&src[..n]);
+    }
+    cn.copy_from_slice(&c[..n]);
+    hn.copy_from_slice(&hv[..n]);
+}
+
+/// Backward through one step of the cell for at most eight sequences: from the activations
+/// `a` (i, f, g, o), `[c, c_prev, dL/dh from the output, dL/dh from the next step]` and `dc`
+/// (dL/dc from the next step, replaced by dL/dc_prev), the pre-activation gradients `dg`.
+#[inline(always)]
+fn cell_backward(a: [&[f32]; 4], s: [&[f32]; 4], dc: &mut [f32], dg: [&mut [f32]; 4]) {
+    let n = dc.len();
+    let (i, f, g, o) = (
+        block(&a[0][..n]),
+        block(&a[1][..n]),
+        block(&a[2][..n]),
+        block(&a[3][..n]),
+    );
+    let (cn, cp) = (block(&s[0][..n]), block(&s[1][..n]));
+    let (gor, dhr) = (block(&s[2][..n]), block(&s[3][..n]));
+    let mut d = block(dc);
+    let mut out = [[0f32; LANES8]; 4];
+    for b in 0..LANES8 {
+        let tc = tanh(cn[b]);
+        let dhv = gor[b] + dhr[b];
+        let dcv = d[b] + dhv * o[b] * (1.0 - tc * tc);
+        out[0][b] = dcv * g[b] * i[b] * (1.0 - i[b]);
+        out[1][b] = dcv * cp[b] * f[b] * (1.0 - f[b]);
+        out[2][b] = dcv * i[b] * (1.0 - g[b] * g[b]);
+        out[3][b] = dhv * tc * o[b] * (1.0 - o[b]);
+        d[b] = dcv * f[b];
+    }
+    for (dst, src) in dg.into_iter().zip(out) {
+        dst[..n].copy_from_slice(&src[..n]);
+    }
+    dc.copy_from_slice(&d[..n]);
+}
+
 /// `W_hh` rows reordered from gate-major (`q·h + j`) to unit-major (`j·4 + q`).
 fn permute_rows(whh: &[f32], h: usize) -> Vec<f32> {
     let mut wp = vec![0f32; 4 * h * h];
@@ -134,19 +210,25 @@ fn forward_chunk(xi: &[f32], wp: &[f32], hs: &mut [f32], (len, h): (usize, usize
                             let (gi, rest) = g.split_at_mut(bsz);
                             let (gf, rest) = rest.split_at_mut(bsz);
                             let (gg, go) = rest.split_at_mut(bsz);
-                            // Every slice exactly bsz long, so the loop below vectorises.
                             let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
-                            let (cp, cn, hn) = (&cp[..bsz], &mut cn[..bsz], &mut hn[..bsz]);
-                            for b in 0..bsz {
-                                let i = sigm(gi[b]);
-                                let f = sigm(gf[b]);
-                                let g = tanh(gg[b]);
-                                let o = sigm(go[b]);
-                                let c = f * cp[b] + i * g;
-                                (gi[b], gf[b], gg[b], go[b]) = (i, f, g, o);
-                                cn[b] = c;
-                                hn[b] = o * tanh(c);
-                            }
+                            by_lanes(
+                                bsz,
+                                #[inline(always)]
+                                |r| {
+                                    let rr = || r.clone();
+                                    cell_forward(
+                                        [
+                                            &mut gi[rr()],
+                                            &mut gf[rr()],
+                                            &mut gg[rr()],
+                                            &mut go[rr()],
+                                        ],
+                                        &cp[r.clone()],
+                                        &mut cn[r.clone()],
+                                        &mut hn[r],
+                                    )
+                                },
+                            );
                         }
                     },
                 )
@@ -201,7 +283,6 @@ fn backward_chunk(c: &Chunk, wpt: &[f32], g: &[f32], dxi: &mut [f32], (len, h): 
                         {
                             let j = c * units + u;
                             let gr = &gt[j * 4 * bsz..(j + 1) * 4 * bsz];
-                            // Every slice exactly bsz long, so the loop vectorises.
                             let (gi, gf) = (&gr[..bsz], &gr[bsz..2 * bsz]);
                             let (gg, gout) = (&gr[2 * bsz..3 * bsz], &gr[3 * bsz..]);
                             let cn = &cnow[j * bsz..(j + 1) * bsz];
@@ -210,24 +291,29 @@ fn backward_chunk(c: &Chunk, wpt: &[f32], g: &[f32], dxi: &mut [f32], (len, h): 
                             let (dgi, rest) = dg.split_at_mut(bsz);
                             let (dgf, rest) = rest.split_at_mut(bsz);
                             let (dgg, dgo) = rest.split_at_mut(bsz);
-                            let (gout, cp, dcr, dhr, dgo) = (
-                                &gout[..bsz],
-                                &cp[..bsz],
-                                &mut dcr[..bsz],
-                                &dhr[..bsz],
-                                &mut dgo[..bsz],
+                            by_lanes(
+                                bsz,
+                                #[inline(always)]
+                                |r| {
+                                    let rr = || r.clone();
+                                    cell_backward(
+                                        [&gi[rr()], &gf[rr()], &gg[rr()], &gout[rr()]],
+                                        [
+                                            &cn[r.clone()],
+                                            &cp[r.clone()],
+                                            &gor[r.clone()],
+                                            &dhr[r.clone()],
+                                        ],
+                                        &mut dcr[r.clone()],
+                                        [
+                                            &mut dgi[rr()],
+                                            &mut dgf[rr()],
+                                            &mut dgg[rr()],
+                                            &mut dgo[rr()],
+                                        ],
+                                    )
+                                },
                             );
-                            for b in 0..bsz {
-                                let (i, f, gg, o) = (gi[b], gf[b], gg[b], gout[b]);
-                                let tc = tanh(cn[b]);
-                                let dhv = gor[b] + dhr[b];
-                                let dcv = dcr[b] + dhv * o * (1.0 - tc * tc);
-                                dgi[b] = dcv * gg * i * (1.0 - i);
-                                dgf[b] = dcv * cp[b] * f * (1.0 - f);
-                                dgg[b] = dcv * i * (1.0 - gg * gg);
-                                dgo[b] = dhv * tc * o * (1.0 - o);
-                                dcr[b] = dcv * f;
-                            }
                         }
                     },
                 )

@@ -164,15 +164,32 @@ pub(super) fn gemm(
 /// Elements below which a buffer is filled on the calling thread.
 const PAR_FILL: usize = 1 << 16;
 
+/// A new buffer of `n` floats whose chunks `fill(chunk, offset)` initialises in parallel.
+/// `fill` must write every element of its chunk.
+fn par_filled(
+    n: usize,
+    fill: impl Fn(&mut [std::mem::MaybeUninit<f32>], usize) + Sync,
+) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    v.spare_capacity_mut()[..n]
+        .par_chunks_mut(PAR_FILL)
+        .enumerate()
+        .for_each(|(c, s)| fill(s, c * PAR_FILL));
+    // SAFETY: the first n elements were each written by `fill` above.
+    unsafe { v.set_len(n) };
+    v
+}
+
 /// A zeroed buffer of `n` floats, filled by the pool when it is large: zeroing a fresh
 /// output on the calling thread, between two parallel kernels, left the other core idle.
 pub(super) fn zeroed(n: usize) -> Vec<f32> {
     if n < PAR_FILL {
         return vec![0f32; n];
     }
-    let mut v = Vec::with_capacity(n);
-    v.par_extend(rayon::iter::repeat_n(0f32, n));
-    v
+    // SAFETY: writes exactly the chunk's elements (all-zero bytes are 0.0).
+    par_filled(n, |s, _| unsafe {
+        std::ptr::write_bytes(s.as_mut_ptr(), 0, s.len())
+    })
 }
 
 /// A copy of `x`, made by the pool when it is large (as [`zeroed`]).
@@ -180,9 +197,12 @@ pub(super) fn copied(x: &[f32]) -> Vec<f32> {
     if x.len() < PAR_FILL {
         return x.to_vec();
     }
-    let mut v = Vec::with_capacity(x.len());
-    v.par_extend(x.par_iter().copied());
-    v
+    par_filled(x.len(), |s, o| {
+        let src = &x[o..o + s.len()];
+        // SAFETY: `src` and the chunk have the same length and do not overlap (the chunk
+        // is fresh memory); this writes every element of the chunk.
+        unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), s.as_mut_ptr().cast(), s.len()) }
+    })
 }
 
 // ---------------------------------------------------------------------------------------
@@ -412,6 +432,28 @@ pub(super) fn mask_from(x: &mut [f32], m: Mask, base: u64) {
             }
         },
     )
+}
+
+/// `a ← x + a ⊙ mask` on one thread (`a + x` without a mask), where element k of the slice
+/// has mask index `base + k`: a residual connection after dropout, in one pass.
+pub(super) fn add_masked(a: &mut [f32], x: &[f32], m: Option<Mask>, base: u64) {
+    match m {
+        Some(m) => {
+            let (thr, scale) = (m.threshold(), m.scale());
+            simd(
+                #[inline(always)]
+                || {
+                    for (k, (a, &x)) in a.iter_mut().zip(x).enumerate() {
+                        *a = x + *a * m.at(base + k as u64, thr, scale);
+                    }
+                },
+            )
+        }
+        None => simd(
+            #[inline(always)]
+            || a.iter_mut().zip(x).for_each(|(a, &x)| *a += x),
+        ),
+    }
 }
 
 /// `x ⊙ mask` as a new buffer.
