@@ -325,15 +325,22 @@ fn encoder_layer_equals_its_parts() {
     };
     let mut inputs: Vec<&Var> = vec![&x];
     inputs.extend(ps.iter());
-    for masks in [
+    // Every combination of masks and of keeping the softmax for backward or recomputing it.
+    for (masks, keep) in [
         None,
         Some([11, 12, 13, 14].map(|seed| Mask { seed, p: 0.2 })),
-    ] {
+    ]
+    .into_iter()
+    .flat_map(|m| [(m, false), (m, true)])
+    {
         let m = |k: usize| masks.map(|ms| ms[k]);
         agree(
-            &format!("encoder layer masks={}", masks.is_some()),
+            &format!("encoder layer masks={} keep={keep}", masks.is_some()),
             &inputs,
-            || kernels::encoder_layer(x.as_tensor(), &params, heads, masks, Rows::All).unwrap(),
+            || {
+                kernels::encoder_layer(x.as_tensor(), &params, heads, masks, Rows::All, keep)
+                    .unwrap()
+            },
             || {
                 let qkv = lin(x.as_tensor(), 0, false);
                 let o = kernels::attention(&qkv, heads, m(0)).unwrap();
@@ -352,9 +359,12 @@ fn encoder_layer_equals_its_parts() {
         agree(
             &format!("last-position layer masks={}", masks.is_some()),
             &inputs,
-            || kernels::encoder_layer(x.as_tensor(), &params, heads, masks, Rows::Last).unwrap(),
             || {
-                kernels::encoder_layer(x.as_tensor(), &params, heads, masks, Rows::All)
+                kernels::encoder_layer(x.as_tensor(), &params, heads, masks, Rows::Last, keep)
+                    .unwrap()
+            },
+            || {
+                kernels::encoder_layer(x.as_tensor(), &params, heads, masks, Rows::All, keep)
                     .unwrap()
                     .narrow(1, l - 1, 1)
                     .unwrap()

@@ -349,7 +349,7 @@ impl EncoderLayer {
             norm2_weight: &self.norm2.weight,
             norm2_bias: &self.norm2.bias,
         };
-        kernels::encoder_layer(xs, &p, self.attn.heads, masks, rows)
+        kernels::encoder_layer(xs, &p, self.attn.heads, masks, rows, mode.is_train())
     }
 }
 

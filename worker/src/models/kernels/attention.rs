@@ -2,16 +2,20 @@
 //!
 //! `qkv [n, l, 3h]` (the packed input projection's output) → `o [n, l, h]`, heads side by
 //! side as PyTorch concatenates them. q, k and v are read in place through strided GEMM
-//! views, so no head is ever copied out. Backward recomputes the scores from `qkv` (one
-//! small GEMM per head) rather than keeping an `[n, heads, l, l]` tensor per layer.
+//! views, so no head is ever copied out. In training the encoder layer keeps the softmax
+//! (`[n, heads, l, l]`, l² floats per head and sequence) for backward, which then skips the
+//! scores GEMM and the softmax and hashes each dropout mask once; the standalone op (and a
+//! caller that does not keep them) recomputes them from `qkv` instead.
 
 use super::*;
 
-/// Per-thread scratch for one head: the probabilities, their dropped form, their gradient.
+/// Per-thread scratch for one head: the probabilities, their dropped form, their gradient,
+/// the scaled mask.
 struct Scratch {
     s: Vec<f32>,
     p: Vec<f32>,
     dp: Vec<f32>,
+    m: Vec<f32>,
 }
 
 impl Scratch {
@@ -20,6 +24,7 @@ impl Scratch {
             s: vec![0f32; len * len],
             p: vec![0f32; len * len],
             dp: vec![0f32; len * len],
+            m: vec![0f32; len * len],
         }
     }
 }
@@ -69,21 +74,23 @@ impl Dims {
     }
 }
 
-/// Softmax of head `hd`'s scores for sequence `b` into `sc.s` and, with dropout, the
-/// dropped probabilities into `sc.p`; returns whether `sc.p` is what multiplies v.
+/// Softmax of head `hd`'s scores for sequence `b` into `s` (`l × l`) and, with dropout, the
+/// dropped probabilities into `p`; returns whether `p` is what multiplies v.
+#[allow(clippy::too_many_arguments)]
 fn probabilities(
     qkv: &[f32],
     d: Dims,
     b: usize,
     hd: usize,
     mask: Option<Mask>,
-    sc: &mut Scratch,
+    s: &mut [f32],
+    p: &mut [f32],
 ) -> bool {
     let (q, k, _) = d.qkv(hd);
     let len = d.len;
     let scale = 1.0 / (d.dh() as f32).sqrt();
     gemm(
-        &mut sc.s,
+        s,
         View::dense(0, len, len, len),
         false,
         qkv,
@@ -95,7 +102,7 @@ fn probabilities(
     );
     simd(
         #[inline(always)]
-        || softmax_rows(&mut sc.s, len),
+        || softmax_rows(s, len),
     );
     let Some(m) = mask else {
         return false;
@@ -105,7 +112,7 @@ fn probabilities(
     simd(
         #[inline(always)]
         || {
-            for (i, (p, &y)) in sc.p.iter_mut().zip(&sc.s).enumerate() {
+            for (i, (p, &y)) in p.iter_mut().zip(&*s).enumerate() {
                 *p = y * m.at(base + i as u64, thr, ms);
             }
         },
@@ -113,38 +120,68 @@ fn probabilities(
     true
 }
 
-pub(super) fn forward(qkv: &[f32], d: Dims, mask: Option<Mask>) -> Vec<f32> {
+/// `o [n, l, h]` and, when `keep`, the softmax of every head `[n, heads, l, l]` (else empty).
+pub(super) fn forward(
+    qkv: &[f32],
+    d: Dims,
+    mask: Option<Mask>,
+    keep: bool,
+) -> (Vec<f32>, Vec<f32>) {
     let (len, h) = (d.len, d.h);
     let mut o = zeroed(d.n * len * h);
-    o.par_chunks_mut(len * h)
-        .zip(qkv.par_chunks(len * 3 * h))
-        .enumerate()
-        .for_each_init(
+    let per_seq = d.heads * len * len;
+    // One sequence: every head's softmax into `kept` (its `[heads, l, l]` block) or scratch.
+    let one =
+        |sc: &mut Scratch, b: usize, ob: &mut [f32], qb: &[f32], mut kb: Option<&mut [f32]>| {
+            for hd in 0..d.heads {
+                let s = match kb.as_deref_mut() {
+                    Some(k) => &mut k[hd * len * len..(hd + 1) * len * len],
+                    None => &mut sc.s[..],
+                };
+                let dropped = probabilities(qb, d, b, hd, mask, s, &mut sc.p);
+                let p = if dropped { &sc.p[..] } else { &*s };
+                let (_, _, v) = d.qkv(hd);
+                let sq = View::dense(0, len, len, len);
+                gemm(
+                    ob,
+                    d.out(hd),
+                    false,
+                    p,
+                    sq,
+                    qb,
+                    v,
+                    1.0,
+                    gemm::Parallelism::None,
+                );
+            }
+        };
+    let seqs = o.par_chunks_mut(len * h).zip(qkv.par_chunks(len * 3 * h));
+    let mut kept = Vec::new();
+    if keep {
+        kept = zeroed(d.n * per_seq);
+        seqs.zip(kept.par_chunks_mut(per_seq))
+            .enumerate()
+            .for_each_init(
+                || Scratch::new(len),
+                |sc, (b, ((ob, qb), kb))| one(sc, b, ob, qb, Some(kb)),
+            );
+    } else {
+        seqs.enumerate().for_each_init(
             || Scratch::new(len),
-            |sc, (b, (ob, qb))| {
-                for hd in 0..d.heads {
-                    let dropped = probabilities(qb, d, b, hd, mask, sc);
-                    let p = if dropped { &sc.p } else { &sc.s };
-                    let (_, _, v) = d.qkv(hd);
-                    gemm(
-                        ob,
-                        d.out(hd),
-                        false,
-                        p,
-                        View::dense(0, len, len, len),
-                        qb,
-                        v,
-                        1.0,
-                        gemm::Parallelism::None,
-                    );
-                }
-            },
+            |sc, (b, (ob, qb))| one(sc, b, ob, qb, None),
         );
-    o
+    }
+    (o, kept)
 }
 
-/// `d qkv` from `qkv` and `g = dL/do`.
-pub(super) fn backward(qkv: &[f32], g: &[f32], d: Dims, mask: Option<Mask>) -> Vec<f32> {
+/// `d qkv` from `qkv` and `g = dL/do`; `kept` is the softmax forward kept, if it did.
+pub(super) fn backward(
+    qkv: &[f32],
+    g: &[f32],
+    d: Dims,
+    mask: Option<Mask>,
+    kept: Option<&[f32]>,
+) -> Vec<f32> {
     let (len, h) = (d.len, d.h);
     let scale = 1.0 / (d.dh() as f32).sqrt();
     let mut dqkv = zeroed(d.n * len * 3 * h);
@@ -155,24 +192,54 @@ pub(super) fn backward(qkv: &[f32], g: &[f32], d: Dims, mask: Option<Mask>) -> V
             || Scratch::new(len),
             |sc, (b, (db, (qb, gb)))| {
                 for hd in 0..d.heads {
-                    let dropped = probabilities(qb, d, b, hd, mask, sc);
+                    let base = mask_base(b, hd, 0, d.heads, len);
+                    // The softmax y and the dropped probabilities p: kept ones with the mask
+                    // hashed once into `m` (reused for dp below), or recomputed.
+                    let (y, dropped): (&[f32], bool) = match kept {
+                        Some(k) => {
+                            let y = &k[(b * d.heads + hd) * len * len..][..len * len];
+                            if let Some(m) = mask {
+                                sc.m.fill(1.0);
+                                mask_from(&mut sc.m, m, base);
+                                simd(
+                                    #[inline(always)]
+                                    || {
+                                        sc.p.iter_mut()
+                                            .zip(y)
+                                            .zip(&sc.m)
+                                            .for_each(|((p, &y), &m)| *p = y * m)
+                                    },
+                                );
+                            }
+                            (y, mask.is_some())
+                        }
+                        None => {
+                            let dropped = probabilities(qb, d, b, hd, mask, &mut sc.s, &mut sc.p);
+                            (&sc.s[..], dropped)
+                        }
+                    };
                     let (q, k, v) = d.qkv(hd);
                     let go = d.out(hd);
                     let sq = View::dense(0, len, len, len);
                     let none = gemm::Parallelism::None;
                     // dv = pᵀ g
-                    let p = if dropped { &sc.p } else { &sc.s };
+                    let p = if dropped { &sc.p[..] } else { y };
                     gemm(db, v, false, p, sq.t(), gb, go, 1.0, none);
                     // dp = g vᵀ, then through the mask
                     gemm(&mut sc.dp, sq, false, gb, go, qb, v.t(), 1.0, none);
-                    if let Some(m) = mask {
-                        mask_from(&mut sc.dp, m, mask_base(b, hd, 0, d.heads, len));
+                    match (mask, kept) {
+                        (Some(_), Some(_)) => simd(
+                            #[inline(always)]
+                            || sc.dp.iter_mut().zip(&sc.m).for_each(|(x, &m)| *x *= m),
+                        ),
+                        (Some(m), None) => mask_from(&mut sc.dp, m, base),
+                        (None, _) => {}
                     }
                     // ds = y ⊙ (dy − Σ dy ⊙ y), row by row
                     simd(
                         #[inline(always)]
                         || {
-                            for (dr, yr) in sc.dp.chunks_mut(len).zip(sc.s.chunks(len)) {
+                            for (dr, yr) in sc.dp.chunks_mut(len).zip(y.chunks(len)) {
                                 let dot = lane_dot(dr, yr);
                                 for (x, &y) in dr.iter_mut().zip(yr) {
                                     *x = y * (*x - dot);
@@ -217,13 +284,15 @@ impl CustomOp1 for Attention {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let qkv = cpu_f32(s, l, self.name())?;
         let d = self.dims(l.shape())?;
-        let o = forward(qkv, d, self.mask);
+        let (o, _) = forward(qkv, d, self.mask, false);
         Ok((CpuStorage::F32(o), Shape::from((d.n, d.len, d.h))))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
         let d = self.dims(arg.shape())?;
-        let dq = with_data(arg, |qkv| with_data(g, |g| backward(qkv, g, d, self.mask)))??;
+        let dq = with_data(arg, |qkv| {
+            with_data(g, |g| backward(qkv, g, d, self.mask, None))
+        })??;
         Ok(Some(tensor(dq, arg)?))
     }
 }

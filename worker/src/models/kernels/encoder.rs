@@ -72,7 +72,8 @@ pub enum Rows {
 struct Saved {
     /// `All`: the packed projection `[m, 3h]`; `Last`: keys and values `[m, 2h]`.
     proj: Vec<f32>,
-    /// `Last` only: the last position's queries `[n, h]` and softmax `[n, heads, l]`.
+    /// `Last`: the last position's queries `[n, h]` and softmax `[n, heads, l]`; `All`: no
+    /// queries, and the softmax `[n, heads, l, l]` when the layer keeps it (training).
     q: Vec<f32>,
     probs: Vec<f32>,
     o: Vec<f32>,
@@ -86,6 +87,8 @@ struct EncoderLayer {
     heads: usize,
     masks: Option<LayerMasks>,
     rows: Rows,
+    /// Keep the attention softmax for backward (`All`): l² floats per head and sequence.
+    keep: bool,
     saved: Mutex<Option<Saved>>,
 }
 
@@ -368,12 +371,12 @@ impl CustomOp2 for EncoderLayer {
         let (y, saved, shape) = match self.rows {
             Rows::All => {
                 let qkv = linear::forward(x, in_w, in_b, (m, h, 3 * h), false);
-                let o = attention::forward(&qkv, dims, self.mask(0));
+                let (o, probs) = attention::forward(&qkv, dims, self.mask(0), self.keep);
                 let (y, [z1, x1, f, z2]) = self.tail_forward(&o, x, &p, (len, h));
                 let s = Saved {
                     proj: qkv,
                     q: Vec::new(),
-                    probs: Vec::new(),
+                    probs,
                     o,
                     z1,
                     x1,
@@ -434,7 +437,8 @@ impl CustomOp2 for EncoderLayer {
                     let (d_o, dxr, tail) = self.tail_backward(s, g, &p, (len, h));
                     let (dx, din_w, din_b) = match self.rows {
                         Rows::All => {
-                            let dqkv = attention::backward(&s.proj, &d_o, dims, self.mask(0));
+                            let kept = self.keep.then_some(&s.probs[..]);
+                            let dqkv = attention::backward(&s.proj, &d_o, dims, self.mask(0), kept);
                             drop(d_o);
                             let mut dx = dxr;
                             let (dw, db) = linear::backward(
@@ -500,13 +504,15 @@ impl CustomOp2 for EncoderLayer {
 }
 
 /// One encoder layer on `x [n, l, h]` → `[n, l, h]` (`Rows::All`) or `[n, 1, h]` (`Rows::Last`);
-/// `masks` in train mode.
+/// `masks` in train mode. `keep`: hold the attention softmax for backward (`heads · l²`
+/// floats per sequence) instead of recomputing it there; pass it when a backward will follow.
 pub fn encoder_layer(
     x: &Tensor,
     p: &EncoderParams,
     heads: usize,
     masks: Option<LayerMasks>,
     rows: Rows,
+    keep: bool,
 ) -> Result<Tensor> {
     let flat = p
         .all()
@@ -520,6 +526,7 @@ pub fn encoder_layer(
             heads,
             masks,
             rows,
+            keep,
             saved: Mutex::new(None),
         },
     )
