@@ -242,16 +242,31 @@ fn lstm_composite(xi: &Tensor, whh: &Tensor) -> Tensor {
 }
 
 #[test]
-fn lstm_recurrence() {
+fn lstm_layer() {
     let mut r = Seeded::new(6, 0);
-    for (b, len, h) in [(3, 7, 5), (70, 12, 64), (1, 2, 3)] {
-        let xi = random(&mut r, &[b, len, 4 * h], -1.5, 1.5);
+    for (b, len, d_in, h) in [(3, 7, 4, 5), (70, 12, 9, 64), (1, 2, 3, 3)] {
+        let x = random(&mut r, &[b, len, d_in], -1.5, 1.5);
+        let wih = random(&mut r, &[4 * h, d_in], -0.5, 0.5);
+        let bias = random(&mut r, &[4 * h], -0.5, 0.5);
         let whh = random(&mut r, &[4 * h, h], -0.5, 0.5);
+        let (x_, wih_, bias_, whh_) = (
+            x.as_tensor(),
+            wih.as_tensor(),
+            bias.as_tensor(),
+            whh.as_tensor(),
+        );
         agree(
-            &format!("lstm {b}×{len}×{h}"),
-            &[&xi, &whh],
-            || kernels::lstm_layer(xi.as_tensor(), whh.as_tensor()).unwrap(),
-            || lstm_composite(xi.as_tensor(), whh.as_tensor()),
+            &format!("lstm {b}×{len}×{d_in}→{h}"),
+            &[&x, &wih, &bias, &whh],
+            || kernels::lstm_layer(x_, wih_, bias_, whh_).unwrap(),
+            || {
+                let xi = x_
+                    .broadcast_matmul(&wih_.t().unwrap())
+                    .unwrap()
+                    .broadcast_add(bias_)
+                    .unwrap();
+                lstm_composite(&xi, whh_)
+            },
             2e-5,
             &mut r,
         );

@@ -53,12 +53,7 @@ impl Lstm {
                     (Some(a), Some(b)) => (a + b)?,
                     _ => candle_core::bail!("LSTM layers have both biases"),
                 };
-                let xi = Linear {
-                    weight: ih.weight.clone(),
-                    bias: Some(bias),
-                }
-                .forward(&seq)?;
-                let out = kernels::lstm_layer(&xi, &hh.weight)?;
+                let out = kernels::lstm_layer(&seq, &ih.weight, &bias, &hh.weight)?;
                 if top {
                     last = Some(out.narrow(1, len - 1, 1)?.squeeze(1)?);
                 } else {

@@ -13,9 +13,8 @@
 use super::*;
 use std::sync::Mutex;
 
-/// One LSTM layer's recurrence: `xi [B, len, 4h]` (the input projections with both biases,
-/// gates i, f, g, o) and `W_hh [4h, h]` → every step's output `[B, len, h]`, from a zero
-/// state. The gate activations and cell states of the forward pass are kept for backward
+/// One LSTM layer: `x [B, len, d_in]`, `W_ih`, `[W_hh | b]` → every step's output `[B, len,
+/// h]`, from a zero state (gates i, f, g, o). The gate activations and cell states of the forward pass are kept for backward
 /// (in the op, which the graph owns and drops with itself).
 struct LstmRecurrence {
     saved: Mutex<Option<Saved>>,
@@ -352,7 +351,7 @@ fn backward_chunk(c: &Chunk, wpt: &[f32], g: &[f32], dxi: &mut [f32], (len, h): 
     }
 }
 
-impl CustomOp2 for LstmRecurrence {
+impl CustomOp3 for LstmRecurrence {
     fn name(&self) -> &'static str {
         "groundlab-lstm"
     }
@@ -363,14 +362,30 @@ impl CustomOp2 for LstmRecurrence {
         xl: &Layout,
         ws: &CpuStorage,
         wl: &Layout,
+        rs: &CpuStorage,
+        rl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (xi, whh) = (cpu_f32(xs, xl, self.name())?, cpu_f32(ws, wl, self.name())?);
-        let (bsz, len, h4) = xl.shape().dims3()?;
+        let name = self.name();
+        let (x, wih, wb) = (
+            cpu_f32(xs, xl, name)?,
+            cpu_f32(ws, wl, name)?,
+            cpu_f32(rs, rl, name)?,
+        );
+        let (bsz, len, d_in) = xl.shape().dims3()?;
+        let (h4, h1) = rl.shape().dims2()?;
         let h = h4 / 4;
-        if h4 % 4 != 0 || wl.shape().dims2()? != (h4, h) {
-            candle_core::bail!("{}: W_hh {:?} for gates {h4}", self.name(), wl.dims());
+        if h4 % 4 != 0 || h1 != h + 1 || wl.shape().dims2()? != (h4, d_in) {
+            candle_core::bail!(
+                "{name}: W_ih {:?} and [W_hh | b] {:?} for input width {d_in}",
+                wl.dims(),
+                rl.dims()
+            );
         }
-        let wp = permute_rows(whh, h);
+        let (whh, bias) = split_recurrent(wb, h);
+        // The input projections of every step at once (one large GEMM); they live only
+        // inside this op, so their gradient never passes through candle's graph.
+        let xi = linear::forward(x, wih, &bias, (bsz * len, d_in, h4), false);
+        let wp = permute_rows(&whh, h);
         let mut hs = zeroed(bsz * len * h);
         // Groups of sequences run their whole recurrence as independent tasks: no fork and
         // join per time step, one single-threaded GEMM per step and group. The group size is
@@ -386,12 +401,14 @@ impl CustomOp2 for LstmRecurrence {
 
     fn bwd(
         &self,
-        xi: &Tensor,
-        whh: &Tensor,
+        x: &Tensor,
+        wih: &Tensor,
+        wb: &Tensor,
         res: &Tensor,
         g: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (bsz, len, h4) = xi.dims3()?;
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (bsz, len, d_in) = x.dims3()?;
+        let h4 = wb.dim(0)?;
         let h = h4 / 4;
         let guard = self.saved.lock().expect("lstm state");
         let Some(s) = guard.as_ref() else {
@@ -404,45 +421,80 @@ impl CustomOp2 for LstmRecurrence {
                 *v = s.wp[r * h + c];
             }
         });
-        let (dxi, dw) = with_data(g, |g| {
+        let m = bsz * len;
+        let (dx, dwih, dwb) = with_data(g, |g| {
             with_data(res, |hs| {
-                let mut dxi = zeroed(bsz * len * h4);
-                // Each group of sequences back through time on its own, as in forward.
-                dxi.par_chunks_mut(SEQS * len * h4)
-                    .zip(g.par_chunks(SEQS * len * h))
-                    .zip(s.chunks.par_iter())
-                    .for_each(|((dxi, g), c)| backward_chunk(c, &wpt, g, dxi, (len, h)));
-                // dW_hh = Σ_t dG_tᵀ h_{t−1}: one GEMM over every (sequence, step) pair,
-                // against the outputs shifted by one step (zero before the first).
-                let mut hshift = zeroed(bsz * len * h);
-                hshift
-                    .par_chunks_mut(len * h)
-                    .zip(hs.par_chunks(len * h))
-                    .for_each(|(d, s)| d[h..].copy_from_slice(&s[..(len - 1) * h]));
-                let mut dw = zeroed(h4 * h);
-                let k = bsz * len;
-                gemm(
-                    &mut dw,
-                    View::dense(0, h4, h, h),
-                    false,
-                    &dxi,
-                    View::dense(0, k, h4, h4).t(),
-                    &hshift,
-                    View::dense(0, k, h, h),
-                    1.0,
-                    threads_for(h4, h, k),
-                );
-                (dxi, dw)
+                with_data(x, |x| {
+                    with_data(wih, |wih| {
+                        let mut dxi = zeroed(m * h4);
+                        // Each group of sequences back through time on its own, as in forward.
+                        dxi.par_chunks_mut(SEQS * len * h4)
+                            .zip(g.par_chunks(SEQS * len * h))
+                            .zip(s.chunks.par_iter())
+                            .for_each(|((dxi, g), c)| backward_chunk(c, &wpt, g, dxi, (len, h)));
+                        // dW_hh = Σ_t dG_tᵀ h_{t−1}: one GEMM over every (sequence, step) pair,
+                        // against the outputs shifted by one step (zero before the first).
+                        let mut hshift = zeroed(m * h);
+                        hshift
+                            .par_chunks_mut(len * h)
+                            .zip(hs.par_chunks(len * h))
+                            .for_each(|(d, s)| d[h..].copy_from_slice(&s[..(len - 1) * h]));
+                        let mut dwhh = zeroed(h4 * h);
+                        gemm(
+                            &mut dwhh,
+                            View::dense(0, h4, h, h),
+                            false,
+                            &dxi,
+                            View::dense(0, m, h4, h4).t(),
+                            &hshift,
+                            View::dense(0, m, h, h),
+                            1.0,
+                            threads_for(h4, h, m),
+                        );
+                        drop(hshift);
+                        // Through the input projection: dx, dW_ih and the bias (both biases
+                        // receive the same gradient, dL/dxi summed over rows).
+                        let mut dx = zeroed(m * d_in);
+                        let (dwih, db) =
+                            linear::backward(&dxi, x, wih, (m, d_in, h4), Some((&mut dx, false)));
+                        let mut dwb = zeroed(h4 * (h + 1));
+                        dwb.par_chunks_mut(h + 1)
+                            .zip(dwhh.par_chunks(h))
+                            .zip(&db)
+                            .for_each(|((row, w), &b)| {
+                                row[..h].copy_from_slice(w);
+                                row[h] = b;
+                            });
+                        (dx, dwih, dwb)
+                    })
+                })
             })
-        })??;
-        Ok((Some(tensor(dxi, xi)?), Some(tensor(dw, whh)?)))
+        })????;
+        Ok((
+            Some(tensor(dx, x)?),
+            Some(tensor(dwih, wih)?),
+            Some(tensor(dwb, wb)?),
+        ))
     }
 }
 
-/// Every output of one LSTM layer, `[B, len, h]`, from `xi = x W_ihᵀ + b_ih + b_hh` and `W_hh`.
-pub fn lstm_layer(xi: &Tensor, whh: &Tensor) -> Result<Tensor> {
-    xi.contiguous()?.apply_op2(
-        &whh.contiguous()?,
+/// `W_hh [4h, h]` and the bias `[4h]` out of the packed `[W_hh | b]` (`[4h, h + 1]`).
+fn split_recurrent(wb: &[f32], h: usize) -> (Vec<f32>, Vec<f32>) {
+    let whh = wb.chunks(h + 1).flat_map(|r| &r[..h]).copied().collect();
+    let bias = wb.chunks(h + 1).map(|r| r[h]).collect();
+    (whh, bias)
+}
+
+/// Every output of one LSTM layer, `[B, len, h]`, from its input `x [B, len, d_in]`, `W_ih
+/// [4h, d_in]`, the summed biases `b = b_ih + b_hh [4h]` and `W_hh [4h, h]`, from a zero
+/// state. One op: the input projections are computed inside it (and their gradient stays
+/// inside it), so no `[B, len, 4h]` tensor passes through candle's graph, whose backward
+/// would zero and add one on the calling thread.
+pub fn lstm_layer(x: &Tensor, wih: &Tensor, bias: &Tensor, whh: &Tensor) -> Result<Tensor> {
+    let wb = Tensor::cat(&[whh, &bias.unsqueeze(1)?], 1)?;
+    x.contiguous()?.apply_op3(
+        &wih.contiguous()?,
+        &wb,
         LstmRecurrence {
             saved: Mutex::new(None),
         },
