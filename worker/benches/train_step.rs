@@ -118,10 +118,13 @@ fn main() -> anyhow::Result<()> {
     let mut rng = Seeded::new(7, 0);
     // Milliseconds in forward (with the loss), backward and the update, summed over steps.
     let mut phases = [0f64; 3];
+    // Eval forwards as the evaluation runs them (and as the twin, under `torch.no_grad`):
+    // through the graph-free twin of the model.
+    let inference = model.inference()?;
     let mut step = |phases: &mut [f64; 3]| -> candle_core::Result<()> {
         let t0 = Instant::now();
         if eval {
-            let p = model.forward(&objs, &body, &descr, &mut Mode::Eval)?;
+            let p = inference.forward(&objs, &body, &descr, &mut Mode::Eval)?;
             let _ = p.sum_all()?.to_scalar::<f32>()?;
             phases[0] += t0.elapsed().as_secs_f64() * 1e3;
         } else {

@@ -226,3 +226,36 @@ fn state_dict_round_trips_with_the_pe_buffer() {
     let pb = values(&b.forward(&objs, &body, &descr, &mut Mode::Eval).unwrap());
     assert_eq!(pa, pb);
 }
+
+#[test]
+fn the_inference_twin_gives_the_eval_forward_and_records_no_graph() {
+    let (objs, body, descr, _) = batch(4, 54, 7);
+    for arch in Arch::ALL {
+        let m = Model::new(&small(arch), 5, &Device::Cpu).unwrap();
+        let twin = m.inference().unwrap();
+        let want = m.forward(&objs, &body, &descr, &mut Mode::Eval).unwrap();
+        let got = twin.forward(&objs, &body, &descr, &mut Mode::Eval).unwrap();
+        assert_eq!(values(&got), values(&want), "{arch}");
+        // No graph: the twin's output has no gradient to give (the model's does).
+        assert!(want.sum_all().unwrap().backward().is_ok());
+        let grads = got.sum_all().unwrap().backward().unwrap();
+        assert!(
+            named(&m.varmap)
+                .iter()
+                .all(|(_, v)| grads.get(v.as_tensor()).is_none()),
+            "{arch}: the twin's forward reached a variable"
+        );
+        // It shares the weights' storage: an in-place update of the model (as Adam's) is
+        // what the twin computes with.
+        for (_, v) in named(&m.varmap) {
+            v.set(&(v.as_tensor() * 0.5).unwrap()).unwrap();
+        }
+        let want = values(&m.forward(&objs, &body, &descr, &mut Mode::Eval).unwrap());
+        assert_ne!(want, values(&got), "{arch}");
+        assert_eq!(
+            values(&twin.forward(&objs, &body, &descr, &mut Mode::Eval).unwrap()),
+            want,
+            "{arch}"
+        );
+    }
+}

@@ -60,6 +60,33 @@ impl Model {
         }
     }
 
+    /// A twin for inference only, candle's `no_grad`: the same weights as plain tensors
+    /// sharing their storage (an in-place update of the model is seen by the twin). With no
+    /// variable among its inputs, candle records no graph: each intermediate is freed as
+    /// soon as the forward is done with it, and the fused ops keep nothing for a backward.
+    /// Its `varmap` is empty.
+    pub fn inference(&self) -> Result<Model> {
+        let tensors: HashMap<String, Tensor> = params::named(&self.varmap)
+            .into_iter()
+            .map(|(k, v)| (k, v.as_tensor().detach()))
+            .collect();
+        let device = tensors
+            .values()
+            .next()
+            .map_or(Device::Cpu, |t| t.device().clone());
+        let vb = candle_nn::VarBuilder::from_tensors(tensors, nn::DTYPE, &device);
+        let net = if self.cfg.arch.is_lstm() {
+            Net::Lstm(lstm::LstmModel::new(&self.cfg, vb)?)
+        } else {
+            Net::Transformer(Box::new(transformer::Transformer::new(&self.cfg, vb)?))
+        };
+        Ok(Model {
+            cfg: self.cfg.clone(),
+            net,
+            varmap: VarMap::new(),
+        })
+    }
+
     pub fn parameter_count(&self) -> usize {
         self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
     }

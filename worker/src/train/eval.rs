@@ -208,6 +208,9 @@ impl Evaluator<'_> {
         model: &Model,
         split: &SplitSpec,
     ) -> candle_core::Result<Vec<TestSetResult>> {
+        // Without a graph: nothing is kept for a backward that never comes.
+        let inference = model.inference()?;
+        let model = &inference;
         let ds = self.ds;
         let s = self.spec;
         let grouping = match split {
