@@ -1,15 +1,15 @@
 //! Fused CPU kernels with hand-written backward passes: the linear layer (bias and ReLU
 //! around the GEMM), LayerNorm, dropout, the attention core, a whole Transformer encoder
-//! layer, the LSTM recurrence, and Adam's update in place.
+//! layer, an LSTM layer (input projection and recurrence), and Adam's update in place.
 //!
 //! Why: candle runs every elementwise op, broadcast and reduction as its own single-threaded
 //! pass with a fresh output tensor, and its backward adds up the gradients of a tensor used
 //! twice in yet more passes. A Transformer step was two thirds such passes and one third GEMM.
 //! Each op here reads its inputs once, works on row blocks in parallel (rayon, the pool candle
 //! uses), calls the GEMM of the `gemm` crate (the one candle uses) on strided views instead
-//! of copying heads or time steps out, and keeps for backward only what it cannot cheaply
-//! recompute (attention scores are recomputed; the encoder layer keeps 8 h floats per token,
-//! the LSTM its gates and cells). The composite forms stay in `nn.rs` and `lstm.rs` for
+//! of copying heads or time steps out, and keeps for backward only what backward needs (the
+//! encoder layer 8 h floats per token and, in training, the attention softmax; the LSTM its
+//! gates and cells). The composite forms stay in `nn.rs` and `lstm.rs` for
 //! other devices; `tests/kernels.rs` checks every op against candle primitives, output and
 //! gradients.
 //!
