@@ -60,6 +60,15 @@ fn units_per_block(bsz: usize) -> usize {
     (4096 / (4 * bsz).max(1)).max(1)
 }
 
+/// One unit's `[4][bsz]` block of gate values as its four rows (i, f, g, o).
+#[inline(always)]
+fn gate_rows(g: &mut [f32], bsz: usize) -> [&mut [f32]; 4] {
+    let (i, rest) = g.split_at_mut(bsz);
+    let (f, rest) = rest.split_at_mut(bsz);
+    let (gg, o) = rest.split_at_mut(bsz);
+    [i, f, gg, o]
+}
+
 /// Calls `f` on the lane blocks of a batch of `bsz`: eight sequences at a time, then the rest.
 /// (A plain loop over a 16-sequence group fell entirely into the scalar remainder of LLVM's
 /// vectorised loop.)
@@ -206,9 +215,7 @@ fn forward_chunk(xi: &[f32], wp: &[f32], hs: &mut [f32], (len, h): (usize, usize
                             .enumerate()
                         {
                             let j = c * units + u;
-                            let (gi, rest) = g.split_at_mut(bsz);
-                            let (gf, rest) = rest.split_at_mut(bsz);
-                            let (gg, go) = rest.split_at_mut(bsz);
+                            let [gi, gf, gg, go] = gate_rows(g, bsz);
                             let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
                             by_lanes(
                                 bsz,
@@ -287,9 +294,7 @@ fn backward_chunk(c: &Chunk, wpt: &[f32], g: &[f32], dxi: &mut [f32], (len, h): 
                             let cn = &cnow[j * bsz..(j + 1) * bsz];
                             let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
                             let gor = &go[u * bsz..(u + 1) * bsz];
-                            let (dgi, rest) = dg.split_at_mut(bsz);
-                            let (dgf, rest) = rest.split_at_mut(bsz);
-                            let (dgg, dgo) = rest.split_at_mut(bsz);
+                            let [dgi, dgf, dgg, dgo] = gate_rows(dg, bsz);
                             by_lanes(
                                 bsz,
                                 #[inline(always)]
