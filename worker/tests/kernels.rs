@@ -389,3 +389,16 @@ fn encoder_layer_equals_its_parts() {
         );
     }
 }
+
+#[test]
+fn training_layers_keep_the_softmax_only_up_to_the_bound() {
+    // UT 256/4/8 at the paper's batch (129 tokens): kept, 68 M floats per layer.
+    assert!(kernels::keep_softmax(512, 8, 129));
+    // The bound itself, and one sequence past it.
+    let per_seq = 8 * 129 * 129;
+    let n = kernels::KEPT_SOFTMAX_MAX / per_seq;
+    assert!(kernels::keep_softmax(n, 8, 129));
+    assert!(!kernels::keep_softmax(n + 1, 8, 129));
+    // No overflow on absurd sizes.
+    assert!(!kernels::keep_softmax(usize::MAX, 8, 129));
+}

@@ -349,7 +349,9 @@ impl EncoderLayer {
             norm2_weight: &self.norm2.weight,
             norm2_bias: &self.norm2.bias,
         };
-        kernels::encoder_layer(xs, &p, self.attn.heads, masks, rows, mode.is_train())
+        let (n, len, _) = xs.dims3()?;
+        let keep = mode.is_train() && kernels::keep_softmax(n, self.attn.heads, len);
+        kernels::encoder_layer(xs, &p, self.attn.heads, masks, rows, keep)
     }
 }
 

@@ -503,6 +503,18 @@ impl CustomOp2 for EncoderLayer {
     }
 }
 
+/// Floats of attention softmax a layer keeps for backward at most (1 GiB); above it the
+/// layer recomputes the softmax in backward instead, so memory stays bounded at any batch.
+pub const KEPT_SOFTMAX_MAX: usize = 1 << 28;
+
+/// Whether a training layer over `n` sequences of `len` keeps its softmax for backward.
+pub fn keep_softmax(n: usize, heads: usize, len: usize) -> bool {
+    n.saturating_mul(heads)
+        .saturating_mul(len)
+        .saturating_mul(len)
+        <= KEPT_SOFTMAX_MAX
+}
+
 /// One encoder layer on `x [n, l, h]` → `[n, l, h]` (`Rows::All`) or `[n, 1, h]` (`Rows::Last`);
 /// `masks` in train mode. `keep`: hold the attention softmax for backward (`heads · l²`
 /// floats per sequence) instead of recomputing it there; pass it when a backward will follow.

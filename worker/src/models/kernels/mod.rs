@@ -491,7 +491,7 @@ mod norm;
 
 pub use adam::adam_update;
 pub use attention::{attention, attention_mask_index};
-pub use encoder::{encoder_layer, EncoderParams, LayerMasks, Rows};
+pub use encoder::{encoder_layer, keep_softmax, EncoderParams, LayerMasks, Rows, KEPT_SOFTMAX_MAX};
 pub use linear::linear;
 pub use lstm::lstm_layer;
 pub use norm::layer_norm;
