@@ -22,6 +22,17 @@ pub enum Net {
 }
 
 /// A model and its parameters.
+impl Net {
+    /// The network `cfg` names, its parameters from `vb`.
+    fn new(cfg: &ModelConfig, vb: candle_nn::VarBuilder) -> Result<Net> {
+        Ok(if cfg.arch.is_lstm() {
+            Net::Lstm(lstm::LstmModel::new(cfg, vb)?)
+        } else {
+            Net::Transformer(Box::new(transformer::Transformer::new(cfg, vb)?))
+        })
+    }
+}
+
 pub struct Model {
     pub cfg: ModelConfig,
     pub net: Net,
@@ -34,11 +45,7 @@ impl Model {
         cfg.validate()
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let (vb, varmap) = params::seeded_builder(seed, nn::DTYPE, device);
-        let net = if cfg.arch.is_lstm() {
-            Net::Lstm(lstm::LstmModel::new(cfg, vb)?)
-        } else {
-            Net::Transformer(Box::new(transformer::Transformer::new(cfg, vb)?))
-        };
+        let net = Net::new(cfg, vb)?;
         Ok(Model {
             cfg: cfg.clone(),
             net,
@@ -75,14 +82,9 @@ impl Model {
             .next()
             .map_or(Device::Cpu, |t| t.device().clone());
         let vb = candle_nn::VarBuilder::from_tensors(tensors, nn::DTYPE, &device);
-        let net = if self.cfg.arch.is_lstm() {
-            Net::Lstm(lstm::LstmModel::new(&self.cfg, vb)?)
-        } else {
-            Net::Transformer(Box::new(transformer::Transformer::new(&self.cfg, vb)?))
-        };
         Ok(Model {
             cfg: self.cfg.clone(),
-            net,
+            net: Net::new(&self.cfg, vb)?,
             varmap: VarMap::new(),
         })
     }

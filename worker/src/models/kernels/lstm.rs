@@ -14,8 +14,8 @@ use super::*;
 use std::sync::Mutex;
 
 /// One LSTM layer: `x [B, len, d_in]`, `W_ih`, `[W_hh | b]` → every step's output `[B, len,
-/// h]`, from a zero state (gates i, f, g, o). The gate activations and cell states of the forward pass are kept for backward
-/// (in the op, which the graph owns and drops with itself).
+/// h]`, from a zero state (gates i, f, g, o). The gate activations and cell states of the
+/// forward pass are kept for backward (in the op, which the graph owns and drops with itself).
 struct LstmRecurrence {
     saved: Mutex<Option<Saved>>,
 }
@@ -53,11 +53,6 @@ fn tanh(x: f32) -> f32 {
     } else {
         t
     }
-}
-
-/// Units per block of the gate loops (a block of gates and its gathered gradients stay in cache).
-fn units_per_block(bsz: usize) -> usize {
-    (4096 / (4 * bsz).max(1)).max(1)
 }
 
 /// One unit's `[4][bsz]` block of gate values as its four rows (i, f, g, o).
@@ -145,13 +140,14 @@ fn cell_backward(a: [&[f32]; 4], s: [&[f32]; 4], dc: &mut [f32], dg: [&mut [f32]
     dc.copy_from_slice(&d[..n]);
 }
 
-/// `W_hh` rows reordered from gate-major (`q·h + j`) to unit-major (`j·4 + q`).
-fn permute_rows(whh: &[f32], h: usize) -> Vec<f32> {
+/// `W_hh` (the first h columns of each `[W_hh | b]` row, `h + 1` apart) with its rows
+/// reordered from gate-major (`q·h + j`) to unit-major (`j·4 + q`).
+fn permute_rows(wb: &[f32], h: usize) -> Vec<f32> {
     let mut wp = vec![0f32; 4 * h * h];
     for j in 0..h {
         for q in 0..4 {
-            wp[(j * 4 + q) * h..(j * 4 + q + 1) * h]
-                .copy_from_slice(&whh[(q * h + j) * h..(q * h + j + 1) * h]);
+            let r = (q * h + j) * (h + 1);
+            wp[(j * 4 + q) * h..(j * 4 + q + 1) * h].copy_from_slice(&wb[r..r + h]);
         }
     }
     wp
@@ -166,25 +162,22 @@ fn forward_chunk(xi: &[f32], wp: &[f32], hs: &mut [f32], (len, h): (usize, usize
     let mut gates = vec![0f32; len * step];
     let mut cs = vec![0f32; len * h * bsz];
     let mut ht = vec![0f32; h * bsz];
-    let units = units_per_block(bsz);
     let zeros = vec![0f32; bsz];
     for t in 0..len {
         let gt = &mut gates[t * step..(t + 1) * step];
-        // The input projections of step t, transposed into [h][4][B].
-        // Reads run along the units of one sequence; writes stay inside the block.
-        gt.chunks_mut(units * 4 * bsz)
-            .enumerate()
-            .for_each(|(c, g)| {
-                let (j0, nu) = (c * units, g.len() / (4 * bsz));
-                for b in 0..bsz {
-                    let row = &xi[(b * len + t) * h4..(b * len + t + 1) * h4];
-                    for q in 0..4 {
-                        for u in 0..nu {
-                            g[(u * 4 + q) * bsz + b] = row[q * h + j0 + u];
-                        }
+        // The input projections of step t, transposed into [h][4][bsz], 64 units at a time
+        // so that the block written stays in L1 while each sequence's row is read along.
+        for j0 in (0..h).step_by(64) {
+            let units = j0..h.min(j0 + 64);
+            for b in 0..bsz {
+                let row = &xi[(b * len + t) * h4..(b * len + t + 1) * h4];
+                for q in 0..4 {
+                    for j in units.clone() {
+                        gt[(j * 4 + q) * bsz + b] = row[q * h + j];
                     }
                 }
-            });
+            }
+        }
         if t > 0 {
             gemm(
                 gt,
@@ -201,44 +194,33 @@ fn forward_chunk(xi: &[f32], wp: &[f32], hs: &mut [f32], (len, h): (usize, usize
         let (before, now) = cs.split_at_mut(t * h * bsz);
         let cprev = (t > 0).then(|| &before[(t - 1) * h * bsz..]);
         let cnow = &mut now[..h * bsz];
-        gt.chunks_mut(units * 4 * bsz)
-            .zip(cnow.chunks_mut(units * bsz).zip(ht.chunks_mut(units * bsz)))
-            .enumerate()
-            .for_each(|(c, (g, (cn, hn)))| {
-                simd(
-                    #[inline(always)]
-                    || {
-                        for (u, ((g, cn), hn)) in g
-                            .chunks_mut(4 * bsz)
-                            .zip(cn.chunks_mut(bsz))
-                            .zip(hn.chunks_mut(bsz))
-                            .enumerate()
-                        {
-                            let j = c * units + u;
-                            let [gi, gf, gg, go] = gate_rows(g, bsz);
-                            let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
-                            by_lanes(
-                                bsz,
-                                #[inline(always)]
-                                |r| {
-                                    let rr = || r.clone();
-                                    cell_forward(
-                                        [
-                                            &mut gi[rr()],
-                                            &mut gf[rr()],
-                                            &mut gg[rr()],
-                                            &mut go[rr()],
-                                        ],
-                                        &cp[r.clone()],
-                                        &mut cn[r.clone()],
-                                        &mut hn[r],
-                                    )
-                                },
-                            );
-                        }
-                    },
-                )
-            });
+        simd(
+            #[inline(always)]
+            || {
+                for (j, ((g, cn), hn)) in gt
+                    .chunks_mut(4 * bsz)
+                    .zip(cnow.chunks_mut(bsz))
+                    .zip(ht.chunks_mut(bsz))
+                    .enumerate()
+                {
+                    let [gi, gf, gg, go] = gate_rows(g, bsz);
+                    let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
+                    by_lanes(
+                        bsz,
+                        #[inline(always)]
+                        |r| {
+                            let rr = || r.clone();
+                            cell_forward(
+                                [&mut gi[rr()], &mut gf[rr()], &mut gg[rr()], &mut go[rr()]],
+                                &cp[rr()],
+                                &mut cn[rr()],
+                                &mut hn[rr()],
+                            )
+                        },
+                    );
+                }
+            },
+        );
         for b in 0..bsz {
             let row = &mut hs[(b * len + t) * h..(b * len + t + 1) * h];
             for (j, v) in row.iter_mut().enumerate() {
@@ -254,9 +236,10 @@ fn forward_chunk(xi: &[f32], wp: &[f32], hs: &mut [f32], (len, h): (usize, usize
 fn backward_chunk(c: &Chunk, wpt: &[f32], g: &[f32], dxi: &mut [f32], (len, h): (usize, usize)) {
     let h4 = 4 * h;
     let bsz = g.len() / (len * h);
-    let units = units_per_block(bsz);
     let step = h4 * bsz;
     let zeros = vec![0f32; bsz];
+    // This step's output gradients, [h][bsz].
+    let mut go = vec![0f32; h * bsz];
     let mut dht = vec![0f32; h * bsz];
     let mut dct = vec![0f32; h * bsz];
     let mut dgt = vec![0f32; step];
@@ -264,81 +247,59 @@ fn backward_chunk(c: &Chunk, wpt: &[f32], g: &[f32], dxi: &mut [f32], (len, h): 
         let gt = &c.gates[t * step..(t + 1) * step];
         let cnow = &c.cs[t * h * bsz..(t + 1) * h * bsz];
         let cprev = (t > 0).then(|| &c.cs[(t - 1) * h * bsz..t * h * bsz]);
-        dgt.chunks_mut(units * 4 * bsz)
-            .zip(dct.chunks_mut(units * bsz).zip(dht.chunks(units * bsz)))
-            .enumerate()
-            .for_each(|(c, (dg, (dcc, dhc)))| {
-                // This step's output gradients for the block's units, gathered
-                // along each sequence's row first.
-                let (j0, nu) = (c * units, dcc.len() / bsz);
-                let mut go = vec![0f32; nu * bsz];
-                for b in 0..bsz {
-                    let row = &g[(b * len + t) * h + j0..][..nu];
-                    for (u, &v) in row.iter().enumerate() {
-                        go[u * bsz + b] = v;
-                    }
+        for b in 0..bsz {
+            let row = &g[(b * len + t) * h..][..h];
+            for (j, &v) in row.iter().enumerate() {
+                go[j * bsz + b] = v;
+            }
+        }
+        simd(
+            #[inline(always)]
+            || {
+                for (j, ((dg, dcr), dhr)) in dgt
+                    .chunks_mut(4 * bsz)
+                    .zip(dct.chunks_mut(bsz))
+                    .zip(dht.chunks(bsz))
+                    .enumerate()
+                {
+                    let gr = &gt[j * 4 * bsz..(j + 1) * 4 * bsz];
+                    let (gi, gf) = (&gr[..bsz], &gr[bsz..2 * bsz]);
+                    let (gg, gout) = (&gr[2 * bsz..3 * bsz], &gr[3 * bsz..]);
+                    let cn = &cnow[j * bsz..(j + 1) * bsz];
+                    let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
+                    let gor = &go[j * bsz..(j + 1) * bsz];
+                    let [dgi, dgf, dgg, dgo] = gate_rows(dg, bsz);
+                    by_lanes(
+                        bsz,
+                        #[inline(always)]
+                        |r| {
+                            let rr = || r.clone();
+                            cell_backward(
+                                [&gi[rr()], &gf[rr()], &gg[rr()], &gout[rr()]],
+                                [&cn[rr()], &cp[rr()], &gor[rr()], &dhr[rr()]],
+                                &mut dcr[rr()],
+                                [
+                                    &mut dgi[rr()],
+                                    &mut dgf[rr()],
+                                    &mut dgg[rr()],
+                                    &mut dgo[rr()],
+                                ],
+                            )
+                        },
+                    );
                 }
-                simd(
-                    #[inline(always)]
-                    || {
-                        for (u, ((dg, dcr), dhr)) in dg
-                            .chunks_mut(4 * bsz)
-                            .zip(dcc.chunks_mut(bsz))
-                            .zip(dhc.chunks(bsz))
-                            .enumerate()
-                        {
-                            let j = c * units + u;
-                            let gr = &gt[j * 4 * bsz..(j + 1) * 4 * bsz];
-                            let (gi, gf) = (&gr[..bsz], &gr[bsz..2 * bsz]);
-                            let (gg, gout) = (&gr[2 * bsz..3 * bsz], &gr[3 * bsz..]);
-                            let cn = &cnow[j * bsz..(j + 1) * bsz];
-                            let cp = cprev.map_or(&zeros[..], |cp| &cp[j * bsz..(j + 1) * bsz]);
-                            let gor = &go[u * bsz..(u + 1) * bsz];
-                            let [dgi, dgf, dgg, dgo] = gate_rows(dg, bsz);
-                            by_lanes(
-                                bsz,
-                                #[inline(always)]
-                                |r| {
-                                    let rr = || r.clone();
-                                    cell_backward(
-                                        [&gi[rr()], &gf[rr()], &gg[rr()], &gout[rr()]],
-                                        [
-                                            &cn[r.clone()],
-                                            &cp[r.clone()],
-                                            &gor[r.clone()],
-                                            &dhr[r.clone()],
-                                        ],
-                                        &mut dcr[r.clone()],
-                                        [
-                                            &mut dgi[rr()],
-                                            &mut dgf[rr()],
-                                            &mut dgg[rr()],
-                                            &mut dgo[rr()],
-                                        ],
-                                    )
-                                },
-                            );
-                        }
-                    },
-                )
-            });
-        // Back to the caller's layout, dxi[b, t, q·h + j], a tile of 16
-        // sequences at a time so that reads of dgt stay along its rows.
-        const TILE: usize = 16;
-        dxi.chunks_mut(TILE * len * h4)
-            .enumerate()
-            .for_each(|(c, rows)| {
-                let b0 = c * TILE;
-                let nb = rows.len() / (len * h4);
-                for j in 0..h {
-                    for q in 0..4 {
-                        let src = &dgt[(j * 4 + q) * bsz + b0..][..nb];
-                        for (bb, &v) in src.iter().enumerate() {
-                            rows[(bb * len + t) * h4 + q * h + j] = v;
-                        }
-                    }
+            },
+        );
+        // Back to the caller's layout, dxi[b, t, q·h + j] (a group is small enough that
+        // its rows of dgt stay in cache).
+        for j in 0..h {
+            for q in 0..4 {
+                let src = &dgt[(j * 4 + q) * bsz..][..bsz];
+                for (b, &v) in src.iter().enumerate() {
+                    dxi[(b * len + t) * h4 + q * h + j] = v;
                 }
-            });
+            }
+        }
         if t > 0 {
             // dh_{t−1} = W_hhᵀ dG_t, in the permuted row order of both.
             gemm(
@@ -386,11 +347,11 @@ impl CustomOp3 for LstmRecurrence {
                 rl.dims()
             );
         }
-        let (whh, bias) = split_recurrent(wb, h);
+        let bias: Vec<f32> = wb.chunks(h + 1).map(|r| r[h]).collect();
         // The input projections of every step at once (one large GEMM); they live only
         // inside this op, so their gradient never passes through candle's graph.
         let xi = linear::forward(x, wih, &bias, (bsz * len, d_in, h4), false);
-        let wp = permute_rows(&whh, h);
+        let wp = permute_rows(wb, h);
         let mut hs = zeroed(bsz * len * h);
         // Groups of sequences run their whole recurrence as independent tasks: no fork and
         // join per time step, one single-threaded GEMM per step and group. The group size is
@@ -481,13 +442,6 @@ impl CustomOp3 for LstmRecurrence {
             Some(tensor(dwb, wb)?),
         ))
     }
-}
-
-/// `W_hh [4h, h]` and the bias `[4h]` out of the packed `[W_hh | b]` (`[4h, h + 1]`).
-fn split_recurrent(wb: &[f32], h: usize) -> (Vec<f32>, Vec<f32>) {
-    let whh = wb.chunks(h + 1).flat_map(|r| &r[..h]).copied().collect();
-    let bias = wb.chunks(h + 1).map(|r| r[h]).collect();
-    (whh, bias)
 }
 
 /// Every output of one LSTM layer, `[B, len, h]`, from its input `x [B, len, d_in]`, `W_ih
