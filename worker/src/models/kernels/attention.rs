@@ -107,14 +107,21 @@ fn probabilities(
     let Some(m) = mask else {
         return false;
     };
-    let (thr, ms) = (m.threshold(), m.scale());
     let base = mask_base(b, hd, 0, d.heads, len);
     simd(
         #[inline(always)]
         || {
-            for (i, (p, &y)) in p.iter_mut().zip(&*s).enumerate() {
-                *p = y * m.at(base + i as u64, thr, ms);
-            }
+            m.runs(
+                base,
+                p.len(),
+                #[inline(always)]
+                |r, run| {
+                    let s = &s[r.clone()];
+                    for (i, (p, &y)) in p[r].iter_mut().zip(s).enumerate() {
+                        *p = y * run.at(i);
+                    }
+                },
+            )
         },
     );
     true

@@ -21,6 +21,7 @@ use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor,
 };
 use rayon::prelude::*;
+use std::ops::Range;
 
 // ---------------------------------------------------------------------------------------
 // GEMM
@@ -393,6 +394,56 @@ impl Mask {
         let (thr, s) = (self.threshold(), self.scale());
         (0..n as u64).map(|i| self.at(i, thr, s)).collect()
     }
+    /// Calls `f(range, run)` over `0..n` for the elements with mask indices `base..base + n`,
+    /// in runs whose indices share their high 32 bits (one run unless the indices cross a
+    /// multiple of 2³²). Within a run the hash needs only 32-bit lanes: the loops over a
+    /// run vectorise eight wide, where 64-bit indices made them four wide with shuffles.
+    #[inline(always)]
+    pub(super) fn runs(&self, base: u64, n: usize, mut f: impl FnMut(Range<usize>, MaskRun)) {
+        let (thr, scale) = (self.threshold(), self.scale());
+        let mut k = 0;
+        while k < n {
+            let i = base + k as u64;
+            let len = ((1u64 << 32) - (i & 0xFFFF_FFFF)).min((n - k) as u64) as usize;
+            let hi = ((i >> 32) as u32).wrapping_mul(0x27D4_EB2D);
+            let run = MaskRun {
+                lo: i as u32,
+                salt: (self.seed as u32) ^ hi,
+                add: (self.seed >> 32) as u32,
+                thr,
+                scale,
+            };
+            f(k..k + len, run);
+            k += len;
+        }
+    }
+}
+
+/// Consecutive mask indices with the same high word (see `Mask::runs`).
+#[derive(Clone, Copy)]
+pub(super) struct MaskRun {
+    lo: u32,
+    salt: u32,
+    add: u32,
+    thr: u32,
+    scale: f32,
+}
+
+impl MaskRun {
+    /// The scaled mask value of the run's element `k` (as `Mask::at` of its index; the low
+    /// word cannot wrap inside a run).
+    #[inline(always)]
+    pub(super) fn at(&self, k: usize) -> f32 {
+        let mut z = (self.lo + k as u32).wrapping_mul(0x9E37_79B9) ^ self.salt;
+        z = z.wrapping_add(self.add);
+        z = (z ^ (z >> 16)).wrapping_mul(0x85EB_CA6B);
+        z = (z ^ (z >> 13)).wrapping_mul(0xC2B2_AE35);
+        if (z ^ (z >> 16)) <= self.thr {
+            self.scale
+        } else {
+            0.0
+        }
+    }
 }
 
 struct Dropout(Mask);
@@ -423,13 +474,19 @@ pub(super) fn mask_in_place(x: &mut [f32], m: Mask) {
 
 /// `x ⊙ mask` in place on one thread, for a slice whose element k has mask index `base + k`.
 pub(super) fn mask_from(x: &mut [f32], m: Mask, base: u64) {
-    let (thr, scale) = (m.threshold(), m.scale());
     simd(
         #[inline(always)]
         || {
-            for (k, v) in x.iter_mut().enumerate() {
-                *v *= m.at(base + k as u64, thr, scale);
-            }
+            m.runs(
+                base,
+                x.len(),
+                #[inline(always)]
+                |r, run| {
+                    for (k, v) in x[r].iter_mut().enumerate() {
+                        *v *= run.at(k);
+                    }
+                },
+            )
         },
     )
 }
@@ -438,17 +495,22 @@ pub(super) fn mask_from(x: &mut [f32], m: Mask, base: u64) {
 /// has mask index `base + k`: a residual connection after dropout, in one pass.
 pub(super) fn add_masked(a: &mut [f32], x: &[f32], m: Option<Mask>, base: u64) {
     match m {
-        Some(m) => {
-            let (thr, scale) = (m.threshold(), m.scale());
-            simd(
-                #[inline(always)]
-                || {
-                    for (k, (a, &x)) in a.iter_mut().zip(x).enumerate() {
-                        *a = x + *a * m.at(base + k as u64, thr, scale);
-                    }
-                },
-            )
-        }
+        Some(m) => simd(
+            #[inline(always)]
+            || {
+                m.runs(
+                    base,
+                    a.len(),
+                    #[inline(always)]
+                    |r, run| {
+                        let x = &x[r.clone()];
+                        for (k, (a, &x)) in a[r].iter_mut().zip(x).enumerate() {
+                            *a = x + *a * run.at(k);
+                        }
+                    },
+                )
+            },
+        ),
         None => simd(
             #[inline(always)]
             || a.iter_mut().zip(x).for_each(|(a, &x)| *a += x),
@@ -495,3 +557,34 @@ pub use encoder::{encoder_layer, keep_softmax, EncoderParams, LayerMasks, Rows, 
 pub use linear::linear;
 pub use lstm::lstm_layer;
 pub use norm::layer_norm;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The 32-bit runs give every element the mask value of its 64-bit index, on both sides of
+    /// a multiple of 2³² and from any start.
+    #[test]
+    fn mask_runs_match_the_mask_of_each_index() {
+        let m = Mask {
+            seed: 0x1234_5678_9ABC_DEF0,
+            p: 0.3,
+        };
+        let (thr, scale) = (m.threshold(), m.scale());
+        for base in [0u64, 17, (1 << 32) - 40, (3 << 32) - 1, 5 << 32] {
+            let n = 100;
+            let mut got = vec![f32::NAN; n];
+            let mut runs = 0;
+            m.runs(base, n, |r, run| {
+                runs += 1;
+                for (k, g) in got[r].iter_mut().enumerate() {
+                    *g = run.at(k);
+                }
+            });
+            let want: Vec<f32> = (0..n as u64).map(|k| m.at(base + k, thr, scale)).collect();
+            assert_eq!(got, want, "base {base}");
+            let crosses = (base >> 32) != ((base + n as u64 - 1) >> 32);
+            assert_eq!(runs, 1 + usize::from(crosses), "base {base}");
+        }
+    }
+}

@@ -66,19 +66,43 @@ pub(super) fn backward(
                     for ((dxr, xr), gr) in dx.chunks_mut(h).zip(x.chunks(h)).zip(g.chunks(h)) {
                         let (mean, rstd) = moments(xr, eps);
                         let (mut s1, mut s2) = ([0f32; LANES], [0f32; LANES]);
-                        for j in 0..h {
+                        // Lane k of the sums takes the elements j ≡ k (mod LANES), in order:
+                        // whole LANES-wide blocks (which vectorise), then the remainder.
+                        let full = h - h % LANES;
+                        let blocks = xhat[..full]
+                            .chunks_exact_mut(LANES)
+                            .zip(dw[..full].chunks_exact_mut(LANES))
+                            .zip(db[..full].chunks_exact_mut(LANES))
+                            .zip(xr[..full].chunks_exact(LANES))
+                            .zip(gr[..full].chunks_exact(LANES))
+                            .zip(w[..full].chunks_exact(LANES));
+                        for (((((xh, dw), db), x), g), w) in blocks {
+                            for k in 0..LANES {
+                                xh[k] = (x[k] - mean) * rstd;
+                                let d = g[k] * w[k];
+                                s1[k] += d;
+                                s2[k] += d * xh[k];
+                                dw[k] += g[k] * xh[k];
+                                db[k] += g[k];
+                            }
+                        }
+                        for j in full..h {
+                            let k = j - full;
                             xhat[j] = (xr[j] - mean) * rstd;
                             let d = gr[j] * w[j];
-                            s1[j % LANES] += d;
-                            s2[j % LANES] += d * xhat[j];
+                            s1[k] += d;
+                            s2[k] += d * xhat[j];
                             dw[j] += gr[j] * xhat[j];
                             db[j] += gr[j];
                         }
                         let m1 = s1.iter().sum::<f32>() / h as f32;
                         let m2 = s2.iter().sum::<f32>() / h as f32;
-                        for j in 0..h {
-                            let d = rstd * (gr[j] * w[j] - m1 - xhat[j] * m2);
-                            dxr[j] = if accumulate { dxr[j] + d } else { d };
+                        let terms = gr.iter().zip(w).zip(&xhat[..]);
+                        let d = |((g, w), xh): ((&f32, &f32), &f32)| rstd * (g * w - m1 - xh * m2);
+                        if accumulate {
+                            dxr.iter_mut().zip(terms).for_each(|(dx, t)| *dx += d(t));
+                        } else {
+                            dxr.iter_mut().zip(terms).for_each(|(dx, t)| *dx = d(t));
                         }
                     }
                 },
