@@ -8,11 +8,13 @@
 //! caller that does not keep them) recomputes them from `qkv` instead.
 
 use super::*;
+use std::mem::MaybeUninit;
 
 /// Per-thread scratch for one head: the probabilities, their dropped form, their gradient,
 /// the scaled mask.
 struct Scratch {
-    s: Vec<f32>,
+    /// Scores, then softmax; written by the scores' GEMM before anything reads it.
+    s: Vec<MaybeUninit<f32>>,
     p: Vec<f32>,
     dp: Vec<f32>,
     m: Vec<f32>,
@@ -21,7 +23,7 @@ struct Scratch {
 impl Scratch {
     fn new(len: usize) -> Scratch {
         Scratch {
-            s: vec![0f32; len * len],
+            s: vec![MaybeUninit::uninit(); len * len],
             p: vec![0f32; len * len],
             dp: vec![0f32; len * len],
             m: vec![0f32; len * len],
@@ -74,25 +76,26 @@ impl Dims {
     }
 }
 
-/// Softmax of head `hd`'s scores for sequence `b` into `s` (`l × l`) and, with dropout, the
-/// dropped probabilities into `p`; returns whether `p` is what multiplies v.
+/// Softmax of head `hd`'s scores for sequence `b` into `s` (`l × l`, initialised here) and,
+/// with dropout, the dropped probabilities into `p`; returns the softmax (`s`, now
+/// initialised) and whether `p` is what multiplies v.
 #[allow(clippy::too_many_arguments)]
-fn probabilities(
+fn probabilities<'s>(
     qkv: &[f32],
     d: Dims,
     b: usize,
     hd: usize,
     mask: Option<Mask>,
-    s: &mut [f32],
+    s: &'s mut [MaybeUninit<f32>],
     p: &mut [f32],
-) -> bool {
+) -> (&'s mut [f32], bool) {
     let (q, k, _) = d.qkv(hd);
     let len = d.len;
     let scale = 1.0 / (d.dh() as f32).sqrt();
-    gemm(
+    let s = &mut s[..len * len];
+    gemm_uninit(
         s,
         View::dense(0, len, len, len),
-        false,
         qkv,
         q,
         qkv,
@@ -100,12 +103,14 @@ fn probabilities(
         scale,
         gemm::Parallelism::None,
     );
+    // SAFETY: the GEMM above wrote all of the dense l × l view, i.e. every element of `s`.
+    let s: &'s mut [f32] = unsafe { &mut *(s as *mut [MaybeUninit<f32>] as *mut [f32]) };
     simd(
         #[inline(always)]
         || softmax_rows(s, len),
     );
     let Some(m) = mask else {
-        return false;
+        return (s, false);
     };
     let base = mask_base(b, hd, 0, d.heads, len);
     simd(
@@ -124,7 +129,7 @@ fn probabilities(
             )
         },
     );
-    true
+    (s, true)
 }
 
 /// `o [n, l, h]` and, when `keep`, the softmax of every head `[n, heads, l, l]` (else empty).
@@ -135,38 +140,35 @@ pub(super) fn forward(
     keep: bool,
 ) -> (Vec<f32>, Vec<f32>) {
     let (len, h) = (d.len, d.h);
-    let mut o = zeroed(d.n * len * h);
     let per_seq = d.heads * len * len;
+    // Both outputs are written without being zeroed first: each head's GEMM writes its
+    // `[l, dh]` columns of the output block, and the heads tile it (heads · dh = h); with
+    // `keep`, each head's softmax is its `[l, l]` block of `kept`.
+    let mut o = Vec::<f32>::with_capacity(d.n * len * h);
+    let mut kept = Vec::<f32>::with_capacity(if keep { d.n * per_seq } else { 0 });
     // One sequence: every head's softmax into `kept` (its `[heads, l, l]` block) or scratch.
-    let one =
-        |sc: &mut Scratch, b: usize, ob: &mut [f32], qb: &[f32], mut kb: Option<&mut [f32]>| {
-            for hd in 0..d.heads {
-                let s = match kb.as_deref_mut() {
-                    Some(k) => &mut k[hd * len * len..(hd + 1) * len * len],
-                    None => &mut sc.s[..],
-                };
-                let dropped = probabilities(qb, d, b, hd, mask, s, &mut sc.p);
-                let p = if dropped { &sc.p[..] } else { &*s };
-                let (_, _, v) = d.qkv(hd);
-                let sq = View::dense(0, len, len, len);
-                gemm(
-                    ob,
-                    d.out(hd),
-                    false,
-                    p,
-                    sq,
-                    qb,
-                    v,
-                    1.0,
-                    gemm::Parallelism::None,
-                );
-            }
-        };
-    let seqs = o.par_chunks_mut(len * h).zip(qkv.par_chunks(len * 3 * h));
-    let mut kept = Vec::new();
+    let one = |sc: &mut Scratch,
+               b: usize,
+               ob: &mut [MaybeUninit<f32>],
+               qb: &[f32],
+               mut kb: Option<&mut [MaybeUninit<f32>]>| {
+        for hd in 0..d.heads {
+            let s = match kb.as_deref_mut() {
+                Some(k) => &mut k[hd * len * len..(hd + 1) * len * len],
+                None => &mut sc.s[..],
+            };
+            let (s, dropped) = probabilities(qb, d, b, hd, mask, s, &mut sc.p);
+            let p = if dropped { &sc.p[..] } else { &*s };
+            let (_, _, v) = d.qkv(hd);
+            let sq = View::dense(0, len, len, len);
+            gemm_uninit(ob, d.out(hd), p, sq, qb, v, 1.0, gemm::Parallelism::None);
+        }
+    };
+    let seqs = o.spare_capacity_mut()[..d.n * len * h]
+        .par_chunks_mut(len * h)
+        .zip(qkv.par_chunks(len * 3 * h));
     if keep {
-        kept = zeroed(d.n * per_seq);
-        seqs.zip(kept.par_chunks_mut(per_seq))
+        seqs.zip(kept.spare_capacity_mut()[..d.n * per_seq].par_chunks_mut(per_seq))
             .enumerate()
             .for_each_init(
                 || Scratch::new(len),
@@ -177,6 +179,11 @@ pub(super) fn forward(
             || Scratch::new(len),
             |sc, (b, (ob, qb))| one(sc, b, ob, qb, None),
         );
+    }
+    // SAFETY: every block of `o` (and of `kept`, with `keep`) was written in full above.
+    unsafe {
+        o.set_len(d.n * len * h);
+        kept.set_len(if keep { d.n * per_seq } else { 0 });
     }
     (o, kept)
 }
@@ -191,8 +198,11 @@ pub(super) fn backward(
 ) -> Vec<f32> {
     let (len, h) = (d.len, d.h);
     let scale = 1.0 / (d.dh() as f32).sqrt();
-    let mut dqkv = zeroed(d.n * len * 3 * h);
-    dqkv.par_chunks_mut(len * 3 * h)
+    // Written without being zeroed first: per head, the three GEMMs below write its q, k and
+    // v columns of the sequence's `[l, 3h]` block, and the heads tile it.
+    let mut dqkv = Vec::<f32>::with_capacity(d.n * len * 3 * h);
+    dqkv.spare_capacity_mut()[..d.n * len * 3 * h]
+        .par_chunks_mut(len * 3 * h)
         .zip(qkv.par_chunks(len * 3 * h).zip(g.par_chunks(len * h)))
         .enumerate()
         .for_each_init(
@@ -221,8 +231,9 @@ pub(super) fn backward(
                             (y, mask.is_some())
                         }
                         None => {
-                            let dropped = probabilities(qb, d, b, hd, mask, &mut sc.s, &mut sc.p);
-                            (&sc.s[..], dropped)
+                            let (y, dropped) =
+                                probabilities(qb, d, b, hd, mask, &mut sc.s, &mut sc.p);
+                            (&*y, dropped)
                         }
                     };
                     let (q, k, v) = d.qkv(hd);
@@ -231,7 +242,7 @@ pub(super) fn backward(
                     let none = gemm::Parallelism::None;
                     // dv = pᵀ g
                     let p = if dropped { &sc.p[..] } else { y };
-                    gemm(db, v, false, p, sq.t(), gb, go, 1.0, none);
+                    gemm_uninit(db, v, p, sq.t(), gb, go, 1.0, none);
                     // dp = g vᵀ, then through the mask
                     gemm(&mut sc.dp, sq, false, gb, go, qb, v.t(), 1.0, none);
                     match (mask, kept) {
@@ -255,11 +266,13 @@ pub(super) fn backward(
                         },
                     );
                     // dq = ds k · scale, dk = dsᵀ q · scale
-                    gemm(db, q, false, &sc.dp, sq, qb, k, scale, none);
-                    gemm(db, k, false, &sc.dp, sq.t(), qb, q, scale, none);
+                    gemm_uninit(db, q, &sc.dp, sq, qb, k, scale, none);
+                    gemm_uninit(db, k, &sc.dp, sq.t(), qb, q, scale, none);
                 }
             },
         );
+    // SAFETY: every sequence's block was written in full above.
+    unsafe { dqkv.set_len(d.n * len * 3 * h) };
     dqkv
 }
 

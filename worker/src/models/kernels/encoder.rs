@@ -194,8 +194,7 @@ impl EncoderLayer {
         let [_, _, out_w, _, l1_w, _, l2_w, _, n1_w, _, n2_w, _] = *p;
         let rows = g.len() / h;
         // y = LN₂(z2)
-        let mut dz2 = zeroed(rows * h);
-        let (dn2_w, dn2_b) = norm::backward(&s.z2, g, n2_w, EPS, &mut dz2, false);
+        let (dz2, dn2_w, dn2_b) = norm::backward(&s.z2, g, n2_w, EPS);
         // z2 = x1 + drop₃(f2): dx1 starts as dz2, df2 = dz2 ⊙ mask₃.
         let mut dx1 = copied(&dz2);
         let mut df2 = dz2;
@@ -203,9 +202,7 @@ impl EncoderLayer {
         // f2 = W₂ fd + b₂, fd = drop₂(f)
         let mut fd = copied(&s.f);
         self.apply_mask(&mut fd, 2, len, h);
-        let mut df = zeroed(rows * h);
-        let (dl2_w, dl2_b) =
-            linear::backward(&df2, &fd, l2_w, (rows, h, h), Some((&mut df, false)));
+        let (mut df, dl2_w, dl2_b) = linear::backward_new(&df2, &fd, l2_w, (rows, h, h));
         drop((fd, df2));
         self.apply_mask(&mut df, 2, len, h);
         // f = relu(W₁ x1 + b₁)
@@ -214,17 +211,14 @@ impl EncoderLayer {
             linear::backward(&df, &s.x1, l1_w, (rows, h, h), Some((&mut dx1, true)));
         drop(df);
         // x1 = LN₁(z1)
-        let mut dz1 = zeroed(rows * h);
-        let (dn1_w, dn1_b) = norm::backward(&s.z1, &dx1, n1_w, EPS, &mut dz1, false);
+        let (dz1, dn1_w, dn1_b) = norm::backward(&s.z1, &dx1, n1_w, EPS);
         drop(dx1);
         // z1 = xr + drop₁(a): d xr = dz1, da = dz1 ⊙ mask₁.
         let dxr = copied(&dz1);
         let mut da = dz1;
         self.apply_mask(&mut da, 1, len, h);
         // a = W_out o + b_out
-        let mut d_o = zeroed(rows * h);
-        let (dout_w, dout_b) =
-            linear::backward(&da, &s.o, out_w, (rows, h, h), Some((&mut d_o, false)));
+        let (d_o, dout_w, dout_b) = linear::backward_new(&da, &s.o, out_w, (rows, h, h));
         (
             d_o,
             dxr,
@@ -460,14 +454,8 @@ impl CustomOp2 for EncoderLayer {
                                 self.mask(0),
                             );
                             drop(d_o);
-                            let mut dx = vec![0f32; m * h];
-                            let (dw_kv, db_kv) = linear::backward(
-                                &dkv,
-                                x,
-                                &in_w[h * h..],
-                                (m, h, 2 * h),
-                                Some((&mut dx, false)),
-                            );
+                            let (mut dx, dw_kv, db_kv) =
+                                linear::backward_new(&dkv, x, &in_w[h * h..], (m, h, 2 * h));
                             let xr = last_rows(x, len, h);
                             let mut dxr = dxr;
                             let (dw_q, db_q) = linear::backward(

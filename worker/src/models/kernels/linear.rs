@@ -11,12 +11,16 @@ pub(super) fn forward(
     (m, k, n): (usize, usize, usize),
     relu: bool,
 ) -> Vec<f32> {
-    let mut y = zeroed(m * n);
-    y.par_chunks_mut(rows_per_task(n) * n).for_each(|block| {
-        for row in block.chunks_mut(n) {
-            row.copy_from_slice(b);
-        }
-    });
+    // SAFETY: every row is a copy of the n-wide bias, written in full.
+    let (mut y, _) = unsafe {
+        rows_written(m * n, n, |block, _| {
+            for row in block.chunks_mut(n) {
+                row.iter_mut().zip(b).for_each(|(y, &b)| {
+                    y.write(b);
+                });
+            }
+        })
+    };
     gemm(
         &mut y,
         View::dense(0, m, n, n),
@@ -79,11 +83,8 @@ pub(super) fn backward(
             threads_for(m, k, n),
         );
     }
-    let mut dw = zeroed(n * k);
-    gemm(
-        &mut dw,
-        View::dense(0, n, k, k),
-        false,
+    let dw = gemm_new(
+        (n, k),
         g,
         View::dense(0, m, n, n).t(),
         x,
@@ -92,6 +93,26 @@ pub(super) fn backward(
         threads_for(n, k, m),
     );
     (dw, column_sums(g, n))
+}
+
+/// As [`backward`], with `dx` a new buffer: `(dx, dW, db)`.
+pub(super) fn backward_new(
+    g: &[f32],
+    x: &[f32],
+    w: &[f32],
+    (m, k, n): (usize, usize, usize),
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let dx = gemm_new(
+        (m, k),
+        g,
+        View::dense(0, m, n, n),
+        w,
+        View::dense(0, n, k, k),
+        1.0,
+        threads_for(m, k, n),
+    );
+    let (dw, db) = backward(g, x, w, (m, k, n), None);
+    (dx, dw, db)
 }
 
 /// Sums of the columns of a row-major matrix `width` wide, in parallel over row blocks.
@@ -175,14 +196,11 @@ impl CustomOp3 for Linear {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (m, k) = x.dims2()?;
         let n = w.dim(0)?;
-        let mut dx = zeroed(m * k);
         // The incoming gradient is copied only to pass it back through the ReLU.
-        let mut through = |g: &[f32]| -> Result<(Vec<f32>, Vec<f32>)> {
-            with_data(w, |w| {
-                with_data(x, |x| backward(g, x, w, (m, k, n), Some((&mut dx, false))))
-            })?
+        let through = |g: &[f32]| -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+            with_data(w, |w| with_data(x, |x| backward_new(g, x, w, (m, k, n))))?
         };
-        let (dw, db) = if self.relu {
+        let (dx, dw, db) = if self.relu {
             let mut g = with_data(g, copied)?;
             with_data(res, |y| relu_backward(&mut g, y))?;
             through(&g)?

@@ -405,11 +405,8 @@ impl CustomOp3 for LstmRecurrence {
                             .par_chunks_mut(len * h)
                             .zip(hs.par_chunks(len * h))
                             .for_each(|(d, s)| d[h..].copy_from_slice(&s[..(len - 1) * h]));
-                        let mut dwhh = zeroed(h4 * h);
-                        gemm(
-                            &mut dwhh,
-                            View::dense(0, h4, h, h),
-                            false,
+                        let dwhh = gemm_new(
+                            (h4, h),
                             &dxi,
                             View::dense(0, m, h4, h4).t(),
                             &hshift,
@@ -420,9 +417,7 @@ impl CustomOp3 for LstmRecurrence {
                         drop(hshift);
                         // Through the input projection: dx, dW_ih and the bias (both biases
                         // receive the same gradient, dL/dxi summed over rows).
-                        let mut dx = zeroed(m * d_in);
-                        let (dwih, db) =
-                            linear::backward(&dxi, x, wih, (m, d_in, h4), Some((&mut dx, false)));
+                        let (dx, dwih, db) = linear::backward_new(&dxi, x, wih, (m, d_in, h4));
                         let mut dwb = zeroed(h4 * (h + 1));
                         dwb.par_chunks_mut(h + 1)
                             .zip(dwhh.par_chunks(h))

@@ -98,12 +98,80 @@ pub(super) fn gemm(
     beta: f32,
     par: gemm::Parallelism,
 ) {
+    // SAFETY: `c` is a borrowed, initialised slice of `c.len()` floats, aliasing neither
+    // `a` nor `b`.
+    unsafe { gemm_at(c.as_mut_ptr(), c.len(), cv, accumulate, a, av, b, bv, beta, par) }
+}
+
+/// A new dense `[rows, cols]` buffer `beta · a · b`, written by the GEMM without being
+/// zero-filled first (a fresh output zeroed and then overwritten was written twice).
+pub(super) fn gemm_new(
+    (rows, cols): (usize, usize),
+    a: &[f32],
+    av: View,
+    b: &[f32],
+    bv: View,
+    beta: f32,
+    par: gemm::Parallelism,
+) -> Vec<f32> {
+    let n = rows * cols;
+    let mut c = Vec::<f32>::with_capacity(n);
+    let cv = View::dense(0, rows, cols, cols);
+    // SAFETY: the spare capacity holds `n` floats and is aliased by nothing; without
+    // `accumulate` the GEMM only writes the output, and a dense view of `rows · cols` covers
+    // each of the `n` elements, so all of them are initialised before `set_len`.
+    unsafe {
+        gemm_at(c.as_mut_ptr(), n, cv, false, a, av, b, bv, beta, par);
+        c.set_len(n);
+    }
+    c
+}
+
+/// `c = beta · a · b` into possibly uninitialised memory: writes every element of the view
+/// `cv` of `c` and reads none, so a caller whose views tile `c` may then treat it as
+/// initialised.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn gemm_uninit(
+    c: &mut [std::mem::MaybeUninit<f32>],
+    cv: View,
+    a: &[f32],
+    av: View,
+    b: &[f32],
+    bv: View,
+    beta: f32,
+    par: gemm::Parallelism,
+) {
+    // SAFETY: `c` is borrowed mutably (valid for writes, aliasing neither `a` nor `b`);
+    // without `accumulate` nothing is read from it.
+    unsafe { gemm_at(c.as_mut_ptr().cast(), c.len(), cv, false, a, av, b, bv, beta, par) }
+}
+
+/// The checked GEMM behind [`gemm`], [`gemm_new`] and [`gemm_uninit`]. Without
+/// `accumulate` every element of the view is written and none is read (`gemm`'s
+/// `read_dst = false`; zeros for depth 0).
+///
+/// # Safety
+/// `c` must be valid for writes of `c_len` floats (and, with `accumulate`, for reads of
+/// initialised ones) and must not overlap `a` or `b`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_at(
+    c: *mut f32,
+    c_len: usize,
+    cv: View,
+    accumulate: bool,
+    a: &[f32],
+    av: View,
+    b: &[f32],
+    bv: View,
+    beta: f32,
+    par: gemm::Parallelism,
+) {
     assert!(
         av.rows == cv.rows && bv.cols == cv.cols && av.cols == bv.rows,
         "gemm shapes"
     );
     assert!(
-        cv.end() <= c.len() && av.end() <= a.len() && bv.end() <= b.len(),
+        cv.end() <= c_len && av.end() <= a.len() && bv.end() <= b.len(),
         "gemm bounds"
     );
     // No two output elements may share memory: the GEMM writes them from several threads.
@@ -125,7 +193,8 @@ pub(super) fn gemm(
         if !accumulate {
             for r in 0..cv.rows {
                 for k in 0..cv.cols {
-                    c[cv.off + r * cv.rs + k * cv.cs] = 0.0;
+                    // SAFETY: inside the view, which `end()` bounds by `c_len`.
+                    unsafe { c.add(cv.off + r * cv.rs + k * cv.cs).write(0.0) };
                 }
             }
         }
@@ -133,13 +202,13 @@ pub(super) fn gemm(
     }
     // SAFETY: every index the GEMM forms is `off + r·rs + k·cs` with r, k inside the view's
     // shape, and `end()` (checked above) bounds the largest of them by each slice's length;
-    // `c` is borrowed mutably, so it aliases neither `a` nor `b`.
+    // the caller guarantees `c` aliases neither `a` nor `b`.
     unsafe {
         gemm::gemm(
             cv.rows,
             cv.cols,
             av.cols,
-            c.as_mut_ptr().add(cv.off),
+            c.add(cv.off),
             cv.cs as isize,
             cv.rs as isize,
             accumulate,
@@ -165,20 +234,45 @@ pub(super) fn gemm(
 /// Elements below which a buffer is filled on the calling thread.
 const PAR_FILL: usize = 1 << 16;
 
-/// A new buffer of `n` floats whose chunks `fill(chunk, offset)` initialises in parallel.
-/// `fill` must write every element of its chunk.
-fn par_filled(
+/// A new buffer of `n` floats whose `chunk`-sized pieces `fill(piece, offset)` initialises
+/// in parallel, and what each call returned, in chunk order.
+///
+/// # Safety
+/// `fill` must write every element of the piece it is given.
+unsafe fn par_written<R: Send>(
     n: usize,
-    fill: impl Fn(&mut [std::mem::MaybeUninit<f32>], usize) + Sync,
-) -> Vec<f32> {
+    chunk: usize,
+    fill: impl Fn(&mut [std::mem::MaybeUninit<f32>], usize) -> R + Sync,
+) -> (Vec<f32>, Vec<R>) {
     let mut v = Vec::with_capacity(n);
-    v.spare_capacity_mut()[..n]
-        .par_chunks_mut(PAR_FILL)
+    let out = v.spare_capacity_mut()[..n]
+        .par_chunks_mut(chunk.max(1))
         .enumerate()
-        .for_each(|(c, s)| fill(s, c * PAR_FILL));
-    // SAFETY: the first n elements were each written by `fill` above.
+        .map(|(c, s)| fill(s, c * chunk))
+        .collect();
+    // SAFETY: the first n elements were each written by `fill` above (the caller's promise).
     unsafe { v.set_len(n) };
-    v
+    (v, out)
+}
+
+/// A new buffer of `n` floats in rows of `width`, written by `fill(rows, first row)` for
+/// blocks of whole rows, by the pool (row kernels whose output was zeroed first wrote it
+/// twice); with what each call returned, in row order.
+///
+/// # Safety
+/// `fill` must write every element of the rows it is given.
+pub(super) unsafe fn rows_written<R: Send>(
+    n: usize,
+    width: usize,
+    fill: impl Fn(&mut [std::mem::MaybeUninit<f32>], usize) -> R + Sync,
+) -> (Vec<f32>, Vec<R>) {
+    assert!(
+        width > 0 && n.is_multiple_of(width),
+        "rows_written: {n} floats in rows of {width}"
+    );
+    let block = rows_per_task(width) * width;
+    // SAFETY: the caller's promise, passed on.
+    unsafe { par_written(n, block, |s, o| fill(s, o / width)) }
 }
 
 /// A zeroed buffer of `n` floats, filled by the pool when it is large: zeroing a fresh
@@ -188,9 +282,12 @@ pub(super) fn zeroed(n: usize) -> Vec<f32> {
         return vec![0f32; n];
     }
     // SAFETY: writes exactly the chunk's elements (all-zero bytes are 0.0).
-    par_filled(n, |s, _| unsafe {
-        std::ptr::write_bytes(s.as_mut_ptr(), 0, s.len())
-    })
+    unsafe {
+        par_written(n, PAR_FILL, |s, _| {
+            std::ptr::write_bytes(s.as_mut_ptr(), 0, s.len())
+        })
+    }
+    .0
 }
 
 /// A copy of `x`, made by the pool when it is large (as [`zeroed`]).
@@ -198,12 +295,15 @@ pub(super) fn copied(x: &[f32]) -> Vec<f32> {
     if x.len() < PAR_FILL {
         return x.to_vec();
     }
-    par_filled(x.len(), |s, o| {
-        let src = &x[o..o + s.len()];
-        // SAFETY: `src` and the chunk have the same length and do not overlap (the chunk
-        // is fresh memory); this writes every element of the chunk.
-        unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), s.as_mut_ptr().cast(), s.len()) }
-    })
+    // SAFETY: `src` and the chunk have the same length and do not overlap (the chunk is
+    // fresh memory); this writes every element of the chunk.
+    unsafe {
+        par_written(x.len(), PAR_FILL, |s, o| {
+            let src = &x[o..o + s.len()];
+            std::ptr::copy_nonoverlapping(src.as_ptr(), s.as_mut_ptr().cast(), s.len())
+        })
+    }
+    .0
 }
 
 // ---------------------------------------------------------------------------------------

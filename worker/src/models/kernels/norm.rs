@@ -22,42 +22,39 @@ fn moments(row: &[f32], eps: f32) -> (f32, f32) {
 /// `y = (x − mean) / σ · w + b`, row by row (`h = w.len()` wide).
 pub(super) fn forward(x: &[f32], w: &[f32], b: &[f32], eps: f32) -> Vec<f32> {
     let h = w.len();
-    let rows = rows_per_task(h);
-    let mut y = zeroed(x.len());
-    y.par_chunks_mut(rows * h)
-        .zip(x.par_chunks(rows * h))
-        .for_each(|(y, x)| {
+    // SAFETY: every row of each block is written in full (the zip runs over all h columns).
+    let (y, _) = unsafe {
+        rows_written(x.len(), h, |y, r0| {
+            let x = &x[r0 * h..][..y.len()];
             simd(
                 #[inline(always)]
                 || {
                     for (yr, xr) in y.chunks_mut(h).zip(x.chunks(h)) {
                         let (mean, rstd) = moments(xr, eps);
-                        for j in 0..h {
-                            yr[j] = (xr[j] - mean) * rstd * w[j] + b[j];
+                        for ((y, &x), (&w, &b)) in yr.iter_mut().zip(xr).zip(w.iter().zip(b)) {
+                            y.write((x - mean) * rstd * w + b);
                         }
                     }
                 },
             )
-        });
+        })
+    };
     y
 }
 
-/// `(dx, dw, db)` from the input `x` and `g = dL/dy`; `dx` is written to (or, with
-/// `accumulate`, added to) `dx`.
+/// `(dx, dw, db)` from the input `x` and `g = dL/dy`.
 pub(super) fn backward(
     x: &[f32],
     g: &[f32],
     w: &[f32],
     eps: f32,
-    dx: &mut [f32],
-    accumulate: bool,
-) -> (Vec<f32>, Vec<f32>) {
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let h = w.len();
-    let rows = rows_per_task(h);
-    let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
-        .par_chunks_mut(rows * h)
-        .zip(x.par_chunks(rows * h).zip(g.par_chunks(rows * h)))
-        .map(|(dx, (x, g))| {
+    // SAFETY: every row of each block is written in full (the last loop runs over all h
+    // columns of each row).
+    let (dx, partials) = unsafe {
+        rows_written(x.len(), h, |dx, r0| {
+            let (x, g) = (&x[r0 * h..][..dx.len()], &g[r0 * h..][..dx.len()]);
             let (mut dw, mut db) = (vec![0f32; h], vec![0f32; h]);
             let mut xhat = vec![0f32; h];
             simd(
@@ -99,20 +96,18 @@ pub(super) fn backward(
                         let m2 = s2.iter().sum::<f32>() / h as f32;
                         let terms = gr.iter().zip(w).zip(&xhat[..]);
                         let d = |((g, w), xh): ((&f32, &f32), &f32)| rstd * (g * w - m1 - xh * m2);
-                        if accumulate {
-                            dxr.iter_mut().zip(terms).for_each(|(dx, t)| *dx += d(t));
-                        } else {
-                            dxr.iter_mut().zip(terms).for_each(|(dx, t)| *dx = d(t));
-                        }
+                        dxr.iter_mut().zip(terms).for_each(|(dx, t)| {
+                            dx.write(d(t));
+                        });
                     }
                 },
             );
             (dw, db)
         })
-        .collect();
+    };
     // Added in block order, not rayon's thread-dependent tree (see `linear::sum_in_order`).
     let (dw, db): (Vec<_>, Vec<_>) = partials.into_iter().unzip();
-    (linear::sum_in_order(dw, h), linear::sum_in_order(db, h))
+    (dx, linear::sum_in_order(dw, h), linear::sum_in_order(db, h))
 }
 
 struct LayerNorm {
@@ -162,11 +157,8 @@ impl CustomOp3 for LayerNorm {
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let h = w.elem_count();
-        let mut dx = zeroed(x.elem_count());
-        let (dw, db) = with_data(w, |w| {
-            with_data(x, |x| {
-                with_data(g, |g| backward(x, g, w, self.eps, &mut dx, false))
-            })
+        let (dx, dw, db) = with_data(w, |w| {
+            with_data(x, |x| with_data(g, |g| backward(x, g, w, self.eps)))
         })???;
         Ok((
             Some(tensor(dx, x)?),
