@@ -132,6 +132,30 @@ impl EncoderLayer {
         }
     }
 
+    /// `x ⊙ mask k` as a new buffer, in one pass (a copy without the mask); rows as in
+    /// `apply_mask`.
+    fn masked_copy(&self, x: &[f32], k: usize, len: usize, h: usize) -> Vec<f32> {
+        let Some(m) = self.mask(k) else {
+            return copied(x);
+        };
+        match self.rows {
+            Rows::All => masked(x, m),
+            // SAFETY: each row of the block is written in full by `write_masked`.
+            Rows::Last => {
+                unsafe {
+                    rows_written(x.len(), h, |block, r0| {
+                        for (i, row) in block.chunks_mut(h).enumerate() {
+                            let r = r0 + i;
+                            let base = ((r * len + len - 1) * h) as u64;
+                            write_masked(row, &x[r * h..(r + 1) * h], m, base);
+                        }
+                    })
+                }
+                .0
+            }
+        }
+    }
+
     /// `x + a ⊙ mask k`, in `a`'s buffer, in one pass.
     fn residual(&self, x: &[f32], mut a: Vec<f32>, k: usize, len: usize, h: usize) -> Vec<f32> {
         const CHUNK: usize = 16384;
@@ -171,8 +195,7 @@ impl EncoderLayer {
         // The feed-forward's dropout on a copy (f is kept for backward), none in eval.
         let f2 = match self.mask(2) {
             Some(_) => {
-                let mut fd = copied(&f);
-                self.apply_mask(&mut fd, 2, len, h);
+                let fd = self.masked_copy(&f, 2, len, h);
                 linear::forward(&fd, l2_w, l2_b, (rows, h, h), false)
             }
             None => linear::forward(&f, l2_w, l2_b, (rows, h, h), false),
@@ -196,12 +219,10 @@ impl EncoderLayer {
         // y = LN₂(z2)
         let (dz2, dn2_w, dn2_b) = norm::backward(&s.z2, g, n2_w, EPS);
         // z2 = x1 + drop₃(f2): dx1 starts as dz2, df2 = dz2 ⊙ mask₃.
-        let mut dx1 = copied(&dz2);
-        let mut df2 = dz2;
-        self.apply_mask(&mut df2, 3, len, h);
+        let df2 = self.masked_copy(&dz2, 3, len, h);
+        let mut dx1 = dz2;
         // f2 = W₂ fd + b₂, fd = drop₂(f)
-        let mut fd = copied(&s.f);
-        self.apply_mask(&mut fd, 2, len, h);
+        let fd = self.masked_copy(&s.f, 2, len, h);
         let (mut df, dl2_w, dl2_b) = linear::backward_new(&df2, &fd, l2_w, (rows, h, h));
         drop((fd, df2));
         self.apply_mask(&mut df, 2, len, h);
@@ -214,9 +235,8 @@ impl EncoderLayer {
         let (dz1, dn1_w, dn1_b) = norm::backward(&s.z1, &dx1, n1_w, EPS);
         drop(dx1);
         // z1 = xr + drop₁(a): d xr = dz1, da = dz1 ⊙ mask₁.
-        let dxr = copied(&dz1);
-        let mut da = dz1;
-        self.apply_mask(&mut da, 1, len, h);
+        let da = self.masked_copy(&dz1, 1, len, h);
+        let dxr = dz1;
         // a = W_out o + b_out
         let (d_o, dout_w, dout_b) = linear::backward_new(&da, &s.o, out_w, (rows, h, h));
         (

@@ -100,7 +100,20 @@ pub(super) fn gemm(
 ) {
     // SAFETY: `c` is a borrowed, initialised slice of `c.len()` floats, aliasing neither
     // `a` nor `b`.
-    unsafe { gemm_at(c.as_mut_ptr(), c.len(), cv, accumulate, a, av, b, bv, beta, par) }
+    unsafe {
+        gemm_at(
+            c.as_mut_ptr(),
+            c.len(),
+            cv,
+            accumulate,
+            a,
+            av,
+            b,
+            bv,
+            beta,
+            par,
+        )
+    }
 }
 
 /// A new dense `[rows, cols]` buffer `beta · a · b`, written by the GEMM without being
@@ -143,7 +156,20 @@ pub(super) fn gemm_uninit(
 ) {
     // SAFETY: `c` is borrowed mutably (valid for writes, aliasing neither `a` nor `b`);
     // without `accumulate` nothing is read from it.
-    unsafe { gemm_at(c.as_mut_ptr().cast(), c.len(), cv, false, a, av, b, bv, beta, par) }
+    unsafe {
+        gemm_at(
+            c.as_mut_ptr().cast(),
+            c.len(),
+            cv,
+            false,
+            a,
+            av,
+            b,
+            bv,
+            beta,
+            par,
+        )
+    }
 }
 
 /// The checked GEMM behind [`gemm`], [`gemm_new`] and [`gemm_uninit`]. Without
@@ -619,10 +645,42 @@ pub(super) fn add_masked(a: &mut [f32], x: &[f32], m: Option<Mask>, base: u64) {
 }
 
 /// `x ⊙ mask` as a new buffer.
-fn masked(x: &[f32], m: Mask) -> Vec<f32> {
-    let mut out = copied(x);
-    mask_in_place(&mut out, m);
+pub(super) fn masked(x: &[f32], m: Mask) -> Vec<f32> {
+    const CHUNK: usize = 16384;
+    // SAFETY: `write_masked` writes every element of the chunk.
+    let (out, _) = unsafe {
+        par_written(x.len(), CHUNK, |d, o| {
+            write_masked(d, &x[o..o + d.len()], m, o as u64)
+        })
+    };
     out
+}
+
+/// `dst = src ⊙ mask` on one thread, where element k has mask index `base + k`; writes
+/// every element of `dst` (as long as `src`).
+pub(super) fn write_masked(
+    dst: &mut [std::mem::MaybeUninit<f32>],
+    src: &[f32],
+    m: Mask,
+    base: u64,
+) {
+    assert_eq!(dst.len(), src.len(), "write_masked lengths");
+    simd(
+        #[inline(always)]
+        || {
+            m.runs(
+                base,
+                dst.len(),
+                #[inline(always)]
+                |r, run| {
+                    let src = &src[r.clone()];
+                    for (k, (d, &x)) in dst[r].iter_mut().zip(src).enumerate() {
+                        d.write(x * run.at(k));
+                    }
+                },
+            )
+        },
+    )
 }
 
 /// Inverted dropout with the hashed mask of `m`.
