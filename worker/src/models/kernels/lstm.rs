@@ -140,6 +140,26 @@ fn cell_backward(a: [&[f32]; 4], s: [&[f32]; 4], dc: &mut [f32], dg: [&mut [f32]
     dc.copy_from_slice(&d[..n]);
 }
 
+/// `src [rows, cols]` transposed into `[cols, rows]`, by the pool in 32 × 32 tiles (one
+/// column at a time, every read was in another cache line).
+fn transposed(src: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    const TILE: usize = 32;
+    let mut dst = zeroed(rows * cols);
+    dst.par_chunks_mut(TILE * rows)
+        .enumerate()
+        .for_each(|(t, block)| {
+            let c0 = t * TILE;
+            for r0 in (0..rows).step_by(TILE) {
+                for (c, out) in block.chunks_mut(rows).enumerate() {
+                    for r in r0..rows.min(r0 + TILE) {
+                        out[r] = src[r * cols + c0 + c];
+                    }
+                }
+            }
+        });
+    dst
+}
+
 /// `W_hh` (the first h columns of each `[W_hh | b]` row, `h + 1` apart) with its rows
 /// reordered from gate-major (`q·h + j`) to unit-major (`j·4 + q`).
 fn permute_rows(wb: &[f32], h: usize) -> Vec<f32> {
@@ -290,13 +310,17 @@ fn backward_chunk(c: &Chunk, wpt: &[f32], g: &[f32], dxi: &mut [f32], (len, h): 
                 }
             },
         );
-        // Back to the caller's layout, dxi[b, t, q·h + j] (a group is small enough that
-        // its rows of dgt stay in cache).
-        for j in 0..h {
-            for q in 0..4 {
-                let src = &dgt[(j * 4 + q) * bsz..][..bsz];
-                for (b, &v) in src.iter().enumerate() {
-                    dxi[(b * len + t) * h4 + q * h + j] = v;
+        // Back to the caller's layout, dxi[b, t, q·h + j], 64 units at a time as in forward:
+        // each sequence's row is written along (unit by unit, the writes were a row of the
+        // batch apart, each to another page) while the block read stays in L1.
+        for j0 in (0..h).step_by(64) {
+            let units = j0..h.min(j0 + 64);
+            for b in 0..bsz {
+                let row = &mut dxi[(b * len + t) * h4..(b * len + t + 1) * h4];
+                for q in 0..4 {
+                    for j in units.clone() {
+                        row[q * h + j] = dgt[(j * 4 + q) * bsz + b];
+                    }
                 }
             }
         }
@@ -381,12 +405,7 @@ impl CustomOp3 for LstmRecurrence {
             candle_core::bail!("lstm: backward without a forward pass");
         };
         // The permuted W_hh transposed once, so each step's GEMM reads it row-major.
-        let mut wpt = zeroed(h4 * h);
-        wpt.par_chunks_mut(h4).enumerate().for_each(|(c, col)| {
-            for (r, v) in col.iter_mut().enumerate() {
-                *v = s.wp[r * h + c];
-            }
-        });
+        let wpt = transposed(&s.wp, h4, h);
         let m = bsz * len;
         let (dx, dwih, dwb) = with_data(g, |g| {
             with_data(res, |hs| {
