@@ -11,13 +11,13 @@ pub(super) fn forward(
     (m, k, n): (usize, usize, usize),
     relu: bool,
 ) -> Vec<f32> {
-    // SAFETY: every row is a copy of the n-wide bias, written in full.
+    assert_eq!(b.len(), n, "linear: bias width");
+    // SAFETY: every row is a copy of the n-wide bias, written in full (`b` is fresh input,
+    // not the output being written).
     let (mut y, _) = unsafe {
         rows_written(m * n, n, |block, _| {
             for row in block.chunks_mut(n) {
-                row.iter_mut().zip(b).for_each(|(y, &b)| {
-                    y.write(b);
-                });
+                std::ptr::copy_nonoverlapping(b.as_ptr(), row.as_mut_ptr().cast(), n);
             }
         })
     };

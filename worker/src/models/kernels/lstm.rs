@@ -140,6 +140,71 @@ fn cell_backward(a: [&[f32]; 4], s: [&[f32]; 4], dc: &mut [f32], dg: [&mut [f32]
     dc.copy_from_slice(&d[..n]);
 }
 
+/// `dst[c·dld + r] = src[r·sld + c]` for `r, c < 8`: one 8 × 8 block transposed, in
+/// registers where the CPU has AVX (element by element, moving a step's gates between the
+/// `[seq][4h]` and `[4h][seq]` layouts took 4–5 % of an LSTM forward).
+#[inline(always)]
+fn transpose8(src: &[f32], sld: usize, dst: &mut [f32], dld: usize) {
+    assert!(
+        src.len() >= 7 * sld + 8 && dst.len() >= 7 * dld + 8,
+        "transpose8 bounds"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: AVX is present (checked above), and the assertion bounds the eight rows
+        // read and the eight written; `dst` is borrowed mutably, so they do not overlap.
+        return unsafe { transpose8_avx(src.as_ptr(), sld, dst.as_mut_ptr(), dld) };
+    }
+    for r in 0..8 {
+        for c in 0..8 {
+            dst[c * dld + r] = src[r * sld + c];
+        }
+    }
+}
+
+/// # Safety
+/// AVX must be available; `src` must be readable at `r·sld + c` and `dst` writable at
+/// `c·dld + r` for `r, c < 8`, without overlapping.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn transpose8_avx(src: *const f32, sld: usize, dst: *mut f32, dld: usize) {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller's bounds; the loads and stores are unaligned.
+    unsafe {
+        let r: [__m256; 8] = std::array::from_fn(|k| _mm256_loadu_ps(src.add(k * sld)));
+        // Pairs of rows interleaved, then pairs of pairs, then the 128-bit halves swapped.
+        let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+        let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+        let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+        let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+        let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+        let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+        let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+        let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+        let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let s4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+        let s5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+        let s6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+        let s7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        let out = [
+            _mm256_permute2f128_ps::<0x20>(s0, s4),
+            _mm256_permute2f128_ps::<0x20>(s1, s5),
+            _mm256_permute2f128_ps::<0x20>(s2, s6),
+            _mm256_permute2f128_ps::<0x20>(s3, s7),
+            _mm256_permute2f128_ps::<0x31>(s0, s4),
+            _mm256_permute2f128_ps::<0x31>(s1, s5),
+            _mm256_permute2f128_ps::<0x31>(s2, s6),
+            _mm256_permute2f128_ps::<0x31>(s3, s7),
+        ];
+        for (c, v) in out.into_iter().enumerate() {
+            _mm256_storeu_ps(dst.add(c * dld), v);
+        }
+    }
+}
+
 /// `src [rows, cols]` transposed into `[cols, rows]`, by the pool in 32 × 32 tiles (one
 /// column at a time, every read was in another cache line).
 fn transposed(src: &[f32], rows: usize, cols: usize) -> Vec<f32> {
@@ -185,15 +250,27 @@ fn forward_chunk(xi: &[f32], wp: &[f32], hs: &mut [f32], (len, h): (usize, usize
     let zeros = vec![0f32; bsz];
     for t in 0..len {
         let gt = &mut gates[t * step..(t + 1) * step];
-        // The input projections of step t, transposed into [h][4][bsz], 64 units at a time
-        // so that the block written stays in L1 while each sequence's row is read along.
-        for j0 in (0..h).step_by(64) {
-            let units = j0..h.min(j0 + 64);
-            for b in 0..bsz {
-                let row = &xi[(b * len + t) * h4..(b * len + t + 1) * h4];
-                for q in 0..4 {
-                    for j in units.clone() {
-                        gt[(j * 4 + q) * bsz + b] = row[q * h + j];
+        // The input projections of step t, transposed into [h][4][bsz]: by 8 × 8 blocks
+        // (8 sequences × 8 units of one gate), else 64 units at a time so that the block
+        // written stays in L1 while each sequence's row is read along.
+        if h % 8 == 0 && bsz % 8 == 0 {
+            for q in 0..4 {
+                for j in (0..h).step_by(8) {
+                    for b in (0..bsz).step_by(8) {
+                        let src = &xi[(b * len + t) * h4 + q * h + j..];
+                        transpose8(src, len * h4, &mut gt[(j * 4 + q) * bsz + b..], 4 * bsz);
+                    }
+                }
+            }
+        } else {
+            for j0 in (0..h).step_by(64) {
+                let units = j0..h.min(j0 + 64);
+                for b in 0..bsz {
+                    let row = &xi[(b * len + t) * h4..(b * len + t + 1) * h4];
+                    for q in 0..4 {
+                        for j in units.clone() {
+                            gt[(j * 4 + q) * bsz + b] = row[q * h + j];
+                        }
                     }
                 }
             }
@@ -310,16 +387,27 @@ fn backward_chunk(c: &Chunk, wpt: &[f32], g: &[f32], dxi: &mut [f32], (len, h): 
                 }
             },
         );
-        // Back to the caller's layout, dxi[b, t, q·h + j], 64 units at a time as in forward:
-        // each sequence's row is written along (unit by unit, the writes were a row of the
-        // batch apart, each to another page) while the block read stays in L1.
-        for j0 in (0..h).step_by(64) {
-            let units = j0..h.min(j0 + 64);
-            for b in 0..bsz {
-                let row = &mut dxi[(b * len + t) * h4..(b * len + t + 1) * h4];
-                for q in 0..4 {
-                    for j in units.clone() {
-                        row[q * h + j] = dgt[(j * 4 + q) * bsz + b];
+        // Back to the caller's layout, dxi[b, t, q·h + j], as in forward: by 8 × 8 blocks,
+        // else 64 units at a time, each sequence's row written along (unit by unit, the
+        // writes were a row of the batch apart, each to another page).
+        if h % 8 == 0 && bsz % 8 == 0 {
+            for q in 0..4 {
+                for j in (0..h).step_by(8) {
+                    for b in (0..bsz).step_by(8) {
+                        let dst = &mut dxi[(b * len + t) * h4 + q * h + j..];
+                        transpose8(&dgt[(j * 4 + q) * bsz + b..], 4 * bsz, dst, len * h4);
+                    }
+                }
+            }
+        } else {
+            for j0 in (0..h).step_by(64) {
+                let units = j0..h.min(j0 + 64);
+                for b in 0..bsz {
+                    let row = &mut dxi[(b * len + t) * h4..(b * len + t + 1) * h4];
+                    for q in 0..4 {
+                        for j in units.clone() {
+                            row[q * h + j] = dgt[(j * 4 + q) * bsz + b];
+                        }
                     }
                 }
             }
@@ -472,4 +560,24 @@ pub fn lstm_layer(x: &Tensor, wih: &Tensor, bias: &Tensor, whh: &Tensor) -> Resu
             saved: Mutex::new(None),
         },
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The 8 × 8 block transposition (AVX where present) against its definition, with row
+    /// strides other than 8 on both sides and nothing outside the block touched.
+    #[test]
+    fn transpose8_transposes_one_block() {
+        let (sld, dld) = (11, 13);
+        let src: Vec<f32> = (0..7 * sld + 8).map(|i| i as f32).collect();
+        let mut dst = vec![-1f32; 7 * dld + 8];
+        transpose8(&src, sld, &mut dst, dld);
+        for (i, &v) in dst.iter().enumerate() {
+            let (c, r) = (i / dld, i % dld);
+            let want = if r < 8 { src[r * sld + c] } else { -1.0 };
+            assert_eq!(v, want, "dst[{i}] (row {c}, column {r})");
+        }
+    }
 }
