@@ -253,7 +253,7 @@ fn forward_chunk(xi: &[f32], wp: &[f32], hs: &mut [f32], (len, h): (usize, usize
         // The input projections of step t, transposed into [h][4][bsz]: by 8 × 8 blocks
         // (8 sequences × 8 units of one gate), else 64 units at a time so that the block
         // written stays in L1 while each sequence's row is read along.
-        if h % 8 == 0 && bsz % 8 == 0 {
+        if h.is_multiple_of(8) && bsz.is_multiple_of(8) {
             for q in 0..4 {
                 for j in (0..h).step_by(8) {
                     for b in (0..bsz).step_by(8) {
@@ -390,7 +390,7 @@ fn backward_chunk(c: &Chunk, wpt: &[f32], g: &[f32], dxi: &mut [f32], (len, h): 
         // Back to the caller's layout, dxi[b, t, q·h + j], as in forward: by 8 × 8 blocks,
         // else 64 units at a time, each sequence's row written along (unit by unit, the
         // writes were a row of the batch apart, each to another page).
-        if h % 8 == 0 && bsz % 8 == 0 {
+        if h.is_multiple_of(8) && bsz.is_multiple_of(8) {
             for q in 0..4 {
                 for j in (0..h).step_by(8) {
                     for b in (0..bsz).step_by(8) {
