@@ -130,13 +130,19 @@ pub(super) fn gemm_new(
     let n = rows * cols;
     let mut c = Vec::<f32>::with_capacity(n);
     let cv = View::dense(0, rows, cols, cols);
-    // SAFETY: the spare capacity holds `n` floats and is aliased by nothing; without
-    // `accumulate` the GEMM only writes the output, and a dense view of `rows · cols` covers
-    // each of the `n` elements, so all of them are initialised before `set_len`.
-    unsafe {
-        gemm_at(c.as_mut_ptr(), n, cv, false, a, av, b, bv, beta, par);
-        c.set_len(n);
-    }
+    gemm_uninit(
+        &mut c.spare_capacity_mut()[..n],
+        cv,
+        a,
+        av,
+        b,
+        bv,
+        beta,
+        par,
+    );
+    // SAFETY: a dense view of `rows · cols` covers each of the `n` elements, all of which
+    // `gemm_uninit` wrote.
+    unsafe { c.set_len(n) };
     c
 }
 
