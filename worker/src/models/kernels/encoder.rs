@@ -228,8 +228,7 @@ impl EncoderLayer {
         self.apply_mask(&mut df, 2, len, h);
         // f = relu(W₁ x1 + b₁)
         linear::relu_backward(&mut df, &s.f);
-        let (dl1_w, dl1_b) =
-            linear::backward(&df, &s.x1, l1_w, (rows, h, h), Some((&mut dx1, true)));
+        let (dl1_w, dl1_b) = linear::backward(&df, &s.x1, l1_w, (rows, h, h), Some(&mut dx1));
         drop(df);
         // x1 = LN₁(z1)
         let (dz1, dn1_w, dn1_b) = norm::backward(&s.z1, &dx1, n1_w, EPS);
@@ -455,13 +454,8 @@ impl CustomOp2 for EncoderLayer {
                             let dqkv = attention::backward(&s.proj, &d_o, dims, self.mask(0), kept);
                             drop(d_o);
                             let mut dx = dxr;
-                            let (dw, db) = linear::backward(
-                                &dqkv,
-                                x,
-                                in_w,
-                                (m, h, 3 * h),
-                                Some((&mut dx, true)),
-                            );
+                            let (dw, db) =
+                                linear::backward(&dqkv, x, in_w, (m, h, 3 * h), Some(&mut dx));
                             (dx, dw, db)
                         }
                         Rows::Last => {
@@ -483,7 +477,7 @@ impl CustomOp2 for EncoderLayer {
                                 &xr,
                                 &in_w[..h * h],
                                 (n, h, h),
-                                Some((&mut dxr, true)),
+                                Some(&mut dxr),
                             );
                             for (s, d) in dx.chunks_mut(len * h).zip(dxr.chunks(h)) {
                                 s[(len - 1) * h..]

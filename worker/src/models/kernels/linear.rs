@@ -61,20 +61,20 @@ pub(super) fn relu_backward(g: &mut [f32], y: &[f32]) {
         });
 }
 
-/// From `g = dL/dy` (already through the activation): `dx` written to (or, with
-/// `accumulate`, added to) `dx`, and `(dW, db)` returned.
+/// From `g = dL/dy` (already through the activation): `dL/dx` added to `dx` when given,
+/// and `(dW, db)` returned ([`backward_new`] gives `dL/dx` as a new buffer).
 pub(super) fn backward(
     g: &[f32],
     x: &[f32],
     w: &[f32],
     (m, k, n): (usize, usize, usize),
-    dx: Option<(&mut [f32], bool)>,
+    dx: Option<&mut [f32]>,
 ) -> (Vec<f32>, Vec<f32>) {
-    if let Some((dx, accumulate)) = dx {
+    if let Some(dx) = dx {
         gemm(
             dx,
             View::dense(0, m, k, k),
-            accumulate,
+            true,
             g,
             View::dense(0, m, n, n),
             w,

@@ -205,6 +205,59 @@ unsafe fn transpose8_avx(src: *const f32, sld: usize, dst: *mut f32, dld: usize)
     }
 }
 
+/// Which way [`relayout`] moves a step.
+#[derive(Clone, Copy, PartialEq)]
+enum Way {
+    /// From the caller's rows into the step's gate block.
+    ToGates,
+    /// From the step's gate block back into the caller's rows.
+    ToRows,
+}
+
+/// Moves step `t` of a group between the caller's layout, where gate `q` of unit `j` of
+/// sequence `b` is `rows[(b·len + t)·4h + q·h + j]`, and the step's gate block, where it is
+/// `gates[(j·4 + q)·bsz + b]`. By 8 × 8 register transposes (8 sequences × 8 units of one
+/// gate; element by element this took 4–5 % of an LSTM forward, and the backward's writes
+/// went one float per page); for other shapes 64 units at a time, so that the gate block
+/// stays in L1 while each sequence's row is read or written along.
+fn relayout(
+    src: &[f32],
+    dst: &mut [f32],
+    t: usize,
+    (len, h, bsz): (usize, usize, usize),
+    way: Way,
+) {
+    let h4 = 4 * h;
+    let row = |b: usize, q: usize, j: usize| (b * len + t) * h4 + q * h + j;
+    let gate = |b: usize, q: usize, j: usize| (j * 4 + q) * bsz + b;
+    if h.is_multiple_of(8) && bsz.is_multiple_of(8) {
+        for q in 0..4 {
+            for j in (0..h).step_by(8) {
+                for b in (0..bsz).step_by(8) {
+                    let (r, g) = (row(b, q, j), gate(b, q, j));
+                    match way {
+                        Way::ToGates => transpose8(&src[r..], len * h4, &mut dst[g..], 4 * bsz),
+                        Way::ToRows => transpose8(&src[g..], 4 * bsz, &mut dst[r..], len * h4),
+                    }
+                }
+            }
+        }
+        return;
+    }
+    for j0 in (0..h).step_by(64) {
+        for b in 0..bsz {
+            for q in 0..4 {
+                for j in j0..h.min(j0 + 64) {
+                    match way {
+                        Way::ToGates => dst[gate(b, q, j)] = src[row(b, q, j)],
+                        Way::ToRows => dst[row(b, q, j)] = src[gate(b, q, j)],
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// `src [rows, cols]` transposed into `[cols, rows]`, by the pool in 32 × 32 tiles (one
 /// column at a time, every read was in another cache line).
 fn transposed(src: &[f32], rows: usize, cols: usize) -> Vec<f32> {
@@ -250,31 +303,8 @@ fn forward_chunk(xi: &[f32], wp: &[f32], hs: &mut [f32], (len, h): (usize, usize
     let zeros = vec![0f32; bsz];
     for t in 0..len {
         let gt = &mut gates[t * step..(t + 1) * step];
-        // The input projections of step t, transposed into [h][4][bsz]: by 8 × 8 blocks
-        // (8 sequences × 8 units of one gate), else 64 units at a time so that the block
-        // written stays in L1 while each sequence's row is read along.
-        if h.is_multiple_of(8) && bsz.is_multiple_of(8) {
-            for q in 0..4 {
-                for j in (0..h).step_by(8) {
-                    for b in (0..bsz).step_by(8) {
-                        let src = &xi[(b * len + t) * h4 + q * h + j..];
-                        transpose8(src, len * h4, &mut gt[(j * 4 + q) * bsz + b..], 4 * bsz);
-                    }
-                }
-            }
-        } else {
-            for j0 in (0..h).step_by(64) {
-                let units = j0..h.min(j0 + 64);
-                for b in 0..bsz {
-                    let row = &xi[(b * len + t) * h4..(b * len + t + 1) * h4];
-                    for q in 0..4 {
-                        for j in units.clone() {
-                            gt[(j * 4 + q) * bsz + b] = row[q * h + j];
-                        }
-                    }
-                }
-            }
-        }
+        // The input projections of step t, into the gate layout.
+        relayout(xi, gt, t, (len, h, bsz), Way::ToGates);
         if t > 0 {
             gemm(
                 gt,
@@ -387,31 +417,8 @@ fn backward_chunk(c: &Chunk, wpt: &[f32], g: &[f32], dxi: &mut [f32], (len, h): 
                 }
             },
         );
-        // Back to the caller's layout, dxi[b, t, q·h + j], as in forward: by 8 × 8 blocks,
-        // else 64 units at a time, each sequence's row written along (unit by unit, the
-        // writes were a row of the batch apart, each to another page).
-        if h.is_multiple_of(8) && bsz.is_multiple_of(8) {
-            for q in 0..4 {
-                for j in (0..h).step_by(8) {
-                    for b in (0..bsz).step_by(8) {
-                        let dst = &mut dxi[(b * len + t) * h4 + q * h + j..];
-                        transpose8(&dgt[(j * 4 + q) * bsz + b..], 4 * bsz, dst, len * h4);
-                    }
-                }
-            }
-        } else {
-            for j0 in (0..h).step_by(64) {
-                let units = j0..h.min(j0 + 64);
-                for b in 0..bsz {
-                    let row = &mut dxi[(b * len + t) * h4..(b * len + t + 1) * h4];
-                    for q in 0..4 {
-                        for j in units.clone() {
-                            row[q * h + j] = dgt[(j * 4 + q) * bsz + b];
-                        }
-                    }
-                }
-            }
-        }
+        // Back to the caller's layout.
+        relayout(&dgt, dxi, t, (len, h, bsz), Way::ToRows);
         if t > 0 {
             // dh_{t−1} = W_hhᵀ dG_t, in the permuted row order of both.
             gemm(

@@ -486,12 +486,22 @@ pub(super) fn softmax_rows(s: &mut [f32], len: usize) {
 /// a 64-bit mix costs six times as much per element in the attention's score loops).
 #[inline(always)]
 pub fn keep(seed: u64, i: u64, threshold: u32) -> bool {
-    let hi = ((i >> 32) as u32).wrapping_mul(0x27D4_EB2D);
-    let mut z = (i as u32).wrapping_mul(0x9E37_79B9) ^ (seed as u32) ^ hi;
-    z = z.wrapping_add((seed >> 32) as u32);
+    hash(i as u32, salt(seed, i >> 32), (seed >> 32) as u32) <= threshold
+}
+
+/// The part of the hash fixed by the seed and the index's high word.
+#[inline(always)]
+fn salt(seed: u64, hi: u64) -> u32 {
+    (seed as u32) ^ (hi as u32).wrapping_mul(0x27D4_EB2D)
+}
+
+/// The hash of an index's low word `lo` (see [`keep`]): 32-bit lanes only.
+#[inline(always)]
+fn hash(lo: u32, salt: u32, add: u32) -> u32 {
+    let mut z = (lo.wrapping_mul(0x9E37_79B9) ^ salt).wrapping_add(add);
     z = (z ^ (z >> 16)).wrapping_mul(0x85EB_CA6B);
     z = (z ^ (z >> 13)).wrapping_mul(0xC2B2_AE35);
-    (z ^ (z >> 16)) <= threshold
+    z ^ (z >> 16)
 }
 
 /// A dropout draw: the seed and the drop probability.
@@ -537,10 +547,9 @@ impl Mask {
         while k < n {
             let i = base + k as u64;
             let len = ((1u64 << 32) - (i & 0xFFFF_FFFF)).min((n - k) as u64) as usize;
-            let hi = ((i >> 32) as u32).wrapping_mul(0x27D4_EB2D);
             let run = MaskRun {
                 lo: i as u32,
-                salt: (self.seed as u32) ^ hi,
+                salt: salt(self.seed, i >> 32),
                 add: (self.seed >> 32) as u32,
                 thr,
                 scale,
@@ -566,11 +575,7 @@ impl MaskRun {
     /// word cannot wrap inside a run).
     #[inline(always)]
     pub(super) fn at(&self, k: usize) -> f32 {
-        let mut z = (self.lo + k as u32).wrapping_mul(0x9E37_79B9) ^ self.salt;
-        z = z.wrapping_add(self.add);
-        z = (z ^ (z >> 16)).wrapping_mul(0x85EB_CA6B);
-        z = (z ^ (z >> 13)).wrapping_mul(0xC2B2_AE35);
-        if (z ^ (z >> 16)) <= self.thr {
+        if hash(self.lo + k as u32, self.salt, self.add) <= self.thr {
             self.scale
         } else {
             0.0
