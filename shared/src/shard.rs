@@ -44,6 +44,11 @@ pub struct TrialReport {
     pub code_version: String,
     /// `host`, `SLURM_ARRAY_JOB_ID_SLURM_ARRAY_TASK_ID`, … (for the log, not the numbers).
     pub ran_on: String,
+    /// The checkpoint step the trial resumed from. The result file says it as well as the
+    /// progress file: a short trial can start and end between two polls of the coordinator,
+    /// whose progress file is then never read.
+    #[serde(default)]
+    pub resumed_from: Option<usize>,
     pub outcome: Outcome,
 }
 
@@ -126,5 +131,20 @@ mod tests {
         assert_eq!(parse_result_name("notes.json"), None);
         assert_eq!(parse_result_name("zz.a1.json"), None);
         assert_eq!(parse_result_name("ab.ax.json"), None);
+    }
+
+    #[test]
+    fn a_result_file_of_a_worker_that_did_not_say_where_it_resumed_still_reads() {
+        let old = r#"{"job_id":"ab","attempt":1,"code_version":"0.1.0","ran_on":"h",
+            "outcome":{"error":{"reason":"bad spec"}}}"#;
+        let r: TrialReport = serde_json::from_str(old).unwrap();
+        assert_eq!(r.resumed_from, None);
+        let new = TrialReport {
+            resumed_from: Some(40),
+            ..r
+        };
+        let back: TrialReport =
+            serde_json::from_str(&serde_json::to_string(&new).unwrap()).unwrap();
+        assert_eq!(back, new);
     }
 }

@@ -198,6 +198,19 @@ fn a_task_killed_mid_run_is_retried_and_resumes_to_the_same_result() {
         "the lost task is reported: {err}"
     );
     assert!(err.contains("attempt 2, resuming from step"), "{err}");
+    // The worker's own word for it, in the second submission's result file: it continued
+    // from a checkpoint the first attempt wrote (every 20 steps), not from step 0.
+    let results = runs.join("slurm").join("2").join("results");
+    let file = std::fs::read_dir(&results)
+        .unwrap()
+        .flatten()
+        .find(|e| e.file_name().to_string_lossy().ends_with(".a2.json"))
+        .expect("attempt 2's result file");
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(file.path()).unwrap()).unwrap();
+    let from = report["resumed_from"].as_u64().unwrap_or(0);
+    assert!(from > 0 && from.is_multiple_of(20), "{report:#}");
+    assert!(err.contains(&format!("resuming from step {from}")), "{err}");
     let jobs = env.export("jobs");
     assert_eq!(jobs[0]["attempts"], 2, "{jobs:?}");
     assert_eq!(jobs[0]["crashes"], 1, "{jobs:?}");

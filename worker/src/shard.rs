@@ -95,7 +95,7 @@ fn read_plan(path: &Path) -> Result<Plan> {
         .with_context(|| format!("{}: not a groundlab plan", path.display()))
 }
 
-fn run_trial(order: &JobOrder, shard: usize, results: &Path) -> Outcome {
+fn run_trial(order: &JobOrder, shard: usize, results: &Path) -> (Outcome, Option<usize>) {
     let resumed_from = crate::train::checkpoint::latest_step(&order.spec.out_dir);
     let mut progress = ProgressFile {
         path: shard::progress_path(results, shard),
@@ -110,7 +110,7 @@ fn run_trial(order: &JobOrder, shard: usize, results: &Path) -> Outcome {
     let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         train(&order.spec, true, &mut progress)
     }));
-    match run {
+    let outcome = match run {
         Ok(Ok(r)) => Outcome::Finished(Box::new(r)),
         Ok(Err(e)) => Outcome::Error {
             reason: format!("{e:#}"),
@@ -118,7 +118,8 @@ fn run_trial(order: &JobOrder, shard: usize, results: &Path) -> Outcome {
         Err(_) => Outcome::Error {
             reason: "the training code panicked".into(),
         },
-    }
+    };
+    (outcome, resumed_from)
 }
 
 pub fn run(a: RunShardArgs) -> Result<()> {
@@ -166,10 +167,13 @@ pub fn run(a: RunShardArgs) -> Result<()> {
             continue;
         }
         tracing::info!(job = %order.job_id, attempt = order.attempt, shard, "trial starts");
-        let outcome = match &mismatch {
-            Some(reason) => Outcome::Error {
-                reason: reason.clone(),
-            },
+        let (outcome, resumed_from) = match &mismatch {
+            Some(reason) => (
+                Outcome::Error {
+                    reason: reason.clone(),
+                },
+                None,
+            ),
             None => run_trial(order, shard, results),
         };
         let report = TrialReport {
@@ -177,6 +181,7 @@ pub fn run(a: RunShardArgs) -> Result<()> {
             attempt: order.attempt,
             code_version: CODE_VERSION.to_string(),
             ran_on: here.clone(),
+            resumed_from,
             outcome,
         };
         let bytes = serde_json::to_vec(&report).context("a result that cannot be encoded")?;

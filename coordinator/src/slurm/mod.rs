@@ -549,7 +549,8 @@ pub async fn sync_once(
             let report = read_report(&path, &h);
             let shown = follow.shown.remove(&(sub.id, h.shard)).is_some();
             if !shown {
-                monitor.job_started(h.shard, &h.job, h.attempt(), None);
+                let resumed = report.as_ref().ok().and_then(|r| r.resumed_from);
+                monitor.job_started(h.shard, &h.job, h.attempt(), resumed);
             }
             // A run that reported an error is not retried; an unreadable file counts as a
             // crash (the next attempt writes a file of its own).
