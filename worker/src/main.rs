@@ -14,6 +14,8 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         )
         .with_writer(std::io::stderr)
+        // Colour codes only for a terminal: Slurm task logs and redirected output stay text.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match groundlab_worker::cli::run(groundlab_worker::cli::Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
