@@ -141,6 +141,99 @@ fn layer_norm() {
 }
 
 #[test]
+fn sequences_are_the_concatenations_they_replace() {
+    use kernels::Assembly;
+    let mut r = Seeded::new(4, 0);
+    // Odd sizes: 3 samples, 5 steps, 3 objects, a tail of 4 rows, 7 features; and a
+    // one-row tail (word aggregation leaves one word token before the query).
+    for (rows, name) in [(4, "tail 4"), (1, "tail 1")] {
+        let (b, t, n, h) = (3, 5, 3, 7);
+        let o = random(&mut r, &[b, t, n, h], -2.0, 2.0);
+        let bd = random(&mut r, &[b, t, 1, h], -2.0, 2.0);
+        let tail = random(&mut r, &[b, rows, h], -2.0, 2.0);
+        // SFT's candle form: every tail row repeated at each step, `[B, T, K, h]`.
+        let k = n + 1 + rows;
+        let y1 = || {
+            let tb = tail
+                .unsqueeze(1)
+                .unwrap()
+                .broadcast_as((b, t, rows, h))
+                .unwrap();
+            Tensor::cat(&[o.as_tensor(), bd.as_tensor(), &tb], 2).unwrap()
+        };
+        type Composite<'a> = Box<dyn Fn() -> Tensor + 'a>;
+        let cases: [(Assembly, f32, Composite); 4] = [
+            (
+                Assembly::Joint,
+                0.0,
+                Box::new(|| {
+                    let parts = [
+                        o.reshape((b, t * n, h)).unwrap(),
+                        bd.reshape((b, t, h)).unwrap(),
+                        tail.as_tensor().clone(),
+                    ];
+                    Tensor::cat(&parts, 1).unwrap()
+                }),
+            ),
+            (
+                Assembly::PerEntity,
+                1e-6,
+                Box::new(|| {
+                    let e = n + 1;
+                    let x = Tensor::cat(&[o.as_tensor(), bd.as_tensor()], 2)
+                        .unwrap()
+                        .permute((0, 2, 1, 3))
+                        .unwrap()
+                        .reshape((b * e, t, h))
+                        .unwrap();
+                    let tb = tail
+                        .unsqueeze(1)
+                        .unwrap()
+                        .broadcast_as((b, e, rows, h))
+                        .unwrap()
+                        .reshape((b * e, rows, h))
+                        .unwrap();
+                    Tensor::cat(&[&x, &tb], 1).unwrap()
+                }),
+            ),
+            // As coded: per token over time.
+            (
+                Assembly::PerToken,
+                1e-6,
+                Box::new(|| {
+                    y1().permute((0, 2, 1, 3))
+                        .unwrap()
+                        .reshape((b * k, t, h))
+                        .unwrap()
+                }),
+            ),
+            // The paper's variant: per step over the tokens.
+            (
+                Assembly::PerStep,
+                1e-6,
+                Box::new(|| y1().reshape((b * t, k, h)).unwrap()),
+            ),
+        ];
+        for (how, tol, composite) in cases {
+            agree(
+                &format!("sequences, {how:?}, {name}"),
+                &[&o, &bd, &tail],
+                || kernels::sequences(&o, &bd, &tail, how).unwrap(),
+                composite,
+                tol,
+                &mut r,
+            );
+        }
+    }
+    // An empty part is an error, not a panic.
+    let o = random(&mut r, &[2, 3, 3, 4], -1.0, 1.0);
+    let bd = random(&mut r, &[2, 3, 1, 4], -1.0, 1.0);
+    let empty = Tensor::zeros((2, 0, 4), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let e = kernels::sequences(&o, &bd, &empty, Assembly::Joint).unwrap_err();
+    assert!(e.to_string().contains("none empty"), "{e}");
+}
+
+#[test]
 fn dropout_is_the_hashed_mask_and_keeps_about_one_minus_p() {
     let mut r = Seeded::new(4, 0);
     let shape = [5, 7, 1001];

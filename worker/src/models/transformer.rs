@@ -11,7 +11,7 @@
 //! Internally every sequence is batch-first (`[n_seq, len, h]`); the token orders are those
 //! of the reference, so results differ from PyTorch only by float rounding.
 
-use super::kernels;
+use super::kernels::{self, Assembly};
 use super::nn::{dropout, positional_table, sigmoid, Linear, Mlp, Mode, Stack};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -126,6 +126,19 @@ impl Transformer {
             .broadcast_as((n, 1, self.h))
     }
 
+    /// Stage 2 of the two-stage models over stage 1's summaries (`[B·k, h]`, `k` per
+    /// sample), with the query last.
+    fn stage2(
+        &self,
+        stack: &Stack,
+        summaries: Tensor,
+        b: usize,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
+        let st = summaries.reshape((b, (), self.h))?;
+        stack.reduce(&Tensor::cat(&[&st, &self.q(b)?], 1)?, mode)
+    }
+
     /// `objs [B,T,N,39]`, `body [B,T,1,3]`, `descr [B,S,V]` → `prob [B,1]`.
     pub fn forward(
         &self,
@@ -134,7 +147,7 @@ impl Transformer {
         descr: &Tensor,
         mode: &mut Mode,
     ) -> Result<Tensor> {
-        let (b, t, n, _) = objs.dims4()?;
+        let (b, t, _, _) = objs.dims4()?;
         let s = descr.dim(1)?;
         let h = self.h;
         let pe_t = self.pe.narrow(0, 0, t)?;
@@ -158,68 +171,110 @@ impl Transformer {
                 .reduce(&Tensor::cat(&[&w, &self.q(b)?], 1)?, mode)?
                 .unsqueeze(1)?; // [B,1,h]
         }
-        let s = w.dim(1)?;
+        // Every sequence a sample contributes ends in (or, for SFT, holds) its words and
+        // the query.
+        let tail = Tensor::cat(&[&w, &self.q(b)?], 1)?;
+        let seqs = |how| assemble(&o, &bd, &tail, how);
         let out = match self.kind {
             Kind::Ut => {
-                let z = Tensor::cat(
-                    &[
-                        &o.reshape((b, t * n, h))?,
-                        &bd.reshape((b, t, h))?,
-                        &w,
-                        &self.q(b)?,
-                    ],
-                    1,
-                )?;
+                let z = seqs(Assembly::Joint)?;
                 self.main.as_ref().expect("UT stack").reduce(&z, mode)?
             }
             Kind::Tft => {
-                let e = n + 1;
-                let x = Tensor::cat(&[&o, &bd], 2)?
-                    .permute((0, 2, 1, 3))?
-                    .reshape((b * e, t, h))?;
-                let wb = w
-                    .unsqueeze(1)?
-                    .broadcast_as((b, e, s, h))?
-                    .reshape((b * e, s, h))?;
-                let y1 = Tensor::cat(&[&x, &wb, &self.q(b * e)?], 1)?;
-                let st = self
-                    .temporal
-                    .as_ref()
-                    .expect("stage 1")
-                    .reduce(&y1, mode)?
-                    .reshape((b, e, h))?;
-                self.spatial
-                    .as_ref()
-                    .expect("stage 2")
-                    .reduce(&Tensor::cat(&[&st, &self.q(b)?], 1)?, mode)?
+                let y1 = seqs(Assembly::PerEntity)?;
+                let st = self.temporal.as_ref().expect("stage 1").reduce(&y1, mode)?;
+                self.stage2(self.spatial.as_ref().expect("stage 2"), st, b, mode)?
             }
             Kind::Sft(variant) => {
-                let k = n + 1 + s + 1;
-                let wb = w.unsqueeze(1)?.broadcast_as((b, t, s, h))?;
-                let qb = self
-                    .query
-                    .reshape((1, 1, 1, h))?
-                    .broadcast_as((b, t, 1, h))?;
-                let y1 = Tensor::cat(&[&o, &bd, &wb, &qb], 2)?; // [B,T,K,h]
                 let stage1 = self.spatial.as_ref().expect("stage 1");
                 let st = match variant {
                     // As coded: the transpose is discarded, so stage 1 attends over time for
                     // each token and is read at the last time step.
-                    SftVariant::Coded => {
-                        let seqs = y1.permute((0, 2, 1, 3))?.reshape((b * k, t, h))?;
-                        stage1.reduce(&seqs, mode)?.reshape((b, k, h))?
-                    }
+                    SftVariant::Coded => stage1.reduce(&seqs(Assembly::PerToken)?, mode)?,
                     // As in the paper: attend across tokens within each time step, read the query.
-                    SftVariant::Paper => stage1
-                        .reduce(&y1.reshape((b * t, k, h))?, mode)?
-                        .reshape((b, t, h))?,
+                    SftVariant::Paper => stage1.reduce(&seqs(Assembly::PerStep)?, mode)?,
                 };
-                self.temporal
-                    .as_ref()
-                    .expect("stage 2")
-                    .reduce(&Tensor::cat(&[&st, &self.q(b)?], 1)?, mode)?
+                self.stage2(self.temporal.as_ref().expect("stage 2"), st, b, mode)?
             }
         };
         sigmoid(&self.fc_out.forward(&out)?)
+    }
+}
+
+/// The attended sequences (see [`Assembly`]) from the objects `[B, T, N, h]`, the body
+/// `[B, T, 1, h]` and the tail `[B, R, h]`: one fused op on the CPU, candle's
+/// concatenations, permutations and broadcasts elsewhere.
+fn assemble(o: &Tensor, bd: &Tensor, tail: &Tensor, how: Assembly) -> Result<Tensor> {
+    if kernels::applies(o) {
+        return kernels::sequences(o, bd, tail, how);
+    }
+    assemble_composite(o, bd, tail, how)
+}
+
+/// [`assemble`] in candle ops, for devices without the fused op.
+fn assemble_composite(o: &Tensor, bd: &Tensor, tail: &Tensor, how: Assembly) -> Result<Tensor> {
+    let (b, t, n, h) = o.dims4()?;
+    let (e, r) = (n + 1, tail.dim(1)?);
+    // [B, T, E + R, h]: every tail row repeated at each step.
+    let per_step = || -> Result<Tensor> {
+        let tb = tail.unsqueeze(1)?.broadcast_as((b, t, r, h))?;
+        Tensor::cat(&[o, bd, &tb], 2)
+    };
+    match how {
+        Assembly::Joint => Tensor::cat(
+            &[&o.reshape((b, t * n, h))?, &bd.reshape((b, t, h))?, tail],
+            1,
+        ),
+        Assembly::PerEntity => {
+            let x = Tensor::cat(&[o, bd], 2)?
+                .permute((0, 2, 1, 3))?
+                .reshape((b * e, t, h))?;
+            let tb = tail
+                .unsqueeze(1)?
+                .broadcast_as((b, e, r, h))?
+                .reshape((b * e, r, h))?;
+            Tensor::cat(&[&x, &tb], 1)
+        }
+        Assembly::PerToken => per_step()?
+            .permute((0, 2, 1, 3))?
+            .reshape((b * (e + r), t, h)),
+        Assembly::PerStep => per_step()?.reshape((b * t, e + r, h)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// The candle form other devices run gives the fused op's sequences, value for value,
+    /// in every layout (the fused op's gradients are checked in `tests/kernels.rs`).
+    #[test]
+    fn the_composite_assembly_equals_the_fused_one() {
+        let dev = Device::Cpu;
+        let (b, t, n, r, h) = (2, 3, 3, 2, 5);
+        let ramp = |dims: &[usize], at: f32| {
+            let len: usize = dims.iter().product();
+            let v: Vec<f32> = (0..len).map(|i| at + i as f32).collect();
+            Tensor::from_vec(v, dims, &dev).unwrap()
+        };
+        let o = ramp(&[b, t, n, h], 0.0);
+        let bd = ramp(&[b, t, 1, h], 1000.0);
+        let tail = ramp(&[b, r, h], 2000.0);
+        for how in [
+            Assembly::Joint,
+            Assembly::PerEntity,
+            Assembly::PerToken,
+            Assembly::PerStep,
+        ] {
+            let fused = kernels::sequences(&o, &bd, &tail, how).unwrap();
+            let composite = assemble_composite(&o, &bd, &tail, how).unwrap();
+            assert_eq!(fused.dims(), composite.dims(), "{how:?}");
+            let (f, c): (Vec<f32>, Vec<f32>) = (
+                fused.flatten_all().unwrap().to_vec1().unwrap(),
+                composite.flatten_all().unwrap().to_vec1().unwrap(),
+            );
+            assert_eq!(f, c, "{how:?}");
+        }
     }
 }

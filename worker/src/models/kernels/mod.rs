@@ -1,6 +1,7 @@
 //! Fused CPU kernels with hand-written backward passes: the linear layer (bias and ReLU
 //! around the GEMM), LayerNorm, dropout, the attention core, a whole Transformer encoder
-//! layer, an LSTM layer (input projection and recurrence), and Adam's update in place.
+//! layer, the assembly of a Transformer's token sequences, an LSTM layer (input projection
+//! and recurrence), and Adam's update in place.
 //!
 //! Why: candle runs every elementwise op, broadcast and reduction as its own single-threaded
 //! pass with a fresh output tensor, and its backward adds up the gradients of a tensor used
@@ -719,6 +720,7 @@ mod encoder;
 mod linear;
 mod lstm;
 mod norm;
+mod sequences;
 
 pub use adam::adam_update;
 pub use attention::{attention, attention_mask_index};
@@ -726,6 +728,7 @@ pub use encoder::{encoder_layer, keep_softmax, EncoderParams, LayerMasks, Rows, 
 pub use linear::linear;
 pub use lstm::lstm_layer;
 pub use norm::layer_norm;
+pub use sequences::{sequences, Assembly};
 
 #[cfg(test)]
 mod tests {
