@@ -6,11 +6,15 @@ folder are given or found) `torch_train_step.py` on the same configuration, alte
 prints a Markdown table with the ratios. Run it on an otherwise idle machine:
 
     python3 scripts/bench_train_step.py [--torch-python PY] [--twin ../shared/bench] [--out results.jsonl]
-                                        [--before OLD_TRAIN_STEP_EXE]
+                                        [--before OLD_TRAIN_STEP_EXE] [--pairs-per-trace K]
 
 `--procs N` instead runs N one-thread processes of each side at once (the sweep's layout:
 one compute thread per worker, a worker per core) and reports the time per step divided by
 N, i.e. the machine's training throughput, for the cells given.
+
+`--pairs-per-trace K` adds, after each eval cell, our eval forward as the evaluation runs it:
+its 512 pairs on 512 / K distinct traces, whose trace side runs once per trace. PyTorch's
+evaluation runs the plain forward whatever the pairs share, so its time is the same cell's.
 
 `--before` times an older build of our bench binary in the same cells, alternately with the
 current one, for before/after figures from one run. The GEMM yardstick (candle's matmul on
@@ -72,6 +76,8 @@ def main():
     ap.add_argument("--skip", default="", help="comma list of arch:batch:mode cells to skip")
     ap.add_argument("--no-eval", action="store_true", help="skip the eval-forward cells")
     ap.add_argument("--before", default=None, help="an older train_step binary to time alongside")
+    ap.add_argument("--pairs-per-trace", type=int, default=0,
+                    help="also time each eval cell with its pairs on 512 / K distinct traces")
     ap.add_argument("--procs", type=int, default=0,
                     help="run this many one-thread processes per side at once; report ms per step / procs")
     a = ap.parse_args()
@@ -107,7 +113,13 @@ def main():
         ours = run([exe] + common)
         theirs = run([a.torch_python, twin] + common + ["--threads", "2"]) if have_torch else None
         rows.append((ours, theirs, before))
-        for r in (before, ours, theirs):
+        shared = None
+        if ev and a.pairs_per_trace:
+            shared = run([exe] + common + ["--pairs-per-trace", str(a.pairs_per_trace)])
+            shared.update(arch=arch, hidden=h, layers=l, heads=heads, batch=b,
+                          mode=f"eval, {a.pairs_per_trace} pairs per trace")
+            rows.append((shared, theirs, None))
+        for r in (before, ours, theirs, shared):
             if r and a.out:
                 with open(a.out, "a") as f:
                     f.write(json.dumps(r) + "\n")

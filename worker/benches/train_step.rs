@@ -3,7 +3,13 @@
 //! per configuration.
 //!
 //! `cargo bench -p groundlab-worker --bench train_step -- --arch transformer_ut --hidden 256
-//!  --layers 4 --heads 8 --batch 64 [--eval] [--steps 20] [--warmup 3]`
+//!  --layers 4 --heads 8 --batch 64 [--eval [--pairs-per-trace K]] [--steps 20] [--warmup 3]`
+//!
+//! `--pairs-per-trace K`: the eval forward as the evaluation runs it, its B pairs drawn from
+//! ⌈B / K⌉ distinct traces (a test set pairs each trace with many descriptions, and the
+//! evaluation takes the pairs in trace order): a Transformer's trace side runs once per trace
+//! (`Transformer::forward_shared`), an LSTM's scene summary once per trace (its sentence
+//! summaries here once per pair, though the evaluation makes them once per description).
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -11,7 +17,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use candle_core::{Device, Tensor};
 use groundlab_shared::spec::{Arch, ModelConfig};
 use groundlab_worker::models::params::named;
-use groundlab_worker::models::{bce_loss, Mode, Model};
+use groundlab_worker::models::{bce_loss, Mode, Model, Net};
 use groundlab_worker::rng::{Seeded, Source};
 use groundlab_worker::train::adam::Adam;
 use std::time::Instant;
@@ -109,6 +115,12 @@ fn main() -> anyhow::Result<()> {
     let steps: usize = arg(&args, "--steps").map_or(Ok(20), |s| s.parse())?;
     let warmup: usize = arg(&args, "--warmup").map_or(Ok(3), |s| s.parse())?;
     let eval = args.iter().any(|a| a == "--eval");
+    let per_trace: Option<usize> = arg(&args, "--pairs-per-trace")
+        .map(|s| s.parse())
+        .transpose()?;
+    if per_trace.is_some_and(|k| k == 0 || !eval) {
+        anyhow::bail!("--pairs-per-trace wants --eval and a count of at least 1");
+    }
     let dev = Device::Cpu;
     let cfg = ModelConfig::new(arch, hidden, layers, heads);
     let model = Model::new(&cfg, 0, &dev)?;
@@ -121,9 +133,28 @@ fn main() -> anyhow::Result<()> {
     // Eval forwards as the evaluation runs them (and as the twin, under `torch.no_grad`):
     // through the graph-free twin of the model.
     let inference = model.inference()?;
+    // Shared traces: the first ⌈B / K⌉ of the batch's, pair k on trace k / K.
+    let shared = per_trace
+        .map(|k| -> candle_core::Result<_> {
+            let u = batch.div_ceil(k);
+            let which: Vec<u32> = (0..batch).map(|i| (i / k) as u32).collect();
+            Ok((objs.narrow(0, 0, u)?, body.narrow(0, 0, u)?, which))
+        })
+        .transpose()?;
     let mut step = |phases: &mut [f64; 3]| -> candle_core::Result<()> {
         let t0 = Instant::now();
-        if eval {
+        if let Some((objs, body, which)) = &shared {
+            let p = match &inference.net {
+                Net::Transformer(t) => t.forward_shared(objs, body, which, &descr)?,
+                Net::Lstm(l) => {
+                    let rows = Tensor::from_slice(which, which.len(), &dev)?;
+                    let scenes = l.scene(objs, body)?.contiguous()?.index_select(&rows, 0)?;
+                    l.head(&scenes, &l.sentence(&descr)?)?
+                }
+            };
+            let _ = p.sum_all()?.to_scalar::<f32>()?;
+            phases[0] += t0.elapsed().as_secs_f64() * 1e3;
+        } else if eval {
             let p = inference.forward(&objs, &body, &descr, &mut Mode::Eval)?;
             let _ = p.sum_all()?.to_scalar::<f32>()?;
             phases[0] += t0.elapsed().as_secs_f64() * 1e3;
@@ -163,6 +194,7 @@ fn main() -> anyhow::Result<()> {
         serde_json::json!({
             "impl": "groundlab-candle", "arch": arch.name(), "hidden": hidden, "layers": layers, "heads": heads,
             "batch": batch, "mode": if eval { "eval" } else { "train" }, "steps": steps,
+            "pairs_per_trace": per_trace,
             "median_ms": median, "min_ms": times[0], "max_ms": times[times.len() - 1],
             "samples_per_s": batch as f64 / median * 1e3, "cpu_seconds": cpu, "wall_seconds": wall,
             "cpu_per_wall": cpu / wall, "other_cpu_seconds": (machine - cpu).max(0.0),

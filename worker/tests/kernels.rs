@@ -483,6 +483,111 @@ fn encoder_layer_equals_its_parts() {
     }
 }
 
+/// Inference with shared traces: `gathered_sequences` equals `sequences` of the gathered
+/// parts, value for value, in every layout; an encoder layer given its input projection
+/// equals the layer that projects, for all positions and for the last alone; a bad trace
+/// index is refused with its value.
+#[test]
+fn shared_trace_inference_equals_the_per_pair_kernels() {
+    use kernels::Assembly;
+    let mut r = Seeded::new(21, 0);
+    let (u, t, n, rows, h, heads) = (3, 4, 3, 2, 8, 2);
+    let which = [2u32, 0, 0, 1, 2];
+    let b = which.len();
+    let o = random(&mut r, &[u, t, n, h], -2.0, 2.0);
+    let bd = random(&mut r, &[u, t, 1, h], -2.0, 2.0);
+    let tail = random(&mut r, &[b, rows, h], -2.0, 2.0);
+    let idx = Tensor::from_slice(&which, b, &Device::Cpu).unwrap();
+    let pick = |x: &Var| x.as_tensor().index_select(&idx, 0).unwrap();
+    let values = |x: &Tensor| x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    for how in [
+        Assembly::Joint,
+        Assembly::PerEntity,
+        Assembly::PerToken,
+        Assembly::PerStep,
+    ] {
+        let g = kernels::gathered_sequences(
+            o.as_tensor(),
+            bd.as_tensor(),
+            &which,
+            tail.as_tensor(),
+            how,
+        )
+        .unwrap();
+        let e = kernels::sequences(&pick(&o), &pick(&bd), tail.as_tensor(), how).unwrap();
+        assert_eq!(g.dims(), e.dims(), "{how:?}");
+        assert_eq!(values(&g), values(&e), "{how:?}");
+    }
+    let err = kernels::gathered_sequences(
+        o.as_tensor(),
+        bd.as_tensor(),
+        &[0, 3, 1, 1, 1],
+        tail.as_tensor(),
+        Assembly::Joint,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("trace 3 of 3"), "{err}");
+
+    let (seqs, l) = (4, 6);
+    let x = random(&mut r, &[seqs, l, h], -2.0, 2.0);
+    let w = |r: &mut Seeded, s: &[usize]| random(r, s, -0.4, 0.4).as_tensor().clone();
+    let ps: Vec<Tensor> = vec![
+        w(&mut r, &[3 * h, h]),
+        w(&mut r, &[3 * h]),
+        w(&mut r, &[h, h]),
+        w(&mut r, &[h]),
+        w(&mut r, &[h, h]),
+        w(&mut r, &[h]),
+        w(&mut r, &[h, h]),
+        w(&mut r, &[h]),
+        random(&mut r, &[h], 0.5, 1.5).as_tensor().clone(),
+        w(&mut r, &[h]),
+        random(&mut r, &[h], 0.5, 1.5).as_tensor().clone(),
+        w(&mut r, &[h]),
+    ];
+    let params = kernels::EncoderParams {
+        in_proj_weight: &ps[0],
+        in_proj_bias: &ps[1],
+        out_proj_weight: &ps[2],
+        out_proj_bias: &ps[3],
+        linear1_weight: &ps[4],
+        linear1_bias: &ps[5],
+        linear2_weight: &ps[6],
+        linear2_bias: &ps[7],
+        norm1_weight: &ps[8],
+        norm1_bias: &ps[9],
+        norm2_weight: &ps[10],
+        norm2_bias: &ps[11],
+    };
+    let xt = x.as_tensor();
+    let qkv = kernels::linear(&xt.reshape((seqs * l, h)).unwrap(), &ps[0], &ps[1], false)
+        .unwrap()
+        .reshape((seqs, l, 3 * h))
+        .unwrap();
+    for rows in [Rows::All, Rows::Last] {
+        let given = kernels::encoder_layer_projected(xt, &qkv, &params, heads, rows).unwrap();
+        let own = kernels::encoder_layer(xt, &params, heads, None, rows, false).unwrap();
+        assert_eq!(given.dims(), own.dims());
+        let worst = values(&given)
+            .iter()
+            .zip(values(&own))
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst <= 1e-6, "given projection differs by {worst}");
+    }
+    let err = kernels::encoder_layer_projected(
+        xt,
+        &qkv.narrow(2, 0, h).unwrap(),
+        &params,
+        heads,
+        Rows::All,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("want [n, l, h], [n, l, 3h]"), "{err}");
+}
+
 #[test]
 fn training_layers_keep_the_softmax_only_up_to_the_bound() {
     // UT 256/4/8 at the paper's batch (129 tokens): kept, 68 M floats per layer.

@@ -249,6 +249,89 @@ fn lstm_evaluation_with_shared_summaries_equals_forwards() {
     }
 }
 
+/// Transformer evaluation takes the pairs in trace order and runs each batch's trace side
+/// once per distinct trace: its probabilities equal one full forward per pair, for every
+/// Transformer (both SFT variants), with one layer (the first layer is also the last) and
+/// two, in batches that split a trace's pairs and in one batch.
+#[test]
+fn transformer_evaluation_by_trace_equals_forwards() {
+    use groundlab_shared::spec::SftVariant;
+    let base = spec("by-trace-eval", Arch::TransformerUt);
+    let ds = dataset_for(&base).unwrap();
+    let vocab = Vocab::new(base.data.vocab);
+    let one_hot = Sampler::new(&ds, &vocab, 0.5, 1).one_hot();
+    let ev = Evaluator {
+        ds: &ds,
+        spec: &base.eval,
+        one_hot: &one_hot,
+        vocab_size: vocab.size(),
+        device: &Device::Cpu,
+    };
+    // A third of the set keeps the test short; its traces still repeat.
+    let mut pairs = ev.pairs_of(&ds.split.tests[0].ids);
+    pairs.truncate(1200);
+    let distinct: std::collections::HashSet<u32> = pairs.iter().map(|p| p.1).collect();
+    assert!(
+        distinct.len() * 2 < pairs.len(),
+        "traces repeat across descriptions"
+    );
+    let mut cases = Vec::new();
+    for arch in Arch::ALL.into_iter().filter(|a| !a.is_lstm()) {
+        for layers in [1, 2] {
+            cases.push((arch, SftVariant::Coded, layers));
+        }
+    }
+    cases.push((Arch::TransformerSft, SftVariant::Paper, 2));
+    cases.push((Arch::TransformerSftWa, SftVariant::Paper, 1));
+    for (arch, sft_variant, layers) in cases {
+        let cfg = ModelConfig {
+            arch,
+            sft_variant,
+            layers,
+            ..spec("by-trace-eval", arch).model
+        };
+        let model = Model::new(&cfg, 9, &Device::Cpu)
+            .unwrap()
+            .inference()
+            .unwrap();
+        let Net::Transformer(t) = &model.net else {
+            unreachable!()
+        };
+        let a = ev.probabilities(&model, &ds.traces, &pairs).unwrap();
+        for batch_size in [37, 100_000] {
+            let es = groundlab_shared::run::EvalSpec {
+                batch_size,
+                ..base.eval.clone()
+            };
+            let b = Evaluator { spec: &es, ..ev }
+                .probabilities_by_trace(t, &ds.traces, &pairs)
+                .unwrap();
+            assert_eq!(b.len(), pairs.len());
+            let worst = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max);
+            let what = format!(
+                "{} {sft_variant:?}, {layers} layers, batches of {batch_size}",
+                arch.name()
+            );
+            eprintln!("{what}: {} pairs, worst {worst:e}", pairs.len());
+            assert!(
+                worst <= 1e-5,
+                "{what}: by-trace evaluation differs by {worst}"
+            );
+        }
+        let spread =
+            a.iter().fold(f32::MIN, |m, &x| m.max(x)) - a.iter().fold(f32::MAX, |m, &x| m.min(x));
+        assert!(
+            spread > 1e-4,
+            "{}: the probabilities vary ({spread})",
+            arch.name()
+        );
+    }
+}
+
 /// The basic-category F1 of a test set and, on the same descriptions and samples, that of
 /// a constant "always true" predictor (2p / (1 + p) per description, p its positive share).
 fn basic_f1_and_constant(set: &groundlab_shared::run::TestSetResult) -> (f64, f64) {

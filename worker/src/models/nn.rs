@@ -325,33 +325,64 @@ impl EncoderLayer {
             })),
             _ => None,
         };
+        let (ob, b1, b2) = self.biases()?;
+        let p = self.params(&ob, &b1, &b2);
+        let (n, len, _) = xs.dims3()?;
+        let keep = mode.is_train() && kernels::keep_softmax(n, self.attn.heads, len);
+        kernels::encoder_layer(xs, &p, self.attn.heads, masks, rows, keep)
+    }
+
+    /// The biases of the three linears (the fused op takes them by reference).
+    fn biases(&self) -> Result<(Tensor, Tensor, Tensor)> {
         let bias = |l: &Linear| -> Result<Tensor> {
             l.bias
                 .clone()
                 .ok_or_else(|| candle_core::Error::Msg("encoder linears have biases".into()))
         };
-        let (ob, b1, b2) = (
+        Ok((
             bias(&self.attn.out_proj)?,
             bias(&self.linear1)?,
             bias(&self.linear2)?,
-        );
-        let p = kernels::EncoderParams {
+        ))
+    }
+
+    fn params<'a>(
+        &'a self,
+        ob: &'a Tensor,
+        b1: &'a Tensor,
+        b2: &'a Tensor,
+    ) -> kernels::EncoderParams<'a> {
+        kernels::EncoderParams {
             in_proj_weight: &self.attn.in_proj_weight,
             in_proj_bias: &self.attn.in_proj_bias,
             out_proj_weight: &self.attn.out_proj.weight,
-            out_proj_bias: &ob,
+            out_proj_bias: ob,
             linear1_weight: &self.linear1.weight,
-            linear1_bias: &b1,
+            linear1_bias: b1,
             linear2_weight: &self.linear2.weight,
-            linear2_bias: &b2,
+            linear2_bias: b2,
             norm1_weight: &self.norm1.weight,
             norm1_bias: &self.norm1.bias,
             norm2_weight: &self.norm2.weight,
             norm2_bias: &self.norm2.bias,
-        };
-        let (n, len, _) = xs.dims3()?;
-        let keep = mode.is_train() && kernels::keep_softmax(n, self.attn.heads, len);
-        kernels::encoder_layer(xs, &p, self.attn.heads, masks, rows, keep)
+        }
+    }
+
+    /// The attention's input projection of `xs [.., h]`: `[.., 3h]`, each row's queries,
+    /// keys and values.
+    fn project(&self, xs: &Tensor) -> Result<Tensor> {
+        Linear {
+            weight: self.attn.in_proj_weight.clone(),
+            bias: Some(self.attn.in_proj_bias.clone()),
+        }
+        .forward(xs)
+    }
+
+    /// Inference with the input projection given (`qkv = project(xs)`), on the CPU.
+    fn projected(&self, xs: &Tensor, qkv: &Tensor, rows: kernels::Rows) -> Result<Tensor> {
+        let (ob, b1, b2) = self.biases()?;
+        let p = self.params(&ob, &b1, &b2);
+        kernels::encoder_layer_projected(xs, qkv, &p, self.attn.heads, rows)
     }
 }
 
@@ -404,6 +435,38 @@ impl Stack {
         let y = self.forward(xs, mode)?;
         let l = y.dim(1)?;
         y.narrow(1, l - 1, 1)?.squeeze(1)
+    }
+
+    /// The first layer's input projection of `xs [.., h]` (`[.., 3h]`), for
+    /// [`Stack::reduce_projected`]: rows that many sequences share can be projected once.
+    pub fn first_projection(&self, xs: &Tensor) -> Result<Tensor> {
+        self.layers
+            .first()
+            .ok_or_else(|| candle_core::Error::Msg("a stack without layers".into()))?
+            .project(xs)
+    }
+
+    /// [`Stack::reduce`] in inference, with `qkv [n, l, 3h]` the first layer's projection of
+    /// `xs [n, l, h]` (as [`Stack::first_projection`] gives it). Off the CPU, `qkv` is not
+    /// needed: the plain reduce gives the same.
+    pub fn reduce_projected(&self, xs: &Tensor, qkv: &Tensor) -> Result<Tensor> {
+        if !kernels::applies(xs) {
+            return self.reduce(xs, &mut Mode::Eval);
+        }
+        let (first, rest) = self
+            .layers
+            .split_first()
+            .ok_or_else(|| candle_core::Error::Msg("a stack without layers".into()))?;
+        let Some((last, middle)) = rest.split_last() else {
+            let y = first.projected(xs, qkv, kernels::Rows::Last)?;
+            return self.norm.forward(&y)?.squeeze(1);
+        };
+        let mut x = first.projected(xs, qkv, kernels::Rows::All)?;
+        for l in middle {
+            x = l.forward(&x, &mut Mode::Eval)?;
+        }
+        let y = last.fused(&x, &mut Mode::Eval, kernels::Rows::Last)?;
+        self.norm.forward(&y)?.squeeze(1)
     }
 }
 

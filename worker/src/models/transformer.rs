@@ -139,28 +139,28 @@ impl Transformer {
         stack.reduce(&Tensor::cat(&[&st, &self.q(b)?], 1)?, mode)
     }
 
-    /// `objs [B,T,N,39]`, `body [B,T,1,3]`, `descr [B,S,V]` → `prob [B,1]`.
-    pub fn forward(
+    /// The trace side of every sequence: the objects `[B,T,N,h]` and the body `[B,T,1,h]`,
+    /// encoded, with positions along time, dropout and the sensory flag.
+    fn encode_trace(
         &self,
         objs: &Tensor,
         body: &Tensor,
-        descr: &Tensor,
         mode: &mut Mode,
-    ) -> Result<Tensor> {
-        let (b, t, _, _) = objs.dims4()?;
-        let s = descr.dim(1)?;
+    ) -> Result<(Tensor, Tensor)> {
+        let t = objs.dim(1)?;
         let h = self.h;
-        let pe_t = self.pe.narrow(0, 0, t)?;
-        let o = self
-            .fc_cast_obj
-            .forward(objs)?
-            .broadcast_add(&pe_t.reshape((1, t, 1, h))?)?;
-        let o = self.tag(&dropout(&o, self.dropout, mode)?, true)?; // [B,T,N,h]
-        let bd = self
-            .fc_cast_body
-            .forward(body)?
-            .broadcast_add(&pe_t.reshape((1, t, 1, h))?)?;
-        let bd = self.tag(&dropout(&bd, self.dropout, mode)?, true)?; // [B,T,1,h]
+        let pe_t = self.pe.narrow(0, 0, t)?.reshape((1, t, 1, h))?;
+        let o = self.fc_cast_obj.forward(objs)?.broadcast_add(&pe_t)?;
+        let o = self.tag(&dropout(&o, self.dropout, mode)?, true)?;
+        let bd = self.fc_cast_body.forward(body)?.broadcast_add(&pe_t)?;
+        let bd = self.tag(&dropout(&bd, self.dropout, mode)?, true)?;
+        Ok((o, bd))
+    }
+
+    /// The tail every sequence of a sample ends in (or, for SFT, holds): its words (or, with
+    /// word aggregation, their summary) and the query, `[B,R,h]`.
+    fn encode_tail(&self, descr: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let (b, s, _) = descr.dims3()?;
         let w = self
             .fc_cast_words
             .forward(descr)?
@@ -171,33 +171,93 @@ impl Transformer {
                 .reduce(&Tensor::cat(&[&w, &self.q(b)?], 1)?, mode)?
                 .unsqueeze(1)?; // [B,1,h]
         }
-        // Every sequence a sample contributes ends in (or, for SFT, holds) its words and
-        // the query.
-        let tail = Tensor::cat(&[&w, &self.q(b)?], 1)?;
-        let seqs = |how| assemble(&o, &bd, &tail, how);
-        let out = match self.kind {
-            Kind::Ut => {
-                let z = seqs(Assembly::Joint)?;
-                self.main.as_ref().expect("UT stack").reduce(&z, mode)?
-            }
-            Kind::Tft => {
-                let y1 = seqs(Assembly::PerEntity)?;
-                let st = self.temporal.as_ref().expect("stage 1").reduce(&y1, mode)?;
-                self.stage2(self.spatial.as_ref().expect("stage 2"), st, b, mode)?
-            }
-            Kind::Sft(variant) => {
-                let stage1 = self.spatial.as_ref().expect("stage 1");
-                let st = match variant {
-                    // As coded: the transpose is discarded, so stage 1 attends over time for
-                    // each token and is read at the last time step.
-                    SftVariant::Coded => stage1.reduce(&seqs(Assembly::PerToken)?, mode)?,
-                    // As in the paper: attend across tokens within each time step, read the query.
-                    SftVariant::Paper => stage1.reduce(&seqs(Assembly::PerStep)?, mode)?,
-                };
-                self.stage2(self.temporal.as_ref().expect("stage 2"), st, b, mode)?
-            }
+        Tensor::cat(&[&w, &self.q(b)?], 1)
+    }
+
+    /// The stack that attends over the assembled sequences, their layout, and the second
+    /// stage of the two-stage models.
+    fn stages(&self) -> (&Stack, Assembly, Option<&Stack>) {
+        let (main, spatial, temporal) = (
+            self.main.as_ref(),
+            self.spatial.as_ref(),
+            self.temporal.as_ref(),
+        );
+        let (first, how, second) = match self.kind {
+            Kind::Ut => (main, Assembly::Joint, None),
+            Kind::Tft => (temporal, Assembly::PerEntity, spatial),
+            // As coded: the transpose is discarded, so stage 1 attends over time for each
+            // token and is read at the last time step.
+            Kind::Sft(SftVariant::Coded) => (spatial, Assembly::PerToken, temporal),
+            // As in the paper: attend across tokens within each time step, read the query.
+            Kind::Sft(SftVariant::Paper) => (spatial, Assembly::PerStep, temporal),
+        };
+        (first.expect("the first stack"), how, second)
+    }
+
+    /// From the first stack's summaries to the probabilities `[B,1]`.
+    fn head(
+        &self,
+        st: Tensor,
+        second: Option<&Stack>,
+        b: usize,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
+        let out = match second {
+            Some(stack) => self.stage2(stack, st, b, mode)?,
+            None => st,
         };
         sigmoid(&self.fc_out.forward(&out)?)
+    }
+
+    /// `objs [B,T,N,39]`, `body [B,T,1,3]`, `descr [B,S,V]` → `prob [B,1]`.
+    pub fn forward(
+        &self,
+        objs: &Tensor,
+        body: &Tensor,
+        descr: &Tensor,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
+        let b = objs.dim(0)?;
+        let (o, bd) = self.encode_trace(objs, body, mode)?;
+        let tail = self.encode_tail(descr, mode)?;
+        let (first, how, second) = self.stages();
+        let st = first.reduce(&assemble(&o, &bd, &tail, how)?, mode)?;
+        self.head(st, second, b, mode)
+    }
+
+    /// The eval-mode forward of pairs that share traces: `objs [U,T,N,39]` and
+    /// `body [U,T,1,3]` hold each distinct trace once, pair k's is `which[k]`, its sentence
+    /// `descr [k]` (`[B,S,V]`) → `prob [B,1]`, as [`Transformer::forward`] gives it for the
+    /// pairs one by one. The trace side (the input encoders and the first attention layer's
+    /// projection of the trace's tokens, ≈ a fifth of a UT forward's arithmetic) runs once per
+    /// trace instead of once per pair; an evaluation pairs each trace with many descriptions.
+    pub fn forward_shared(
+        &self,
+        objs: &Tensor,
+        body: &Tensor,
+        which: &[u32],
+        descr: &Tensor,
+    ) -> Result<Tensor> {
+        let mode = &mut Mode::Eval;
+        let b = which.len();
+        if descr.dim(0)? != b {
+            candle_core::bail!("{b} pairs, {} sentences", descr.dim(0)?);
+        }
+        let (o, bd) = self.encode_trace(objs, body, mode)?;
+        let tail = self.encode_tail(descr, mode)?;
+        let (first, how, second) = self.stages();
+        let st = if kernels::applies(&o) {
+            let proj = |x: &Tensor| first.first_projection(x);
+            let x = kernels::gathered_sequences(&o, &bd, which, &tail, how)?;
+            let qkv =
+                kernels::gathered_sequences(&proj(&o)?, &proj(&bd)?, which, &proj(&tail)?, how)?;
+            first.reduce_projected(&x, &qkv)?
+        } else {
+            let idx = Tensor::from_slice(which, b, o.device())?;
+            let (o, bd) = (o.index_select(&idx, 0)?, bd.index_select(&idx, 0)?);
+            first.reduce(&assemble_composite(&o, &bd, &tail, how)?, mode)?
+        };
+        self.head(st, second, b, mode)
     }
 }
 

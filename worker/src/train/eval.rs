@@ -8,6 +8,7 @@ use crate::data::sampler::fill;
 use crate::data::{Batch, Dataset, Traces};
 use crate::grammar::{descriptions, DescrId};
 use crate::models::lstm::LstmModel;
+use crate::models::transformer::Transformer;
 use crate::models::{Mode, Model, Net};
 use candle_core::{Device, Tensor};
 use groundlab_shared::run::{DescrMetrics, EvalSpec, TestSetResult};
@@ -39,12 +40,13 @@ impl Evaluator<'_> {
     ) -> candle_core::Result<Vec<bool>> {
         let p = match &model.net {
             Net::Lstm(l) => self.probabilities_shared(l, traces, pairs)?,
-            Net::Transformer(_) => self.probabilities(model, traces, pairs)?,
+            Net::Transformer(t) => self.probabilities_by_trace(t, traces, pairs)?,
         };
         Ok(p.iter().map(|&x| x > 0.5).collect())
     }
 
-    /// Probabilities from one forward per pair, in batches.
+    /// Probabilities from one forward per pair, in batches: the reference the paths that
+    /// share work between pairs are tested against.
     pub fn probabilities(
         &self,
         model: &Model,
@@ -58,6 +60,46 @@ impl Evaluator<'_> {
             let [objs, body, descr] = self.inputs(&batch, traces)?;
             let p = model.forward(&objs, &body, &descr, &mut Mode::Eval)?;
             out.extend(p.flatten_all()?.to_vec1::<f32>()?);
+        }
+        Ok(out)
+    }
+
+    /// The same probabilities for a Transformer, with the pairs taken in trace order: a
+    /// batch then holds few distinct traces (a test set pairs each description with its
+    /// first traces, so each trace with many descriptions), and their trace-side work runs
+    /// once per trace ([`Transformer::forward_shared`]). Results in the pairs' order.
+    pub fn probabilities_by_trace(
+        &self,
+        model: &Transformer,
+        traces: &Traces,
+        pairs: &[(DescrId, u32, bool)],
+    ) -> candle_core::Result<Vec<f32>> {
+        let mut order: Vec<usize> = (0..pairs.len()).collect();
+        order.sort_by_key(|&k| pairs[k].1);
+        let mut out = vec![0f32; pairs.len()];
+        let mut batch = Batch::default();
+        let d_sz = 8 * self.vocab_size;
+        let (mut distinct, mut which, mut descr) = (Vec::new(), Vec::new(), Vec::new());
+        for chunk in order.chunks(self.spec.batch_size) {
+            distinct.clear();
+            which.clear();
+            descr.clear();
+            for &k in chunk {
+                let (d, t, y) = pairs[k];
+                if distinct.last().map(|&(_, u, _)| u) != Some(t) {
+                    distinct.push((d, t, y));
+                }
+                which.push((distinct.len() - 1) as u32);
+                let d = d as usize;
+                descr.extend_from_slice(&self.one_hot[d * d_sz..(d + 1) * d_sz]);
+            }
+            fill(traces, self.one_hot, self.vocab_size, &distinct, &mut batch);
+            let [objs, body, _] = self.inputs(&batch, traces)?;
+            let descr = Tensor::from_slice(&descr, (chunk.len(), 8, self.vocab_size), self.device)?;
+            let p = model.forward_shared(&objs, &body, &which, &descr)?;
+            for (&k, p) in chunk.iter().zip(p.flatten_all()?.to_vec1::<f32>()?) {
+                out[k] = p;
+            }
         }
         Ok(out)
     }

@@ -115,6 +115,84 @@ fn last_rows(x: &[f32], len: usize, h: usize) -> Vec<f32> {
 }
 
 impl EncoderLayer {
+    /// The layer's forward on `x [n, len, h]` with its parameters `p`: the output, what
+    /// backward needs, the output's shape. `qkv`: the input projection `[n·len, 3h]` when the
+    /// caller has it already (inference only, where positions shared between sequences are
+    /// projected once; what is saved then is not enough for a backward).
+    fn run(
+        &self,
+        x: &[f32],
+        qkv: Option<&[f32]>,
+        p: &[&[f32]; 12],
+        (n, len, h): (usize, usize, usize),
+    ) -> (Vec<f32>, Saved, Shape) {
+        let (in_w, in_b) = (p[0], p[1]);
+        let m = n * len;
+        let dims = attention::Dims {
+            n,
+            len,
+            h,
+            heads: self.heads,
+        };
+        match self.rows {
+            Rows::All => {
+                // A given projection stays the caller's (inference: no backward reads it).
+                let own = match qkv {
+                    Some(_) => Vec::new(),
+                    None => linear::forward(x, in_w, in_b, (m, h, 3 * h), false),
+                };
+                let proj = qkv.unwrap_or(&own);
+                let (o, probs) = attention::forward(proj, dims, self.mask(0), self.keep);
+                let (y, [z1, x1, f, z2]) = self.tail_forward(&o, x, p, (len, h));
+                let s = Saved {
+                    proj: own,
+                    q: Vec::new(),
+                    probs,
+                    o,
+                    z1,
+                    x1,
+                    f,
+                    z2,
+                };
+                (y, s, Shape::from((n, len, h)))
+            }
+            Rows::Last => {
+                // W_in's rows are [W_q; W_k; W_v]: keys and values for every position,
+                // queries for the last.
+                let xr = last_rows(x, len, h);
+                let (kv, q) = match qkv {
+                    // Each row's [q, k, v]: the keys and values of every row, the queries
+                    // of the last.
+                    Some(qkv) => (
+                        qkv.chunks(3 * h).flat_map(|r| &r[h..]).copied().collect(),
+                        last_rows(qkv, len, 3 * h)
+                            .chunks(3 * h)
+                            .flat_map(|r| &r[..h])
+                            .copied()
+                            .collect(),
+                    ),
+                    None => (
+                        linear::forward(x, &in_w[h * h..], &in_b[h..], (m, h, 2 * h), false),
+                        linear::forward(&xr, &in_w[..h * h], &in_b[..h], (n, h, h), false),
+                    ),
+                };
+                let [o, probs] = last_attention(&q, &kv, dims, self.mask(0));
+                let (y, [z1, x1, f, z2]) = self.tail_forward(&o, &xr, p, (len, h));
+                let s = Saved {
+                    proj: kv,
+                    q,
+                    probs,
+                    o,
+                    z1,
+                    x1,
+                    f,
+                    z2,
+                };
+                (y, s, Shape::from((n, 1, h)))
+            }
+        }
+    }
+
     fn mask(&self, k: usize) -> Option<Mask> {
         self.masks.map(|m| m[k])
     }
@@ -372,53 +450,7 @@ impl CustomOp2 for EncoderLayer {
                 self.heads
             );
         }
-        let p = unpack(p, h);
-        let (in_w, in_b) = (p[0], p[1]);
-        let m = n * len;
-        let dims = attention::Dims {
-            n,
-            len,
-            h,
-            heads: self.heads,
-        };
-        let (y, saved, shape) = match self.rows {
-            Rows::All => {
-                let qkv = linear::forward(x, in_w, in_b, (m, h, 3 * h), false);
-                let (o, probs) = attention::forward(&qkv, dims, self.mask(0), self.keep);
-                let (y, [z1, x1, f, z2]) = self.tail_forward(&o, x, &p, (len, h));
-                let s = Saved {
-                    proj: qkv,
-                    q: Vec::new(),
-                    probs,
-                    o,
-                    z1,
-                    x1,
-                    f,
-                    z2,
-                };
-                (y, s, xl.shape().clone())
-            }
-            Rows::Last => {
-                // W_in's rows are [W_q; W_k; W_v]: keys and values for every position,
-                // queries for the last.
-                let kv = linear::forward(x, &in_w[h * h..], &in_b[h..], (m, h, 2 * h), false);
-                let xr = last_rows(x, len, h);
-                let q = linear::forward(&xr, &in_w[..h * h], &in_b[..h], (n, h, h), false);
-                let [o, probs] = last_attention(&q, &kv, dims, self.mask(0));
-                let (y, [z1, x1, f, z2]) = self.tail_forward(&o, &xr, &p, (len, h));
-                let s = Saved {
-                    proj: kv,
-                    q,
-                    probs,
-                    o,
-                    z1,
-                    x1,
-                    f,
-                    z2,
-                };
-                (y, s, Shape::from((n, 1, h)))
-            }
-        };
+        let (y, saved, shape) = self.run(x, None, &unpack(p, h), (n, len, h));
         *self.saved.lock().expect("encoder state") = Some(saved);
         Ok((CpuStorage::F32(y), shape))
     }
@@ -544,4 +576,52 @@ pub fn encoder_layer(
             saved: Mutex::new(None),
         },
     )
+}
+
+/// One encoder layer for inference whose input projection is given: `qkv [n, l, 3h]` is
+/// `x [n, l, h]` projected by the layer's `in_proj` (each row's queries, keys, values).
+/// Positions that many sequences share (a trace's tokens, evaluated against many
+/// descriptions) are then projected once, not once per sequence. No dropout, no graph.
+pub fn encoder_layer_projected(
+    x: &Tensor,
+    qkv: &Tensor,
+    p: &EncoderParams,
+    heads: usize,
+    rows: Rows,
+) -> Result<Tensor> {
+    const NAME: &str = "groundlab-encoder-layer-projected";
+    let (n, len, h) = x.dims3()?;
+    if qkv.dims() != [n, len, 3 * h] || h % heads != 0 || len == 0 {
+        candle_core::bail!(
+            "{NAME}: x {:?}, qkv {:?}, {heads} heads (want [n, l, h], [n, l, 3h])",
+            x.dims(),
+            qkv.dims()
+        );
+    }
+    let packed = Tensor::cat(
+        &p.all()
+            .into_iter()
+            .map(|t| t.flatten_all())
+            .collect::<Result<Vec<_>>>()?,
+        0,
+    )?;
+    let layer = EncoderLayer {
+        heads,
+        masks: None,
+        rows,
+        keep: false,
+        saved: Mutex::new(None),
+    };
+    let (y, shape) = with_data(x, |x| {
+        with_data(qkv, |qkv| {
+            with_data(&packed, |pk| {
+                if pk.len() != sizes(h).iter().sum::<usize>() {
+                    candle_core::bail!("{NAME}: {} packed parameters for h = {h}", pk.len());
+                }
+                let (y, _, shape) = layer.run(x, Some(qkv), &unpack(pk, h), (n, len, h));
+                Ok((y, shape))
+            })
+        })
+    })????;
+    Tensor::from_vec(y, shape, x.device())
 }

@@ -724,11 +724,14 @@ mod sequences;
 
 pub use adam::adam_update;
 pub use attention::{attention, attention_mask_index};
-pub use encoder::{encoder_layer, keep_softmax, EncoderParams, LayerMasks, Rows, KEPT_SOFTMAX_MAX};
+pub use encoder::{
+    encoder_layer, encoder_layer_projected, keep_softmax, EncoderParams, LayerMasks, Rows,
+    KEPT_SOFTMAX_MAX,
+};
 pub use linear::linear;
 pub use lstm::lstm_layer;
 pub use norm::layer_norm;
-pub use sequences::{sequences, Assembly};
+pub use sequences::{gathered_sequences, sequences, Assembly};
 
 #[cfg(test)]
 mod tests {

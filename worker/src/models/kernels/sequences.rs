@@ -131,9 +131,22 @@ fn put(dst: &mut [MaybeUninit<f32>], src: &[f32]) {
     unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), dst.as_mut_ptr().cast(), src.len()) }
 }
 
-fn forward((o, bd, tail): (&[f32], &[f32], &[f32]), d: Dims, how: Assembly) -> Vec<f32> {
+/// `which`: the row block of `o` and `bd` that holds each sample's trace (`None`: sample b's
+/// own, block b).
+fn forward(
+    (o, bd, tail): (&[f32], &[f32], &[f32]),
+    which: Option<&[u32]>,
+    d: Dims,
+    how: Assembly,
+) -> Vec<f32> {
     let (seqs, len) = d.out(how);
     let h = d.h;
+    // Sample b's object and body rows are blocks of T·N and T rows.
+    let (ob, tb) = (d.t * d.n, d.t);
+    let trace = |i: usize, block: usize| match which {
+        Some(w) => w[i / block] as usize * block + i % block,
+        None => i,
+    };
     let per = len * h;
     fn row(x: &[f32], i: usize, h: usize) -> &[f32] {
         &x[i * h..(i + 1) * h]
@@ -145,8 +158,8 @@ fn forward((o, bd, tail): (&[f32], &[f32], &[f32]), d: Dims, how: Assembly) -> V
             for (k, seq) in dst.chunks_mut(per).enumerate() {
                 for (j, out) in seq.chunks_mut(h).enumerate() {
                     let src = match d.source(how, first + k, j) {
-                        Src::Obj(i) => row(o, i, h),
-                        Src::Body(i) => row(bd, i, h),
+                        Src::Obj(i) => row(o, trace(i, ob), h),
+                        Src::Body(i) => row(bd, trace(i, tb), h),
                         Src::Tail(i) => row(tail, i, h),
                     };
                     put(out, src);
@@ -209,18 +222,18 @@ fn backward(g: &[f32], d: Dims, how: Assembly) -> (Vec<f32>, Vec<f32>, Vec<f32>)
 struct Sequences(Assembly);
 
 fn dims(o: &[usize], bd: &[usize], tail: &[usize]) -> Option<Dims> {
-    let (&[b, t, n, h], &[b2, t2, 1, h2], &[b3, r, h3]) = (o, bd, tail) else {
+    let d = gathered_dims(o, bd, tail)?;
+    (o[0] == d.b).then_some(d)
+}
+
+/// As `dims`, with as many traces in `o` and `bd` as they like (at least one).
+fn gathered_dims(o: &[usize], bd: &[usize], tail: &[usize]) -> Option<Dims> {
+    let (&[u, t, n, h], &[u2, t2, 1, h2], &[b, r, h3]) = (o, bd, tail) else {
         return None;
     };
     // Every part non-empty (the tail holds at least the query).
-    let sizes_ok = [b, t, n, r, h].iter().all(|&x| x > 0);
-    (sizes_ok && b == b2 && b == b3 && t == t2 && h == h2 && h == h3).then_some(Dims {
-        b,
-        t,
-        n,
-        r,
-        h,
-    })
+    let sizes_ok = [u, b, t, n, r, h].iter().all(|&x| x > 0);
+    (sizes_ok && u == u2 && t == t2 && h == h2 && h == h3).then_some(Dims { b, t, n, r, h })
 }
 
 impl CustomOp3 for Sequences {
@@ -253,7 +266,7 @@ impl CustomOp3 for Sequences {
         );
         let (seqs, len) = d.out(self.0);
         Ok((
-            CpuStorage::F32(forward(parts, d, self.0)),
+            CpuStorage::F32(forward(parts, None, d, self.0)),
             Shape::from((seqs, len, d.h)),
         ))
     }
@@ -282,4 +295,42 @@ impl CustomOp3 for Sequences {
 pub fn sequences(o: &Tensor, bd: &Tensor, tail: &Tensor, how: Assembly) -> Result<Tensor> {
     o.contiguous()?
         .apply_op3(&bd.contiguous()?, &tail.contiguous()?, Sequences(how))
+}
+
+/// The same sequences for samples that share traces: `o [U, T, N, h]` and `bd [U, T, 1, h]`
+/// hold each distinct trace once, `which[b] < U` names sample b's, `tail [B, R, h]`. For
+/// inference: the result records no graph (no gradient reaches the parts). Evaluation pairs
+/// many descriptions with each trace; this lets their trace-side work be done once per trace.
+pub fn gathered_sequences(
+    o: &Tensor,
+    bd: &Tensor,
+    which: &[u32],
+    tail: &Tensor,
+    how: Assembly,
+) -> Result<Tensor> {
+    const NAME: &str = "groundlab-gathered-sequences";
+    let d = gathered_dims(o.dims(), bd.dims(), tail.dims())
+        .filter(|d| d.b == which.len())
+        .ok_or_else(|| {
+            candle_core::Error::Msg(format!(
+                "{NAME}: objects {:?}, body {:?}, tail {:?}, {} samples (want [U,T,N,h], \
+                 [U,T,1,h], [B,R,h], B samples, none empty)",
+                o.dims(),
+                bd.dims(),
+                tail.dims(),
+                which.len()
+            ))
+        })?;
+    let u = o.dim(0)?;
+    if let Some(&w) = which.iter().find(|&&w| w as usize >= u) {
+        candle_core::bail!("{NAME}: sample's trace {w} of {u}");
+    }
+    let (o, bd, tail) = (o.contiguous()?, bd.contiguous()?, tail.contiguous()?);
+    let y = with_data(&o, |o| {
+        with_data(&bd, |bd| {
+            with_data(&tail, |tail| forward((o, bd, tail), Some(which), d, how))
+        })
+    })???;
+    let (seqs, len) = d.out(how);
+    Tensor::from_vec(y, (seqs, len, d.h), tail.device())
 }
