@@ -58,11 +58,11 @@ fn sizes(h: usize) -> [usize; 12] {
 pub type LayerMasks = [Mask; 4];
 
 /// Which positions a layer computes. `reduce` reads only the last position of its stack, and
-/// in the last layer everything after the key/value projection is per position: with
-/// `Last` that layer projects queries, attends, normalises and feeds forward for the last
-/// position alone (the keys and values of every position are still needed), about a third
-/// of the full layer's work. Its dropout masks are indexed as in the full layer, so both give
-/// the same values at that position.
+/// in the last layer everything after the attention is per position: with `Last` that layer
+/// projects the last position's queries, attends from it alone without projecting any key or
+/// value (see `last_attention`), and normalises and feeds forward that position alone: a
+/// small fraction of the full layer's work. Its dropout masks are indexed as in the full
+/// layer, so both give the same values at that position.
 #[derive(Clone, Copy, PartialEq, Eq)]
 pub enum Rows {
     All,
@@ -70,12 +70,14 @@ pub enum Rows {
 }
 
 struct Saved {
-    /// `All`: the packed projection `[m, 3h]`; `Last`: keys and values `[m, 2h]`.
+    /// `All`: the packed projection `[m, 3h]`.
     proj: Vec<f32>,
-    /// `Last`: the last position's queries `[n, h]` and softmax `[n, heads, l]`; `All`: no
-    /// queries, and the softmax `[n, heads, l, l]` when the layer keeps it (training).
+    /// `Last`: the last position's queries `[n, h]`; `All`: none.
     q: Vec<f32>,
+    /// `All`: the softmax `[n, heads, l, l]` when the layer keeps it (training).
     probs: Vec<f32>,
+    /// `Last`: the last position's attention.
+    last: Option<LastAttention>,
     o: Vec<f32>,
     z1: Vec<f32>,
     x1: Vec<f32>,
@@ -148,6 +150,7 @@ impl EncoderLayer {
                     proj: own,
                     q: Vec::new(),
                     probs,
+                    last: None,
                     o,
                     z1,
                     x1,
@@ -157,31 +160,24 @@ impl EncoderLayer {
                 (y, s, Shape::from((n, len, h)))
             }
             Rows::Last => {
-                // W_in's rows are [W_q; W_k; W_v]: keys and values for every position,
-                // queries for the last.
+                // W_in's rows are [W_q; W_k; W_v]: the last position's queries; the keys and
+                // values enter through `last_attention`'s algebra, never projected.
                 let xr = last_rows(x, len, h);
-                let (kv, q) = match qkv {
-                    // Each row's [q, k, v]: the keys and values of every row, the queries
-                    // of the last.
-                    Some(qkv) => (
-                        qkv.chunks(3 * h).flat_map(|r| &r[h..]).copied().collect(),
-                        last_rows(qkv, len, 3 * h)
-                            .chunks(3 * h)
-                            .flat_map(|r| &r[..h])
-                            .copied()
-                            .collect(),
-                    ),
-                    None => (
-                        linear::forward(x, &in_w[h * h..], &in_b[h..], (m, h, 2 * h), false),
-                        linear::forward(&xr, &in_w[..h * h], &in_b[..h], (n, h, h), false),
-                    ),
+                let q = match qkv {
+                    Some(qkv) => last_rows(qkv, len, 3 * h)
+                        .chunks(3 * h)
+                        .flat_map(|r| &r[..h])
+                        .copied()
+                        .collect(),
+                    None => linear::forward(&xr, &in_w[..h * h], &in_b[..h], (n, h, h), false),
                 };
-                let [o, probs] = last_attention(&q, &kv, dims, self.mask(0));
+                let (o, last) = last_attention(&q, x, (in_w, in_b), dims, self.mask(0));
                 let (y, [z1, x1, f, z2]) = self.tail_forward(&o, &xr, p, (len, h));
                 let s = Saved {
-                    proj: kv,
+                    proj: Vec::new(),
                     q,
-                    probs,
+                    probs: Vec::new(),
+                    last: Some(last),
                     o,
                     z1,
                     x1,
@@ -326,106 +322,289 @@ impl EncoderLayer {
     }
 }
 
-/// Attention of the last position only: `q [n, h]` (its queries), `kv [n·l, 2h]` (every
-/// position's keys and values) → `o [n, h]` and the softmax `[n, heads, l]` before dropout.
-fn last_attention(q: &[f32], kv: &[f32], d: attention::Dims, mask: Option<Mask>) -> [Vec<f32>; 2] {
+/// What the last position's attention computes and its backward reads, per sequence b and
+/// head: `qk [n, heads, h]` (the head's query carried through its key projection, so that a
+/// score is one dot product with an input row), the softmax `probs [n, heads, l]` before
+/// dropout, `xbar [n, heads, h]` (the input rows weighted by the dropped probabilities) and
+/// `psum [n, heads]` (those probabilities' sum: 1 without dropout).
+struct LastAttention {
+    qk: Vec<f32>,
+    probs: Vec<f32>,
+    xbar: Vec<f32>,
+    psum: Vec<f32>,
+}
+
+/// Views of head `hd`'s `dh` columns in `[n, h]` rows, of its `h` columns in `[n, heads, h]`
+/// rows, and of its `dh` rows of the key (`part` 1) or value (`part` 2) projection in
+/// `W_in [3h, h]`.
+fn head_cols(d: attention::Dims, hd: usize) -> View {
+    View::dense(hd * (d.h / d.heads), d.n, d.h / d.heads, d.h)
+}
+fn head_rows(d: attention::Dims, hd: usize) -> View {
+    View::dense(hd * d.h, d.n, d.h, d.heads * d.h)
+}
+fn head_weight(d: attention::Dims, part: usize, hd: usize) -> View {
+    let dh = d.h / d.heads;
+    View::dense((part * d.h + hd * dh) * d.h, dh, d.h, d.h)
+}
+
+/// Attention of the last position only, from its queries `q [n, h]`, the layer's input
+/// `x [n·l, h]` and the packed input projection `in_w [3h, h]`, `in_b [3h]` → the output
+/// `o [n, h]` and what backward needs. No key or value is projected: with `W_k`, `W_v` the
+/// head's rows of the projection,
+///
+/// ```text
+/// q · k_j = (W_kᵀ q) · x_j + q · b_k        Σ_j p_j v_j = W_v (Σ_j p_j x_j) + (Σ_j p_j) b_v
+/// ```
+///
+/// and `q · b_k` is the same for every j, which the softmax ignores. Per sequence that is two
+/// `h`-wide passes over its rows per head and two `[dh × h]` products, instead of projecting
+/// every row's keys and values (`l · 2h²` multiply-adds).
+fn last_attention(
+    q: &[f32],
+    x: &[f32],
+    (in_w, in_b): (&[f32], &[f32]),
+    d: attention::Dims,
+    mask: Option<Mask>,
+) -> (Vec<f32>, LastAttention) {
     let mask = mask.map(|m| (m, m.threshold(), m.scale()));
-    let (len, h, heads) = (d.len, d.h, d.heads);
+    let (n, len, h, heads) = (d.n, d.len, d.h, d.heads);
     let dh = h / heads;
     let scale = 1.0 / (dh as f32).sqrt();
-    let mut o = zeroed(d.n * h);
-    let mut probs = zeroed(d.n * heads * len);
-    o.par_chunks_mut(h)
-        .zip(probs.par_chunks_mut(heads * len))
+    let par = threads_for(n, h, dh);
+    let mut qk = zeroed(n * heads * h);
+    for hd in 0..heads {
+        gemm(
+            &mut qk,
+            head_rows(d, hd),
+            false,
+            q,
+            head_cols(d, hd),
+            in_w,
+            head_weight(d, 1, hd),
+            1.0,
+            par,
+        );
+    }
+    let mut probs = zeroed(n * heads * len);
+    let mut xbar = zeroed(n * heads * h);
+    let mut psum = zeroed(n * heads);
+    probs
+        .par_chunks_mut(heads * len)
+        .zip(xbar.par_chunks_mut(heads * h))
+        .zip(psum.par_chunks_mut(heads))
         .enumerate()
-        .for_each(|(b, (ob, pb))| {
-            let kvb = &kv[b * len * 2 * h..(b + 1) * len * 2 * h];
-            let qb = &q[b * h..(b + 1) * h];
+        .for_each(|(b, ((pb, xb), sb))| {
+            let xs = &x[b * len * h..(b + 1) * len * h];
             simd(
                 #[inline(always)]
                 || {
                     for hd in 0..heads {
                         let y = &mut pb[hd * len..(hd + 1) * len];
-                        let qh = &qb[hd * dh..(hd + 1) * dh];
+                        let qkh = &qk[(b * heads + hd) * h..][..h];
                         for (j, yj) in y.iter_mut().enumerate() {
-                            *yj = scale * lane_dot(qh, &kvb[j * 2 * h + hd * dh..][..dh]);
+                            *yj = scale * lane_dot(qkh, &xs[j * h..(j + 1) * h]);
                         }
                         softmax_rows(y, len);
-                        let oh = &mut ob[hd * dh..(hd + 1) * dh];
                         let base = attention::mask_base(b, hd, len - 1, heads, len);
+                        let acc = &mut xb[hd * h..(hd + 1) * h];
                         for (j, &yj) in y.iter().enumerate() {
                             let pj = match mask {
                                 Some((m, thr, ms)) => yj * m.at(base + j as u64, thr, ms),
                                 None => yj,
                             };
-                            let v = &kvb[j * 2 * h + h + hd * dh..][..dh];
-                            oh.iter_mut().zip(v).for_each(|(o, &v)| *o += pj * v);
+                            sb[hd] += pj;
+                            let xj = &xs[j * h..(j + 1) * h];
+                            acc.iter_mut().zip(xj).for_each(|(a, &v)| *a += pj * v);
                         }
                     }
                 },
             )
         });
-    [o, probs]
+    // o = W_v xbar + psum · b_v, per head.
+    let mut o = zeroed(n * h);
+    for hd in 0..heads {
+        gemm(
+            &mut o,
+            head_cols(d, hd),
+            false,
+            &xbar,
+            head_rows(d, hd),
+            in_w,
+            head_weight(d, 2, hd).t(),
+            1.0,
+            par,
+        );
+    }
+    let bv = &in_b[2 * h..];
+    o.par_chunks_mut(h)
+        .zip(psum.par_chunks(heads))
+        .for_each(|(ob, sb)| {
+            for (hd, &s) in sb.iter().enumerate() {
+                let cols = hd * dh..(hd + 1) * dh;
+                ob[cols.clone()]
+                    .iter_mut()
+                    .zip(&bv[cols])
+                    .for_each(|(o, &b)| *o += s * b);
+            }
+        });
+    let saved = LastAttention {
+        qk,
+        probs,
+        xbar,
+        psum,
+    };
+    (o, saved)
 }
 
-/// Backward of `last_attention`: `(d q [n, h], d kv [n·l, 2h])` from `g = dL/do [n, h]`.
+/// Backward of `last_attention` from `g = dL/do [n, h]`: `(d q [n, h], d x [n·l, h], d in_w's
+/// key and value rows [2h, h], d in_b's [2h])`. The key bias gets no gradient: it shifts every
+/// score of a row alike.
 fn last_attention_backward(
     q: &[f32],
-    kv: &[f32],
-    probs: &[f32],
+    x: &[f32],
+    (in_w, in_b): (&[f32], &[f32]),
+    s: &LastAttention,
     g: &[f32],
     d: attention::Dims,
     mask: Option<Mask>,
-) -> [Vec<f32>; 2] {
+) -> [Vec<f32>; 4] {
     let mask = mask.map(|m| (m, m.threshold(), m.scale()));
-    let (len, h, heads) = (d.len, d.h, d.heads);
+    let (n, len, h, heads) = (d.n, d.len, d.h, d.heads);
     let dh = h / heads;
     let scale = 1.0 / (dh as f32).sqrt();
-    let mut dq = zeroed(d.n * h);
-    let mut dkv = zeroed(d.n * len * 2 * h);
-    dq.par_chunks_mut(h)
-        .zip(dkv.par_chunks_mut(len * 2 * h))
+    let par = threads_for(n, h, dh);
+    // [d W_k; d W_v] and [d b_k; d b_v], head by head.
+    let mut dw = zeroed(2 * h * h);
+    let mut db = zeroed(2 * h);
+    let kv_rows = |part: usize, hd: usize| {
+        let w = head_weight(d, part, hd);
+        View {
+            off: w.off - h * h,
+            ..w
+        }
+    };
+    // o = W_v xbar + psum b_v: d W_v = gᵀ xbar, d b_v = Σ psum g, d xbar = W_vᵀ g,
+    // d psum = g · b_v (the bias term's share of each probability's gradient, below).
+    let mut dxbar = zeroed(n * heads * h);
+    for hd in 0..heads {
+        gemm(
+            &mut dw,
+            kv_rows(2, hd),
+            false,
+            g,
+            head_cols(d, hd).t(),
+            &s.xbar,
+            head_rows(d, hd),
+            1.0,
+            par,
+        );
+        gemm(
+            &mut dxbar,
+            head_rows(d, hd),
+            false,
+            g,
+            head_cols(d, hd),
+            in_w,
+            head_weight(d, 2, hd),
+            1.0,
+            par,
+        );
+    }
+    for (gb, sb) in g.chunks(h).zip(s.psum.chunks(heads)) {
+        for (hd, &ps) in sb.iter().enumerate() {
+            let cols = hd * dh..(hd + 1) * dh;
+            db[h + cols.start..h + cols.end]
+                .iter_mut()
+                .zip(&gb[cols])
+                .for_each(|(d, &g)| *d += ps * g);
+        }
+    }
+    let bv = &in_b[2 * h..];
+    let dpsum: Vec<f32> = g
+        .chunks(h)
+        .flat_map(|gb| {
+            (0..heads).map(move |hd| lane_dot(&gb[hd * dh..][..dh], &bv[hd * dh..][..dh]))
+        })
+        .collect();
+    let mut dqk = zeroed(n * heads * h);
+    let mut dx = zeroed(n * len * h);
+    dx.par_chunks_mut(len * h)
+        .zip(dqk.par_chunks_mut(heads * h))
         .enumerate()
         .for_each_init(
             || vec![0f32; len],
-            |dy, (b, (dqb, dkvb))| {
-                let kvb = &kv[b * len * 2 * h..(b + 1) * len * 2 * h];
-                let (qb, gb) = (&q[b * h..(b + 1) * h], &g[b * h..(b + 1) * h]);
+            |dy, (b, (dxs, dqkb))| {
+                let xs = &x[b * len * h..(b + 1) * len * h];
                 simd(
                     #[inline(always)]
                     || {
                         for hd in 0..heads {
-                            let y = &probs[(b * heads + hd) * len..][..len];
-                            let (qh, go) = (&qb[hd * dh..][..dh], &gb[hd * dh..][..dh]);
+                            let y = &s.probs[(b * heads + hd) * len..][..len];
+                            let dxb = &dxbar[(b * heads + hd) * h..][..h];
+                            let qkh = &s.qk[(b * heads + hd) * h..][..h];
+                            let dps = dpsum[b * heads + hd];
                             let base = attention::mask_base(b, hd, len - 1, heads, len);
-                            // dv_j = p_j g, dy_j = (g · v_j) ⊙ mask_j
+                            // xbar = Σ p_j x_j: d p_j = d xbar · x_j (+ d psum), d x_j += p_j d xbar;
+                            // p_j = y_j m_j: d y_j = d p_j m_j.
                             for j in 0..len {
                                 let mj = match mask {
                                     Some((m, thr, ms)) => m.at(base + j as u64, thr, ms),
                                     None => 1.0,
                                 };
-                                let v = &kvb[j * 2 * h + h + hd * dh..][..dh];
-                                dy[j] = lane_dot(go, v) * mj;
+                                let xj = &xs[j * h..(j + 1) * h];
+                                dy[j] = (lane_dot(dxb, xj) + dps) * mj;
                                 let pj = y[j] * mj;
-                                let dv = &mut dkvb[j * 2 * h + h + hd * dh..][..dh];
-                                dv.iter_mut().zip(go).for_each(|(d, &g)| *d = pj * g);
+                                dxs[j * h..(j + 1) * h]
+                                    .iter_mut()
+                                    .zip(dxb)
+                                    .for_each(|(d, &v)| *d += pj * v);
                             }
-                            // ds = y ⊙ (dy − Σ dy ⊙ y); dq = scale Σ ds_j k_j, dk_j = scale ds_j q
+                            // ds = y ⊙ (dy − Σ dy ⊙ y); s_j = scale qk · x_j:
+                            // d qk = scale Σ ds_j x_j, d x_j += scale ds_j qk.
                             let dot = lane_dot(dy, y);
-                            let dqh = &mut dqb[hd * dh..][..dh];
+                            let dq = &mut dqkb[hd * h..(hd + 1) * h];
                             for j in 0..len {
                                 let ds = scale * y[j] * (dy[j] - dot);
-                                let k = &kvb[j * 2 * h + hd * dh..][..dh];
-                                dqh.iter_mut().zip(k).for_each(|(d, &k)| *d += ds * k);
-                                let dk = &mut dkvb[j * 2 * h + hd * dh..][..dh];
-                                dk.iter_mut().zip(qh).for_each(|(d, &q)| *d = ds * q);
+                                let xj = &xs[j * h..(j + 1) * h];
+                                dq.iter_mut().zip(xj).for_each(|(d, &v)| *d += ds * v);
+                                dxs[j * h..(j + 1) * h]
+                                    .iter_mut()
+                                    .zip(qkh)
+                                    .for_each(|(d, &v)| *d += ds * v);
                             }
                         }
                     },
                 )
             },
         );
-    [dq, dkv]
+    // qk = W_kᵀ q: d q = W_k d qk, d W_k = qᵀ d qk.
+    let mut dq = zeroed(n * h);
+    for hd in 0..heads {
+        gemm(
+            &mut dq,
+            head_cols(d, hd),
+            false,
+            &dqk,
+            head_rows(d, hd),
+            in_w,
+            head_weight(d, 1, hd).t(),
+            1.0,
+            par,
+        );
+        gemm(
+            &mut dw,
+            kv_rows(1, hd),
+            false,
+            q,
+            head_cols(d, hd).t(),
+            &dqk,
+            head_rows(d, hd),
+            1.0,
+            par,
+        );
+    }
+    [dq, dx, dw, db]
 }
 
 impl CustomOp2 for EncoderLayer {
@@ -474,6 +653,9 @@ impl CustomOp2 for EncoderLayer {
             h,
             heads: self.heads,
         };
+        if self.rows == Rows::Last && s.last.is_none() {
+            candle_core::bail!("{}: no saved attention for backward", self.name());
+        }
         let (dx, dp) = with_data(x, |x| {
             with_data(packed, |p| {
                 with_data(g, |g| {
@@ -491,17 +673,17 @@ impl CustomOp2 for EncoderLayer {
                             (dx, dw, db)
                         }
                         Rows::Last => {
-                            let [dq, dkv] = last_attention_backward(
+                            let last = s.last.as_ref().expect("checked before");
+                            let [dq, mut dx, dw_kv, db_kv] = last_attention_backward(
                                 &s.q,
-                                &s.proj,
-                                &s.probs,
+                                x,
+                                (in_w, p[1]),
+                                last,
                                 &d_o,
                                 dims,
                                 self.mask(0),
                             );
                             drop(d_o);
-                            let (mut dx, dw_kv, db_kv) =
-                                linear::backward_new(&dkv, x, &in_w[h * h..], (m, h, 2 * h));
                             let xr = last_rows(x, len, h);
                             let mut dxr = dxr;
                             let (dw_q, db_q) = linear::backward(
