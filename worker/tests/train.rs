@@ -184,6 +184,25 @@ fn failure_and_collapse_are_data() {
     assert_eq!(r.status, RunStatus::Collapsed, "{:?}", r.reason);
 }
 
+fn largest_difference(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max)
+}
+
+/// The pairs' distinct traces, checked to repeat across descriptions (what the shared
+/// evaluation paths exploit).
+fn distinct_traces_repeating(pairs: &[(groundlab_worker::grammar::DescrId, u32, bool)]) -> usize {
+    let distinct: std::collections::HashSet<u32> = pairs.iter().map(|p| p.1).collect();
+    assert!(
+        distinct.len() * 2 < pairs.len(),
+        "traces repeat across descriptions"
+    );
+    distinct.len()
+}
+
 /// LSTM evaluation summarises each distinct trace and description once and runs only the
 /// head per pair: its probabilities equal one full forward per pair, for both LSTMs.
 #[test]
@@ -202,11 +221,7 @@ fn lstm_evaluation_with_shared_summaries_equals_forwards() {
             device: &Device::Cpu,
         };
         let pairs = ev.pairs_of(&ds.split.tests[0].ids);
-        let distinct: std::collections::HashSet<u32> = pairs.iter().map(|p| p.1).collect();
-        assert!(
-            distinct.len() * 2 < pairs.len(),
-            "traces repeat across descriptions"
-        );
+        let distinct = distinct_traces_repeating(&pairs);
         let a = ev.probabilities(&model, &ds.traces, &pairs).unwrap();
         let Net::Lstm(l) = &model.net else {
             unreachable!()
@@ -222,16 +237,12 @@ fn lstm_evaluation_with_shared_summaries_equals_forwards() {
                 .probabilities_shared(l, &ds.traces, &pairs)
                 .unwrap();
             assert_eq!(b.len(), pairs.len());
-            let worst = a
-                .iter()
-                .zip(&b)
-                .map(|(x, y)| (x - y).abs())
-                .fold(0f32, f32::max);
+            let worst = largest_difference(&a, &b);
             eprintln!(
                 "{}: {} pairs, {} traces, batches of {batch_size}: worst {worst:e}",
                 arch.name(),
                 pairs.len(),
-                distinct.len()
+                distinct
             );
             assert!(
                 worst <= 1e-6,
@@ -270,11 +281,7 @@ fn transformer_evaluation_by_trace_equals_forwards() {
     // A third of the set keeps the test short; its traces still repeat.
     let mut pairs = ev.pairs_of(&ds.split.tests[0].ids);
     pairs.truncate(1200);
-    let distinct: std::collections::HashSet<u32> = pairs.iter().map(|p| p.1).collect();
-    assert!(
-        distinct.len() * 2 < pairs.len(),
-        "traces repeat across descriptions"
-    );
+    distinct_traces_repeating(&pairs);
     let mut cases = Vec::new();
     for arch in Arch::ALL.into_iter().filter(|a| !a.is_lstm()) {
         for layers in [1, 2] {
@@ -307,11 +314,7 @@ fn transformer_evaluation_by_trace_equals_forwards() {
                 .probabilities_by_trace(t, &ds.traces, &pairs)
                 .unwrap();
             assert_eq!(b.len(), pairs.len());
-            let worst = a
-                .iter()
-                .zip(&b)
-                .map(|(x, y)| (x - y).abs())
-                .fold(0f32, f32::max);
+            let worst = largest_difference(&a, &b);
             let what = format!(
                 "{} {sft_variant:?}, {layers} layers, batches of {batch_size}",
                 arch.name()
