@@ -382,28 +382,29 @@ fn the_vectorisable_exp_is_within_two_ulps_of_libm() {
 
 /// The fused encoder layer against the same layer from the separate kernels and candle
 /// ops (residuals, masks), in train mode and without dropout.
-#[test]
-fn encoder_layer_equals_its_parts() {
-    let mut r = Seeded::new(8, 0);
-    let (n, l, h, heads) = (3, 13, 16, 4);
-    let x = random(&mut r, &[n, l, h], -2.0, 2.0);
+/// An encoder layer's twelve parameters at random, in `EncoderParams` order (LayerNorm
+/// weights around 1).
+fn random_layer(r: &mut Seeded, h: usize) -> Vec<Var> {
     let w = |r: &mut Seeded, s: &[usize]| random(r, s, -0.4, 0.4);
-    let ps: Vec<Var> = vec![
-        w(&mut r, &[3 * h, h]),
-        w(&mut r, &[3 * h]),
-        w(&mut r, &[h, h]),
-        w(&mut r, &[h]),
-        w(&mut r, &[h, h]),
-        w(&mut r, &[h]),
-        w(&mut r, &[h, h]),
-        w(&mut r, &[h]),
-        random(&mut r, &[h], 0.5, 1.5),
-        w(&mut r, &[h]),
-        random(&mut r, &[h], 0.5, 1.5),
-        w(&mut r, &[h]),
-    ];
+    vec![
+        w(r, &[3 * h, h]),
+        w(r, &[3 * h]),
+        w(r, &[h, h]),
+        w(r, &[h]),
+        w(r, &[h, h]),
+        w(r, &[h]),
+        w(r, &[h, h]),
+        w(r, &[h]),
+        random(r, &[h], 0.5, 1.5),
+        w(r, &[h]),
+        random(r, &[h], 0.5, 1.5),
+        w(r, &[h]),
+    ]
+}
+
+fn layer_params(ps: &[Var]) -> kernels::EncoderParams<'_> {
     let t = |k: usize| ps[k].as_tensor();
-    let params = kernels::EncoderParams {
+    kernels::EncoderParams {
         in_proj_weight: t(0),
         in_proj_bias: t(1),
         out_proj_weight: t(2),
@@ -416,7 +417,17 @@ fn encoder_layer_equals_its_parts() {
         norm1_bias: t(9),
         norm2_weight: t(10),
         norm2_bias: t(11),
-    };
+    }
+}
+
+#[test]
+fn encoder_layer_equals_its_parts() {
+    let mut r = Seeded::new(8, 0);
+    let (n, l, h, heads) = (3, 13, 16, 4);
+    let x = random(&mut r, &[n, l, h], -2.0, 2.0);
+    let ps = random_layer(&mut r, h);
+    let t = |k: usize| ps[k].as_tensor();
+    let params = layer_params(&ps);
     let lin = |x: &Tensor, k: usize, relu: bool| {
         let y = kernels::linear(
             &x.reshape((n * l, x.dim(2).unwrap())).unwrap(),
@@ -531,40 +542,18 @@ fn shared_trace_inference_equals_the_per_pair_kernels() {
 
     let (seqs, l) = (4, 6);
     let x = random(&mut r, &[seqs, l, h], -2.0, 2.0);
-    let w = |r: &mut Seeded, s: &[usize]| random(r, s, -0.4, 0.4).as_tensor().clone();
-    let ps: Vec<Tensor> = vec![
-        w(&mut r, &[3 * h, h]),
-        w(&mut r, &[3 * h]),
-        w(&mut r, &[h, h]),
-        w(&mut r, &[h]),
-        w(&mut r, &[h, h]),
-        w(&mut r, &[h]),
-        w(&mut r, &[h, h]),
-        w(&mut r, &[h]),
-        random(&mut r, &[h], 0.5, 1.5).as_tensor().clone(),
-        w(&mut r, &[h]),
-        random(&mut r, &[h], 0.5, 1.5).as_tensor().clone(),
-        w(&mut r, &[h]),
-    ];
-    let params = kernels::EncoderParams {
-        in_proj_weight: &ps[0],
-        in_proj_bias: &ps[1],
-        out_proj_weight: &ps[2],
-        out_proj_bias: &ps[3],
-        linear1_weight: &ps[4],
-        linear1_bias: &ps[5],
-        linear2_weight: &ps[6],
-        linear2_bias: &ps[7],
-        norm1_weight: &ps[8],
-        norm1_bias: &ps[9],
-        norm2_weight: &ps[10],
-        norm2_bias: &ps[11],
-    };
+    let ps = random_layer(&mut r, h);
+    let params = layer_params(&ps);
     let xt = x.as_tensor();
-    let qkv = kernels::linear(&xt.reshape((seqs * l, h)).unwrap(), &ps[0], &ps[1], false)
-        .unwrap()
-        .reshape((seqs, l, 3 * h))
-        .unwrap();
+    let qkv = kernels::linear(
+        &xt.reshape((seqs * l, h)).unwrap(),
+        ps[0].as_tensor(),
+        ps[1].as_tensor(),
+        false,
+    )
+    .unwrap()
+    .reshape((seqs, l, 3 * h))
+    .unwrap();
     for rows in [Rows::All, Rows::Last] {
         let given = kernels::encoder_layer_projected(xt, &qkv, &params, heads, rows).unwrap();
         let own = kernels::encoder_layer(xt, &params, heads, None, rows, false).unwrap();

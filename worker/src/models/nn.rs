@@ -422,19 +422,32 @@ impl Stack {
 
     /// The output at the last position: `[n_seq, h]`.
     pub fn reduce(&self, xs: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        if let (true, Some((last, rest))) = (kernels::applies(xs), self.layers.split_last()) {
-            // Only the last position is read: the last layer computes it alone (the final
-            // LayerNorm is per position, so it can follow the narrowing).
-            let mut x = xs.clone();
-            for l in rest {
-                x = l.forward(&x, mode)?;
-            }
-            let y = last.fused(&x, mode, kernels::Rows::Last)?;
-            return self.norm.forward(&y)?.squeeze(1);
+        if kernels::applies(xs) && !self.layers.is_empty() {
+            return self.reduce_fused(xs, None, mode);
         }
         let y = self.forward(xs, mode)?;
         let l = y.dim(1)?;
         y.narrow(1, l - 1, 1)?.squeeze(1)
+    }
+
+    /// `reduce` through the fused layers: only the last position is read, so the last layer
+    /// computes it alone (the final LayerNorm is per position, so it can follow the
+    /// narrowing). `qkv`: the first layer's input projection, when given (inference).
+    fn reduce_fused(&self, xs: &Tensor, qkv: Option<&Tensor>, mode: &mut Mode) -> Result<Tensor> {
+        let last = self.layers.len().saturating_sub(1);
+        let mut x = xs.clone();
+        for (k, l) in self.layers.iter().enumerate() {
+            let rows = if k == last {
+                kernels::Rows::Last
+            } else {
+                kernels::Rows::All
+            };
+            x = match qkv {
+                Some(qkv) if k == 0 => l.projected(&x, qkv, rows)?,
+                _ => l.fused(&x, mode, rows)?,
+            };
+        }
+        self.norm.forward(&x)?.squeeze(1)
     }
 
     /// The first layer's input projection of `xs [.., h]` (`[.., 3h]`), for
@@ -450,23 +463,13 @@ impl Stack {
     /// `xs [n, l, h]` (as [`Stack::first_projection`] gives it). Off the CPU, `qkv` is not
     /// needed: the plain reduce gives the same.
     pub fn reduce_projected(&self, xs: &Tensor, qkv: &Tensor) -> Result<Tensor> {
+        if self.layers.is_empty() {
+            candle_core::bail!("a stack without layers");
+        }
         if !kernels::applies(xs) {
             return self.reduce(xs, &mut Mode::Eval);
         }
-        let (first, rest) = self
-            .layers
-            .split_first()
-            .ok_or_else(|| candle_core::Error::Msg("a stack without layers".into()))?;
-        let Some((last, middle)) = rest.split_last() else {
-            let y = first.projected(xs, qkv, kernels::Rows::Last)?;
-            return self.norm.forward(&y)?.squeeze(1);
-        };
-        let mut x = first.projected(xs, qkv, kernels::Rows::All)?;
-        for l in middle {
-            x = l.forward(&x, &mut Mode::Eval)?;
-        }
-        let y = last.fused(&x, &mut Mode::Eval, kernels::Rows::Last)?;
-        self.norm.forward(&y)?.squeeze(1)
+        self.reduce_fused(xs, Some(qkv), &mut Mode::Eval)
     }
 }
 

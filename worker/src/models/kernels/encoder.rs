@@ -30,6 +30,16 @@ pub struct EncoderParams<'a> {
 }
 
 impl EncoderParams<'_> {
+    /// The twelve flattened into one tensor, in `all` order (what the layer op takes).
+    fn packed(&self) -> Result<Tensor> {
+        let flat = self
+            .all()
+            .into_iter()
+            .map(|t| t.flatten_all())
+            .collect::<Result<Vec<_>>>()?;
+        Tensor::cat(&flat, 0)
+    }
+
     fn all(&self) -> [&Tensor; 12] {
         [
             self.in_proj_weight,
@@ -72,8 +82,6 @@ pub enum Rows {
 struct Saved {
     /// `All`: the packed projection `[m, 3h]`.
     proj: Vec<f32>,
-    /// `Last`: the last position's queries `[n, h]`; `All`: none.
-    q: Vec<f32>,
     /// `All`: the softmax `[n, heads, l, l]` when the layer keeps it (training).
     probs: Vec<f32>,
     /// `Last`: the last position's attention.
@@ -148,7 +156,6 @@ impl EncoderLayer {
                 let (y, [z1, x1, f, z2]) = self.tail_forward(&o, x, p, (len, h));
                 let s = Saved {
                     proj: own,
-                    q: Vec::new(),
                     probs,
                     last: None,
                     o,
@@ -171,11 +178,10 @@ impl EncoderLayer {
                         .collect(),
                     None => linear::forward(&xr, &in_w[..h * h], &in_b[..h], (n, h, h), false),
                 };
-                let (o, last) = last_attention(&q, x, (in_w, in_b), dims, self.mask(0));
+                let (o, last) = last_attention(q, x, (in_w, in_b), dims, self.mask(0));
                 let (y, [z1, x1, f, z2]) = self.tail_forward(&o, &xr, p, (len, h));
                 let s = Saved {
                     proj: Vec::new(),
-                    q,
                     probs: Vec::new(),
                     last: Some(last),
                     o,
@@ -322,12 +328,13 @@ impl EncoderLayer {
     }
 }
 
-/// What the last position's attention computes and its backward reads, per sequence b and
-/// head: `qk [n, heads, h]` (the head's query carried through its key projection, so that a
+/// What the last position's attention computes and its backward reads: its queries
+/// `q [n, h]` and, per sequence b and head, `qk [n, heads, h]` (the head's query carried through its key projection, so that a
 /// score is one dot product with an input row), the softmax `probs [n, heads, l]` before
 /// dropout, `xbar [n, heads, h]` (the input rows weighted by the dropped probabilities) and
 /// `psum [n, heads]` (those probabilities' sum: 1 without dropout).
 struct LastAttention {
+    q: Vec<f32>,
     qk: Vec<f32>,
     probs: Vec<f32>,
     xbar: Vec<f32>,
@@ -361,7 +368,7 @@ fn head_weight(d: attention::Dims, part: usize, hd: usize) -> View {
 /// `h`-wide passes over its rows per head and two `[dh × h]` products, instead of projecting
 /// every row's keys and values (`l · 2h²` multiply-adds).
 fn last_attention(
-    q: &[f32],
+    q: Vec<f32>,
     x: &[f32],
     (in_w, in_b): (&[f32], &[f32]),
     d: attention::Dims,
@@ -378,7 +385,7 @@ fn last_attention(
             &mut qk,
             head_rows(d, hd),
             false,
-            q,
+            &q,
             head_cols(d, hd),
             in_w,
             head_weight(d, 1, hd),
@@ -449,6 +456,7 @@ fn last_attention(
             }
         });
     let saved = LastAttention {
+        q,
         qk,
         probs,
         xbar,
@@ -461,7 +469,6 @@ fn last_attention(
 /// key and value rows [2h, h], d in_b's [2h])`. The key bias gets no gradient: it shifts every
 /// score of a row alike.
 fn last_attention_backward(
-    q: &[f32],
     x: &[f32],
     (in_w, in_b): (&[f32], &[f32]),
     s: &LastAttention,
@@ -596,7 +603,7 @@ fn last_attention_backward(
             &mut dw,
             kv_rows(1, hd),
             false,
-            q,
+            &s.q,
             head_cols(d, hd).t(),
             &dqk,
             head_rows(d, hd),
@@ -675,7 +682,6 @@ impl CustomOp2 for EncoderLayer {
                         Rows::Last => {
                             let last = s.last.as_ref().expect("checked before");
                             let [dq, mut dx, dw_kv, db_kv] = last_attention_backward(
-                                &s.q,
                                 x,
                                 (in_w, p[1]),
                                 last,
@@ -742,14 +748,8 @@ pub fn encoder_layer(
     rows: Rows,
     keep: bool,
 ) -> Result<Tensor> {
-    let flat = p
-        .all()
-        .into_iter()
-        .map(|t| t.flatten_all())
-        .collect::<Result<Vec<_>>>()?;
-    let packed = Tensor::cat(&flat, 0)?;
     x.contiguous()?.apply_op2(
-        &packed,
+        &p.packed()?,
         EncoderLayer {
             heads,
             masks,
@@ -780,13 +780,7 @@ pub fn encoder_layer_projected(
             qkv.dims()
         );
     }
-    let packed = Tensor::cat(
-        &p.all()
-            .into_iter()
-            .map(|t| t.flatten_all())
-            .collect::<Result<Vec<_>>>()?,
-        0,
-    )?;
+    let packed = p.packed()?;
     let layer = EncoderLayer {
         heads,
         masks: None,
