@@ -89,28 +89,33 @@ fn linear_with_and_without_relu() {
     }
 }
 
+/// At a size where gemm splits the product between the threads itself, and at one where
+/// the kernels split its rows into blocks (2,100 rows: six blocks of 352 rows, a shorter
+/// last one; forward and `d x`).
 #[test]
-fn linear_at_a_size_the_gemm_runs_in_parallel() {
+fn linear_at_sizes_the_gemm_splits_into_row_blocks() {
     let mut r = Seeded::new(2, 0);
-    let x = random(&mut r, &[300, 130], -1.0, 1.0);
-    let w = random(&mut r, &[140, 130], -0.2, 0.2);
-    let b = random(&mut r, &[140], -1.0, 1.0);
-    agree(
-        "linear (large)",
-        &[&x, &w, &b],
-        || kernels::linear(x.as_tensor(), w.as_tensor(), b.as_tensor(), true).unwrap(),
-        || {
-            x.as_tensor()
-                .matmul(&w.as_tensor().t().unwrap())
-                .unwrap()
-                .broadcast_add(b.as_tensor())
-                .unwrap()
-                .relu()
-                .unwrap()
-        },
-        1e-5,
-        &mut r,
-    );
+    for (rows, out, inp) in [(300, 140, 130), (2100, 40, 48)] {
+        let x = random(&mut r, &[rows, inp], -1.0, 1.0);
+        let w = random(&mut r, &[out, inp], -0.2, 0.2);
+        let b = random(&mut r, &[out], -1.0, 1.0);
+        agree(
+            &format!("linear {rows}x{inp} -> {out}"),
+            &[&x, &w, &b],
+            || kernels::linear(x.as_tensor(), w.as_tensor(), b.as_tensor(), true).unwrap(),
+            || {
+                x.as_tensor()
+                    .matmul(&w.as_tensor().t().unwrap())
+                    .unwrap()
+                    .broadcast_add(b.as_tensor())
+                    .unwrap()
+                    .relu()
+                    .unwrap()
+            },
+            1e-5,
+            &mut r,
+        );
+    }
 }
 
 #[test]

@@ -233,9 +233,101 @@ unsafe fn gemm_at(
         }
         return;
     }
+    if let Some(block) = row_block(cv.rows, cv.cols, av.cols) {
+        let c = SendPtr(c);
+        let one = |r0: usize| {
+            let rows = block.min(cv.rows - r0);
+            let cb = View {
+                off: cv.off + r0 * cv.rs,
+                rows,
+                ..cv
+            };
+            let ab = View {
+                off: av.off + r0 * av.rs,
+                rows,
+                ..av
+            };
+            let c = c.get();
+            // SAFETY: the blocks are disjoint sets of the view's rows (no two elements of
+            // the view share memory, asserted above), each inside the checked view, so each
+            // call stays within what the caller made valid and no two calls write the same
+            // element.
+            unsafe {
+                gemm_one(
+                    c,
+                    cb,
+                    accumulate,
+                    a,
+                    ab,
+                    b,
+                    bv,
+                    beta,
+                    gemm::Parallelism::None,
+                )
+            };
+        };
+        match par {
+            gemm::Parallelism::None => (0..cv.rows).step_by(block).for_each(one),
+            _ => (0..cv.rows).into_par_iter().step_by(block).for_each(one),
+        }
+        return;
+    }
+    // SAFETY: the checks above, passed on.
+    unsafe { gemm_one(c, cv, accumulate, a, av, b, bv, beta, par) }
+}
+
+/// Rows per block when a GEMM's output is split into row blocks, each one single-threaded
+/// GEMM, the blocks shared out by the pool; `None` keeps it whole for gemm to split between
+/// the threads itself (small products, and fewer than 1,024 rows: the weight gradients,
+/// `[h, B·len] · [B·len, h]`, ran as fast or faster that way). The blocks come in an even
+/// number of at most about 512 rows, so that two threads get equal shares. On the models'
+/// token-wise products (`[B·len, h] · [h, 3h]` and the like, 2 cores; `cargo run --release
+/// -p groundlab-worker --example gemm_row_blocks`, BENCHMARKS.md, seventh round) blocks ran
+/// 6–49 % faster than gemm's own split, which shares each of its blocks out between the
+/// threads and synchronises them for every one. A function of the shape alone, never of
+/// the thread count, so that each element is summed the same way on any pool.
+fn row_block(rows: usize, cols: usize, depth: usize) -> Option<usize> {
+    if rows * cols * depth < 1 << 21 || rows < 1024 {
+        return None;
+    }
+    let blocks = 2 * rows.div_ceil(2 * 512);
+    Some(rows.div_ceil(blocks).next_multiple_of(16))
+}
+
+/// A raw output pointer the row blocks share (each writes its own rows).
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: only ever used for disjoint writes, one block of rows per task.
+unsafe impl Send for SendPtr {}
+// SAFETY: as above.
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    /// The pointer (a method, so that a closure captures the whole `Sync` wrapper).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// One call of gemm on checked views.
+///
+/// # Safety
+/// As for [`gemm_at`], with the views already checked against the slices.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_one(
+    c: *mut f32,
+    cv: View,
+    accumulate: bool,
+    a: &[f32],
+    av: View,
+    b: &[f32],
+    bv: View,
+    beta: f32,
+    par: gemm::Parallelism,
+) {
     // SAFETY: every index the GEMM forms is `off + r·rs + k·cs` with r, k inside the view's
-    // shape, and `end()` (checked above) bounds the largest of them by each slice's length;
-    // the caller guarantees `c` aliases neither `a` nor `b`.
+    // shape, and `end()` (checked by the caller) bounds the largest of them by each slice's
+    // length; the caller guarantees `c` aliases neither `a` nor `b`.
     unsafe {
         gemm::gemm(
             cv.rows,
