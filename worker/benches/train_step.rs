@@ -3,7 +3,13 @@
 //! per configuration.
 //!
 //! `cargo bench -p groundlab-worker --bench train_step -- --arch transformer_ut --hidden 256
-//!  --layers 4 --heads 8 --batch 64 [--eval [--pairs-per-trace K]] [--steps 20] [--warmup 3]`
+//!  --layers 4 --heads 8 --batch 64 [--eval [--pairs-per-trace K]] [--steps 20] [--warmup 3]
+//!  [--ab-row-blocks]`
+//!
+//! `--ab-row-blocks`: every other step without the kernels' row-blocked GEMMs
+//! (`kernels::set_row_blocks`); the timings (`median_ms` …) are the blocked steps', and
+//! `ab_row_blocks` gives the unblocked median and the geometric mean of blocked / unblocked
+//! over neighbouring pairs of steps.
 //!
 //! `--pairs-per-trace K`: the eval forward as the evaluation runs it, its B pairs drawn from
 //! ⌈B / K⌉ distinct traces (a test set pairs each trace with many descriptions, and the
@@ -115,6 +121,7 @@ fn main() -> anyhow::Result<()> {
     let steps: usize = arg(&args, "--steps").map_or(Ok(20), |s| s.parse())?;
     let warmup: usize = arg(&args, "--warmup").map_or(Ok(3), |s| s.parse())?;
     let eval = args.iter().any(|a| a == "--eval");
+    let ab_row_blocks = args.iter().any(|a| a == "--ab-row-blocks");
     let per_trace: Option<usize> = arg(&args, "--pairs-per-trace")
         .map(|s| s.parse())
         .transpose()?;
@@ -177,18 +184,39 @@ fn main() -> anyhow::Result<()> {
     let f0 = groundlab_worker::models::kernels::gemm_flops();
     let (c0, m0, w0) = (cpu_seconds(), machine_cpu_seconds(), Instant::now());
     let mut times = Vec::with_capacity(steps);
-    for _ in 0..steps {
+    // With `--ab-row-blocks`, every other step runs without the row-blocked GEMMs.
+    let mut unblocked = Vec::new();
+    for i in 0..steps {
+        let off = ab_row_blocks && i % 2 == 1;
+        groundlab_worker::models::kernels::set_row_blocks(!off);
         let t = Instant::now();
         step(&mut phases)?;
-        times.push(t.elapsed().as_secs_f64() * 1e3);
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        if off {
+            unblocked.push(ms);
+        } else {
+            times.push(ms);
+        }
     }
+    groundlab_worker::models::kernels::set_row_blocks(true);
+    // Pairs of neighbouring steps, blocked / unblocked: the drift of the machine's speed
+    // cancels within a pair.
+    let ab = (!unblocked.is_empty()).then(|| {
+        let logs: Vec<f64> = times
+            .iter()
+            .zip(&unblocked)
+            .map(|(a, b)| (a / b).ln())
+            .collect();
+        let geomean = (logs.iter().sum::<f64>() / logs.len() as f64).exp();
+        serde_json::json!({"pairs": logs.len(), "blocked_over_unblocked": geomean,
+            "unblocked_median_ms": median_of(&mut unblocked.clone())})
+    });
     let wall = w0.elapsed().as_secs_f64();
     // Every GEMM of a step runs through the kernels (candle's matmul is not called on the
     // CPU path), so this is the step's GEMM work, the attention's recomputed scores included.
     let flops = (groundlab_worker::models::kernels::gemm_flops() - f0) as f64 / steps as f64;
     let (cpu, machine) = (cpu_seconds() - c0, machine_cpu_seconds() - m0);
-    times.sort_by(|a, b| a.total_cmp(b));
-    let median = times[times.len() / 2];
+    let median = median_of(&mut times);
     println!(
         "{}",
         serde_json::json!({
@@ -201,10 +229,16 @@ fn main() -> anyhow::Result<()> {
             "threads": candle_core::utils::get_num_threads(), "params": model.parameter_count(),
             "gemm_gflop_per_step": flops / 1e9, "gemm_gflops": flops / median / 1e6,
             "forward_ms": phases[0] / steps as f64, "backward_ms": phases[1] / steps as f64,
-            "update_ms": phases[2] / steps as f64,
+            "update_ms": phases[2] / steps as f64, "ab_row_blocks": ab,
         })
     );
     Ok(())
+}
+
+/// The median of `xs`, which it sorts.
+fn median_of(xs: &mut [f64]) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs[xs.len() / 2]
 }
 
 /// `--gemm M,N,K`: GFLOP/s of candle's matmul (the GEMM the kernels call) on `[M,K]·[K,N]`,

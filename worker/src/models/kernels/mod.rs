@@ -287,11 +287,25 @@ unsafe fn gemm_at(
 /// threads and synchronises them for every one. A function of the shape alone, never of
 /// the thread count, so that each element is summed the same way on any pool.
 fn row_block(rows: usize, cols: usize, depth: usize) -> Option<usize> {
-    if rows * cols * depth < 1 << 21 || rows < 1024 {
+    if !ROW_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
+        || rows * cols * depth < 1 << 21
+        || rows < 1024
+    {
         return None;
     }
     let blocks = 2 * rows.div_ceil(2 * 512);
     Some(rows.div_ceil(blocks).next_multiple_of(16))
+}
+
+/// Whether [`row_block`] splits (on unless a benchmark turned it off).
+static ROW_BLOCKS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Turns the row-blocked GEMMs off and on again, for the benchmark to compare both in one
+/// process, step by step (this VM's speed drifts by more than the difference between
+/// separate runs). Both give the same numbers on any thread count, not the same as each
+/// other: only float rounding differs.
+pub fn set_row_blocks(on: bool) {
+    ROW_BLOCKS.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
 /// A raw output pointer the row blocks share (each writes its own rows).
