@@ -7,9 +7,9 @@
 //!  [--ab-row-blocks]`
 //!
 //! `--ab-row-blocks`: every other step without the kernels' row-blocked GEMMs
-//! (`kernels::set_row_blocks`); the timings (`median_ms` …) are the blocked steps', and
-//! `ab_row_blocks` gives the unblocked median and the geometric mean of blocked / unblocked
-//! over neighbouring pairs of steps.
+//! (`kernels::set_row_blocks`); the timings (`median_ms`, the phases) are the blocked
+//! steps', and `ab_row_blocks` gives the unblocked median and the geometric mean of
+//! blocked / unblocked over neighbouring pairs of steps.
 //!
 //! `--pairs-per-trace K`: the eval forward as the evaluation runs it, its B pairs drawn from
 //! ⌈B / K⌉ distinct traces (a test set pairs each trace with many descriptions, and the
@@ -190,7 +190,9 @@ fn main() -> anyhow::Result<()> {
         let off = ab_row_blocks && i % 2 == 1;
         groundlab_worker::models::kernels::set_row_blocks(!off);
         let t = Instant::now();
-        step(&mut phases)?;
+        // The phases, like the step times, are the blocked steps'.
+        let mut discarded = [0f64; 3];
+        step(if off { &mut discarded } else { &mut phases })?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         if off {
             unblocked.push(ms);
@@ -209,7 +211,7 @@ fn main() -> anyhow::Result<()> {
             .collect();
         let geomean = (logs.iter().sum::<f64>() / logs.len() as f64).exp();
         serde_json::json!({"pairs": logs.len(), "blocked_over_unblocked": geomean,
-            "unblocked_median_ms": median_of(&mut unblocked.clone())})
+            "unblocked_median_ms": median_of(&mut unblocked)})
     });
     let wall = w0.elapsed().as_secs_f64();
     // Every GEMM of a step runs through the kernels (candle's matmul is not called on the
@@ -217,6 +219,7 @@ fn main() -> anyhow::Result<()> {
     let flops = (groundlab_worker::models::kernels::gemm_flops() - f0) as f64 / steps as f64;
     let (cpu, machine) = (cpu_seconds() - c0, machine_cpu_seconds() - m0);
     let median = median_of(&mut times);
+    let timed = times.len() as f64;
     println!(
         "{}",
         serde_json::json!({
@@ -228,8 +231,8 @@ fn main() -> anyhow::Result<()> {
             "cpu_per_wall": cpu / wall, "other_cpu_seconds": (machine - cpu).max(0.0),
             "threads": candle_core::utils::get_num_threads(), "params": model.parameter_count(),
             "gemm_gflop_per_step": flops / 1e9, "gemm_gflops": flops / median / 1e6,
-            "forward_ms": phases[0] / steps as f64, "backward_ms": phases[1] / steps as f64,
-            "update_ms": phases[2] / steps as f64, "ab_row_blocks": ab,
+            "forward_ms": phases[0] / timed, "backward_ms": phases[1] / timed,
+            "update_ms": phases[2] / timed, "ab_row_blocks": ab,
         })
     );
     Ok(())

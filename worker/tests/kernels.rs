@@ -93,7 +93,7 @@ fn linear_with_and_without_relu() {
 /// the kernels split its rows into blocks (2,100 rows: six blocks of 352 rows, a shorter
 /// last one; forward and `d x`).
 #[test]
-fn linear_at_sizes_the_gemm_splits_into_row_blocks() {
+fn linear_at_sizes_the_gemm_runs_in_parallel_or_in_row_blocks() {
     let mut r = Seeded::new(2, 0);
     for (rows, out, inp) in [(300, 140, 130), (2100, 40, 48)] {
         let x = random(&mut r, &[rows, inp], -1.0, 1.0);
