@@ -7,6 +7,7 @@ prints a Markdown table with the ratios. Run it on an otherwise idle machine:
 
     python3 scripts/bench_train_step.py [--torch-python PY] [--twin ../shared/bench] [--out results.jsonl]
                                         [--before OLD_TRAIN_STEP_EXE] [--pairs-per-trace K]
+                                        [--rounds N] [--only arch:batch:mode,...]
 
 `--procs N` instead runs N one-thread processes of each side at once (the sweep's layout:
 one compute thread per worker, a worker per core) and reports the time per step divided by
@@ -15,6 +16,11 @@ N, i.e. the machine's training throughput, for the cells given.
 `--pairs-per-trace K` adds, after each eval cell, our eval forward as the evaluation runs it:
 its 512 pairs on 512 / K distinct traces, whose trace side runs once per trace. PyTorch's
 evaluation runs the plain forward whatever the pairs share, so its time is the same cell's.
+
+`--rounds N` times each cell N times over, ours and PyTorch's alternately, and gives each
+cell's median of the N ratios (each ours / PyTorch of neighbouring runs, so that the VM's
+drift cancels within a round) with their range; the time columns are medians. `--only`
+restricts the run to the cells named (e.g. `transformer_tft:512:train`).
 
 `--before` times an older build of our bench binary in the same cells, alternately with the
 current one, for before/after figures from one run. The GEMM yardstick (candle's matmul on
@@ -74,6 +80,8 @@ def main():
     ap.add_argument("--out", default=None)
     ap.add_argument("--batches", default="64,512")
     ap.add_argument("--skip", default="", help="comma list of arch:batch:mode cells to skip")
+    ap.add_argument("--only", default="", help="comma list of arch:batch:mode cells to run (all if empty)")
+    ap.add_argument("--rounds", type=int, default=1, help="times each cell over, alternately; median ratio")
     ap.add_argument("--no-eval", action="store_true", help="skip the eval-forward cells")
     ap.add_argument("--before", default=None, help="an older train_step binary to time alongside")
     ap.add_argument("--pairs-per-trace", type=int, default=0,
@@ -101,35 +109,66 @@ def main():
         for cell in CELLS:
             jobs.append((cell, 512, True))
     skip = set(x for x in a.skip.split(",") if x)
+    only = set(x for x in a.only.split(",") if x)
+    med = lambda xs: sorted(xs)[len(xs) // 2] if len(xs) % 2 else sum(sorted(xs)[len(xs) // 2 - 1:len(xs) // 2 + 1]) / 2
+    ok = lambda r: r is not None and "error" not in r
     for (arch, h, l, heads), b, ev in jobs:
-        if f"{arch}:{b}:{'eval' if ev else 'train'}" in skip:
+        name = f"{arch}:{b}:{'eval' if ev else 'train'}"
+        if name in skip or (only and name not in only):
             continue
         # Large cells: the first steps of a process fault its memory in (minutes of system
         # time on a VM whose host reclaims freed guest pages), so two warm-ups, median of 3.
         steps, warm = ("3", "1") if b <= 64 else ("3", "2")
         common = ["--arch", arch, "--hidden", str(h), "--layers", str(l), "--heads", str(heads), "--batch", str(b),
                   "--steps", steps, "--warmup", warm] + (["--eval"] if ev else [])
-        before = run([a.before] + common) if a.before else None
-        ours = run([exe] + common)
-        theirs = run([a.torch_python, twin] + common + ["--threads", "2"]) if have_torch else None
-        rows.append((ours, theirs, before))
-        shared = None
-        if ev and a.pairs_per_trace:
-            shared = run([exe] + common + ["--pairs-per-trace", str(a.pairs_per_trace)])
-            shared.update(arch=arch, hidden=h, layers=l, heads=heads, batch=b,
-                          mode=f"eval, {a.pairs_per_trace} pairs per trace")
-            rows.append((shared, theirs, None))
-        for r in (before, ours, theirs, shared):
-            if r and a.out:
-                with open(a.out, "a") as f:
-                    f.write(json.dumps(r) + "\n")
-        ours.update(arch=arch, hidden=h, layers=l, heads=heads, batch=b, mode="eval" if ev else "train")
-        print(f"done {arch} B={b} {'eval' if ev else 'train'}: ours {ours['median_ms']:.0f} ms"
-              + (f", torch {theirs['median_ms']:.0f} ms" if theirs else ""), file=sys.stderr, flush=True)
+        runs = {"before": [], "ours": [], "theirs": [], "shared": []}
+        for rnd in range(a.rounds):
+            this = {
+                "before": run([a.before] + common) if a.before else None,
+                "ours": run([exe] + common),
+                "theirs": run([a.torch_python, twin] + common + ["--threads", "2"]) if have_torch else None,
+                "shared": run([exe] + common + ["--pairs-per-trace", str(a.pairs_per_trace)])
+                if ev and a.pairs_per_trace else None,
+            }
+            for k, r in this.items():
+                if r is None:
+                    continue
+                r["round"] = rnd
+                runs[k].append(r)
+                if a.out:
+                    with open(a.out, "a") as f:
+                        f.write(json.dumps(r) + "\n")
+            print(f"done {name} round {rnd + 1}/{a.rounds}: ours {this['ours']['median_ms']:.0f} ms"
+                  + (f", torch {this['theirs']['median_ms']:.0f} ms" if this["theirs"] else ""), file=sys.stderr, flush=True)
+
+        def summary(key, mode):
+            """The cell's row for `runs[key]`: medians, and the median ratio to PyTorch per round."""
+            rs = runs[key]
+            good = [r for r in rs if ok(r)]
+            if not good:
+                return dict(rs[0] if rs else {"error": "no run"}, arch=arch, hidden=h, layers=l, heads=heads, batch=b, mode=mode)
+            row = dict(good[0], median_ms=med([r["median_ms"] for r in good]),
+                       samples_per_s=med([r["samples_per_s"] for r in good]),
+                       cpu_per_wall=med([r["cpu_per_wall"] for r in good]))
+            if all("gemm_gflops" in r for r in good):
+                row["gemm_gflops"] = med([r["gemm_gflops"] for r in good])
+            ratios = [o["median_ms"] / t["median_ms"] for o, t in zip(rs, runs["theirs"]) if ok(o) and ok(t)]
+            if ratios:
+                row["ratios"] = ratios
+            row.update(arch=arch, hidden=h, layers=l, heads=heads, batch=b, mode=mode)
+            return row
+
+        theirs = summary("theirs", "") if runs["theirs"] else None
+        before = summary("before", "") if runs["before"] else None
+        rows.append((summary("ours", "eval" if ev else "train"), theirs, before))
+        if runs["shared"]:
+            rows.append((summary("shared", f"eval, {a.pairs_per_trace} pairs per trace"), theirs, None))
     gemm.append(run([exe, "--gemm", "2048,2048,2048"]))
     peak = sum(g.get("gflops", 0) for g in gemm) / len(gemm)
     print(f"GEMM yardstick (candle matmul 2048³): {gemm[0].get('gflops', 0):.0f} GFLOP/s at the start, "
           f"{gemm[1].get('gflops', 0):.0f} at the end")
+    # One ratio as is; several as their median and range.
+    spread = lambda rs: "–" if not rs else f"{rs[0]:.2f}" if len(rs) == 1 else f"{med(rs):.2f} ({min(rs):.2f}–{max(rs):.2f})"
     print("| model | B | mode | before ms | before / torch | ours ms | ours samples/s | ours cpu/wall | GEMM GFLOP/s (share of yardstick) | torch ms | torch samples/s | torch cpu/wall | ours / torch |")
     print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for o, t, bf in rows:
@@ -138,12 +177,12 @@ def main():
         else:
             ours = f"{o['median_ms']:.0f} | {o['samples_per_s']:.1f} | {o['cpu_per_wall']:.2f}"
         if t and "error" not in t:
-            ratio = f"{o['median_ms'] / t['median_ms']:.2f}" if "error" not in o else "–"
+            ratio = spread(o.get("ratios")) if "error" not in o else "–"
             tm = f"{t['median_ms']:.0f} | {t['samples_per_s']:.1f} | {t['cpu_per_wall']:.2f} | {ratio}"
         else:
             tm = (t or {}).get("error", "–") + " | – | – | –"
         if bf and "error" not in bf:
-            bft = f"{bf['median_ms']:.0f} | " + (f"{bf['median_ms'] / t['median_ms']:.2f}" if t and "error" not in t else "–")
+            bft = f"{bf['median_ms']:.0f} | " + (spread(bf.get("ratios")) if t and "error" not in t else "–")
         else:
             bft = (bf or {}).get("error", "–") + " | –"
         rate = f"{o['gemm_gflops']:.0f} ({o['gemm_gflops'] / peak:.0%})" if "gemm_gflops" in o and peak else "–"
