@@ -502,8 +502,9 @@ pub(super) const LANES: usize = 16;
 /// `eˣ` to about one ulp (Cody–Waite reduction by ln 2, degree-7 Taylor polynomial on
 /// |r| ≤ ln2/2, scaling by 2ⁿ through the exponent bits); flushes below e⁻⁸⁷ to about 1e-38.
 /// The reduction and the polynomial are fused multiply-adds: one instruction each inside
-/// [`simd`] (the attention's softmax ran about 20 % faster than with separate multiplies and
-/// adds), a library call each outside it, so call it inside.
+/// [`simd`] on a CPU with FMA (x86-64 since 2013, AArch64), where the attention's softmax
+/// ran about 20 % faster than with separate multiplies and adds; a library call each
+/// elsewhere (exact, but slow), so call it inside.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
