@@ -74,11 +74,15 @@ pub fn gemm_flops() -> u64 {
     GEMM_FLOPS.load(std::sync::atomic::Ordering::Relaxed)
 }
 
+/// Multiply-adds from which a GEMM is worth sharing between threads (by gemm's own split or
+/// in row blocks); smaller ones run on the calling thread.
+const PARALLEL_MACS: usize = 1 << 21;
+
 /// Threads for one GEMM: the pool's size for large products, one for small ones (and always
 /// one inside an already parallel loop).
 pub(super) fn threads_for(m: usize, n: usize, k: usize) -> gemm::Parallelism {
     let t = candle_core::utils::get_num_threads();
-    if t > 1 && m * n * k >= 1 << 21 {
+    if t > 1 && m * n * k >= PARALLEL_MACS {
         gemm::Parallelism::Rayon(t)
     } else {
         gemm::Parallelism::None
@@ -288,7 +292,7 @@ unsafe fn gemm_at(
 /// the thread count, so that each element is summed the same way on any pool.
 fn row_block(rows: usize, cols: usize, depth: usize) -> Option<usize> {
     if !ROW_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
-        || rows * cols * depth < 1 << 21
+        || rows * cols * depth < PARALLEL_MACS
         || rows < 1024
     {
         return None;
