@@ -640,16 +640,15 @@ async fn insert_job(
 mod tests {
     use super::*;
 
-    fn temp_db(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("groundlab-store-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
-        std::fs::create_dir_all(&d).unwrap();
-        d.join("s.db")
+    /// A database path in a scratch directory (removed when the test passes) and its guard.
+    fn temp_db(name: &str) -> (PathBuf, groundlab_tests::Scratch) {
+        let d = groundlab_tests::Scratch::new("groundlab-store", name);
+        (d.join("s.db"), d)
     }
 
     #[tokio::test]
     async fn a_database_from_a_newer_groundlab_is_refused() {
-        let p = temp_db("newer");
+        let (p, _dir) = temp_db("newer");
         let st = Store::open_writer(&p).await.unwrap();
         sqlx::query("PRAGMA user_version = 99")
             .execute(&st.pool)
@@ -673,7 +672,7 @@ mod tests {
 
     #[tokio::test]
     async fn a_schema_1_database_is_upgraded_by_a_writer_and_refused_by_readers_before() {
-        let p = temp_db("upgrade");
+        let (p, _dir) = temp_db("upgrade");
         // A database as groundlab with schema 1 left it: only the first migration.
         let only_first = p.with_file_name("migrations-1");
         std::fs::create_dir_all(&only_first).unwrap();
@@ -714,7 +713,7 @@ mod tests {
     async fn a_result_is_stored_once_and_only_for_the_current_attempt() {
         use groundlab_shared::run::{CurveRow, DescrMetrics, EvalRecord, RunStatus, TestSetResult};
         use groundlab_shared::spec::DescrCategory;
-        let p = temp_db("ingest");
+        let (p, _dir) = temp_db("ingest");
         let st = Store::open_writer(&p).await.unwrap();
         // A job in attempt `attempts`, running.
         let running_job = |id: &'static str, slot: i64, attempts: i64| {
@@ -830,7 +829,7 @@ mod tests {
 
     #[tokio::test]
     async fn one_writer_at_a_time_and_readers_need_a_database() {
-        let p = temp_db("lock");
+        let (p, _dir) = temp_db("lock");
         let e = Store::open_reader(&p)
             .await
             .err()

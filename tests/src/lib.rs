@@ -71,14 +71,53 @@ fn newest(dir: &Path) -> Option<std::time::SystemTime> {
     best
 }
 
-/// A scratch directory for one test, removed first if a previous run left it.
-pub fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir()
-        .join("groundlab-e2e")
-        .join(format!("{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    d
+/// A test's scratch directory. It is removed when the test passes and kept, with its path
+/// on stderr, when the test fails (the logs, databases and run folders in it are what one
+/// reads to find out why); so a green run leaves nothing behind in the temp directory.
+pub struct Scratch(PathBuf);
+
+impl Scratch {
+    /// `<temp>/<parent>/<name>-<pid>`, emptied first if an earlier failed run left it.
+    pub fn new(parent: &str, name: &str) -> Scratch {
+        let d = std::env::temp_dir()
+            .join(parent)
+            .join(format!("{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("scratch dir {}: {e}", d.display()));
+        Scratch(d)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!("kept for inspection: {}", self.0.display());
+        } else {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+/// A scratch directory for one end-to-end test (see [`Scratch`]).
+pub fn scratch(name: &str) -> Scratch {
+    Scratch::new("groundlab-e2e", name)
 }
 
 /// One dataset cache for every end-to-end test (content-addressed and safe to share).

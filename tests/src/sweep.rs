@@ -1,7 +1,7 @@
 //! A sweep's test harness: tiny grids, a scratch directory with its own database, and the
 //! coordinator's commands run in it.
 
-use crate::{bin, scratch, shared_data_cache};
+use crate::{bin, scratch, shared_data_cache, Scratch};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -41,7 +41,7 @@ hard_negatives = false
 }
 
 pub struct Env {
-    pub dir: PathBuf,
+    pub dir: Scratch,
 }
 
 impl Env {

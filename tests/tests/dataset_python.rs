@@ -2,7 +2,7 @@
 //! Needs python3 with numpy and safetensors (`.ci/run` installs them); otherwise it says so
 //! loudly and skips.
 
-use groundlab_tests::{bin, repo_root};
+use groundlab_tests::{bin, repo_root, scratch};
 use std::process::Command;
 
 fn python_ok() -> bool {
@@ -28,7 +28,7 @@ fn documented_python_snippet_reads_a_dataset() {
         .next()
         .unwrap();
     assert!(snippet.lines().count() <= 6, "the snippet stays short");
-    let cache = std::env::temp_dir().join(format!("groundlab-py-{}", std::process::id()));
+    let cache = scratch("py");
     let out = Command::new(bin("worker"))
         .args([
             "dataset",
@@ -78,5 +78,4 @@ fn documented_python_snippet_reads_a_dataset() {
         String::from_utf8_lossy(&py.stdout),
         String::from_utf8_lossy(&py.stderr)
     );
-    std::fs::remove_dir_all(&cache).ok();
 }

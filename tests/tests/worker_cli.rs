@@ -1,6 +1,6 @@
 //! The `worker` binary end to end: descriptions, golden replay, bot episodes, bad input.
 
-use groundlab_tests::{bin, fixture};
+use groundlab_tests::{bin, fixture, scratch};
 use std::process::{Command, Stdio};
 
 fn worker(args: &[&str]) -> std::process::Output {
@@ -120,8 +120,7 @@ fn episode_is_deterministic_and_draws_an_svg() {
     let v: serde_json::Value = serde_json::from_slice(&a.stdout).unwrap();
     assert_eq!(v["scenario"], "shake");
     assert_eq!(v["frames"].as_array().unwrap().len(), 30);
-    let dir = std::env::temp_dir().join(format!("groundlab-svg-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch("svg");
     let svg = dir.join("ep.svg");
     let s = worker(&["episode", "--seed", "7", "--svg", svg.to_str().unwrap()]);
     assert!(s.status.success());
@@ -129,7 +128,6 @@ fn episode_is_deterministic_and_draws_an_svg() {
     assert!(summary.contains("true descriptions at the last step"));
     let pic = std::fs::read_to_string(&svg).unwrap();
     assert!(pic.starts_with("<svg") && pic.contains("</svg>"));
-    std::fs::remove_dir_all(&dir).ok();
     let bad = worker(&["episode", "--seed", "1", "--scenario", "jump"]);
     assert!(!bad.status.success());
 }
@@ -137,8 +135,7 @@ fn episode_is_deterministic_and_draws_an_svg() {
 #[test]
 fn forward_reproduces_a_parity_fixture_and_refuses_mismatches() {
     let fx = fixture("parity/transformer_tft.safetensors");
-    let dir = std::env::temp_dir().join(format!("groundlab-fwd-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch("fwd");
     let out = dir.join("out.safetensors");
     let f = fx.to_str().unwrap();
     let args = |h: &str, arch: &str| -> Vec<String> {
@@ -210,7 +207,6 @@ fn forward_reproduces_a_parity_fixture_and_refuses_mismatches() {
         .output()
         .unwrap();
     assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown architecture"));
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -233,9 +229,7 @@ fn models_lists_parameter_counts() {
 /// threaded products and gradient column sums over many row blocks.
 #[test]
 fn training_gives_the_same_numbers_whatever_the_thread_count() {
-    let root = std::env::temp_dir().join(format!("groundlab-threads-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    std::fs::create_dir_all(&root).unwrap();
+    let root = scratch("threads");
     for (arch, hidden, layers) in [("transformer_ut", 64, 2), ("lstm_flat", 64, 2)] {
         let spec = root.join(format!("{arch}.toml"));
         std::fs::write(

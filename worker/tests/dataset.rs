@@ -5,7 +5,6 @@ use groundlab_shared::spec::{DataConfig, SplitSpec, SystematicPreset};
 use groundlab_worker::data::generate::{episode, obs_seed, target_descriptions};
 use groundlab_worker::data::{generate, store, Batch, Dataset, Generated, Sampler};
 use groundlab_worker::grammar::{descriptions, Split, Vocab};
-use std::path::PathBuf;
 use std::sync::OnceLock;
 
 fn small_config() -> DataConfig {
@@ -22,11 +21,9 @@ fn small() -> &'static Generated {
     G.get_or_init(|| generate(&small_config(), Some(2), &mut |_| {}).unwrap())
 }
 
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("groundlab-ds-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A scratch directory, removed when the test passes.
+fn tmpdir(name: &str) -> groundlab_tests::Scratch {
+    groundlab_tests::Scratch::new("groundlab-ds", name)
 }
 
 #[test]
@@ -151,7 +148,6 @@ fn store_round_trip_reuse_and_refusals() {
     std::fs::write(&mp, text).unwrap();
     let e = Dataset::load(&old).err().unwrap().to_string();
     assert!(e.contains("manifest.json") && e.contains("99"), "{e}");
-    std::fs::remove_dir_all(&cache).ok();
 }
 
 #[test]
@@ -226,5 +222,4 @@ fn sampler_is_seeded_distinct_and_consistent() {
     let mut bc = Batch::default();
     c.next_batch(512, &mut bc);
     assert_ne!(bc.descriptions, ba.descriptions);
-    std::fs::remove_dir_all(&cache).ok();
 }

@@ -4,6 +4,7 @@
 use candle_core::Device;
 use groundlab_shared::run::{RunSpec, RunStatus};
 use groundlab_shared::spec::{Arch, DataConfig, ModelConfig};
+use groundlab_tests::Scratch;
 use groundlab_worker::data::Sampler;
 use groundlab_worker::grammar::Vocab;
 use groundlab_worker::models::{Model, Net};
@@ -19,10 +20,28 @@ fn root() -> PathBuf {
     d
 }
 
-fn out(name: &str) -> PathBuf {
-    let d = root().join(format!("{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+/// A run directory, removed when the test passes (see `Scratch`).
+fn out(name: &str) -> Scratch {
+    Scratch::new("groundlab-train-tests", name)
+}
+
+/// A test run's spec with the scratch directory its `out_dir` lives in.
+struct Run {
+    spec: RunSpec,
+    _dir: Scratch,
+}
+
+impl std::ops::Deref for Run {
+    type Target = RunSpec;
+    fn deref(&self) -> &RunSpec {
+        &self.spec
+    }
+}
+
+impl std::ops::DerefMut for Run {
+    fn deref_mut(&mut self) -> &mut RunSpec {
+        &mut self.spec
+    }
 }
 
 fn data() -> DataConfig {
@@ -34,7 +53,7 @@ fn data() -> DataConfig {
     }
 }
 
-fn spec(name: &str, arch: Arch) -> RunSpec {
+fn spec(name: &str, arch: Arch) -> Run {
     let mut s: RunSpec = toml::from_str(&format!(
         "[model]\narch = \"{}\"\nhidden = 16\nlayers = 1\nheads = 2\n",
         arch.name()
@@ -42,7 +61,8 @@ fn spec(name: &str, arch: Arch) -> RunSpec {
     .unwrap();
     s.data = data();
     s.data_cache = root().join("data");
-    s.out_dir = out(name);
+    let dir = out(name);
+    s.out_dir = dir.to_path_buf();
     s.steps = 12;
     s.batch_size = 32;
     s.eval_every = 6;
@@ -55,7 +75,7 @@ fn spec(name: &str, arch: Arch) -> RunSpec {
     s.eval.hard_negatives = false;
     s.eval.obs_test_size = 10;
     s.eval.batch_size = 512;
-    s
+    Run { spec: s, _dir: dir }
 }
 
 fn finals(r: &groundlab_shared::run::RunResult) -> String {
@@ -356,7 +376,7 @@ fn basic_f1_and_constant(set: &groundlab_shared::run::TestSetResult) -> (f64, f6
 
 /// A learning test's run: B = 64, half the pairs positive (to learn quickly), one evaluation
 /// at the end with 50 samples per description.
-fn learning_spec(name: &str, model: ModelConfig, steps: usize, lr: f64) -> RunSpec {
+fn learning_spec(name: &str, model: ModelConfig, steps: usize, lr: f64) -> Run {
     let mut s = spec(name, model.arch);
     s.model = model;
     s.steps = steps;
