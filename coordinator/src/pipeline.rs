@@ -236,9 +236,9 @@ async fn record_selection(
     Ok(())
 }
 
-pub async fn run(a: &SweepArgs, place: &Placement) -> Result<()> {
-    let def = load(&a.grid)?;
-    let base = a.grid.parent().unwrap_or(Path::new("."));
+pub async fn run(a: &SweepArgs, file: &Path, place: &Placement) -> Result<()> {
+    let def = load(file)?;
+    let base = file.parent().unwrap_or(Path::new("."));
     let stage_name = |s: &StageDef| format!("{}.{}", def.name, s.name);
     if a.dry_run {
         println!(
@@ -279,7 +279,7 @@ pub async fn run(a: &SweepArgs, place: &Placement) -> Result<()> {
     if a.slurm.no_wait {
         anyhow::bail!(
             "{}: --no-wait: a pipeline's later stages are chosen from the earlier stages' results; run it without --no-wait (on a login node, under tmux or screen)",
-            a.grid.display()
+            file.display()
         );
     }
     let (store, worker_bin) = sweep::open_for_sweep(a).await?;

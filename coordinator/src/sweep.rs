@@ -1,5 +1,6 @@
-//! `coordinator sweep GRID`: expand the grid, record it, run what is missing on local
-//! workers, show progress, print the results table. Running a grid again is a resume.
+//! `coordinator sweep [GRID]`: expand the grid (the built-in quick grid without one), record
+//! it, run what is missing on local workers, show progress, print the results table and
+//! write the report. Running a grid again is a resume.
 
 use crate::dispatch::{self, DispatchOptions, Monitor};
 use crate::grid::{Grid, Placement};
@@ -18,10 +19,18 @@ use std::time::{Duration, Instant};
 
 #[derive(clap::Args, Debug)]
 pub struct SweepArgs {
-    /// The grid file (TOML; schema in experiments/README.md).
-    pub grid: PathBuf,
+    /// The grid file (TOML; schema in experiments/README.md). Without it, the built-in copy
+    /// of experiments/quick.toml: a small real sweep, about 4 minutes on 2 cores.
+    pub grid: Option<PathBuf>,
     #[command(flatten)]
     pub db: DbArg,
+    /// Where the report of each finished sweep goes (report.md and report.html in
+    /// `<report-dir>/<sweep>`).
+    #[arg(long, default_value = "reports")]
+    pub report_dir: PathBuf,
+    /// Do not write the report at the end (`coordinator report` writes it at any time).
+    #[arg(long)]
+    pub no_report: bool,
     /// Worker processes (default: the number of cores).
     #[arg(long)]
     pub workers: Option<usize>,
@@ -277,15 +286,32 @@ impl Monitor for Live {
     }
 }
 
+/// The grid `coordinator sweep` runs when it is given none (the README's main job), and the
+/// name its errors and the database give it.
+pub const BUILT_IN_GRID: &str = include_str!("../../experiments/quick.toml");
+pub const BUILT_IN_GRID_NAME: &str = "built-in experiments/quick.toml";
+
 pub async fn run(a: SweepArgs) -> Result<()> {
     let place = Placement {
         runs_dir: a.runs_dir.clone(),
         data_cache: a.data_cache.clone(),
     };
-    if crate::pipeline::is_pipeline(&a.grid) {
-        return crate::pipeline::run(&a, &place).await;
-    }
-    let grid = Grid::load(&a.grid, &place)?;
+    let grid = match &a.grid {
+        Some(file) if crate::pipeline::is_pipeline(file) => {
+            return crate::pipeline::run(&a, file, &place).await;
+        }
+        Some(file) => Grid::load(file, &place)?,
+        None => {
+            eprintln!("no grid file given: running the {BUILT_IN_GRID_NAME}");
+            Grid::parse_adjusted(
+                BUILT_IN_GRID_NAME,
+                BUILT_IN_GRID,
+                std::path::Path::new(BUILT_IN_GRID_NAME),
+                &place,
+                &Default::default(),
+            )?
+        }
+    };
     if a.dry_run {
         print!("{}", dry_run(&grid));
         if a.db.db.exists() {
@@ -409,7 +435,7 @@ pub async fn execute(
     print_outcome(a, grid).await
 }
 
-/// The sweep's results table (stdout) and status (stderr).
+/// The sweep's results table (stdout), status (stderr) and report (`--report-dir`).
 async fn print_outcome(a: &SweepArgs, grid: &Grid) -> Result<()> {
     let args = crate::ResultsArgs {
         db: a.db.clone(),
@@ -426,6 +452,20 @@ async fn print_outcome(a: &SweepArgs, grid: &Grid) -> Result<()> {
     let st = Store::open_reader(&a.db.db).await?;
     let status = query::status(&st, Some(&grid.name)).await?;
     eprint!("{status}");
+    if !a.no_report {
+        let out = a.report_dir.join(&grid.name);
+        let report = crate::report::ReportArgs {
+            db: a.db.clone(),
+            sweep: Some(grid.name.clone()),
+            out: out.clone(),
+        };
+        // The results are stored whatever happens here: a report that cannot be written
+        // (no results yet, a read-only directory) is a warning, not a failed sweep.
+        match crate::report::run(&report).await {
+            Ok(wrote) => eprint!("report: {wrote}"),
+            Err(e) => eprintln!("warning: no report for sweep {}: {e:#}", grid.name),
+        }
+    }
     Ok(())
 }
 

@@ -23,8 +23,10 @@ fn version_and_help_name_the_commands() {
     }
 }
 
+/// The quick grid lists its six jobs, and without a grid file the sweep is its built-in copy
+/// (the README's main job): the same jobs, named as the built-in grid.
 #[test]
-fn the_quick_sweep_dry_run_lists_six_jobs() {
+fn the_quick_sweep_dry_run_lists_six_jobs_and_is_the_built_in_grid() {
     let out = coordinator(&["sweep", "../experiments/quick.toml", "--dry-run"]);
     assert!(
         out.status.success(),
@@ -35,6 +37,13 @@ fn the_quick_sweep_dry_run_lists_six_jobs() {
     assert!(
         text.contains("sweep quick: 6 jobs") && text.contains("total: 6 jobs"),
         "{text}"
+    );
+    let built_in = coordinator(&["sweep", "--dry-run"]);
+    assert!(built_in.status.success());
+    assert_eq!(built_in.stdout, out.stdout);
+    assert!(
+        String::from_utf8_lossy(&built_in.stderr).contains("built-in experiments/quick.toml"),
+        "the built-in grid is named"
     );
 }
 

@@ -59,6 +59,18 @@ fn a_tiny_sweep_completes_and_a_rerun_is_a_resume() {
     );
     let curves = env.export("curves");
     assert_eq!(curves.len(), 4, "one window of 20 steps per job");
+    // The report is written at the end, where the command said.
+    let md = std::fs::read_to_string(env.dir.join("reports/tiny/report.md")).unwrap();
+    assert!(
+        md.contains("lstm_flat") && md.contains("transformer_ut"),
+        "{md}"
+    );
+    assert!(env.dir.join("reports/tiny/report.html").exists());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("report: wrote reports/tiny/report.md"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 
     // The same grid again runs nothing; a grown grid runs only the new jobs.
     let again = env.sweep(&g, 2);
