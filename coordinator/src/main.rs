@@ -42,7 +42,8 @@ pub struct DbArg {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Run (or resume) the sweep a grid file describes.
+    /// Run (or resume) the sweep a grid file describes (without one, the built-in quick grid),
+    /// print its results table and write its report.
     Sweep(Box<sweep::SweepArgs>),
     /// Ingest the results that Slurm array tasks wrote (sweeps run with `--backend slurm
     /// --no-wait`) and end the submissions whose tasks are over.
