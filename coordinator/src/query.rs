@@ -106,6 +106,76 @@ pub async fn final_rows(store: &Store, sweep: Option<&str>) -> Result<Vec<FinalR
         .collect())
 }
 
+/// The F1 of the predictor that says "true" to every pair of the final evaluations' test
+/// sets: test set → group → mean over the jobs (each job's macro mean over the group's
+/// descriptions, NaN counted as 0, as the groups' scores are). A group is a category, or a
+/// systematic set as a whole. The chance level a run has to beat: with ~10 % positives
+/// per description it is ≈ 0.18, not 0.
+pub async fn always_true_f1(
+    store: &Store,
+    sweep: Option<&str>,
+    finals: &[FinalRow],
+) -> Result<BTreeMap<String, BTreeMap<String, f64>>, StoreError> {
+    let rows = sqlx::query(
+        "SELECT d.job_id, d.test_set, d.category, d.n_pos, d.n_neg
+         FROM description_results d
+         WHERE d.job_id IN (SELECT job_id FROM sweep_jobs WHERE ?1 IS NULL OR sweep = ?1)
+           AND d.step = (SELECT MAX(step) FROM group_results g WHERE g.job_id = d.job_id)",
+    )
+    .bind(sweep)
+    .fetch_all(&store.pool)
+    .await
+    .map_err(store.sql())?;
+    // (job, test set) → the descriptions' (category, F1 of "always true").
+    let mut per_set: BTreeMap<(String, String), Vec<(String, f64)>> = BTreeMap::new();
+    for r in &rows {
+        let (n_pos, n_neg): (i64, i64) = (r.get(3), r.get(4));
+        // TP = n_pos, FP = n_neg, FN = 0; no positive: precision 0, recall undefined → 0.
+        let f1 = if n_pos > 0 {
+            2.0 * n_pos as f64 / (2 * n_pos + n_neg) as f64
+        } else {
+            0.0
+        };
+        per_set
+            .entry((r.get(0), r.get(1)))
+            .or_default()
+            .push((r.get(2), f1));
+    }
+    let mut sums: BTreeMap<String, BTreeMap<String, (f64, usize)>> = BTreeMap::new();
+    let mut seen = std::collections::BTreeSet::new();
+    for f in finals {
+        if !seen.insert((&f.job_id, &f.test_set, &f.category)) {
+            continue; // a job listed under two sweeps
+        }
+        let Some(ds) = per_set.get(&(f.job_id.clone(), f.test_set.clone())) else {
+            continue;
+        };
+        let is_category = DescrCategory::ALL.iter().any(|c| c.name() == f.category);
+        let xs: Vec<f64> = ds
+            .iter()
+            .filter(|(c, _)| !is_category || *c == f.category)
+            .map(|(_, x)| *x)
+            .collect();
+        if xs.is_empty() {
+            continue;
+        }
+        let e = sums
+            .entry(f.test_set.clone())
+            .or_default()
+            .entry(f.category.clone())
+            .or_insert((0.0, 0));
+        e.0 += xs.iter().sum::<f64>() / xs.len() as f64;
+        e.1 += 1;
+    }
+    Ok(sums
+        .into_iter()
+        .map(|(set, g)| {
+            let g = g.into_iter().map(|(k, (s, n))| (k, s / n as f64)).collect();
+            (set, g)
+        })
+        .collect())
+}
+
 /// Mean, sample standard deviation (ddof = 1; `None` for n < 2) and n.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Summary {

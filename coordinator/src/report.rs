@@ -2,7 +2,8 @@
 //! SVG figures drawn with plotters, inline CSS, every text escaped) from the final
 //! evaluations of a sweep: F1 per category for every configuration with sd error bars (the
 //! paper's random-split figure), the five systematic sets, new observations, hard negatives;
-//! tables of mean ± sd (n); per group a matrix of pairwise Welch tests with Holm-adjusted
+//! tables of mean ± sd (n), each closed by the chance level (the F1 of answering true to
+//! every pair of the same test sets); per group a matrix of pairwise Welch tests with Holm-adjusted
 //! p-values (one family: every pairwise test of the report); the paper's own comparisons;
 //! the paper's numbers (EXPERIMENTS.md §8) beside ours; warnings where n < 5 or runs
 //! collapsed.
@@ -273,6 +274,7 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
             a.db.db.display()
         );
     }
+    let chance = query::always_true_f1(&st, a.sweep.as_deref(), &rows).await?;
     let labels = label_rows(&rows);
     let mut data: Data = BTreeMap::new();
     let mut collapsed: BTreeMap<String, std::collections::BTreeSet<String>> = BTreeMap::new();
@@ -343,7 +345,7 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
     let _ = writeln!(md, "# {title}\n");
     let _ = writeln!(html, "<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{}</title><style>{CSS}</style></head><body><h1>{}</h1>", escape(&title), escape(&title));
     let n_jobs: std::collections::BTreeSet<&String> = rows.iter().map(|r| &r.job_id).collect();
-    let intro = format!("{} runs from {}; F1 of each run's final evaluation. Groups are macro F1 per category (NaN counted as 0), or per systematic set. Tests: two-sided Welch t-tests, Holm–Bonferroni adjusted across all {} pairwise comparisons of this report; effect size Hedges' g.", n_jobs.len(), a.db.db.display(), tests.len());
+    let intro = format!("{} runs from {}; F1 of each run's final evaluation. Groups are macro F1 per category (NaN counted as 0), or per systematic set. Tests: two-sided Welch t-tests, Holm–Bonferroni adjusted across all {} pairwise comparisons of this report; effect size Hedges' g. The last row of each table, \"{ALWAYS_TRUE}\", is the F1 of answering true to every pair of the same test sets: the level a run must beat (a run that always answers false scores 0).", n_jobs.len(), a.db.db.display(), tests.len());
     let _ = writeln!(md, "{intro}\n");
     let _ = writeln!(html, "<p>{}</p>", escape(&intro));
 
@@ -450,12 +452,16 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
         let _ = writeln!(md, "## {t}\n");
         let _ = writeln!(html, "<h2>{}</h2>", escape(&t));
         figure(&mut md, &mut html, set, &t, &data[set])?;
-        table(&mut md, &mut html, &data[set]);
+        table(&mut md, &mut html, &data[set], chance.get(set.as_str()));
     }
     if !systematic.is_empty() {
         let t = "Systematic split: the five test sets".to_string();
         let mut merged: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
+        let mut merged_chance: BTreeMap<String, f64> = BTreeMap::new();
         for s in &systematic {
+            if let Some(c) = chance.get(s.as_str()) {
+                merged_chance.extend(c.iter().map(|(k, v)| (k.clone(), *v)));
+            }
             for (c, g) in &data[*s] {
                 for (k, v) in g {
                     merged
@@ -468,7 +474,7 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
         let _ = writeln!(md, "## {t}\n");
         let _ = writeln!(html, "<h2>{}</h2>", escape(&t));
         figure(&mut md, &mut html, "systematic", &t, &merged)?;
-        table(&mut md, &mut html, &merged);
+        table(&mut md, &mut html, &merged, Some(&merged_chance));
     }
 
     // Pairwise matrices.
@@ -735,7 +741,17 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
     ))
 }
 
-fn table(md: &mut String, html: &mut String, d: &BTreeMap<String, BTreeMap<String, Vec<f64>>>) {
+/// The label of the chance-level row under each table.
+const ALWAYS_TRUE: &str = "always true (chance level)";
+
+/// Mean ± sd (n) per configuration and group, and last the F1 of answering "true" to every
+/// pair of the same test sets (`chance`, group → F1).
+fn table(
+    md: &mut String,
+    html: &mut String,
+    d: &BTreeMap<String, BTreeMap<String, Vec<f64>>>,
+    chance: Option<&BTreeMap<String, f64>>,
+) {
     let mut configs: Vec<&String> = d.keys().collect();
     configs.sort_by_key(|c| (arch_rank(c), c.to_string()));
     let mut groups: Vec<String> = d.values().flat_map(|g| g.keys().cloned()).collect();
@@ -768,19 +784,27 @@ fn table(md: &mut String, html: &mut String, d: &BTreeMap<String, BTreeMap<Strin
                 None => "–".into(),
             })
             .collect();
-        let _ = writeln!(md, "| {c} | {} |", cells.join(" | "));
-        let _ = writeln!(
-            html,
-            "<tr><th>{}</th>{}</tr>",
-            escape(c),
-            cells
-                .iter()
-                .map(|x| format!("<td>{}</td>", escape(x)))
-                .collect::<String>()
-        );
+        labelled_row(md, html, c, &cells);
+    }
+    if let Some(chance) = chance {
+        let cells: Vec<String> = groups
+            .iter()
+            .map(|g| chance.get(g).map_or("–".into(), |x| format!("{x:.3}")))
+            .collect();
+        labelled_row(md, html, ALWAYS_TRUE, &cells);
     }
     let _ = writeln!(md);
     let _ = writeln!(html, "</table>");
+}
+
+/// One table row in both documents, its first cell a header.
+fn labelled_row(md: &mut String, html: &mut String, label: &str, cells: &[String]) {
+    let _ = writeln!(md, "| {label} | {} |", cells.join(" | "));
+    let tds: String = cells
+        .iter()
+        .map(|x| format!("<td>{}</td>", escape(x)))
+        .collect();
+    let _ = writeln!(html, "<tr><th>{}</th>{tds}</tr>", escape(label));
 }
 
 /// One table row in both documents.

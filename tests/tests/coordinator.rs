@@ -66,6 +66,32 @@ fn a_tiny_sweep_completes_and_a_rerun_is_a_resume() {
         "{md}"
     );
     assert!(env.dir.join("reports/tiny/report.html").exists());
+    // Under each table, the chance level: the F1 of answering true to every pair, here
+    // recomputed from the stored per-description counts (basic, held-out descriptions).
+    let mut per_job: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    for d in &descr {
+        if d["test_set"] == "random" && d["category"] == "basic" {
+            let (p, n) = (d["n_pos"].as_f64().unwrap(), d["n_neg"].as_f64().unwrap());
+            let f1 = if p > 0.0 {
+                2.0 * p / (2.0 * p + n)
+            } else {
+                0.0
+            };
+            per_job
+                .entry(d["job_id"].as_str().unwrap().to_string())
+                .or_default()
+                .push(f1);
+        }
+    }
+    assert_eq!(per_job.len(), 4);
+    let chance = per_job
+        .values()
+        .map(|v| v.iter().sum::<f64>() / v.len() as f64)
+        .sum::<f64>()
+        / 4.0;
+    assert!(chance > 0.05, "some positives in the test sets: {chance}");
+    let row = format!("| always true (chance level) | {chance:.3} |");
+    assert!(md.contains(&row), "no `{row}` in\n{md}");
     assert!(
         String::from_utf8_lossy(&out.stderr).contains("report: wrote reports/tiny/report.md"),
         "{}",
