@@ -176,6 +176,25 @@ pub async fn always_true_f1(
         .collect())
 }
 
+/// The chance level under a sweep's results table: one line per test set, in the table's
+/// order (`always_true_f1`'s values).
+pub fn chance_lines(chance: &BTreeMap<String, BTreeMap<String, f64>>) -> String {
+    let mut sets: Vec<&String> = chance.keys().collect();
+    sets.sort_by_key(|s| order_key("test_set", s));
+    let mut out = String::new();
+    for set in sets {
+        let mut groups: Vec<(&String, &f64)> = chance[set].iter().collect();
+        groups.sort_by_key(|(g, _)| order_key("category", g));
+        let cells: Vec<String> = groups.iter().map(|(g, x)| format!("{g} {x:.3}")).collect();
+        let _ = writeln!(
+            out,
+            "always true (chance level) on {set}: {}",
+            cells.join(", ")
+        );
+    }
+    out
+}
+
 /// Mean, sample standard deviation (ddof = 1; `None` for n < 2) and n.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Summary {

@@ -450,6 +450,9 @@ async fn print_outcome(a: &SweepArgs, grid: &Grid) -> Result<()> {
         Err(e) => eprintln!("{e:#}"),
     }
     let st = Store::open_reader(&a.db.db).await?;
+    let finals = query::final_rows(&st, Some(&grid.name)).await?;
+    let chance = query::always_true_f1(&st, Some(&grid.name), &finals).await?;
+    print!("{}", query::chance_lines(&chance));
     let status = query::status(&st, Some(&grid.name)).await?;
     eprint!("{status}");
     if !a.no_report {

@@ -92,6 +92,8 @@ fn a_tiny_sweep_completes_and_a_rerun_is_a_resume() {
     assert!(chance > 0.05, "some positives in the test sets: {chance}");
     let row = format!("| always true (chance level) | {chance:.3} |");
     assert!(md.contains(&row), "no `{row}` in\n{md}");
+    let line = format!("always true (chance level) on random: basic {chance:.3},");
+    assert!(table.contains(&line), "no `{line}` under\n{table}");
     assert!(
         String::from_utf8_lossy(&out.stderr).contains("report: wrote reports/tiny/report.md"),
         "{}",
