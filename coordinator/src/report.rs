@@ -1,7 +1,7 @@
 //! `coordinator report --out DIR`: `report.md` and a self-contained `report.html` (inline
 //! SVG figures drawn with plotters, inline CSS, every text escaped) from the final
-//! evaluations of a sweep: F1 per category for every configuration with sd error bars (the
-//! paper's random-split figure), the five systematic sets, new observations, hard negatives;
+//! evaluations of a sweep: F1 per category for every configuration with sd error bars and
+//! the chance level as a dashed line (the paper's random-split figure), the five systematic sets, new observations, hard negatives;
 //! tables of mean ± sd (n), each closed by the chance level (the F1 of answering true to
 //! every pair of the same test sets); per group a matrix of pairwise Welch tests with Holm-adjusted
 //! p-values (one family: every pairwise test of the report); the paper's own comparisons;
@@ -108,7 +108,13 @@ struct Test {
     p_holm: Option<f64>,
 }
 
-fn svg_bars(title: &str, data: &BTreeMap<String, BTreeMap<String, Vec<f64>>>) -> Result<String> {
+/// Bars of mean F1 with sd error bars per group and configuration, and the chance level
+/// (`chance`, group → F1) as a dashed line across each group.
+fn svg_bars(
+    title: &str,
+    data: &BTreeMap<String, BTreeMap<String, Vec<f64>>>,
+    chance: Option<&BTreeMap<String, f64>>,
+) -> Result<String> {
     let mut configs: Vec<&String> = data.keys().collect();
     configs.sort_by_key(|c| (arch_rank(c), c.to_string()));
     let mut groups: Vec<String> = data.values().flat_map(|g| g.keys().cloned()).collect();
@@ -186,6 +192,28 @@ fn svg_bars(title: &str, data: &BTreeMap<String, BTreeMap<String, Vec<f64>>>) ->
                     Rectangle::new([(x, y - 5), (x + 10, y + 5)], color.filled())
                 });
             chart.draw_series(errs)?;
+        }
+        if let Some(chance) = chance {
+            let lines: Vec<_> = groups
+                .iter()
+                .enumerate()
+                .filter_map(|(gi, g)| {
+                    let y = *chance.get(g)?;
+                    let x = gi as f64;
+                    Some(plotters::element::DashedPathElement::new(
+                        vec![(x + 0.05, y), (x + 0.95, y)],
+                        6,
+                        4,
+                        BLACK.stroke_width(2),
+                    ))
+                })
+                .collect();
+            if !lines.is_empty() {
+                chart
+                    .draw_series(lines)?
+                    .label(ALWAYS_TRUE)
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 10, y)], BLACK));
+            }
         }
         chart
             .configure_series_labels()
@@ -421,10 +449,11 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
                       html: &mut String,
                       name: &str,
                       title: &str,
-                      d: &BTreeMap<String, BTreeMap<String, Vec<f64>>>|
+                      d: &BTreeMap<String, BTreeMap<String, Vec<f64>>>,
+                      chance: Option<&BTreeMap<String, f64>>|
      -> Result<()> {
         figures += 1;
-        let svg = svg_bars(title, d)?;
+        let svg = svg_bars(title, d, chance)?;
         let file = format!("figure_{figures}_{name}.svg");
         write_atomic(&a.out.join(&file), svg.as_bytes())?;
         let _ = writeln!(md, "![{title}]({file})\n");
@@ -451,7 +480,14 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
         let t = set_title(set);
         let _ = writeln!(md, "## {t}\n");
         let _ = writeln!(html, "<h2>{}</h2>", escape(&t));
-        figure(&mut md, &mut html, set, &t, &data[set])?;
+        figure(
+            &mut md,
+            &mut html,
+            set,
+            &t,
+            &data[set],
+            chance.get(set.as_str()),
+        )?;
         table(&mut md, &mut html, &data[set], chance.get(set.as_str()));
     }
     if !systematic.is_empty() {
@@ -473,7 +509,14 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
         }
         let _ = writeln!(md, "## {t}\n");
         let _ = writeln!(html, "<h2>{}</h2>", escape(&t));
-        figure(&mut md, &mut html, "systematic", &t, &merged)?;
+        figure(
+            &mut md,
+            &mut html,
+            "systematic",
+            &t,
+            &merged,
+            Some(&merged_chance),
+        )?;
         table(&mut md, &mut html, &merged, Some(&merged_chance));
     }
 

@@ -92,6 +92,11 @@ fn a_tiny_sweep_completes_and_a_rerun_is_a_resume() {
     assert!(chance > 0.05, "some positives in the test sets: {chance}");
     let row = format!("| always true (chance level) | {chance:.3} |");
     assert!(md.contains(&row), "no `{row}` in\n{md}");
+    let fig = std::fs::read_to_string(env.dir.join("reports/tiny/figure_1_random.svg")).unwrap();
+    assert!(
+        fig.contains("always true (chance level)"),
+        "the figure draws the chance level"
+    );
     let line = format!("always true (chance level) on random: basic {chance:.3},");
     assert!(table.contains(&line), "no `{line}` under\n{table}");
     assert!(
