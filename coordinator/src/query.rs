@@ -176,6 +176,9 @@ pub async fn always_true_f1(
         .collect())
 }
 
+/// How the chance level is labelled wherever it is shown (tables, figures, the sweep's end).
+pub const ALWAYS_TRUE: &str = "always true (chance level)";
+
 /// The chance level under a sweep's results table: one line per test set, in the table's
 /// order (`always_true_f1`'s values).
 pub fn chance_lines(chance: &BTreeMap<String, BTreeMap<String, f64>>) -> String {
@@ -186,11 +189,7 @@ pub fn chance_lines(chance: &BTreeMap<String, BTreeMap<String, f64>>) -> String 
         let mut groups: Vec<(&String, &f64)> = chance[set].iter().collect();
         groups.sort_by_key(|(g, _)| order_key("category", g));
         let cells: Vec<String> = groups.iter().map(|(g, x)| format!("{g} {x:.3}")).collect();
-        let _ = writeln!(
-            out,
-            "always true (chance level) on {set}: {}",
-            cells.join(", ")
-        );
+        let _ = writeln!(out, "{ALWAYS_TRUE} on {set}: {}", cells.join(", "));
     }
     out
 }

@@ -1,14 +1,15 @@
 //! `coordinator report --out DIR`: `report.md` and a self-contained `report.html` (inline
 //! SVG figures drawn with plotters, inline CSS, every text escaped) from the final
 //! evaluations of a sweep: F1 per category for every configuration with sd error bars and
-//! the chance level as a dashed line (the paper's random-split figure), the five systematic sets, new observations, hard negatives;
-//! tables of mean ± sd (n), each closed by the chance level (the F1 of answering true to
-//! every pair of the same test sets); per group a matrix of pairwise Welch tests with Holm-adjusted
-//! p-values (one family: every pairwise test of the report); the paper's own comparisons;
+//! the chance level as a dashed line (the paper's random-split figure), the five
+//! systematic sets, new observations, hard negatives; tables of mean ± sd (n), each closed
+//! by the chance level (the F1 of answering true to every pair of the same test sets); per
+//! group a matrix of pairwise Welch tests with Holm-adjusted p-values (one family: every
+//! pairwise test of the report); the paper's own comparisons;
 //! the paper's numbers (EXPERIMENTS.md §8) beside ours; warnings where n < 5 or runs
 //! collapsed.
 
-use crate::query::{self, FinalRow};
+use crate::query::{self, FinalRow, ALWAYS_TRUE};
 use crate::stats::{self, Welch};
 use crate::store::Store;
 use crate::DbArg;
@@ -783,9 +784,6 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
         tests.len()
     ))
 }
-
-/// The label of the chance-level row under each table.
-const ALWAYS_TRUE: &str = "always true (chance level)";
 
 /// Mean ± sd (n) per configuration and group, and last the F1 of answering "true" to every
 /// pair of the same test sets (`chance`, group → F1).
