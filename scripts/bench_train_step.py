@@ -25,7 +25,11 @@ restricts the run to the cells named (e.g. `transformer_tft:512:train`).
 `--before` times an older build of our bench binary in the same cells, alternately with the
 current one, for before/after figures from one run. The GEMM yardstick (candle's matmul on
 2048³) is measured at the start and at the end; the table gives each training step's GEMM
-FLOP rate as a share of it.
+FLOP rate as a share of it. So is the FMA peak (`train_step --peak`: multiply-adds held in
+registers, the fastest any f32 arithmetic runs here), and a second table divides each cell's
+GEMM FLOPs by it: a floor under the step's time that no kernel can go below, and that floor
+as a share of PyTorch's time (above 0.5, a target of 0.5 × PyTorch cannot be met on this
+machine by any implementation that does the model's arithmetic).
 """
 import argparse, glob, json, os, subprocess, sys
 
@@ -100,6 +104,7 @@ def main():
         throughput(exe, a.torch_python if have_torch else None, twin, cells, a.procs)
         return
     gemm = [run([exe, "--gemm", "2048,2048,2048"])]
+    fma = [run([exe, "--peak"])]
     rows = []
     jobs = []
     for b in [int(x) for x in a.batches.split(",")]:
@@ -164,9 +169,15 @@ def main():
         if runs["shared"]:
             rows.append((summary("shared", f"eval, {a.pairs_per_trace} pairs per trace"), theirs, None))
     gemm.append(run([exe, "--gemm", "2048,2048,2048"]))
+    fma.append(run([exe, "--peak"]))
     peak = sum(g.get("gflops", 0) for g in gemm) / len(gemm)
     print(f"GEMM yardstick (candle matmul 2048³): {gemm[0].get('gflops', 0):.0f} GFLOP/s at the start, "
           f"{gemm[1].get('gflops', 0):.0f} at the end")
+    # The ceiling is the best reading: a floor computed from it is the lowest it can be.
+    ceiling = max(f.get("gflops", 0) for f in fma)
+    print(f"FMA peak (train_step --peak, {fma[0].get('threads', '?')} threads): "
+          f"{fma[0].get('gflops', 0):.0f} GFLOP/s at the start, {fma[1].get('gflops', 0):.0f} at the end "
+          f"(one thread: {fma[0].get('gflops_one_thread', 0):.0f}, {fma[1].get('gflops_one_thread', 0):.0f})")
     # One ratio as is; several as their median and range.
     spread = lambda rs: "–" if not rs else f"{rs[0]:.2f}" if len(rs) == 1 else f"{med(rs):.2f} ({min(rs):.2f}–{max(rs):.2f})"
     print("| model | B | mode | before ms | before / torch | ours ms | ours samples/s | ours cpu/wall | GEMM GFLOP/s (share of yardstick) | torch ms | torch samples/s | torch cpu/wall | ours / torch |")
@@ -187,6 +198,21 @@ def main():
             bft = (bf or {}).get("error", "–") + " | –"
         rate = f"{o['gemm_gflops']:.0f} ({o['gemm_gflops'] / peak:.0%})" if "gemm_gflops" in o and peak else "–"
         print(f"| {o['arch']} {o['hidden']}/{o['layers']}/{o['heads']} | {o['batch']} | {o['mode']} | {bft} | {ours} | {rate} | {tm} |")
+    if ceiling:
+        print()
+        print(f"Floor at the FMA peak ({ceiling:.0f} GFLOP/s): the cell's GEMM FLOPs alone at the fastest rate "
+              "this machine's cores multiply-add")
+        print()
+        print("| model | B | mode | GEMM GFLOP per step | floor ms | torch ms | floor / torch |")
+        print("|---|---|---|---:|---:|---:|---:|")
+        for o, t, _ in rows:
+            if "error" in o or "gemm_gflop_per_step" not in o:
+                continue
+            floor = o["gemm_gflop_per_step"] / ceiling * 1e3
+            tm, share = ((f"{t['median_ms']:.0f}", f"{floor / t['median_ms']:.2f}")
+                         if t and "error" not in t else ("–", "–"))
+            print(f"| {o['arch']} {o['hidden']}/{o['layers']}/{o['heads']} | {o['batch']} | {o['mode']} "
+                  f"| {o['gemm_gflop_per_step']:.1f} | {floor:.0f} | {tm} | {share} |")
 
 if __name__ == "__main__":
     main()

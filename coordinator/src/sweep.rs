@@ -10,9 +10,9 @@ use crate::{query, DbArg};
 use anyhow::{Context, Result};
 use groundlab_shared::run::RunResult;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::io::IsTerminal;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -456,20 +456,24 @@ async fn print_outcome(a: &SweepArgs, grid: &Grid) -> Result<()> {
     let status = query::status(&st, Some(&grid.name)).await?;
     eprint!("{status}");
     if !a.no_report {
-        let out = a.report_dir.join(&grid.name);
-        let report = crate::report::ReportArgs {
-            db: a.db.clone(),
-            sweep: Some(grid.name.clone()),
-            out: out.clone(),
-        };
-        // The results are stored whatever happens here: a report that cannot be written
-        // (no results yet, a read-only directory) is a warning, not a failed sweep.
-        match crate::report::run(&report).await {
-            Ok(wrote) => eprint!("report: {wrote}"),
-            Err(e) => eprintln!("warning: no report for sweep {}: {e:#}", grid.name),
-        }
+        write_report(&a.db, &a.report_dir, &grid.name).await;
     }
     Ok(())
+}
+
+/// Writes sweep `name`'s report into `<dir>/<name>` and says where on stderr. The results
+/// are stored whatever happens here: a report that cannot be written (no results yet, a
+/// read-only directory) is a warning, not a failed sweep or sync.
+async fn write_report(db: &DbArg, dir: &Path, name: &str) {
+    let report = crate::report::ReportArgs {
+        db: db.clone(),
+        sweep: Some(name.to_string()),
+        out: dir.join(name),
+    };
+    match crate::report::run(&report).await {
+        Ok(wrote) => eprint!("report: {wrote}"),
+        Err(e) => eprintln!("warning: no report for sweep {name}: {e:#}"),
+    }
 }
 
 fn ctrl_c_flag() -> Arc<AtomicBool> {
@@ -564,6 +568,13 @@ pub struct SyncArgs {
     /// A trial lost this many times ends in `error`.
     #[arg(long, default_value_t = 3)]
     pub crash_limit: u32,
+    /// Where the report of each sweep this sync finishes goes (report.md and report.html
+    /// in `<report-dir>/<sweep>`), as `sweep` writes it.
+    #[arg(long, default_value = "reports")]
+    pub report_dir: PathBuf,
+    /// Do not write those reports.
+    #[arg(long)]
+    pub no_report: bool,
 }
 
 /// `coordinator sync`: results of `--no-wait` Slurm sweeps into the store.
@@ -577,6 +588,7 @@ pub async fn sync(a: &SyncArgs) -> Result<()> {
     let store = Store::open_writer(&a.db.db).await?;
     let subs = crate::slurm::submissions(&store, a.sweep.as_deref(), true).await?;
     let n_subs = subs.len();
+    let synced: BTreeSet<String> = subs.iter().map(|s| s.sweep.clone()).collect();
     let total: i64 =
         sqlx::query_scalar("SELECT COUNT(*) FROM slurm_held WHERE ?1 IS NULL OR sweep = ?1")
             .bind(a.sweep.as_deref())
@@ -607,6 +619,19 @@ pub async fn sync(a: &SyncArgs) -> Result<()> {
     );
     let st = Store::open_reader(&a.db.db).await?;
     eprint!("{}", query::status(&st, a.sweep.as_deref()).await?);
+    // A sweep whose last submission this sync ended is as finished as `sweep` would have
+    // left it in waiting mode: it gets the same report. (One that is still out on Slurm
+    // gets its report from the sync that ends it.)
+    if !a.no_report {
+        for name in &synced {
+            if crate::slurm::submissions(&store, Some(name), true)
+                .await?
+                .is_empty()
+            {
+                write_report(&a.db, &a.report_dir, name).await;
+            }
+        }
+    }
     Ok(())
 }
 

@@ -272,6 +272,15 @@ fn no_wait_then_sync_and_a_requeued_task_doubles_nothing() {
     );
     let first = env.finals();
     assert_eq!(first, reference.finals());
+    // The sync that ended the sweep's last submission wrote its report, as `sweep` does.
+    let report = env.dir.join("reports").join("slurmsync");
+    assert!(err.contains("report: "), "{err}");
+    let md = std::fs::read_to_string(report.join("report.md")).unwrap();
+    assert!(
+        md.contains("lstm_flat") && md.contains("transformer_tft"),
+        "{md}"
+    );
+    assert!(report.join("report.html").is_file());
 
     // …and once more after: nothing changes, nothing doubles.
     requeue(&format!("{}_1", ids[0]));
@@ -405,16 +414,28 @@ fn ctrl_c_leaves_the_tasks_running_and_sync_wait_collects_them() {
     let status = child.wait().unwrap();
     let err = std::fs::read_to_string(env.dir.join("sweep.log")).unwrap();
     assert_eq!(status.code(), Some(130), "{err}");
+    let report = env.dir.join("elsewhere").join("slurmint").join("report.md");
     assert!(
         err.contains("Slurm keeps running") && err.contains("coordinator sync"),
         "{err}"
     );
+    // An interrupted sweep writes no report; the sync that collects its tasks does.
+    assert!(!env.dir.join("reports").exists());
     let out = env
-        .cmd(&["sync", "--wait", "--poll", "0.3"])
+        .cmd(&[
+            "sync",
+            "--wait",
+            "--poll",
+            "0.3",
+            "--report-dir",
+            "elsewhere",
+        ])
         .output()
         .unwrap();
     ok(&out);
     let err = String::from_utf8_lossy(&out.stderr).to_string();
     assert!(err.contains("2 results ingested"), "{err}");
     assert_eq!(env.finals(), reference.finals());
+    let md = std::fs::read_to_string(&report).unwrap();
+    assert!(md.contains("lstm_flat"), "{md}");
 }

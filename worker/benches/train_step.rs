@@ -4,7 +4,8 @@
 //!
 //! `cargo bench -p groundlab-worker --bench train_step -- --arch transformer_ut --hidden 256
 //!  --layers 4 --heads 8 --batch 64 [--eval [--pairs-per-trace K]] [--steps 20] [--warmup 3]
-//!  [--ab-row-blocks]`
+//!  [--ab-row-blocks]`, or `-- --gemm M,N,K` (candle's matmul on `[M,K]·[K,N]`), or `-- --peak`
+//! (the cores' multiply-add ceiling, see `fma_peak`).
 //!
 //! `--ab-row-blocks`: every other step without the kernels' row-blocked GEMMs
 //! (`kernels::set_row_blocks`); the timings (`median_ms`, the phases) are the blocked
@@ -109,6 +110,9 @@ fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     if let Some(mnk) = arg(&args, "--gemm") {
         return gemm_throughput(&mnk);
+    }
+    if args.iter().any(|a| a == "--peak") {
+        return fma_peak();
     }
     let arch: Arch = arg(&args, "--arch")
         .unwrap_or("transformer_ut".into())
@@ -276,4 +280,91 @@ fn gemm_throughput(mnk: &str) -> anyhow::Result<()> {
         })
     );
     Ok(())
+}
+
+/// `--peak`: the FLOP rate of fused multiply-adds alone, on one thread and on as many as
+/// candle uses, each thread running independent chains held in registers (no memory
+/// traffic, no dependencies a core waits on). No program of f32 arithmetic on this machine
+/// runs faster, so a step's GEMM FLOPs divided by it is a floor under the step's time that
+/// no kernel can beat: the bound a speed target is held against.
+fn fma_peak() -> anyhow::Result<()> {
+    let threads = candle_core::utils::get_num_threads().max(1);
+    // 2 · 10⁹ iterations of 192 FLOP ≈ 4 s per thread at 90 GFLOP/s: long against the
+    // timer, short for a benchmark; the best of three takes the VM's good moments.
+    const ITERS: u64 = 2_000_000_000 / 8;
+    let rate = |n: usize| -> anyhow::Result<f64> {
+        let mut best = 0f64;
+        for _ in 0..3 {
+            let t = Instant::now();
+            let sums = std::thread::scope(|s| {
+                let hs: Vec<_> = (0..n).map(|_| s.spawn(|| fma_chains(ITERS))).collect();
+                hs.into_iter()
+                    .map(|h| h.join())
+                    .collect::<Result<Vec<_>, _>>()
+            })
+            .map_err(|_| anyhow::anyhow!("an FMA thread panicked"))?;
+            let secs = t.elapsed().as_secs_f64();
+            std::hint::black_box(sums);
+            best = best.max((n as u64 * ITERS * FLOP_PER_ITER) as f64 / secs / 1e9);
+        }
+        Ok(best)
+    };
+    let one = rate(1)?;
+    let all = rate(threads)?;
+    println!(
+        "{}",
+        serde_json::json!({
+            "impl": "groundlab-candle", "peak": "fma", "threads": threads,
+            "gflops_one_thread": one, "gflops": all,
+        })
+    );
+    Ok(())
+}
+
+/// Independent accumulators per thread: enough to cover an FMA's latency on both of a
+/// core's FMA pipes (Zen 2: 5 cycles × 2 pipes = 10 in flight).
+const CHAINS: usize = 12;
+/// FLOP per iteration of `fma_chains`: `CHAINS` FMAs of 8 lanes, 2 FLOP each.
+const FLOP_PER_ITER: u64 = (CHAINS * 8 * 2) as u64;
+
+/// `iters` rounds of `CHAINS` independent 8-lane FMAs; returns a value that depends on all
+/// of them, so that none is optimised away. (Unsafe: calling a function compiled for CPU
+/// features that the build's baseline lacks.)
+#[allow(unsafe_code)]
+fn fma_chains(iters: u64) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("fma") && std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the features the function is compiled for were detected just above.
+        return unsafe { fma_chains_avx(iters) };
+    }
+    // Elsewhere: scalar chains the compiler may vectorise (a lower ceiling than the
+    // machine's, reported as such).
+    let mut acc = [0f32; CHAINS * 8];
+    for _ in 0..iters {
+        for a in acc.iter_mut() {
+            *a = a.mul_add(0.999_999, 1e-7);
+        }
+    }
+    acc.iter().sum()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,fma")]
+#[allow(unsafe_code)]
+unsafe fn fma_chains_avx(iters: u64) -> f32 {
+    use std::arch::x86_64::*;
+    let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+    let mut acc = [_mm256_setzero_ps(); CHAINS];
+    for _ in 0..iters {
+        for r in acc.iter_mut() {
+            *r = _mm256_fmadd_ps(*r, a, b);
+        }
+    }
+    let mut out = [0f32; 8];
+    let mut sum = _mm256_setzero_ps();
+    for r in acc {
+        sum = _mm256_add_ps(sum, r);
+    }
+    _mm256_storeu_ps(out.as_mut_ptr(), sum);
+    out.iter().sum()
 }
