@@ -4,13 +4,14 @@
 //!
 //! `cargo bench -p groundlab-worker --bench train_step -- --arch transformer_ut --hidden 256
 //!  --layers 4 --heads 8 --batch 64 [--eval [--pairs-per-trace K]] [--steps 20] [--warmup 3]
-//!  [--ab-row-blocks]`, or `-- --gemm M,N,K` (candle's matmul on `[M,K]·[K,N]`), or `-- --peak`
-//! (the cores' multiply-add ceiling, see `fma_peak`).
+//!  [--ab-row-blocks | --ab-trace-prefix]`, or `-- --gemm M,N,K` (candle's matmul on
+//! `[M,K]·[K,N]`), or `-- --peak` (the cores' multiply-add ceiling, see `fma_peak`).
 //!
-//! `--ab-row-blocks`: every other step without the kernels' row-blocked GEMMs
-//! (`kernels::set_row_blocks`); the timings (`median_ms`, the phases) are the blocked
-//! steps', and `ab_row_blocks` gives the unblocked median and the geometric mean of
-//! blocked / unblocked over neighbouring pairs of steps.
+//! `--ab-row-blocks` (`--ab-trace-prefix`): every other step without the kernels' row-blocked
+//! GEMMs (`kernels::set_row_blocks`; without the shared trace prefixes of the first layer's
+//! attention, `kernels::set_trace_prefix`, with `--pairs-per-trace`); the timings
+//! (`median_ms`, the phases) are the steps with them, and `ab` gives the median without and
+//! the geometric mean of with / without over neighbouring pairs of steps.
 //!
 //! `--pairs-per-trace K`: the eval forward as the evaluation runs it, its B pairs drawn from
 //! ⌈B / K⌉ distinct traces (a test set pairs each trace with many descriptions, and the
@@ -126,6 +127,10 @@ fn main() -> anyhow::Result<()> {
     let warmup: usize = arg(&args, "--warmup").map_or(Ok(3), |s| s.parse())?;
     let eval = args.iter().any(|a| a == "--eval");
     let ab_row_blocks = args.iter().any(|a| a == "--ab-row-blocks");
+    let ab_trace_prefix = args.iter().any(|a| a == "--ab-trace-prefix");
+    if ab_row_blocks && ab_trace_prefix {
+        anyhow::bail!("--ab-row-blocks and --ab-trace-prefix: one A/B at a time");
+    }
     let per_trace: Option<usize> = arg(&args, "--pairs-per-trace")
         .map(|s| s.parse())
         .transpose()?;
@@ -188,34 +193,42 @@ fn main() -> anyhow::Result<()> {
     let f0 = groundlab_worker::models::kernels::gemm_flops();
     let (c0, m0, w0) = (cpu_seconds(), machine_cpu_seconds(), Instant::now());
     let mut times = Vec::with_capacity(steps);
-    // With `--ab-row-blocks`, every other step runs without the row-blocked GEMMs.
-    let mut unblocked = Vec::new();
+    // With `--ab-…`, every other step runs without the feature.
+    let mut off_times = Vec::new();
+    let toggle = |on: bool| {
+        if ab_row_blocks {
+            groundlab_worker::models::kernels::set_row_blocks(on);
+        }
+        if ab_trace_prefix {
+            groundlab_worker::models::kernels::set_trace_prefix(on);
+        }
+    };
     for i in 0..steps {
-        let off = ab_row_blocks && i % 2 == 1;
-        groundlab_worker::models::kernels::set_row_blocks(!off);
+        let off = (ab_row_blocks || ab_trace_prefix) && i % 2 == 1;
+        toggle(!off);
         let t = Instant::now();
         // The phases, like the step times, are the blocked steps'.
         let mut discarded = [0f64; 3];
         step(if off { &mut discarded } else { &mut phases })?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         if off {
-            unblocked.push(ms);
+            off_times.push(ms);
         } else {
             times.push(ms);
         }
     }
-    groundlab_worker::models::kernels::set_row_blocks(true);
-    // Pairs of neighbouring steps, blocked / unblocked: the drift of the machine's speed
+    toggle(true);
+    // Pairs of neighbouring steps, with / without: the drift of the machine's speed
     // cancels within a pair.
-    let ab = (!unblocked.is_empty()).then(|| {
+    let ab = (!off_times.is_empty()).then(|| {
         let logs: Vec<f64> = times
             .iter()
-            .zip(&unblocked)
+            .zip(&off_times)
             .map(|(a, b)| (a / b).ln())
             .collect();
         let geomean = (logs.iter().sum::<f64>() / logs.len() as f64).exp();
-        serde_json::json!({"pairs": logs.len(), "blocked_over_unblocked": geomean,
-            "unblocked_median_ms": median_of(&mut unblocked)})
+        serde_json::json!({"pairs": logs.len(), "on_over_off": geomean,
+            "off_median_ms": median_of(&mut off_times)})
     });
     let wall = w0.elapsed().as_secs_f64();
     // Every GEMM of a step runs through the kernels (candle's matmul is not called on the
@@ -236,7 +249,9 @@ fn main() -> anyhow::Result<()> {
             "threads": candle_core::utils::get_num_threads(), "params": model.parameter_count(),
             "gemm_gflop_per_step": flops / 1e9, "gemm_gflops": flops / median / 1e6,
             "forward_ms": phases[0] / timed, "backward_ms": phases[1] / timed,
-            "update_ms": phases[2] / timed, "ab_row_blocks": ab,
+            "update_ms": phases[2] / timed,
+            "ab": ab.map(|r| serde_json::json!({
+                "what": if ab_row_blocks { "row blocks" } else { "trace prefix" }, "result": r})),
         })
     );
     Ok(())

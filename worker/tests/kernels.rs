@@ -582,6 +582,82 @@ fn shared_trace_inference_equals_the_per_pair_kernels() {
     assert!(err.contains("want [n, l, h], [n, l, 3h]"), "{err}");
 }
 
+/// The first layer with its sequences' trace prefixes (their attention among themselves
+/// once per trace) equals the layer given only the projection in UT's layout, with the
+/// attention's scores spread wide enough that the softmax is far from uniform; the other
+/// layouts get no prefix.
+#[test]
+fn trace_prefix_attention_equals_the_per_sequence_layer() {
+    use kernels::Assembly;
+    let mut r = Seeded::new(22, 0);
+    let (u, t, n, rows, h, heads) = (3, 5, 3, 3, 8, 2);
+    let which = [2u32, 0, 0, 1, 2, 1];
+    let b = which.len();
+    let o = random(&mut r, &[u, t, n, h], -3.0, 3.0);
+    let bd = random(&mut r, &[u, t, 1, h], -3.0, 3.0);
+    let tail = random(&mut r, &[b, rows, h], -3.0, 3.0);
+    let ps = random_layer(&mut r, h);
+    let params = layer_params(&ps);
+    let proj = |x: &Var| {
+        let dims = x.dims().to_vec();
+        let m = x.elem_count() / h;
+        let mut out = dims.clone();
+        *out.last_mut().unwrap() = 3 * h;
+        kernels::linear(
+            &x.as_tensor().reshape((m, h)).unwrap(),
+            ps[0].as_tensor(),
+            ps[1].as_tensor(),
+            false,
+        )
+        .unwrap()
+        .reshape(out)
+        .unwrap()
+    };
+    let (po, pb, pt) = (proj(&o), proj(&bd), proj(&tail));
+    let values = |x: &Tensor| x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    {
+        let how = Assembly::Joint;
+        let x = kernels::gathered_sequences(
+            o.as_tensor(),
+            bd.as_tensor(),
+            &which,
+            tail.as_tensor(),
+            how,
+        )
+        .unwrap();
+        let qkv = kernels::gathered_sequences(&po, &pb, &which, &pt, how).unwrap();
+        let pre = kernels::trace_prefix(&po, &pb, &which, how)
+            .unwrap()
+            .expect("UT's layout has trace prefixes");
+        let plain = kernels::encoder_layer_projected(&x, &qkv, &params, heads, Rows::All).unwrap();
+        let shared = kernels::encoder_layer_prefixed(&x, &qkv, &pre, &params, heads).unwrap();
+        assert_eq!(plain.dims(), shared.dims(), "{how:?}");
+        let (a, c) = (values(&plain), values(&shared));
+        let worst = a
+            .iter()
+            .zip(&c)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            worst <= 1e-5,
+            "{how:?}: the prefixed layer differs by {worst}"
+        );
+        // Not a vacuous agreement: the layer's outputs differ across sequences.
+        let first = &a[..x.dim(1).unwrap() * h];
+        assert!(a.chunks(first.len()).any(|s| s != first), "{how:?}");
+    }
+    for how in [Assembly::PerEntity, Assembly::PerStep, Assembly::PerToken] {
+        assert!(kernels::trace_prefix(&po, &pb, &which, how)
+            .unwrap()
+            .is_none());
+    }
+    let err = kernels::trace_prefix(&po, &pb, &[0, 3], Assembly::Joint)
+        .err()
+        .expect("an index past the traces")
+        .to_string();
+    assert!(err.contains("trace 3 of 3"), "{err}");
+}
+
 #[test]
 fn training_layers_keep_the_softmax_only_up_to_the_bound() {
     // UT 256/4/8 at the paper's batch (129 tokens): kept, 68 M floats per layer.

@@ -378,11 +378,23 @@ impl EncoderLayer {
         .forward(xs)
     }
 
-    /// Inference with the input projection given (`qkv = project(xs)`), on the CPU.
-    fn projected(&self, xs: &Tensor, qkv: &Tensor, rows: kernels::Rows) -> Result<Tensor> {
+    /// Inference with the input projection given (`qkv = project(xs)`), on the CPU; with
+    /// the sequences' trace prefixes, their attention among themselves once per prefix.
+    fn projected(
+        &self,
+        xs: &Tensor,
+        qkv: &Tensor,
+        prefix: Option<&kernels::TracePrefix>,
+        rows: kernels::Rows,
+    ) -> Result<Tensor> {
         let (ob, b1, b2) = self.biases()?;
         let p = self.params(&ob, &b1, &b2);
-        kernels::encoder_layer_projected(xs, qkv, &p, self.attn.heads, rows)
+        match (prefix, rows) {
+            (Some(pre), kernels::Rows::All) => {
+                kernels::encoder_layer_prefixed(xs, qkv, pre, &p, self.attn.heads)
+            }
+            _ => kernels::encoder_layer_projected(xs, qkv, &p, self.attn.heads, rows),
+        }
     }
 }
 
@@ -433,7 +445,12 @@ impl Stack {
     /// `reduce` through the fused layers: only the last position is read, so the last layer
     /// computes it alone (the final LayerNorm is per position, so it can follow the
     /// narrowing). `qkv`: the first layer's input projection, when given (inference).
-    fn reduce_fused(&self, xs: &Tensor, qkv: Option<&Tensor>, mode: &mut Mode) -> Result<Tensor> {
+    fn reduce_fused(
+        &self,
+        xs: &Tensor,
+        qkv: Option<(&Tensor, Option<&kernels::TracePrefix>)>,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
         let last = self.layers.len().saturating_sub(1);
         let mut x = xs.clone();
         for (k, l) in self.layers.iter().enumerate() {
@@ -443,7 +460,7 @@ impl Stack {
                 kernels::Rows::All
             };
             x = match qkv {
-                Some(qkv) if k == 0 => l.projected(&x, qkv, rows)?,
+                Some((qkv, prefix)) if k == 0 => l.projected(&x, qkv, prefix, rows)?,
                 _ => l.fused(&x, mode, rows)?,
             };
         }
@@ -460,16 +477,22 @@ impl Stack {
     }
 
     /// [`Stack::reduce`] in inference, with `qkv [n, l, 3h]` the first layer's projection of
-    /// `xs [n, l, h]` (as [`Stack::first_projection`] gives it). Off the CPU, `qkv` is not
-    /// needed: the plain reduce gives the same.
-    pub fn reduce_projected(&self, xs: &Tensor, qkv: &Tensor) -> Result<Tensor> {
+    /// `xs [n, l, h]` (as [`Stack::first_projection`] gives it) and, when the sequences start
+    /// with rows that many of them share, those prefixes ([`kernels::trace_prefix`]). Off the
+    /// CPU, neither is needed: the plain reduce gives the same.
+    pub fn reduce_projected(
+        &self,
+        xs: &Tensor,
+        qkv: &Tensor,
+        prefix: Option<&kernels::TracePrefix>,
+    ) -> Result<Tensor> {
         if self.layers.is_empty() {
             candle_core::bail!("a stack without layers");
         }
         if !kernels::applies(xs) {
             return self.reduce(xs, &mut Mode::Eval);
         }
-        self.reduce_fused(xs, Some(qkv), &mut Mode::Eval)
+        self.reduce_fused(xs, Some((qkv, prefix)), &mut Mode::Eval)
     }
 }
 

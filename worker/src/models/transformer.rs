@@ -228,9 +228,10 @@ impl Transformer {
     /// The eval-mode forward of pairs that share traces: `objs [U,T,N,39]` and
     /// `body [U,T,1,3]` hold each distinct trace once, pair k's is `which[k]`, its sentence
     /// `descr [k]` (`[B,S,V]`) → `prob [B,1]`, as [`Transformer::forward`] gives it for the
-    /// pairs one by one. The trace side (the input encoders and the first attention layer's
-    /// projection of the trace's tokens, ≈ a fifth of a UT forward's arithmetic) runs once per
-    /// trace instead of once per pair; an evaluation pairs each trace with many descriptions.
+    /// pairs one by one. The trace side (the input encoders, the first attention layer's
+    /// projection of the trace's tokens, ≈ a fifth of a UT forward's arithmetic, and, in UT,
+    /// that layer's attention among the trace's own tokens) runs once per trace
+    /// instead of once per pair; an evaluation pairs each trace with many descriptions.
     pub fn forward_shared(
         &self,
         objs: &Tensor,
@@ -249,9 +250,12 @@ impl Transformer {
         let st = if kernels::applies(&o) {
             let proj = |x: &Tensor| first.first_projection(x);
             let x = kernels::gathered_sequences(&o, &bd, which, &tail, how)?;
-            let qkv =
-                kernels::gathered_sequences(&proj(&o)?, &proj(&bd)?, which, &proj(&tail)?, how)?;
-            first.reduce_projected(&x, &qkv)?
+            let (po, pb) = (proj(&o)?, proj(&bd)?);
+            let qkv = kernels::gathered_sequences(&po, &pb, which, &proj(&tail)?, how)?;
+            // UT's sequences start with their trace's rows: those rows' attention among
+            // themselves runs once per trace too.
+            let prefix = kernels::trace_prefix(&po, &pb, which, how)?;
+            first.reduce_projected(&x, &qkv, prefix.as_ref())?
         } else {
             let idx = Tensor::from_slice(which, b, o.device())?;
             let (o, bd) = (o.index_select(&idx, 0)?, bd.index_select(&idx, 0)?);

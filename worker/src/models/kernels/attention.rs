@@ -276,6 +276,171 @@ pub(super) fn backward(
     dqkv
 }
 
+/// What a prefix that many sequences share gives its own rows' attention (inference): for
+/// each prefix `u` of `len` rows and each head, the rows' attention over the prefix alone
+/// (normalised, `a [U, len, h]`, heads side by side as in `o`) and the log-sum-exp of their
+/// scaled scores (`lse [U, heads, len]`). A row's attention over the prefix plus more keys is
+/// then these two and the extra keys' scores alone (see `forward_prefixed`).
+pub(super) struct PrefixSummary {
+    pub len: usize,
+    a: Vec<f32>,
+    lse: Vec<f32>,
+}
+
+/// Softmax of each `len`-wide row of `s` in place, as `softmax_rows`, and each row's
+/// log-sum-exp (`max + ln Σ exp(x − max)`) into `lse`.
+#[inline(always)]
+fn softmax_rows_lse(s: &mut [f32], len: usize, lse: &mut [f32]) {
+    for (row, l) in s.chunks_mut(len).zip(lse) {
+        let max = lane_max(row);
+        let mut sum = 0f32;
+        for v in row.iter_mut() {
+            *v = exp(*v - max);
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        for v in row.iter_mut() {
+            *v *= inv;
+        }
+        *l = max + sum.ln();
+    }
+}
+
+/// The summary of the prefixes `pq [U, len, 3h]` (their rows' packed projections).
+pub(super) fn prefix_summary(pq: &[f32], len: usize, h: usize, heads: usize) -> PrefixSummary {
+    let d = Dims {
+        n: pq.len() / (len * 3 * h),
+        len,
+        h,
+        heads,
+    };
+    let scale = 1.0 / (d.dh() as f32).sqrt();
+    let mut a = Vec::<f32>::with_capacity(d.n * len * h);
+    let mut lse = vec![0f32; d.n * heads * len];
+    let none = gemm::Parallelism::None;
+    a.spare_capacity_mut()[..d.n * len * h]
+        .par_chunks_mut(len * h)
+        .zip(lse.par_chunks_mut(heads * len))
+        .zip(pq.par_chunks(len * 3 * h))
+        .for_each_init(
+            || vec![0f32; len * len],
+            |s, ((ab, lb), qb)| {
+                for hd in 0..heads {
+                    let (q, k, v) = d.qkv(hd);
+                    let sq = View::dense(0, len, len, len);
+                    gemm(s, sq, false, qb, q, qb, k.t(), scale, none);
+                    let lh = &mut lb[hd * len..(hd + 1) * len];
+                    simd(
+                        #[inline(always)]
+                        || softmax_rows_lse(s, len, lh),
+                    );
+                    gemm_uninit(ab, d.out(hd), s, sq, qb, v, 1.0, none);
+                }
+            },
+        );
+    // SAFETY: each prefix's `[len, h]` block is tiled by its heads' output views, all written.
+    unsafe { a.set_len(d.n * len * h) };
+    PrefixSummary { len, a, lse }
+}
+
+/// `o [n, l, h]` as `forward` gives it without dropout, for sequences whose first
+/// `pre.len` rows are those of prefix `src[b]` (so are their projections in `qkv`), when
+/// many sequences share each prefix: an evaluation pairs each trace with many descriptions,
+/// and a UT sequence's first 120 of 129 rows are its trace's.
+///
+/// A prefix row's softmax over all l keys splits into the prefix keys, whose weighted values
+/// and log-sum-exp the summary holds, and the r = l − P others: with `m` the largest of the
+/// prefix's log-sum-exp and the other scores, the row is `(e^(lse − m) · a + Σ e^(s − m) v) /
+/// (e^(lse − m) + Σ e^(s − m))`, the same values up to rounding. So per sequence only P × r
+/// scores are computed for those rows instead of P × l, and the r other rows attend as usual.
+pub(super) fn forward_prefixed(qkv: &[f32], d: Dims, pre: &PrefixSummary, src: &[u32]) -> Vec<f32> {
+    let (len, h, p, dh) = (d.len, d.h, pre.len, d.dh());
+    assert!(
+        p < len && src.len() == d.n,
+        "a prefix shorter than its sequences"
+    );
+    let r = len - p;
+    let scale = 1.0 / (dh as f32).sqrt();
+    let none = gemm::Parallelism::None;
+    let mut o = Vec::<f32>::with_capacity(d.n * len * h);
+    o.spare_capacity_mut()[..d.n * len * h]
+        .par_chunks_mut(len * h)
+        .zip(qkv.par_chunks(len * 3 * h))
+        .zip(src.par_iter())
+        .for_each_init(
+            || (vec![0f32; r * len], vec![0f32; p * r], vec![0f32; dh]),
+            |(s, sp, acc), ((ob, qb), &u)| {
+                let u = u as usize;
+                let a = &pre.a[u * p * h..(u + 1) * p * h];
+                let lse = &pre.lse[u * d.heads * p..(u + 1) * d.heads * p];
+                for hd in 0..d.heads {
+                    let (q, k, v) = d.qkv(hd);
+                    // The other rows, over every key, as `forward` does.
+                    let q_rest = View {
+                        off: q.off + p * 3 * h,
+                        rows: r,
+                        ..q
+                    };
+                    let sv = View::dense(0, r, len, len);
+                    gemm(s, sv, false, qb, q_rest, qb, k.t(), scale, none);
+                    simd(
+                        #[inline(always)]
+                        || softmax_rows(s, len),
+                    );
+                    let o_rest = View {
+                        off: p * h + hd * dh,
+                        rows: r,
+                        cols: dh,
+                        rs: h,
+                        cs: 1,
+                    };
+                    gemm_uninit(ob, o_rest, s, sv, qb, v, 1.0, none);
+                    // The prefix rows: their scores against the other keys only (r dot
+                    // products a row, too few for a GEMM call's overhead), combined with the
+                    // prefix's own attention.
+                    simd(
+                        #[inline(always)]
+                        || {
+                            for (i, row) in sp.chunks_mut(r).enumerate() {
+                                let qi = &qb[i * 3 * h + q.off..][..dh];
+                                for (j, x) in row.iter_mut().enumerate() {
+                                    let kj = &qb[(p + j) * 3 * h + k.off..][..dh];
+                                    *x = scale * lane_dot(qi, kj);
+                                }
+                                let l = lse[hd * p + i];
+                                let m = row.iter().fold(l, |m, &x| m.max(x));
+                                let w = exp(l - m);
+                                let mut z = w;
+                                for x in row.iter_mut() {
+                                    *x = exp(*x - m);
+                                    z += *x;
+                                }
+                                let ai = &a[i * h + hd * dh..][..dh];
+                                for (c, &x) in acc.iter_mut().zip(ai) {
+                                    *c = w * x;
+                                }
+                                for (j, &e) in row.iter().enumerate() {
+                                    let vj = &qb[(p + j) * 3 * h + v.off..][..dh];
+                                    for (c, &x) in acc.iter_mut().zip(vj) {
+                                        *c += e * x;
+                                    }
+                                }
+                                let inv = 1.0 / z;
+                                for (out, &c) in ob[i * h + hd * dh..][..dh].iter_mut().zip(&*acc) {
+                                    out.write(c * inv);
+                                }
+                            }
+                        },
+                    );
+                }
+            },
+        );
+    // SAFETY: per head, the prefix rows' columns are written row by row above and the other
+    // rows' by the GEMM; the heads tile every row.
+    unsafe { o.set_len(d.n * len * h) };
+    o
+}
+
 struct Attention {
     heads: usize,
     mask: Option<Mask>,

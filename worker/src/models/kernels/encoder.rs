@@ -133,6 +133,7 @@ impl EncoderLayer {
         &self,
         x: &[f32],
         qkv: Option<&[f32]>,
+        prefix: Option<(&attention::PrefixSummary, &[u32])>,
         p: &[&[f32]; 12],
         (n, len, h): (usize, usize, usize),
     ) -> (Vec<f32>, Saved, Shape) {
@@ -152,7 +153,10 @@ impl EncoderLayer {
                     None => linear::forward(x, in_w, in_b, (m, h, 3 * h), false),
                 };
                 let proj = qkv.unwrap_or(&own);
-                let (o, probs) = attention::forward(proj, dims, self.mask(0), self.keep);
+                let (o, probs) = match prefix {
+                    Some((pre, src)) => (attention::forward_prefixed(proj, dims, pre, src), vec![]),
+                    None => attention::forward(proj, dims, self.mask(0), self.keep),
+                };
                 let (y, [z1, x1, f, z2]) = self.tail_forward(&o, x, p, (len, h));
                 let s = Saved {
                     proj: own,
@@ -636,7 +640,7 @@ impl CustomOp2 for EncoderLayer {
                 self.heads
             );
         }
-        let (y, saved, shape) = self.run(x, None, &unpack(p, h), (n, len, h));
+        let (y, saved, shape) = self.run(x, None, None, &unpack(p, h), (n, len, h));
         *self.saved.lock().expect("encoder state") = Some(saved);
         Ok((CpuStorage::F32(y), shape))
     }
@@ -771,8 +775,45 @@ pub fn encoder_layer_projected(
     heads: usize,
     rows: Rows,
 ) -> Result<Tensor> {
+    projected(x, qkv, None, p, heads, rows)
+}
+
+/// [`encoder_layer_projected`] (all positions) for sequences that start with the rows of
+/// the trace prefixes `prefix` (as [`trace_prefix`] gives them from the trace rows' part of
+/// `qkv`'s projection): the attention among a prefix's own rows is computed once per
+/// prefix instead of once per sequence (see `attention::forward_prefixed`). Equal to the
+/// layer without it up to rounding.
+pub fn encoder_layer_prefixed(
+    x: &Tensor,
+    qkv: &Tensor,
+    prefix: &TracePrefix,
+    p: &EncoderParams,
+    heads: usize,
+) -> Result<Tensor> {
+    projected(x, qkv, Some(prefix), p, heads, Rows::All)
+}
+
+fn projected(
+    x: &Tensor,
+    qkv: &Tensor,
+    prefix: Option<&TracePrefix>,
+    p: &EncoderParams,
+    heads: usize,
+    rows: Rows,
+) -> Result<Tensor> {
     const NAME: &str = "groundlab-encoder-layer-projected";
     let (n, len, h) = x.dims3()?;
+    if let Some(pre) = prefix {
+        if pre.src.len() != n || pre.len >= len || pre.rows.len() % (pre.len * 3 * h) != 0 {
+            candle_core::bail!(
+                "{NAME}: a prefix of {} rows ({} floats) for {} sequences, against {n} sequences of {len} rows, width {}",
+                pre.len,
+                pre.rows.len(),
+                pre.src.len(),
+                3 * h
+            );
+        }
+    }
     if qkv.dims() != [n, len, 3 * h] || h % heads != 0 || len == 0 {
         candle_core::bail!(
             "{NAME}: x {:?}, qkv {:?}, {heads} heads (want [n, l, h], [n, l, 3h])",
@@ -788,13 +829,21 @@ pub fn encoder_layer_projected(
         keep: false,
         saved: Mutex::new(None),
     };
+    // Each prefix's own attention, once (the layer's heads set its split).
+    let summary = prefix.map(|pre| {
+        (
+            attention::prefix_summary(&pre.rows, pre.len, h, heads),
+            &pre.src[..],
+        )
+    });
+    let prefix = summary.as_ref().map(|(s, src)| (s, *src));
     let (y, shape) = with_data(x, |x| {
         with_data(qkv, |qkv| {
             with_data(&packed, |pk| {
                 if pk.len() != sizes(h).iter().sum::<usize>() {
                     candle_core::bail!("{NAME}: {} packed parameters for h = {h}", pk.len());
                 }
-                let (y, _, shape) = layer.run(x, Some(qkv), &unpack(pk, h), (n, len, h));
+                let (y, _, shape) = layer.run(x, Some(qkv), prefix, &unpack(pk, h), (n, len, h));
                 Ok((y, shape))
             })
         })

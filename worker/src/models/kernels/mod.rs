@@ -851,13 +851,15 @@ mod sequences;
 pub use adam::adam_update;
 pub use attention::{attention, attention_mask_index};
 pub use encoder::{
-    encoder_layer, encoder_layer_projected, keep_softmax, EncoderParams, LayerMasks, Rows,
-    KEPT_SOFTMAX_MAX,
+    encoder_layer, encoder_layer_prefixed, encoder_layer_projected, keep_softmax, EncoderParams,
+    LayerMasks, Rows, KEPT_SOFTMAX_MAX,
 };
 pub use linear::linear;
 pub use lstm::lstm_layer;
 pub use norm::layer_norm;
-pub use sequences::{gathered_sequences, sequences, Assembly};
+pub use sequences::{
+    gathered_sequences, sequences, set_trace_prefix, trace_prefix, Assembly, TracePrefix,
+};
 
 #[cfg(test)]
 mod tests {

@@ -334,3 +334,67 @@ pub fn gathered_sequences(
     let (seqs, len) = d.out(how);
     Tensor::from_vec(y, (seqs, len, d.h), tail.device())
 }
+
+/// The rows that UT's sequences (`Joint`) start with, once per distinct trace: the trace's
+/// T·(N + 1) tokens, before the tail. TFT's sequences (`PerEntity`) also start with their
+/// trace's rows, but only 30 of 39: measured in the eval forward at B = 512, 64 pairs per
+/// trace, the attention work saved there (a 30 × 30 block of scores per head) was eaten by
+/// the extra per-sequence passes (on / off 1.003), while UT's 120 × 120 block gave 0.97. The
+/// SFT layouts interleave the tail with the trace (`PerStep`) or hold no trace rows in some
+/// sequences (`PerToken`).
+pub struct TracePrefix {
+    /// `[U, len, w]`: the prefixes' rows.
+    pub(super) rows: Vec<f32>,
+    pub(super) len: usize,
+    /// Per sequence of the gathered layout, the prefix it starts with.
+    pub(super) src: Vec<u32>,
+}
+
+/// Whether [`trace_prefix`] gives prefixes (on unless a benchmark turned it off).
+static TRACE_PREFIX: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Turns the trace prefixes off and on again, for the benchmark to compare the shared-trace
+/// forward with and without them in one process, step by step (as `set_row_blocks`).
+pub fn set_trace_prefix(on: bool) {
+    TRACE_PREFIX.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The prefixes of the sequences `gathered_sequences(o, bd, which, tail, how)` assembles, from
+/// the same `o [U, T, N, w]` and `bd [U, T, 1, w]` (in practice the first layer's
+/// projections of the trace rows), for the `Joint` layout; `None` for the others.
+pub fn trace_prefix(
+    o: &Tensor,
+    bd: &Tensor,
+    which: &[u32],
+    how: Assembly,
+) -> Result<Option<TracePrefix>> {
+    const NAME: &str = "groundlab-trace-prefix";
+    let (&[u, t, n, w], &[u2, t2, 1, w2]) = (o.dims(), bd.dims()) else {
+        candle_core::bail!("{NAME}: objects {:?}, body {:?}", o.dims(), bd.dims());
+    };
+    if u != u2 || t != t2 || w != w2 || [u, t, n, w].contains(&0) {
+        candle_core::bail!("{NAME}: objects {:?}, body {:?}", o.dims(), bd.dims());
+    }
+    if let Some(&x) = which.iter().find(|&&x| x as usize >= u) {
+        candle_core::bail!("{NAME}: sample's trace {x} of {u}");
+    }
+    if !TRACE_PREFIX.load(std::sync::atomic::Ordering::Relaxed) {
+        return Ok(None);
+    }
+    if how != Assembly::Joint {
+        return Ok(None);
+    }
+    let (o, bd) = (o.contiguous()?, bd.contiguous()?);
+    let rows = with_data(&o, |o| {
+        with_data(&bd, |bd| {
+            let mut rows = Vec::with_capacity(u * t * (n + 1) * w);
+            for ui in 0..u {
+                rows.extend_from_slice(&o[ui * t * n * w..(ui + 1) * t * n * w]);
+                rows.extend_from_slice(&bd[ui * t * w..(ui + 1) * t * w]);
+            }
+            rows
+        })
+    })??;
+    let (len, src) = (t * (n + 1), which.to_vec());
+    Ok(Some(TracePrefix { rows, len, src }))
+}
