@@ -617,14 +617,8 @@ fn trace_prefix_attention_equals_the_per_sequence_layer() {
     let values = |x: &Tensor| x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     {
         let how = Assembly::Joint;
-        let x = kernels::gathered_sequences(
-            o.as_tensor(),
-            bd.as_tensor(),
-            &which,
-            tail.as_tensor(),
-            how,
-        )
-        .unwrap();
+        let (ot, bt, tt) = (o.as_tensor(), bd.as_tensor(), tail.as_tensor());
+        let x = kernels::gathered_sequences(ot, bt, &which, tt, how).unwrap();
         let qkv = kernels::gathered_sequences(&po, &pb, &which, &pt, how).unwrap();
         let pre = kernels::trace_prefix(&po, &pb, &which, how)
             .unwrap()
@@ -645,6 +639,15 @@ fn trace_prefix_attention_equals_the_per_sequence_layer() {
         // Not a vacuous agreement: the layer's outputs differ across sequences.
         let first = &a[..x.dim(1).unwrap() * h];
         assert!(a.chunks(first.len()).any(|s| s != first), "{how:?}");
+        // Prefixes made for other sequences are refused, not read out of bounds.
+        let (x2, q2) = (x.narrow(0, 0, 2).unwrap(), qkv.narrow(0, 0, 2).unwrap());
+        let err = kernels::encoder_layer_prefixed(&x2, &q2, &pre, &params, heads)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("for 6 sequences, against 2 sequences"),
+            "{err}"
+        );
     }
     for how in [Assembly::PerEntity, Assembly::PerStep, Assembly::PerToken] {
         assert!(kernels::trace_prefix(&po, &pb, &which, how)

@@ -804,11 +804,16 @@ fn projected(
     const NAME: &str = "groundlab-encoder-layer-projected";
     let (n, len, h) = x.dims3()?;
     if let Some(pre) = prefix {
-        if pre.src.len() != n || pre.len >= len || pre.rows.len() % (pre.len * 3 * h) != 0 {
+        let prefixes = pre.rows.len() / (pre.len * pre.width);
+        if pre.src.len() != n
+            || pre.len >= len
+            || pre.width != 3 * h
+            || pre.src.iter().any(|&u| u as usize >= prefixes)
+        {
             candle_core::bail!(
-                "{NAME}: a prefix of {} rows ({} floats) for {} sequences, against {n} sequences of {len} rows, width {}",
+                "{NAME}: {prefixes} prefixes of {} rows of {} for {} sequences, against {n} sequences of {len} rows of {}",
                 pre.len,
-                pre.rows.len(),
+                pre.width,
                 pre.src.len(),
                 3 * h
             );

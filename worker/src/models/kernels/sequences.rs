@@ -346,6 +346,8 @@ pub struct TracePrefix {
     /// `[U, len, w]`: the prefixes' rows.
     pub(super) rows: Vec<f32>,
     pub(super) len: usize,
+    /// Floats a row (`w`).
+    pub(super) width: usize,
     /// Per sequence of the gathered layout, the prefix it starts with.
     pub(super) src: Vec<u32>,
 }
@@ -396,5 +398,10 @@ pub fn trace_prefix(
         })
     })??;
     let (len, src) = (t * (n + 1), which.to_vec());
-    Ok(Some(TracePrefix { rows, len, src }))
+    Ok(Some(TracePrefix {
+        rows,
+        len,
+        width: w,
+        src,
+    }))
 }
