@@ -8,8 +8,8 @@
 //! `[M,K]·[K,N]`), or `-- --peak` (the cores' multiply-add ceiling, see `fma_peak`).
 //!
 //! `--ab-row-blocks` (`--ab-trace-prefix`): every other step without the kernels' row-blocked
-//! GEMMs (`kernels::set_row_blocks`; without the shared trace prefixes of the first layer's
-//! attention, `kernels::set_trace_prefix`, with `--pairs-per-trace`); the timings
+//! GEMMs (`kernels::set_row_blocks`; without the first layer attending grouped by trace,
+//! `kernels::set_trace_prefix`, with `--pairs-per-trace`); the timings
 //! (`median_ms`, the phases) are the steps with them, and `ab` gives the median without and
 //! the geometric mean of with / without over neighbouring pairs of steps.
 //!

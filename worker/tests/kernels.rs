@@ -582,16 +582,18 @@ fn shared_trace_inference_equals_the_per_pair_kernels() {
     assert!(err.contains("want [n, l, h], [n, l, 3h]"), "{err}");
 }
 
-/// The first layer with its sequences' trace prefixes (their attention among themselves
-/// once per trace) equals the layer given only the projection in UT's layout, with the
-/// attention's scores spread wide enough that the softmax is far from uniform; the other
-/// layouts get no prefix.
+/// The first layer grouped by trace (its attention from the trace prefixes and the pairs'
+/// tails, the prefix's attention among its own rows once per trace) equals the layer given
+/// the assembled projection, in the layouts whose sequences start with their trace (UT's,
+/// TFT's), with pairs of one trace not next to each other and scores spread wide enough that
+/// the softmax is far from uniform; the other layouts get no prefix, and shapes that do not
+/// belong together are refused.
 #[test]
-fn trace_prefix_attention_equals_the_per_sequence_layer() {
+fn the_first_layer_grouped_by_trace_equals_the_per_sequence_layer() {
     use kernels::Assembly;
     let mut r = Seeded::new(22, 0);
     let (u, t, n, rows, h, heads) = (3, 5, 3, 3, 8, 2);
-    let which = [2u32, 0, 0, 1, 2, 1];
+    let which = [2u32, 0, 0, 1, 2, 1, 0];
     let b = which.len();
     let o = random(&mut r, &[u, t, n, h], -3.0, 3.0);
     let bd = random(&mut r, &[u, t, 1, h], -3.0, 3.0);
@@ -615,18 +617,17 @@ fn trace_prefix_attention_equals_the_per_sequence_layer() {
     };
     let (po, pb, pt) = (proj(&o), proj(&bd), proj(&tail));
     let values = |x: &Tensor| x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    {
-        let how = Assembly::Joint;
-        let (ot, bt, tt) = (o.as_tensor(), bd.as_tensor(), tail.as_tensor());
+    let (ot, bt, tt) = (o.as_tensor(), bd.as_tensor(), tail.as_tensor());
+    for how in [Assembly::Joint, Assembly::PerEntity] {
         let x = kernels::gathered_sequences(ot, bt, &which, tt, how).unwrap();
         let qkv = kernels::gathered_sequences(&po, &pb, &which, &pt, how).unwrap();
         let pre = kernels::trace_prefix(&po, &pb, &which, how)
             .unwrap()
-            .expect("UT's layout has trace prefixes");
+            .expect("a layout with trace prefixes");
         let plain = kernels::encoder_layer_projected(&x, &qkv, &params, heads, Rows::All).unwrap();
-        let shared = kernels::encoder_layer_prefixed(&x, &qkv, &pre, &params, heads).unwrap();
-        assert_eq!(plain.dims(), shared.dims(), "{how:?}");
-        let (a, c) = (values(&plain), values(&shared));
+        let grouped = kernels::encoder_layer_grouped(&x, &pre, &pt, &params, heads).unwrap();
+        assert_eq!(plain.dims(), grouped.dims(), "{how:?}");
+        let (a, c) = (values(&plain), values(&grouped));
         let worst = a
             .iter()
             .zip(&c)
@@ -634,22 +635,19 @@ fn trace_prefix_attention_equals_the_per_sequence_layer() {
             .fold(0f32, f32::max);
         assert!(
             worst <= 1e-5,
-            "{how:?}: the prefixed layer differs by {worst}"
+            "{how:?}: the grouped layer differs by {worst}"
         );
         // Not a vacuous agreement: the layer's outputs differ across sequences.
         let first = &a[..x.dim(1).unwrap() * h];
         assert!(a.chunks(first.len()).any(|s| s != first), "{how:?}");
-        // Prefixes made for other sequences are refused, not read out of bounds.
-        let (x2, q2) = (x.narrow(0, 0, 2).unwrap(), qkv.narrow(0, 0, 2).unwrap());
-        let err = kernels::encoder_layer_prefixed(&x2, &q2, &pre, &params, heads)
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("for 6 sequences, against 2 sequences"),
-            "{err}"
-        );
+        // Tails of other pairs are refused, not read out of bounds.
+        let err =
+            kernels::encoder_layer_grouped(&x, &pre, &pt.narrow(0, 0, 2).unwrap(), &params, heads)
+                .unwrap_err()
+                .to_string();
+        assert!(err.contains("groundlab-encoder-layer-grouped"), "{err}");
     }
-    for how in [Assembly::PerEntity, Assembly::PerStep, Assembly::PerToken] {
+    for how in [Assembly::PerStep, Assembly::PerToken] {
         assert!(kernels::trace_prefix(&po, &pb, &which, how)
             .unwrap()
             .is_none());

@@ -378,23 +378,24 @@ impl EncoderLayer {
         .forward(xs)
     }
 
-    /// Inference with the input projection given (`qkv = project(xs)`), on the CPU; with
-    /// the sequences' trace prefixes, their attention among themselves once per prefix.
-    fn projected(
+    /// Inference with the input projection given (`qkv = project(xs)`), on the CPU.
+    fn projected(&self, xs: &Tensor, qkv: &Tensor, rows: kernels::Rows) -> Result<Tensor> {
+        let (ob, b1, b2) = self.biases()?;
+        let p = self.params(&ob, &b1, &b2);
+        kernels::encoder_layer_projected(xs, qkv, &p, self.attn.heads, rows)
+    }
+
+    /// Inference over sequences of a trace prefix and their pair's tail, given the
+    /// projections of both (see [`kernels::encoder_layer_grouped`]), on the CPU.
+    fn grouped(
         &self,
         xs: &Tensor,
-        qkv: &Tensor,
-        prefix: Option<&kernels::TracePrefix>,
-        rows: kernels::Rows,
+        prefix: &kernels::TracePrefix,
+        tail_qkv: &Tensor,
     ) -> Result<Tensor> {
         let (ob, b1, b2) = self.biases()?;
         let p = self.params(&ob, &b1, &b2);
-        match (prefix, rows) {
-            (Some(pre), kernels::Rows::All) => {
-                kernels::encoder_layer_prefixed(xs, qkv, pre, &p, self.attn.heads)
-            }
-            _ => kernels::encoder_layer_projected(xs, qkv, &p, self.attn.heads, rows),
-        }
+        kernels::encoder_layer_grouped(xs, prefix, tail_qkv, &p, self.attn.heads)
     }
 }
 
@@ -445,12 +446,7 @@ impl Stack {
     /// `reduce` through the fused layers: only the last position is read, so the last layer
     /// computes it alone (the final LayerNorm is per position, so it can follow the
     /// narrowing). `qkv`: the first layer's input projection, when given (inference).
-    fn reduce_fused(
-        &self,
-        xs: &Tensor,
-        qkv: Option<(&Tensor, Option<&kernels::TracePrefix>)>,
-        mode: &mut Mode,
-    ) -> Result<Tensor> {
+    fn reduce_fused(&self, xs: &Tensor, first: Option<First>, mode: &mut Mode) -> Result<Tensor> {
         let last = self.layers.len().saturating_sub(1);
         let mut x = xs.clone();
         for (k, l) in self.layers.iter().enumerate() {
@@ -459,8 +455,15 @@ impl Stack {
             } else {
                 kernels::Rows::All
             };
-            x = match qkv {
-                Some((qkv, prefix)) if k == 0 => l.projected(&x, qkv, prefix, rows)?,
+            x = match first {
+                Some(First::Projected(qkv)) if k == 0 => l.projected(&x, qkv, rows)?,
+                Some(First::Grouped(pre, pt)) if k == 0 => match rows {
+                    kernels::Rows::All => l.grouped(&x, pre, pt)?,
+                    // A one-layer stack: its only layer computes the query row alone.
+                    kernels::Rows::Last => {
+                        candle_core::bail!("a grouped first layer that is also the last")
+                    }
+                },
                 _ => l.fused(&x, mode, rows)?,
             };
         }
@@ -477,23 +480,45 @@ impl Stack {
     }
 
     /// [`Stack::reduce`] in inference, with `qkv [n, l, 3h]` the first layer's projection of
-    /// `xs [n, l, h]` (as [`Stack::first_projection`] gives it) and, when the sequences start
-    /// with rows that many of them share, those prefixes ([`kernels::trace_prefix`]). Off the
-    /// CPU, neither is needed: the plain reduce gives the same.
-    pub fn reduce_projected(
-        &self,
-        xs: &Tensor,
-        qkv: &Tensor,
-        prefix: Option<&kernels::TracePrefix>,
-    ) -> Result<Tensor> {
+    /// `xs [n, l, h]` (as [`Stack::first_projection`] gives it). Off the CPU, `qkv` is not
+    /// needed: the plain reduce gives the same.
+    pub fn reduce_projected(&self, xs: &Tensor, qkv: &Tensor) -> Result<Tensor> {
         if self.layers.is_empty() {
             candle_core::bail!("a stack without layers");
         }
         if !kernels::applies(xs) {
             return self.reduce(xs, &mut Mode::Eval);
         }
-        self.reduce_fused(xs, Some((qkv, prefix)), &mut Mode::Eval)
+        self.reduce_fused(xs, Some(First::Projected(qkv)), &mut Mode::Eval)
     }
+
+    /// [`Stack::reduce`] in inference for sequences of a trace prefix and their pair's tail
+    /// ([`kernels::trace_prefix`]), given the first layer's projection of the prefixes (in
+    /// `prefix`) and of each pair's tail rows (`tail_qkv [B, R, 3h]`): the first layer then
+    /// attends grouped by trace. `None` when the stack cannot (off the CPU, or a single
+    /// layer, which computes the query row alone): the caller takes another path.
+    pub fn reduce_grouped(
+        &self,
+        xs: &Tensor,
+        prefix: &kernels::TracePrefix,
+        tail_qkv: &Tensor,
+    ) -> Result<Option<Tensor>> {
+        if self.layers.len() < 2 || !kernels::applies(xs) {
+            return Ok(None);
+        }
+        let first = First::Grouped(prefix, tail_qkv);
+        self.reduce_fused(xs, Some(first), &mut Mode::Eval)
+            .map(Some)
+    }
+}
+
+/// What the first layer of an inference reduce is given besides its input.
+#[derive(Clone, Copy)]
+enum First<'a> {
+    /// Its input projection of every sequence.
+    Projected(&'a Tensor),
+    /// The trace prefixes and the pairs' tail rows, projected.
+    Grouped(&'a kernels::TracePrefix, &'a Tensor),
 }
 
 /// The sinusoidal table `[len, h]` in f32, as PyTorch computes it.

@@ -229,8 +229,8 @@ impl Transformer {
     /// `body [U,T,1,3]` hold each distinct trace once, pair k's is `which[k]`, its sentence
     /// `descr [k]` (`[B,S,V]`) → `prob [B,1]`, as [`Transformer::forward`] gives it for the
     /// pairs one by one. The trace side (the input encoders, the first attention layer's
-    /// projection of the trace's tokens, ≈ a fifth of a UT forward's arithmetic, and, in UT,
-    /// that layer's attention among the trace's own tokens) runs once per trace
+    /// projection of the trace's tokens, ≈ a fifth of a UT forward's arithmetic, and, in UT
+    /// and TFT, that layer's attention among the trace's own tokens) runs once per trace
     /// instead of once per pair; an evaluation pairs each trace with many descriptions.
     pub fn forward_shared(
         &self,
@@ -250,12 +250,20 @@ impl Transformer {
         let st = if kernels::applies(&o) {
             let proj = |x: &Tensor| first.first_projection(x);
             let x = kernels::gathered_sequences(&o, &bd, which, &tail, how)?;
-            let (po, pb) = (proj(&o)?, proj(&bd)?);
-            let qkv = kernels::gathered_sequences(&po, &pb, which, &proj(&tail)?, how)?;
-            // UT's sequences start with their trace's rows: those rows' attention among
-            // themselves runs once per trace too.
-            let prefix = kernels::trace_prefix(&po, &pb, which, how)?;
-            first.reduce_projected(&x, &qkv, prefix.as_ref())?
+            let (po, pb, pt) = (proj(&o)?, proj(&bd)?, proj(&tail)?);
+            // UT's and TFT's sequences start with their trace's rows: the first layer then
+            // attends grouped by trace, the trace rows' attention among themselves once.
+            let grouped = match kernels::trace_prefix(&po, &pb, which, how)? {
+                Some(prefix) => first.reduce_grouped(&x, &prefix, &pt)?,
+                None => None,
+            };
+            match grouped {
+                Some(st) => st,
+                None => {
+                    let qkv = kernels::gathered_sequences(&po, &pb, which, &pt, how)?;
+                    first.reduce_projected(&x, &qkv)?
+                }
+            }
         } else {
             let idx = Tensor::from_slice(which, b, o.device())?;
             let (o, bd) = (o.index_select(&idx, 0)?, bd.index_select(&idx, 0)?);

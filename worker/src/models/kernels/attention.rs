@@ -280,7 +280,7 @@ pub(super) fn backward(
 /// each prefix `u` of `len` rows and each head, the rows' attention over the prefix alone
 /// (normalised, `a [U, len, h]`, heads side by side as in `o`) and the log-sum-exp of their
 /// scaled scores (`lse [U, heads, len]`). A row's attention over the prefix plus more keys is
-/// then these two and the extra keys' scores alone (see `forward_prefixed`).
+/// then these two and the extra keys' scores alone (see `forward_grouped`).
 pub(super) struct PrefixSummary {
     pub len: usize,
     a: Vec<f32>,
@@ -343,100 +343,205 @@ pub(super) fn prefix_summary(pq: &[f32], len: usize, h: usize, heads: usize) -> 
     PrefixSummary { len, a, lse }
 }
 
-/// `o [n, l, h]` as `forward` gives it without dropout, for sequences whose first
-/// `pre.len` rows are those of prefix `src[b]` (so are their projections in `qkv`), when
-/// many sequences share each prefix: an evaluation pairs each trace with many descriptions,
-/// and a UT sequence's first 120 of 129 rows are its trace's.
+/// The first layer's attention `o [n, l, h]` (as `forward` gives it without dropout) for
+/// sequences made of a shared prefix and their pair's tail, grouped by prefix: sequence s
+/// is prefix `src[s]` (its `P` rows' projections in `pq [U, P, 3h]`, summarised in `pre`)
+/// followed by the `R` tail rows of pair `s / per_pair` (`pt [B, R, 3h]`). UT has one
+/// sequence a pair, TFT one per entity, all ending in the pair's tail.
 ///
-/// A prefix row's softmax over all l keys splits into the prefix keys, whose weighted values
-/// and log-sum-exp the summary holds, and the r = l − P others: with `m` the largest of the
-/// prefix's log-sum-exp and the other scores, the row is `(e^(lse − m) · a + Σ e^(s − m) v) /
-/// (e^(lse − m) + Σ e^(s − m))`, the same values up to rounding. So per sequence only P × r
-/// scores are computed for those rows instead of P × l, and the r other rows attend as usual.
-pub(super) fn forward_prefixed(qkv: &[f32], d: Dims, pre: &PrefixSummary, src: &[u32]) -> Vec<f32> {
-    let (len, h, p, dh) = (d.len, d.h, pre.len, d.dh());
-    assert!(
-        p < len && src.len() == d.n,
-        "a prefix shorter than its sequences"
-    );
+/// Per prefix and head, the sequences that share it are taken together, so that what
+/// involves the prefix is one GEMM of the whole group instead of small ones per sequence:
+/// the prefix rows' scores against every pair's tail keys, the tail rows' scores against the
+/// prefix keys, and those rows' weighted prefix values. Only the tail-against-tail scores
+/// (R × R) are per sequence. A prefix row's softmax over all keys is assembled from the
+/// prefix's own part (`pre`: its weighted values and log-sum-exp) and the tail keys' scores,
+/// with `m` the largest of them: `(e^(lse − m) · a + Σ e^(s − m) v) / (e^(lse − m) + Σ
+/// e^(s − m))`, the same values up to rounding.
+pub(super) fn forward_grouped(
+    pq: &[f32],
+    pre: &PrefixSummary,
+    pt: &[f32],
+    src: &[u32],
+    per_pair: usize,
+    d: Dims,
+) -> Vec<f32> {
+    let (len, h, p, dh, heads) = (d.len, d.h, pre.len, d.dh(), d.heads);
     let r = len - p;
+    let prefixes = pq.len() / (p * 3 * h);
+    assert!(
+        p < len && src.len() == d.n && pt.len() * per_pair == d.n * r * 3 * h,
+        "prefix, tail and sequence shapes agree"
+    );
     let scale = 1.0 / (dh as f32).sqrt();
     let none = gemm::Parallelism::None;
+    // Each prefix's sequences, in order, and each sequence's place among them.
+    let mut groups: Vec<Vec<usize>> = vec![Vec::new(); prefixes];
+    let mut place = vec![0usize; d.n];
+    for (s, &u) in src.iter().enumerate() {
+        place[s] = groups[u as usize].len();
+        groups[u as usize].push(s);
+    }
+    // One task per prefix and head: `[k, l, dh]`, its group's k sequences' rows in that head.
+    let tasks: Vec<(usize, usize)> = (0..prefixes)
+        .flat_map(|u| (0..heads).map(move |hd| (u, hd)))
+        .filter(|&(u, _)| !groups[u].is_empty())
+        .collect();
+    let parts: Vec<Vec<f32>> = tasks
+        .par_iter()
+        .map(|&(u, hd)| {
+            let group = &groups[u];
+            let k = group.len();
+            let kr = k * r;
+            // The group's tail rows of this head, gathered: q, k, v `[k·R, dh]` each.
+            let mut tq = vec![0f32; 3 * kr * dh];
+            for (gi, &s) in group.iter().enumerate() {
+                let b = s / per_pair;
+                for j in 0..r {
+                    let row = &pt[(b * r + j) * 3 * h..][..3 * h];
+                    for part in 0..3 {
+                        tq[(part * kr + gi * r + j) * dh..][..dh]
+                            .copy_from_slice(&row[part * h + hd * dh..][..dh]);
+                    }
+                }
+            }
+            let tv = |part: usize| View::dense(part * kr * dh, kr, dh, dh);
+            let pv = |part: usize| View {
+                off: u * p * 3 * h + part * h + hd * dh,
+                rows: p,
+                cols: dh,
+                rs: 3 * h,
+                cs: 1,
+            };
+            // Prefix rows against every tail key of the group; tail rows against the prefix.
+            let mut s1 = vec![0f32; p * kr];
+            gemm(
+                &mut s1,
+                View::dense(0, p, kr, kr),
+                false,
+                pq,
+                pv(0),
+                &tq,
+                tv(1).t(),
+                scale,
+                none,
+            );
+            let mut s2 = vec![0f32; kr * len];
+            gemm(
+                &mut s2,
+                View::dense(0, kr, p, len),
+                false,
+                &tq,
+                tv(0),
+                pq,
+                pv(1).t(),
+                scale,
+                none,
+            );
+            let mut out = vec![0f32; k * len * dh];
+            let a = &pre.a[u * p * h..(u + 1) * p * h];
+            let lse = &pre.lse[(u * heads + hd) * p..][..p];
+            simd(
+                #[inline(always)]
+                || {
+                    // Tail rows: their scores against their own tail keys complete each row
+                    // of `s2` (columns P..l), then the softmax over all l keys.
+                    for gi in 0..k {
+                        for i in 0..r {
+                            let ri = gi * r + i;
+                            let qi = &tq[ri * dh..][..dh];
+                            let row = &mut s2[ri * len..(ri + 1) * len];
+                            for j in 0..r {
+                                let kj = &tq[(kr + gi * r + j) * dh..][..dh];
+                                row[p + j] = scale * lane_dot(qi, kj);
+                            }
+                        }
+                    }
+                    softmax_rows(&mut s2, len);
+                },
+            );
+            // Their prefix values by one GEMM of the group, into a dense `[k·R, dh]`.
+            let mut os = vec![0f32; kr * dh];
+            gemm(
+                &mut os,
+                View::dense(0, kr, dh, dh),
+                false,
+                &s2,
+                View::dense(0, kr, p, len),
+                pq,
+                pv(2),
+                1.0,
+                none,
+            );
+            simd(
+                #[inline(always)]
+                || {
+                    for gi in 0..k {
+                        let ob = &mut out[gi * len * dh..(gi + 1) * len * dh];
+                        // The tail rows: plus their own tail values.
+                        for i in 0..r {
+                            let ri = gi * r + i;
+                            let acc = &mut ob[(p + i) * dh..(p + i + 1) * dh];
+                            acc.copy_from_slice(&os[ri * dh..(ri + 1) * dh]);
+                            for j in 0..r {
+                                let e = s2[ri * len + p + j];
+                                let vj = &tq[(2 * kr + gi * r + j) * dh..][..dh];
+                                for (c, &x) in acc.iter_mut().zip(vj) {
+                                    *c += e * x;
+                                }
+                            }
+                        }
+                        // The prefix rows: the prefix's own part and this sequence's tail keys.
+                        for i in 0..p {
+                            let sc = &mut s1[i * kr + gi * r..][..r];
+                            let l = lse[i];
+                            let m = sc.iter().fold(l, |m, &x| m.max(x));
+                            let w = exp(l - m);
+                            let mut z = w;
+                            for x in sc.iter_mut() {
+                                *x = exp(*x - m);
+                                z += *x;
+                            }
+                            let acc = &mut ob[i * dh..(i + 1) * dh];
+                            for (c, &x) in acc.iter_mut().zip(&a[i * h + hd * dh..][..dh]) {
+                                *c = w * x;
+                            }
+                            for (j, &e) in sc.iter().enumerate() {
+                                let vj = &tq[(2 * kr + gi * r + j) * dh..][..dh];
+                                for (c, &x) in acc.iter_mut().zip(vj) {
+                                    *c += e * x;
+                                }
+                            }
+                            let inv = 1.0 / z;
+                            acc.iter_mut().for_each(|c| *c *= inv);
+                        }
+                    }
+                },
+            );
+            out
+        })
+        .collect();
+    // Task index of (prefix, head), then every sequence's rows from its tasks.
+    let mut task_of = vec![usize::MAX; prefixes * heads];
+    for (t, &(u, hd)) in tasks.iter().enumerate() {
+        task_of[u * heads + hd] = t;
+    }
     let mut o = Vec::<f32>::with_capacity(d.n * len * h);
     o.spare_capacity_mut()[..d.n * len * h]
         .par_chunks_mut(len * h)
-        .zip(qkv.par_chunks(len * 3 * h))
-        .zip(src.par_iter())
-        .for_each_init(
-            || (vec![0f32; r * len], vec![0f32; p * r], vec![0f32; dh]),
-            |(s, sp, acc), ((ob, qb), &u)| {
-                let u = u as usize;
-                let a = &pre.a[u * p * h..(u + 1) * p * h];
-                let lse = &pre.lse[u * d.heads * p..(u + 1) * d.heads * p];
-                for hd in 0..d.heads {
-                    let (q, k, v) = d.qkv(hd);
-                    // The other rows, over every key, as `forward` does.
-                    let q_rest = View {
-                        off: q.off + p * 3 * h,
-                        rows: r,
-                        ..q
-                    };
-                    let sv = View::dense(0, r, len, len);
-                    gemm(s, sv, false, qb, q_rest, qb, k.t(), scale, none);
-                    simd(
-                        #[inline(always)]
-                        || softmax_rows(s, len),
-                    );
-                    let o_rest = View {
-                        off: p * h + hd * dh,
-                        rows: r,
-                        cols: dh,
-                        rs: h,
-                        cs: 1,
-                    };
-                    gemm_uninit(ob, o_rest, s, sv, qb, v, 1.0, none);
-                    // The prefix rows: their scores against the other keys only (r dot
-                    // products a row, too few for a GEMM call's overhead), combined with the
-                    // prefix's own attention.
-                    simd(
-                        #[inline(always)]
-                        || {
-                            for (i, row) in sp.chunks_mut(r).enumerate() {
-                                let qi = &qb[i * 3 * h + q.off..][..dh];
-                                for (j, x) in row.iter_mut().enumerate() {
-                                    let kj = &qb[(p + j) * 3 * h + k.off..][..dh];
-                                    *x = scale * lane_dot(qi, kj);
-                                }
-                                let l = lse[hd * p + i];
-                                let m = row.iter().fold(l, |m, &x| m.max(x));
-                                let w = exp(l - m);
-                                let mut z = w;
-                                for x in row.iter_mut() {
-                                    *x = exp(*x - m);
-                                    z += *x;
-                                }
-                                let ai = &a[i * h + hd * dh..][..dh];
-                                for (c, &x) in acc.iter_mut().zip(ai) {
-                                    *c = w * x;
-                                }
-                                for (j, &e) in row.iter().enumerate() {
-                                    let vj = &qb[(p + j) * 3 * h + v.off..][..dh];
-                                    for (c, &x) in acc.iter_mut().zip(vj) {
-                                        *c += e * x;
-                                    }
-                                }
-                                let inv = 1.0 / z;
-                                for (out, &c) in ob[i * h + hd * dh..][..dh].iter_mut().zip(&*acc) {
-                                    out.write(c * inv);
-                                }
-                            }
-                        },
-                    );
+        .enumerate()
+        .for_each(|(s, ob)| {
+            let (u, at) = (src[s] as usize, place[s]);
+            for hd in 0..heads {
+                let part = &parts[task_of[u * heads + hd]][at * len * dh..(at + 1) * len * dh];
+                for (row, from) in ob.chunks_mut(h).zip(part.chunks(dh)) {
+                    for (x, &v) in row[hd * dh..(hd + 1) * dh].iter_mut().zip(from) {
+                        x.write(v);
+                    }
                 }
-            },
-        );
-    // SAFETY: per head, the prefix rows' columns are written row by row above and the other
-    // rows' by the GEMM; the heads tile every row.
+            }
+        });
+    // SAFETY: every row of every sequence has each head's columns written above, and the
+    // heads tile a row.
     unsafe { o.set_len(d.n * len * h) };
     o
 }

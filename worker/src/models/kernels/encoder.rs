@@ -133,7 +133,6 @@ impl EncoderLayer {
         &self,
         x: &[f32],
         qkv: Option<&[f32]>,
-        prefix: Option<(&attention::PrefixSummary, &[u32])>,
         p: &[&[f32]; 12],
         (n, len, h): (usize, usize, usize),
     ) -> (Vec<f32>, Saved, Shape) {
@@ -153,10 +152,7 @@ impl EncoderLayer {
                     None => linear::forward(x, in_w, in_b, (m, h, 3 * h), false),
                 };
                 let proj = qkv.unwrap_or(&own);
-                let (o, probs) = match prefix {
-                    Some((pre, src)) => (attention::forward_prefixed(proj, dims, pre, src), vec![]),
-                    None => attention::forward(proj, dims, self.mask(0), self.keep),
-                };
+                let (o, probs) = attention::forward(proj, dims, self.mask(0), self.keep);
                 let (y, [z1, x1, f, z2]) = self.tail_forward(&o, x, p, (len, h));
                 let s = Saved {
                     proj: own,
@@ -640,7 +636,7 @@ impl CustomOp2 for EncoderLayer {
                 self.heads
             );
         }
-        let (y, saved, shape) = self.run(x, None, None, &unpack(p, h), (n, len, h));
+        let (y, saved, shape) = self.run(x, None, &unpack(p, h), (n, len, h));
         *self.saved.lock().expect("encoder state") = Some(saved);
         Ok((CpuStorage::F32(y), shape))
     }
@@ -775,50 +771,8 @@ pub fn encoder_layer_projected(
     heads: usize,
     rows: Rows,
 ) -> Result<Tensor> {
-    projected(x, qkv, None, p, heads, rows)
-}
-
-/// [`encoder_layer_projected`] (all positions) for sequences that start with the rows of
-/// the trace prefixes `prefix` (as [`trace_prefix`] gives them from the trace rows' part of
-/// `qkv`'s projection): the attention among a prefix's own rows is computed once per
-/// prefix instead of once per sequence (see `attention::forward_prefixed`). Equal to the
-/// layer without it up to rounding.
-pub fn encoder_layer_prefixed(
-    x: &Tensor,
-    qkv: &Tensor,
-    prefix: &TracePrefix,
-    p: &EncoderParams,
-    heads: usize,
-) -> Result<Tensor> {
-    projected(x, qkv, Some(prefix), p, heads, Rows::All)
-}
-
-fn projected(
-    x: &Tensor,
-    qkv: &Tensor,
-    prefix: Option<&TracePrefix>,
-    p: &EncoderParams,
-    heads: usize,
-    rows: Rows,
-) -> Result<Tensor> {
     const NAME: &str = "groundlab-encoder-layer-projected";
     let (n, len, h) = x.dims3()?;
-    if let Some(pre) = prefix {
-        let prefixes = pre.rows.len() / (pre.len * pre.width);
-        if pre.src.len() != n
-            || pre.len >= len
-            || pre.width != 3 * h
-            || pre.src.iter().any(|&u| u as usize >= prefixes)
-        {
-            candle_core::bail!(
-                "{NAME}: {prefixes} prefixes of {} rows of {} for {} sequences, against {n} sequences of {len} rows of {}",
-                pre.len,
-                pre.width,
-                pre.src.len(),
-                3 * h
-            );
-        }
-    }
     if qkv.dims() != [n, len, 3 * h] || h % heads != 0 || len == 0 {
         candle_core::bail!(
             "{NAME}: x {:?}, qkv {:?}, {heads} heads (want [n, l, h], [n, l, 3h])",
@@ -834,24 +788,83 @@ fn projected(
         keep: false,
         saved: Mutex::new(None),
     };
-    // Each prefix's own attention, once (the layer's heads set its split).
-    let summary = prefix.map(|pre| {
-        (
-            attention::prefix_summary(&pre.rows, pre.len, h, heads),
-            &pre.src[..],
-        )
-    });
-    let prefix = summary.as_ref().map(|(s, src)| (s, *src));
     let (y, shape) = with_data(x, |x| {
         with_data(qkv, |qkv| {
             with_data(&packed, |pk| {
                 if pk.len() != sizes(h).iter().sum::<usize>() {
                     candle_core::bail!("{NAME}: {} packed parameters for h = {h}", pk.len());
                 }
-                let (y, _, shape) = layer.run(x, Some(qkv), prefix, &unpack(pk, h), (n, len, h));
+                let (y, _, shape) = layer.run(x, Some(qkv), &unpack(pk, h), (n, len, h));
                 Ok((y, shape))
             })
         })
     })????;
     Tensor::from_vec(y, shape, x.device())
+}
+
+/// The first encoder layer for inference over sequences that start with a trace prefix and
+/// end in their pair's tail, as [`trace_prefix`] describes them: `x [n, l, h]` the
+/// sequences, `tail_qkv [B, R, 3h]` the layer's input projection of each pair's tail rows
+/// (`prefix` holds the trace rows' projections). The attention runs grouped by trace (see
+/// `attention::forward_grouped`), so the projection of every sequence is never assembled,
+/// and the prefix's attention among its own rows is computed once per trace. Equal to
+/// [`encoder_layer_projected`] on the assembled projection up to rounding.
+pub fn encoder_layer_grouped(
+    x: &Tensor,
+    prefix: &TracePrefix,
+    tail_qkv: &Tensor,
+    p: &EncoderParams,
+    heads: usize,
+) -> Result<Tensor> {
+    const NAME: &str = "groundlab-encoder-layer-grouped";
+    let (n, len, h) = x.dims3()?;
+    let (b, r, w) = tail_qkv.dims3()?;
+    let prefixes = prefix.rows.len() / (prefix.len * prefix.width).max(1);
+    if h % heads != 0
+        || w != 3 * h
+        || prefix.width != w
+        || prefix.len + r != len
+        || b * prefix.per_pair != n
+        || prefix.src.len() != n
+        || prefix.src.iter().any(|&u| u as usize >= prefixes)
+    {
+        candle_core::bail!(
+            "{NAME}: x {:?}, tail {:?}, {prefixes} prefixes of {} rows of {} for {} sequences ({} a pair), {heads} heads",
+            x.dims(),
+            tail_qkv.dims(),
+            prefix.len,
+            prefix.width,
+            prefix.src.len(),
+            prefix.per_pair
+        );
+    }
+    let packed = p.packed()?;
+    let layer = EncoderLayer {
+        heads,
+        masks: None,
+        rows: Rows::All,
+        keep: false,
+        saved: Mutex::new(None),
+    };
+    let dims = attention::Dims { n, len, h, heads };
+    let y = with_data(x, |x| {
+        with_data(tail_qkv, |pt| {
+            with_data(&packed, |pk| {
+                if pk.len() != sizes(h).iter().sum::<usize>() {
+                    candle_core::bail!("{NAME}: {} packed parameters for h = {h}", pk.len());
+                }
+                let pre = attention::prefix_summary(&prefix.rows, prefix.len, h, heads);
+                let o = attention::forward_grouped(
+                    &prefix.rows,
+                    &pre,
+                    pt,
+                    &prefix.src,
+                    prefix.per_pair,
+                    dims,
+                );
+                Ok(layer.tail_forward(&o, x, &unpack(pk, h), (len, h)).0)
+            })
+        })
+    })????;
+    Tensor::from_vec(y, (n, len, h), x.device())
 }

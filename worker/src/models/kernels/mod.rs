@@ -851,7 +851,7 @@ mod sequences;
 pub use adam::adam_update;
 pub use attention::{attention, attention_mask_index};
 pub use encoder::{
-    encoder_layer, encoder_layer_prefixed, encoder_layer_projected, keep_softmax, EncoderParams,
+    encoder_layer, encoder_layer_grouped, encoder_layer_projected, keep_softmax, EncoderParams,
     LayerMasks, Rows, KEPT_SOFTMAX_MAX,
 };
 pub use linear::linear;

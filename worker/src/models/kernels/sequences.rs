@@ -335,35 +335,37 @@ pub fn gathered_sequences(
     Tensor::from_vec(y, (seqs, len, d.h), tail.device())
 }
 
-/// The rows that UT's sequences (`Joint`) start with, once per distinct trace: the trace's
-/// T·(N + 1) tokens, before the tail. TFT's sequences (`PerEntity`) also start with their
-/// trace's rows, but only 30 of 39: measured in the eval forward at B = 512, 64 pairs per
-/// trace, the attention work saved there (a 30 × 30 block of scores per head) was eaten by
-/// the extra per-sequence passes (on / off 1.003), while UT's 120 × 120 block gave 0.97. The
-/// SFT layouts interleave the tail with the trace (`PerStep`) or hold no trace rows in some
-/// sequences (`PerToken`).
+/// The rows that the first layer's sequences start with, once per distinct trace, in the
+/// layouts that start each sequence with its trace's rows and end it in the pair's tail:
+/// `Joint` (UT: the trace's T·(N + 1) tokens) and `PerEntity` (TFT: the entity's T steps).
+/// The SFT layouts interleave the tail with the trace (`PerStep`) or hold no trace rows in
+/// some sequences (`PerToken`).
 pub struct TracePrefix {
-    /// `[U, len, w]`: the prefixes' rows.
+    /// `[U', len, w]`: the prefixes' rows (U' = U traces, or U · (N + 1) entity traces).
     pub(super) rows: Vec<f32>,
     pub(super) len: usize,
     /// Floats a row (`w`).
     pub(super) width: usize,
     /// Per sequence of the gathered layout, the prefix it starts with.
     pub(super) src: Vec<u32>,
+    /// Sequences a sample (pair) has: sequence s is pair s / per_pair's.
+    pub(super) per_pair: usize,
 }
 
 /// Whether [`trace_prefix`] gives prefixes (on unless a benchmark turned it off).
 static TRACE_PREFIX: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
 /// Turns the trace prefixes off and on again, for the benchmark to compare the shared-trace
-/// forward with and without them in one process, step by step (as `set_row_blocks`).
+/// forward with and without the first layer grouped by trace in one process, step by step
+/// (as `set_row_blocks`).
 pub fn set_trace_prefix(on: bool) {
     TRACE_PREFIX.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
 /// The prefixes of the sequences `gathered_sequences(o, bd, which, tail, how)` assembles, from
 /// the same `o [U, T, N, w]` and `bd [U, T, 1, w]` (in practice the first layer's
-/// projections of the trace rows), for the `Joint` layout; `None` for the others.
+/// projections of the trace rows), or `None` for a layout whose sequences do not start with
+/// their trace's rows.
 pub fn trace_prefix(
     o: &Tensor,
     bd: &Tensor,
@@ -383,25 +385,44 @@ pub fn trace_prefix(
     if !TRACE_PREFIX.load(std::sync::atomic::Ordering::Relaxed) {
         return Ok(None);
     }
-    if how != Assembly::Joint {
-        return Ok(None);
-    }
+    let e = n + 1;
+    let (len, k) = match how {
+        Assembly::Joint => (t * e, 1),
+        Assembly::PerEntity => (t, e),
+        Assembly::PerStep | Assembly::PerToken => return Ok(None),
+    };
     let (o, bd) = (o.contiguous()?, bd.contiguous()?);
     let rows = with_data(&o, |o| {
         with_data(&bd, |bd| {
-            let mut rows = Vec::with_capacity(u * t * (n + 1) * w);
+            let mut rows = Vec::with_capacity(u * e * t * w);
             for ui in 0..u {
-                rows.extend_from_slice(&o[ui * t * n * w..(ui + 1) * t * n * w]);
-                rows.extend_from_slice(&bd[ui * t * w..(ui + 1) * t * w]);
+                if how == Assembly::Joint {
+                    rows.extend_from_slice(&o[ui * t * n * w..(ui + 1) * t * n * w]);
+                    rows.extend_from_slice(&bd[ui * t * w..(ui + 1) * t * w]);
+                    continue;
+                }
+                for ent in 0..e {
+                    for ti in 0..t {
+                        let step = ui * t + ti;
+                        rows.extend_from_slice(if ent < n {
+                            &o[(step * n + ent) * w..][..w]
+                        } else {
+                            &bd[step * w..][..w]
+                        });
+                    }
+                }
             }
             rows
         })
     })??;
-    let (len, src) = (t * (n + 1), which.to_vec());
+    let src = (0..which.len() * k)
+        .map(|s| which[s / k] * k as u32 + (s % k) as u32)
+        .collect();
     Ok(Some(TracePrefix {
         rows,
         len,
         width: w,
         src,
+        per_pair: k,
     }))
 }
