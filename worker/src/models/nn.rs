@@ -445,7 +445,8 @@ impl Stack {
 
     /// `reduce` through the fused layers: only the last position is read, so the last layer
     /// computes it alone (the final LayerNorm is per position, so it can follow the
-    /// narrowing). `qkv`: the first layer's input projection, when given (inference).
+    /// narrowing). `first`: what the first layer is given besides its input, if anything
+    /// (inference).
     fn reduce_fused(&self, xs: &Tensor, first: Option<First>, mode: &mut Mode) -> Result<Tensor> {
         let last = self.layers.len().saturating_sub(1);
         let mut x = xs.clone();
