@@ -306,7 +306,7 @@ pub async fn run(a: SweepArgs) -> Result<()> {
             Grid::parse_adjusted(
                 BUILT_IN_GRID_NAME,
                 BUILT_IN_GRID,
-                std::path::Path::new(BUILT_IN_GRID_NAME),
+                Path::new(BUILT_IN_GRID_NAME),
                 &place,
                 &Default::default(),
             )?

@@ -414,13 +414,13 @@ fn ctrl_c_leaves_the_tasks_running_and_sync_wait_collects_them() {
     let status = child.wait().unwrap();
     let err = std::fs::read_to_string(env.dir.join("sweep.log")).unwrap();
     assert_eq!(status.code(), Some(130), "{err}");
-    let report = env.dir.join("elsewhere").join("slurmint").join("report.md");
     assert!(
         err.contains("Slurm keeps running") && err.contains("coordinator sync"),
         "{err}"
     );
     // An interrupted sweep writes no report; the sync that collects its tasks does.
     assert!(!env.dir.join("reports").exists());
+    let report = env.dir.join("elsewhere").join("slurmint").join("report.md");
     let out = env
         .cmd(&[
             "sync",

@@ -276,96 +276,30 @@ pub(super) fn backward(
     dqkv
 }
 
-/// What a prefix that many sequences share gives its own rows' attention (inference): for
-/// each prefix `u` of `len` rows and each head, the rows' attention over the prefix alone
-/// (normalised, `a [U, len, h]`, heads side by side as in `o`) and the log-sum-exp of their
-/// scaled scores (`lse [U, heads, len]`). A row's attention over the prefix plus more keys is
-/// then these two and the extra keys' scores alone (see `forward_grouped`).
-pub(super) struct PrefixSummary {
-    pub len: usize,
-    a: Vec<f32>,
-    lse: Vec<f32>,
-}
-
-/// Softmax of each `len`-wide row of `s` in place, as `softmax_rows`, and each row's
-/// log-sum-exp (`max + ln Σ exp(x − max)`) into `lse`.
-#[inline(always)]
-fn softmax_rows_lse(s: &mut [f32], len: usize, lse: &mut [f32]) {
-    for (row, l) in s.chunks_mut(len).zip(lse) {
-        let max = lane_max(row);
-        let mut sum = 0f32;
-        for v in row.iter_mut() {
-            *v = exp(*v - max);
-            sum += *v;
-        }
-        let inv = 1.0 / sum;
-        for v in row.iter_mut() {
-            *v *= inv;
-        }
-        *l = max + sum.ln();
-    }
-}
-
-/// The summary of the prefixes `pq [U, len, 3h]` (their rows' packed projections).
-pub(super) fn prefix_summary(pq: &[f32], len: usize, h: usize, heads: usize) -> PrefixSummary {
-    let d = Dims {
-        n: pq.len() / (len * 3 * h),
-        len,
-        h,
-        heads,
-    };
-    let scale = 1.0 / (d.dh() as f32).sqrt();
-    let mut a = Vec::<f32>::with_capacity(d.n * len * h);
-    let mut lse = vec![0f32; d.n * heads * len];
-    let none = gemm::Parallelism::None;
-    a.spare_capacity_mut()[..d.n * len * h]
-        .par_chunks_mut(len * h)
-        .zip(lse.par_chunks_mut(heads * len))
-        .zip(pq.par_chunks(len * 3 * h))
-        .for_each_init(
-            || vec![0f32; len * len],
-            |s, ((ab, lb), qb)| {
-                for hd in 0..heads {
-                    let (q, k, v) = d.qkv(hd);
-                    let sq = View::dense(0, len, len, len);
-                    gemm(s, sq, false, qb, q, qb, k.t(), scale, none);
-                    let lh = &mut lb[hd * len..(hd + 1) * len];
-                    simd(
-                        #[inline(always)]
-                        || softmax_rows_lse(s, len, lh),
-                    );
-                    gemm_uninit(ab, d.out(hd), s, sq, qb, v, 1.0, none);
-                }
-            },
-        );
-    // SAFETY: each prefix's `[len, h]` block is tiled by its heads' output views, all written.
-    unsafe { a.set_len(d.n * len * h) };
-    PrefixSummary { len, a, lse }
-}
-
 /// The first layer's attention `o [n, l, h]` (as `forward` gives it without dropout) for
 /// sequences made of a shared prefix and their pair's tail, grouped by prefix: sequence s
-/// is prefix `src[s]` (its `P` rows' projections in `pq [U, P, 3h]`, summarised in `pre`)
-/// followed by the `R` tail rows of pair `s / per_pair` (`pt [B, R, 3h]`). UT has one
-/// sequence a pair, TFT one per entity, all ending in the pair's tail.
+/// is prefix `src[s]` (its `p` rows' projections in `pq [U, p, 3h]`) followed by the `R`
+/// tail rows of pair `s / per_pair` (`pt [B, R, 3h]`). UT has one sequence a pair, TFT one
+/// per entity, all ending in the pair's tail.
 ///
 /// Per prefix and head, the sequences that share it are taken together, so that what
 /// involves the prefix is one GEMM of the whole group instead of small ones per sequence:
 /// the prefix rows' scores against every pair's tail keys, the tail rows' scores against the
 /// prefix keys, and those rows' weighted prefix values. Only the tail-against-tail scores
 /// (R × R) are per sequence. A prefix row's softmax over all keys is assembled from the
-/// prefix's own part (`pre`: its weighted values and log-sum-exp) and the tail keys' scores,
-/// with `m` the largest of them: `(e^(lse − m) · a + Σ e^(s − m) v) / (e^(lse − m) + Σ
+/// prefix's own part (its softmax over the prefix keys alone, kept as the weighted values
+/// `a` and the log-sum-exp of its scores, once per prefix) and the tail keys' scores, with
+/// `m` the largest of them: `(e^(lse − m) · a + Σ e^(s − m) v) / (e^(lse − m) + Σ
 /// e^(s − m))`, the same values up to rounding.
 pub(super) fn forward_grouped(
     pq: &[f32],
-    pre: &PrefixSummary,
+    p: usize,
     pt: &[f32],
     src: &[u32],
     per_pair: usize,
     d: Dims,
 ) -> Vec<f32> {
-    let (len, h, p, dh, heads) = (d.len, d.h, pre.len, d.dh(), d.heads);
+    let (len, h, dh, heads) = (d.len, d.h, d.dh(), d.heads);
     let r = len - p;
     let prefixes = pq.len() / (p * 3 * h);
     assert!(
@@ -381,16 +315,17 @@ pub(super) fn forward_grouped(
         place[s] = groups[u as usize].len();
         groups[u as usize].push(s);
     }
-    // One task per prefix and head: `[k, l, dh]`, its group's k sequences' rows in that head.
-    let tasks: Vec<(usize, usize)> = (0..prefixes)
-        .flat_map(|u| (0..heads).map(move |hd| (u, hd)))
-        .filter(|&(u, _)| !groups[u].is_empty())
-        .collect();
-    let parts: Vec<Vec<f32>> = tasks
-        .par_iter()
-        .map(|&(u, hd)| {
+    // One task per prefix and head (task u · heads + hd): `[k, l, dh]`, its group's k
+    // sequences' rows in that head (empty for a prefix no sequence starts with).
+    let parts: Vec<Vec<f32>> = (0..prefixes * heads)
+        .into_par_iter()
+        .map(|t| {
+            let (u, hd) = (t / heads, t % heads);
             let group = &groups[u];
             let k = group.len();
+            if k == 0 {
+                return Vec::new();
+            }
             let kr = k * r;
             // The group's tail rows of this head, gathered: q, k, v `[k·R, dh]` each.
             let mut tq = vec![0f32; 3 * kr * dh];
@@ -412,6 +347,33 @@ pub(super) fn forward_grouped(
                 rs: 3 * h,
                 cs: 1,
             };
+            // The prefix rows' softmax over the prefix keys alone, its log-sum-exp, and its
+            // weighted values `a [p, dh]`.
+            let sq = View::dense(0, p, p, p);
+            let mut spp = vec![0f32; p * p];
+            gemm(&mut spp, sq, false, pq, pv(0), pq, pv(1).t(), scale, none);
+            let mut lse = vec![0f32; p];
+            simd(
+                #[inline(always)]
+                || {
+                    for (row, l) in spp.chunks_mut(p).zip(&mut lse) {
+                        let (max, sum) = softmax_row(row);
+                        *l = max + sum.ln();
+                    }
+                },
+            );
+            let mut a = vec![0f32; p * dh];
+            gemm(
+                &mut a,
+                View::dense(0, p, dh, dh),
+                false,
+                &spp,
+                sq,
+                pq,
+                pv(2),
+                1.0,
+                none,
+            );
             // Prefix rows against every tail key of the group; tail rows against the prefix.
             let mut s1 = vec![0f32; p * kr];
             gemm(
@@ -438,8 +400,6 @@ pub(super) fn forward_grouped(
                 none,
             );
             let mut out = vec![0f32; k * len * dh];
-            let a = &pre.a[u * p * h..(u + 1) * p * h];
-            let lse = &pre.lse[(u * heads + hd) * p..][..p];
             simd(
                 #[inline(always)]
                 || {
@@ -502,7 +462,7 @@ pub(super) fn forward_grouped(
                                 z += *x;
                             }
                             let acc = &mut ob[i * dh..(i + 1) * dh];
-                            for (c, &x) in acc.iter_mut().zip(&a[i * h + hd * dh..][..dh]) {
+                            for (c, &x) in acc.iter_mut().zip(&a[i * dh..(i + 1) * dh]) {
                                 *c = w * x;
                             }
                             for (j, &e) in sc.iter().enumerate() {
@@ -520,11 +480,7 @@ pub(super) fn forward_grouped(
             out
         })
         .collect();
-    // Task index of (prefix, head), then every sequence's rows from its tasks.
-    let mut task_of = vec![usize::MAX; prefixes * heads];
-    for (t, &(u, hd)) in tasks.iter().enumerate() {
-        task_of[u * heads + hd] = t;
-    }
+    // Every sequence's rows from its prefix's tasks.
     let mut o = Vec::<f32>::with_capacity(d.n * len * h);
     o.spare_capacity_mut()[..d.n * len * h]
         .par_chunks_mut(len * h)
@@ -532,7 +488,7 @@ pub(super) fn forward_grouped(
         .for_each(|(s, ob)| {
             let (u, at) = (src[s] as usize, place[s]);
             for hd in 0..heads {
-                let part = &parts[task_of[u * heads + hd]][at * len * dh..(at + 1) * len * dh];
+                let part = &parts[u * heads + hd][at * len * dh..(at + 1) * len * dh];
                 for (row, from) in ob.chunks_mut(h).zip(part.chunks(dh)) {
                     for (x, &v) in row[hd * dh..(hd + 1) * dh].iter_mut().zip(from) {
                         x.write(v);

@@ -853,10 +853,9 @@ pub fn encoder_layer_grouped(
                 if pk.len() != sizes(h).iter().sum::<usize>() {
                     candle_core::bail!("{NAME}: {} packed parameters for h = {h}", pk.len());
                 }
-                let pre = attention::prefix_summary(&prefix.rows, prefix.len, h, heads);
                 let o = attention::forward_grouped(
                     &prefix.rows,
-                    &pre,
+                    prefix.len,
                     pt,
                     &prefix.src,
                     prefix.per_pair,

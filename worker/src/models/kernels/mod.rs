@@ -583,26 +583,35 @@ pub(super) fn lane_sum(a: &[f32]) -> f32 {
 #[inline(always)]
 pub(super) fn softmax_rows(s: &mut [f32], len: usize) {
     for row in s.chunks_mut(len) {
-        let max = lane_max(row);
-        // The exponentials and their sum in one pass, summed as `lane_sum` sums.
-        let mut sum = [0f32; LANES];
-        let mut chunks = row.chunks_exact_mut(LANES);
-        for c in &mut chunks {
-            for k in 0..LANES {
-                c[k] = exp(c[k] - max);
-                sum[k] += c[k];
-            }
-        }
-        let mut tail = 0f32;
-        for v in chunks.into_remainder() {
-            *v = exp(*v - max);
-            tail += *v;
-        }
-        let inv = 1.0 / (sum.iter().sum::<f32>() + tail);
-        for v in row.iter_mut() {
-            *v *= inv;
+        softmax_row(row);
+    }
+}
+
+/// Softmax of `row` in place; returns the row's maximum and the sum of `exp(x − max)` (so
+/// its log-sum-exp is `max + ln sum`).
+#[inline(always)]
+pub(super) fn softmax_row(row: &mut [f32]) -> (f32, f32) {
+    let max = lane_max(row);
+    // The exponentials and their sum in one pass, summed as `lane_sum` sums.
+    let mut sum = [0f32; LANES];
+    let mut chunks = row.chunks_exact_mut(LANES);
+    for c in &mut chunks {
+        for k in 0..LANES {
+            c[k] = exp(c[k] - max);
+            sum[k] += c[k];
         }
     }
+    let mut tail = 0f32;
+    for v in chunks.into_remainder() {
+        *v = exp(*v - max);
+        tail += *v;
+    }
+    let sum = sum.iter().sum::<f32>() + tail;
+    let inv = 1.0 / sum;
+    for v in row.iter_mut() {
+        *v *= inv;
+    }
+    (max, sum)
 }
 
 // ---------------------------------------------------------------------------------------
