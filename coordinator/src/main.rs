@@ -1,200 +1,10 @@
-//! `coordinator`: runs sweeps of training jobs on local workers and answers questions about
-//! their results.
-//!
-//! Modules: [`grid`] (grid files → jobs), [`store`] (the SQLite results store),
-//! [`dispatch`] (worker processes over iceoryx2), [`query`] (status, results, export),
-//! [`sweep`] (the `sweep` and `sync` commands and their live display), [`slurm`] (the
-//! Slurm backend), [`stats`] (Welch, Holm, Hedges' g), [`compare`] (the `compare` command),
-//! [`pipeline`] (multi-stage sweeps), [`report`] (report.md and report.html).
+//! `coordinator`: runs sweeps of training jobs on local workers or Slurm and answers
+//! questions about their results. Everything is in the library; this parses the command
+//! line, runs it and maps errors to exit codes (130: interrupted).
 
-mod compare;
-mod dispatch;
-mod grid;
-mod pipeline;
-mod query;
-mod report;
-mod slurm;
-mod stats;
-mod store;
-mod sweep;
-
-use clap::{Parser, Subcommand};
-use std::path::PathBuf;
+use clap::Parser;
+use groundlab_coordinator::{cli, dispatch};
 use std::process::ExitCode;
-
-#[derive(Parser, Debug)]
-#[command(
-    name = "coordinator",
-    version,
-    about = "groundlab: sweeps of grounded-language training runs"
-)]
-struct Cli {
-    #[command(subcommand)]
-    command: Command,
-}
-
-#[derive(clap::Args, Debug, Clone)]
-pub struct DbArg {
-    /// The results database (SQLite).
-    #[arg(long, env = "GROUNDLAB_DB", default_value = "groundlab.db")]
-    pub db: PathBuf,
-}
-
-#[derive(Subcommand, Debug)]
-enum Command {
-    /// Run (or resume) the sweep a grid file describes (without one, the built-in quick grid),
-    /// print its results table and write its report.
-    Sweep(Box<sweep::SweepArgs>),
-    /// Ingest the results that Slurm array tasks wrote (sweeps run with `--backend slurm
-    /// --no-wait`) and end the submissions whose tasks are over.
-    Sync(sweep::SyncArgs),
-    /// Job counts per status, running jobs, and the errors.
-    Status {
-        #[command(flatten)]
-        db: DbArg,
-        #[arg(long)]
-        sweep: Option<String>,
-    },
-    /// Mean ± sd (n) of the final-evaluation F1 per group.
-    Results(ResultsArgs),
-    /// Welch's t-test of two groups of runs on one category and test set, with Hedges' g
-    /// and the 95 % interval of the difference.
-    Compare(compare::CompareArgs),
-    /// report.md and a self-contained report.html: figures, tables, tests.
-    Report(report::ReportArgs),
-    /// Write one table of the store as CSV or JSON.
-    Export {
-        #[command(flatten)]
-        db: DbArg,
-        #[arg(long)]
-        sweep: Option<String>,
-        #[arg(long, value_enum, default_value_t = query::ExportWhat::Jobs)]
-        what: query::ExportWhat,
-        #[arg(long, value_enum, default_value_t = query::Format::Csv)]
-        format: query::Format,
-        /// Write here (atomically) instead of to stdout.
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
-}
-
-#[derive(clap::Args, Debug)]
-pub struct ResultsArgs {
-    #[command(flatten)]
-    pub db: DbArg,
-    #[arg(long)]
-    pub sweep: Option<String>,
-    /// Only this split (`random`, `systematic`).
-    #[arg(long)]
-    pub split: Option<String>,
-    /// Only this test set (`random`, `1`…`5`, `obs`, `hard_…`).
-    #[arg(long)]
-    pub test_set: Option<String>,
-    /// Comma-separated keys: arch, hidden, layers, heads, lr, split, test_set, category,
-    /// seed_slot, condition, status.
-    #[arg(long, default_value = "arch,test_set,category")]
-    pub group_by: String,
-    #[arg(long, value_enum, default_value_t = query::Format::Table)]
-    pub format: query::Format,
-}
-
-pub fn parse_group_by(s: &str) -> anyhow::Result<Vec<String>> {
-    let keys: Vec<String> = s
-        .split(',')
-        .map(|k| k.trim().to_string())
-        .filter(|k| !k.is_empty())
-        .collect();
-    for k in &keys {
-        if !query::GROUP_KEYS.contains(&k.as_str()) {
-            anyhow::bail!(
-                "--group-by: unknown key `{k}` (expected some of {})",
-                query::GROUP_KEYS.join(", ")
-            );
-        }
-    }
-    if keys.is_empty() {
-        anyhow::bail!("--group-by: give at least one key");
-    }
-    Ok(keys)
-}
-
-pub async fn results_text(a: &ResultsArgs) -> anyhow::Result<String> {
-    let keys = parse_group_by(&a.group_by)?;
-    let st = store::Store::open_reader(&a.db.db).await?;
-    let mut rows = query::final_rows(&st, a.sweep.as_deref()).await?;
-    rows.retain(|r| {
-        a.split.as_ref().is_none_or(|s| &r.split == s)
-            && a.test_set.as_ref().is_none_or(|t| &r.test_set == t)
-    });
-    if rows.is_empty() {
-        anyhow::bail!(
-            "no results{}{}{} in {}",
-            a.sweep
-                .as_ref()
-                .map(|s| format!(" for sweep {s}"))
-                .unwrap_or_default(),
-            a.split
-                .as_ref()
-                .map(|s| format!(", split {s}"))
-                .unwrap_or_default(),
-            a.test_set
-                .as_ref()
-                .map(|s| format!(", test set {s}"))
-                .unwrap_or_default(),
-            a.db.db.display()
-        );
-    }
-    Ok(query::render(&query::group(&rows, &keys), &keys, a.format))
-}
-
-fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
-    use anyhow::Context;
-    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
-    std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
-}
-
-async fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {
-        Command::Sweep(a) => sweep::run(*a).await,
-        Command::Sync(a) => sweep::sync(&a).await,
-        Command::Status { db, sweep } => {
-            let st = store::Store::open_reader(&db.db).await?;
-            print!("{}", query::status(&st, sweep.as_deref()).await?);
-            Ok(())
-        }
-        Command::Report(a) => {
-            eprint!("{}", report::run(&a).await?);
-            Ok(())
-        }
-        Command::Compare(a) => {
-            print!("{}", compare::run(&a).await?);
-            Ok(())
-        }
-        Command::Results(a) => {
-            print!("{}", results_text(&a).await?);
-            Ok(())
-        }
-        Command::Export {
-            db,
-            sweep,
-            what,
-            format,
-            out,
-        } => {
-            let st = store::Store::open_reader(&db.db).await?;
-            let text = query::export(&st, sweep.as_deref(), what, format).await?;
-            match out {
-                Some(p) => write_atomic(&p, text.as_bytes()),
-                None => {
-                    print!("{text}");
-                    Ok(())
-                }
-            }
-        }
-    }
-}
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
@@ -206,12 +16,12 @@ fn main() -> ExitCode {
         // Colour codes only for a terminal: Slurm task logs and redirected output stay text.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    let cli = Cli::parse();
+    let cli = cli::Cli::parse();
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .expect("a tokio runtime");
-    match rt.block_on(run(cli)) {
+    match rt.block_on(cli::run(cli)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");

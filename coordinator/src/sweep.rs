@@ -5,7 +5,7 @@
 use crate::dispatch::{self, DispatchOptions, Monitor};
 use crate::grid::{Grid, Placement};
 use crate::slurm::Backend;
-use crate::store::{QueuedJob, Store};
+use crate::store::{JobStatus, QueuedJob, Store};
 use crate::{query, DbArg};
 use anyhow::{Context, Result};
 use groundlab_shared::run::RunResult;
@@ -256,8 +256,9 @@ impl Monitor for Live {
             b.set_message("idle");
         }
     }
-    fn job_lost(&mut self, k: usize, job: &QueuedJob, reason: &str, status: &str) {
+    fn job_lost(&mut self, k: usize, job: &QueuedJob, reason: &str, status: Option<JobStatus>) {
         self.job_of.remove(&k);
+        let status = status.map_or("stale", JobStatus::as_str);
         if status != "pending" {
             self.done += 1;
             self.overall.set_position(self.done as u64);
@@ -437,7 +438,7 @@ pub async fn execute(
 
 /// The sweep's results table (stdout), status (stderr) and report (`--report-dir`).
 async fn print_outcome(a: &SweepArgs, grid: &Grid) -> Result<()> {
-    let args = crate::ResultsArgs {
+    let args = crate::cli::ResultsArgs {
         db: a.db.clone(),
         sweep: Some(grid.name.clone()),
         split: None,
@@ -445,7 +446,7 @@ async fn print_outcome(a: &SweepArgs, grid: &Grid) -> Result<()> {
         group_by: "arch,test_set,category".into(),
         format: query::Format::Table,
     };
-    match crate::results_text(&args).await {
+    match crate::cli::results_text(&args).await {
         Ok(t) => print!("{t}"),
         Err(e) => eprintln!("{e:#}"),
     }

@@ -1,7 +1,8 @@
 //! What crosses the process boundary between the groundlab coordinator and its workers:
-//! run specs and results, job identity, the protocol messages and their iceoryx2 transport.
-//! No candle, no sqlx.
+//! run specs and results, job identity, the protocol messages and their iceoryx2 transport,
+//! the Slurm plan and result files, and the one atomic file write. No candle, no sqlx.
 
+pub mod atomic;
 pub mod ipc;
 pub mod job;
 pub mod protocol;

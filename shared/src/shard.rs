@@ -88,34 +88,7 @@ pub fn progress_path(results_dir: &Path, shard: usize) -> PathBuf {
     results_dir.join("progress").join(format!("{shard}.json"))
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file beside it (same filesystem),
-/// flushed to disk, then renamed over `path`. Readers see the old file or the new one.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    replace(path, bytes, true)
-}
-
-/// Like [`write_atomic`] but without waiting for the disk: for files that only inform a
-/// display (progress), where a crash may lose the last version.
-pub fn write_atomic_unsynced(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    replace(path, bytes, false)
-}
-
-fn replace(path: &Path, bytes: &[u8], sync: bool) -> std::io::Result<()> {
-    use std::io::Write;
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    let mut f = std::fs::File::create(&tmp)?;
-    f.write_all(bytes)?;
-    if sync {
-        f.sync_all()?;
-    }
-    drop(f);
-    std::fs::rename(&tmp, path)
-}
+pub use crate::atomic::{write_atomic, write_atomic_unsynced};
 
 #[cfg(test)]
 mod tests {

@@ -16,7 +16,7 @@
 pub mod cluster;
 
 use crate::dispatch::{Interrupted, Monitor};
-use crate::store::{now, QueuedJob, Store};
+use crate::store::{now, JobStatus, QueuedJob, Store};
 use anyhow::{bail, Context, Result};
 use cluster::SbatchOptions;
 use groundlab_shared::job::CODE_VERSION;
@@ -612,7 +612,7 @@ pub async fn sync_once(
                         h.shard,
                         &h.job,
                         "its array task ended before reaching it",
-                        "pending",
+                        Some(JobStatus::Pending),
                     );
                     continue;
                 }

@@ -4,6 +4,10 @@
 //! holds it. Every change is one transaction, so a coordinator killed at any point leaves
 //! the database as it was before the change or after it, never between.
 
+mod status;
+
+pub use status::{after_lost_attempt, JobStatus};
+
 use crate::grid::{Grid, Job};
 use groundlab_shared::run::RunResult;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
@@ -407,7 +411,7 @@ impl Store {
         crashed: bool,
         reason: &str,
         crash_limit: u32,
-    ) -> Result<&'static str, StoreError> {
+    ) -> Result<Option<JobStatus>, StoreError> {
         let sql = self.sql();
         let mut tx = self.pool.begin().await.map_err(&sql)?;
         let (current, crashes): (i64, i64) =
@@ -417,19 +421,10 @@ impl Store {
                 .await
                 .map_err(&sql)?;
         if current != attempt as i64 {
-            return Ok("stale");
+            return Ok(None);
         }
-        let crashes = crashes + crashed as i64;
-        let status = if crashed && crashes < crash_limit as i64 {
-            "pending"
-        } else {
-            "error"
-        };
-        let reason = if crashed && status == "error" {
-            format!("worker died {crashes} times running this job (limit {crash_limit}); last: {reason}")
-        } else {
-            reason.to_string()
-        };
+        let (status, crashes, reason) =
+            after_lost_attempt(crashes as u32, crashed, crash_limit, reason);
         sqlx::query(
             "UPDATE jobs SET status = ?, crashes = ?, reason = ?, worker = NULL WHERE id = ?",
         )
@@ -452,7 +447,7 @@ impl Store {
         .await
         .map_err(&sql)?;
         tx.commit().await.map_err(&sql)?;
-        Ok(status)
+        Ok(Some(status))
     }
 
     async fn description_id(
