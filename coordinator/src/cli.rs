@@ -1,7 +1,7 @@
 //! The command line: clap's types, parsed once, and the call of the library for each
 //! command.
 
-use crate::{compare, query, report, store, sweep};
+use crate::{compare, pipeline, query, report, store, sweep};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
@@ -101,40 +101,56 @@ pub fn parse_group_by(s: &str) -> anyhow::Result<Vec<String>> {
     Ok(keys)
 }
 
-pub async fn results_text(a: &ResultsArgs) -> anyhow::Result<String> {
-    let keys = parse_group_by(&a.group_by)?;
-    let st = store::Store::open_reader(&a.db.db).await?;
-    let mut rows = query::final_rows(&st, a.sweep.as_deref()).await?;
-    rows.retain(|r| {
-        a.split.as_ref().is_none_or(|s| &r.split == s)
-            && a.test_set.as_ref().is_none_or(|t| &r.test_set == t)
-    });
-    if rows.is_empty() {
-        anyhow::bail!(
-            "no results{}{}{} in {}",
-            a.sweep
-                .as_ref()
-                .map(|s| format!(" for sweep {s}"))
-                .unwrap_or_default(),
-            a.split
-                .as_ref()
-                .map(|s| format!(", split {s}"))
-                .unwrap_or_default(),
-            a.test_set
-                .as_ref()
-                .map(|s| format!(", test set {s}"))
-                .unwrap_or_default(),
-            a.db.db.display()
-        );
+/// Writes the report of each sweep that finishes into `<dir>/<sweep>` and says where on
+/// stderr. The results are stored whatever happens here: a report that cannot be written
+/// (no results yet, a read-only directory) is a warning, not a failed sweep or sync.
+struct Reports {
+    db: DbArg,
+    dir: PathBuf,
+    enabled: bool,
+}
+
+impl sweep::AfterSweep for Reports {
+    async fn finished(&mut self, name: &str) {
+        if !self.enabled {
+            return;
+        }
+        let report = report::ReportArgs {
+            db: self.db.clone(),
+            sweep: Some(name.to_string()),
+            out: self.dir.join(name),
+        };
+        match report::run(&report).await {
+            Ok(wrote) => eprint!("report: {wrote}"),
+            Err(e) => eprintln!("warning: no report for sweep {name}: {e:#}"),
+        }
     }
-    Ok(query::render(&query::group(&rows, &keys), &keys, a.format))
 }
 
 /// Runs one command of the command line.
 pub async fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Sweep(a) => sweep::run(*a).await,
-        Command::Sync(a) => sweep::sync(&a).await,
+        Command::Sweep(a) => {
+            let mut reports = Reports {
+                db: a.db.clone(),
+                dir: a.report_dir.clone(),
+                enabled: !a.no_report,
+            };
+            match &a.grid {
+                Some(file) if pipeline::is_pipeline(file) => {
+                    pipeline::run(&a, file, &sweep::placement(&a), &mut reports).await
+                }
+                _ => sweep::run(*a, &mut reports).await,
+            }
+        }
+        Command::Sync(a) => {
+            let mut reports = Reports {
+                db: a.db.clone(),
+                dir: a.report_dir.clone(),
+                enabled: !a.no_report,
+            };
+            sweep::sync(&a, &mut reports).await
+        }
         Command::Status { db, sweep } => {
             let st = store::Store::open_reader(&db.db).await?;
             print!("{}", query::status(&st, sweep.as_deref()).await?);
@@ -149,7 +165,17 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Results(a) => {
-            print!("{}", results_text(&a).await?);
+            let keys = parse_group_by(&a.group_by)?;
+            let text = query::results_text(
+                &a.db.db,
+                a.sweep.as_deref(),
+                a.split.as_deref(),
+                a.test_set.as_deref(),
+                &keys,
+                a.format,
+            )
+            .await?;
+            print!("{text}");
             Ok(())
         }
         Command::Export {

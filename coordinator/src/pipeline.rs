@@ -7,13 +7,12 @@
 //! runs carry the new-observation test and the hard-negative control.
 
 use crate::grid::{Adjust, Grid, GridError, OverrideDef, Placement};
-use crate::store::Store;
-use crate::sweep::{self, SweepArgs};
+use crate::store::{SelectionRow, Store};
+use crate::sweep::{self, AfterSweep, SweepArgs};
 use anyhow::{bail, Context, Result};
 use groundlab_shared::run::RunResult;
 use groundlab_shared::spec::Arch;
 use serde::Deserialize;
-use sqlx::Row;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
@@ -140,14 +139,7 @@ async fn select(
     source: &str,
     rule: Rule,
 ) -> Result<BTreeMap<Arch, (OverrideDef, f64, usize)>> {
-    let rows = sqlx::query(
-        "SELECT j.arch, j.hidden, j.layers, j.heads, j.lr, j.status, j.result
-         FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id WHERE s.sweep = ? ORDER BY s.position",
-    )
-    .bind(source)
-    .fetch_all(&store.pool)
-    .await
-    .map_err(store.sql())?;
+    let rows = store.configured_results(source).await?;
     if rows.is_empty() {
         bail!("stage {source} has no jobs");
     }
@@ -158,15 +150,13 @@ async fn select(
     let mut scores: BTreeMap<Config, Vec<f64>> = BTreeMap::new();
     let mut missing = 0;
     for r in &rows {
-        let arch: String = r.get(0);
         let key = (
-            arch.clone(),
-            (r.get(1), r.get(2), r.get(3), r.get::<f64, _>(4).to_bits()),
+            r.arch.clone(),
+            (r.hidden, r.layers, r.heads, r.lr.to_bits()),
         );
-        let status: String = r.get(5);
-        let result: Option<String> = r.get(6);
-        let score = match (status.as_str(), result) {
-            ("completed" | "collapsed" | "failed", Some(text)) => {
+        let (status, result) = (r.status, r.result.clone());
+        let score = match (status.has_result(), result) {
+            (true, Some(text)) => {
                 let res: RunResult = serde_json::from_str(&text).context("a stored result")?;
                 let set = res
                     .final_eval()
@@ -218,25 +208,31 @@ async fn record_selection(
     rule: Rule,
     sel: &BTreeMap<Arch, (OverrideDef, f64, usize)>,
 ) -> Result<()> {
-    let sql = store.sql();
-    let mut tx = store.pool.begin().await.map_err(&sql)?;
-    sqlx::query("DELETE FROM selections WHERE sweep = ?")
-        .bind(sweep)
-        .execute(&mut *tx)
-        .await
-        .map_err(&sql)?;
-    for (arch, (o, score, n)) in sel {
-        sqlx::query("INSERT INTO selections (sweep, arch, source, rule, hidden, layers, heads, lr, score, n) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
-            .bind(sweep).bind(arch.name()).bind(source).bind(rule.name())
-            .bind(o.hidden.unwrap_or(0) as i64).bind(o.layers.unwrap_or(0) as i64).bind(o.heads.unwrap_or(0) as i64).bind(o.lr.unwrap_or(0.0))
-            .bind(*score).bind(*n as i64)
-            .execute(&mut *tx).await.map_err(&sql)?;
-    }
-    tx.commit().await.map_err(&sql)?;
-    Ok(())
+    let rows: Vec<SelectionRow> = sel
+        .iter()
+        .map(|(arch, (o, score, n))| SelectionRow {
+            sweep: sweep.to_string(),
+            arch: arch.name().to_string(),
+            hidden: o.hidden.unwrap_or(0) as i64,
+            layers: o.layers.unwrap_or(0) as i64,
+            heads: o.heads.unwrap_or(0) as i64,
+            lr: o.lr.unwrap_or(0.0),
+            score: *score,
+            n: *n as i64,
+            rule: rule.name().to_string(),
+            source: source.to_string(),
+        })
+        .collect();
+    Ok(store.record_selections(sweep, &rows).await?)
 }
 
-pub async fn run(a: &SweepArgs, file: &Path, place: &Placement) -> Result<()> {
+/// Runs a pipeline file's stages as sweeps, in order; `after` sees each stage that finishes.
+pub async fn run(
+    a: &SweepArgs,
+    file: &Path,
+    place: &Placement,
+    after: &mut impl AfterSweep,
+) -> Result<()> {
     let def = load(file)?;
     let base = file.parent().unwrap_or(Path::new("."));
     let stage_name = |s: &StageDef| format!("{}.{}", def.name, s.name);
@@ -311,16 +307,16 @@ pub async fn run(a: &SweepArgs, file: &Path, place: &Placement) -> Result<()> {
             let grid = Grid::load_adjusted(&base.join(&s.grid), place, &adjust)?;
             store.register(&grid).await?;
             record_selection(&store, &name, &source, s.rule, &sel).await?;
-            sweep::execute(a, &store, &grid, &worker_bin).await?;
+            sweep::execute(a, &store, &grid, &worker_bin, after).await?;
         } else {
             let grid = Grid::load_adjusted(&base.join(&s.grid), place, &adjust)?;
-            sweep::execute(a, &store, &grid, &worker_bin).await?;
+            sweep::execute(a, &store, &grid, &worker_bin, after).await?;
         }
     }
     Ok(())
 }
 
-/// A configuration a pipeline chose for a stage.
+/// A configuration a pipeline chose for a stage, as the report shows it.
 pub struct Selection {
     pub sweep: String,
     pub arch: String,
@@ -333,34 +329,22 @@ pub struct Selection {
 
 /// The selections recorded for a sweep (or all), for the report.
 pub async fn selections(store: &Store, sweep: Option<&str>) -> Result<Vec<Selection>> {
-    let rows = sqlx::query("SELECT sweep, arch, hidden, layers, heads, lr, score, n, rule, source FROM selections WHERE (?1 IS NULL OR sweep = ?1) ORDER BY sweep, arch")
-        .bind(sweep)
-        .fetch_all(&store.pool)
-        .await
-        .map_err(store.sql())?;
-    Ok(rows
-        .iter()
-        .map(|r| {
-            let rule: String = r.get(8);
-            let rule = match rule.as_str() {
+    Ok(store
+        .selections(sweep)
+        .await?
+        .into_iter()
+        .map(|r| Selection {
+            config: format!("h {} L {} H {} lr {:e}", r.hidden, r.layers, r.heads, r.lr),
+            rule: match r.rule.as_str() {
                 "f1_mean" => Rule::F1Mean.describe(),
                 _ => Rule::MeanCategoryF1.describe(),
-            };
-            Selection {
-                sweep: r.get(0),
-                arch: r.get(1),
-                config: format!(
-                    "h {} L {} H {} lr {:e}",
-                    r.get::<i64, _>(2),
-                    r.get::<i64, _>(3),
-                    r.get::<i64, _>(4),
-                    r.get::<f64, _>(5)
-                ),
-                score: r.get(6),
-                n: r.get(7),
-                rule: rule.to_string(),
-                source: r.get(9),
             }
+            .to_string(),
+            sweep: r.sweep,
+            arch: r.arch,
+            score: r.score,
+            n: r.n,
+            source: r.source,
         })
         .collect())
 }

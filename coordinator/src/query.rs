@@ -1,10 +1,9 @@
 //! Read-side commands: `status`, `results` (mean ± sd and n per group of final-evaluation
 //! F1s) and `export`. They open the database read-only, so they work while a sweep runs.
 
-use crate::store::{Store, StoreError};
+use crate::store::{JobStatus, Store, StoreError, Table};
 use groundlab_shared::spec::{Arch, DescrCategory};
 use serde::Serialize;
-use sqlx::Row;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::str::FromStr;
@@ -31,24 +30,7 @@ pub enum Format {
     Json,
 }
 
-/// One final-evaluation F1 of one job.
-#[derive(Clone, Debug, Serialize)]
-pub struct FinalRow {
-    pub job_id: String,
-    pub sweep: String,
-    pub arch: String,
-    pub hidden: i64,
-    pub layers: i64,
-    pub heads: i64,
-    pub lr: f64,
-    pub split: String,
-    pub seed_slot: i64,
-    pub condition: i64,
-    pub status: String,
-    pub test_set: String,
-    pub category: String,
-    pub f1: f64,
-}
+pub use crate::store::FinalRow;
 
 impl FinalRow {
     pub fn key(&self, k: &str) -> String {
@@ -71,39 +53,34 @@ impl FinalRow {
 
 /// The F1 of every group of every job's last evaluation.
 pub async fn final_rows(store: &Store, sweep: Option<&str>) -> Result<Vec<FinalRow>, StoreError> {
-    let rows = sqlx::query(
-        "SELECT j.id, s.sweep, j.arch, j.hidden, j.layers, j.heads, j.lr, j.split, j.seed_slot,
-                s.condition, j.status, g.test_set, g.grp, g.f1
-         FROM group_results g
-         JOIN jobs j ON j.id = g.job_id
-         JOIN sweep_jobs s ON s.job_id = j.id
-         WHERE (?1 IS NULL OR s.sweep = ?1)
-           AND g.step = (SELECT MAX(step) FROM group_results g2 WHERE g2.job_id = g.job_id)
-         ORDER BY s.sweep, s.position, g.test_set, g.grp",
-    )
-    .bind(sweep)
-    .fetch_all(&store.pool)
-    .await
-    .map_err(store.sql())?;
-    Ok(rows
-        .into_iter()
-        .map(|r| FinalRow {
-            job_id: r.get(0),
-            sweep: r.get(1),
-            arch: r.get(2),
-            hidden: r.get(3),
-            layers: r.get(4),
-            heads: r.get(5),
-            lr: r.get(6),
-            split: r.get(7),
-            seed_slot: r.get(8),
-            condition: r.get(9),
-            status: r.get(10),
-            test_set: r.get(11),
-            category: r.get(12),
-            f1: r.get(13),
-        })
-        .collect())
+    store.final_rows(sweep).await
+}
+
+/// The `results` table: final-evaluation F1s of a sweep (or all), optionally of one split
+/// and test set, grouped by `keys`.
+pub async fn results_text(
+    db: &std::path::Path,
+    sweep: Option<&str>,
+    split: Option<&str>,
+    test_set: Option<&str>,
+    keys: &[String],
+    format: Format,
+) -> anyhow::Result<String> {
+    let st = Store::open_reader(db).await?;
+    let mut rows = final_rows(&st, sweep).await?;
+    rows.retain(|r| split.is_none_or(|s| r.split == s) && test_set.is_none_or(|t| r.test_set == t));
+    if rows.is_empty() {
+        anyhow::bail!(
+            "no results{}{}{} in {}",
+            sweep.map(|s| format!(" for sweep {s}")).unwrap_or_default(),
+            split.map(|s| format!(", split {s}")).unwrap_or_default(),
+            test_set
+                .map(|s| format!(", test set {s}"))
+                .unwrap_or_default(),
+            db.display()
+        );
+    }
+    Ok(render(&group(&rows, keys), keys, format))
 }
 
 /// The F1 of the predictor that says "true" to every pair of the final evaluations' test
@@ -116,20 +93,11 @@ pub async fn always_true_f1(
     sweep: Option<&str>,
     finals: &[FinalRow],
 ) -> Result<BTreeMap<String, BTreeMap<String, f64>>, StoreError> {
-    let rows = sqlx::query(
-        "SELECT d.job_id, d.test_set, d.category, d.n_pos, d.n_neg
-         FROM description_results d
-         WHERE d.job_id IN (SELECT job_id FROM sweep_jobs WHERE ?1 IS NULL OR sweep = ?1)
-           AND d.step = (SELECT MAX(step) FROM group_results g WHERE g.job_id = d.job_id)",
-    )
-    .bind(sweep)
-    .fetch_all(&store.pool)
-    .await
-    .map_err(store.sql())?;
+    let rows = store.final_description_counts(sweep).await?;
     // (job, test set) → the descriptions' (category, F1 of "always true").
     let mut per_set: BTreeMap<(String, String), Vec<(String, f64)>> = BTreeMap::new();
-    for r in &rows {
-        let (n_pos, n_neg): (i64, i64) = (r.get(3), r.get(4));
+    for r in rows {
+        let (n_pos, n_neg) = (r.n_pos, r.n_neg);
         // TP = n_pos, FP = n_neg, FN = 0; no positive: precision 0, recall undefined → 0.
         let f1 = if n_pos > 0 {
             2.0 * n_pos as f64 / (2 * n_pos + n_neg) as f64
@@ -137,9 +105,9 @@ pub async fn always_true_f1(
             0.0
         };
         per_set
-            .entry((r.get(0), r.get(1)))
+            .entry((r.job_id, r.test_set))
             .or_default()
-            .push((r.get(2), f1));
+            .push((r.category, f1));
     }
     let mut sums: BTreeMap<String, BTreeMap<String, (f64, usize)>> = BTreeMap::new();
     let mut seen = std::collections::BTreeSet::new();
@@ -382,22 +350,11 @@ pub fn render(groups: &[Group], keys: &[String], format: Format) -> String {
 
 /// Job counts per status for each sweep.
 pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreError> {
-    let sql = store.sql();
-    let rows = sqlx::query(
-        "SELECT s.sweep, j.status, COUNT(*), SUM(j.attempts), SUM(j.crashes)
-         FROM sweep_jobs s JOIN jobs j ON j.id = s.job_id
-         WHERE (?1 IS NULL OR s.sweep = ?1)
-         GROUP BY s.sweep, j.status ORDER BY s.sweep",
-    )
-    .bind(sweep)
-    .fetch_all(&store.pool)
-    .await
-    .map_err(&sql)?;
     let mut by: BTreeMap<String, BTreeMap<String, (i64, i64, i64)>> = BTreeMap::new();
-    for r in rows {
-        by.entry(r.get(0))
+    for r in store.status_counts(sweep).await? {
+        by.entry(r.sweep)
             .or_default()
-            .insert(r.get(1), (r.get(2), r.get(3), r.get(4)));
+            .insert(r.status, (r.jobs, r.attempts, r.crashes));
     }
     let mut out = String::new();
     if by.is_empty() {
@@ -412,84 +369,54 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
         let attempts: i64 = st.values().map(|v| v.1).sum();
         let crashes: i64 = st.values().map(|v| v.2).sum();
         let parts: Vec<String> = [
-            "completed",
-            "collapsed",
-            "failed",
-            "running",
-            "pending",
-            "error",
+            JobStatus::Completed,
+            JobStatus::Collapsed,
+            JobStatus::Failed,
+            JobStatus::Running,
+            JobStatus::Pending,
+            JobStatus::Error,
         ]
         .iter()
-        .filter_map(|s| st.get(*s).map(|v| format!("{} {s}", v.0)))
+        .filter_map(|s| st.get(s.as_str()).map(|v| format!("{} {s}", v.0)))
         .collect();
         let _ = writeln!(
             out,
             "sweep {name}: {total} jobs: {} ({attempts} attempts, {crashes} worker crashes)",
             parts.join(", ")
         );
-        let subs = sqlx::query(
-            "SELECT s.job_name, s.dir, s.trials,
-               (SELECT COUNT(*) FROM slurm_held h WHERE h.submission = s.id),
-               (SELECT group_concat(a.array_id, ', ') FROM slurm_arrays a WHERE a.submission = s.id)
-             FROM slurm_submissions s WHERE s.sweep = ? AND s.state != 'ended' ORDER BY s.id",
-        )
-        .bind(name)
-        .fetch_all(&store.pool)
-        .await
-        .map_err(&sql)?;
-        for r in subs {
+        for r in store.open_submissions(name).await? {
             let _ = writeln!(
                 out,
                 "  slurm submission {} (arrays {}): {} of {} trials out; files in {} (`coordinator sync` collects)",
-                r.get::<String, _>(0),
-                r.get::<Option<String>, _>(4).unwrap_or_default(),
-                r.get::<i64, _>(3),
-                r.get::<i64, _>(2),
-                r.get::<String, _>(1),
+                r.job_name,
+                r.arrays.unwrap_or_default(),
+                r.held,
+                r.trials,
+                r.dir,
             );
         }
-        let running = sqlx::query(
-            "SELECT j.id, j.arch, j.worker, j.attempts, h.array_id, h.task FROM jobs j
-             JOIN sweep_jobs s ON s.job_id = j.id
-             LEFT JOIN slurm_held h ON h.job_id = j.id
-             WHERE s.sweep = ? AND j.status = 'running' ORDER BY s.position",
-        )
-        .bind(name)
-        .fetch_all(&store.pool)
-        .await
-        .map_err(&sql)?;
-        for r in running {
-            let w: Option<i64> = r.get(2);
-            let array: Option<String> = r.get(4);
-            let place = match array {
-                Some(a) => format!("Slurm task {a}_{}", r.get::<Option<i64>, _>(5).unwrap_or(0)),
-                None => format!("worker {}", w.map(|w| w.to_string()).unwrap_or("?".into())),
+        for r in store.running_jobs(name).await? {
+            let place = match r.array_id {
+                Some(a) => format!("Slurm task {a}_{}", r.task.unwrap_or(0)),
+                None => format!(
+                    "worker {}",
+                    r.worker.map(|w| w.to_string()).unwrap_or("?".into())
+                ),
             };
             let _ = writeln!(
                 out,
                 "  running {} {} on {place} (attempt {})",
-                r.get::<String, _>(0),
-                r.get::<String, _>(1),
-                r.get::<i64, _>(3)
+                r.id, r.arch, r.attempts
             );
         }
-        let bad = sqlx::query(
-            "SELECT j.id, j.arch, j.status, j.reason FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id
-             WHERE s.sweep = ? AND j.status IN ('error', 'failed', 'collapsed') ORDER BY s.position",
-        )
-        .bind(name)
-        .fetch_all(&store.pool)
-        .await
-        .map_err(&sql)?;
-        for r in bad {
-            let reason: Option<String> = r.get(3);
+        for r in store.unsuccessful_jobs(name).await? {
             let _ = writeln!(
                 out,
                 "  {} {} {}: {}",
-                r.get::<String, _>(2),
-                r.get::<String, _>(0),
-                r.get::<String, _>(1),
-                reason.unwrap_or_default()
+                r.status,
+                r.id,
+                r.arch,
+                r.reason.unwrap_or_default()
             );
         }
     }
@@ -517,58 +444,14 @@ pub async fn export(
     what: ExportWhat,
     format: Format,
 ) -> Result<String, StoreError> {
-    let (cols, sql): (&[&str], &str) = match what {
-        ExportWhat::Jobs => (
-            &["sweep", "job_id", "arch", "hidden", "layers", "heads", "lr", "split", "seed_slot", "seed", "status", "attempts", "crashes", "reason", "steps_done", "parameters", "train_seconds", "eval_seconds"],
-            "SELECT s.sweep, j.id, j.arch, j.hidden, j.layers, j.heads, j.lr, j.split, j.seed_slot, j.seed, j.status, j.attempts, j.crashes, j.reason, j.steps_done, j.parameters, j.train_seconds, j.eval_seconds
-             FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position",
-        ),
-        ExportWhat::Groups => (
-            &["sweep", "job_id", "arch", "seed_slot", "step", "test_set", "group", "f1"],
-            "SELECT s.sweep, j.id, j.arch, j.seed_slot, g.step, g.test_set, g.grp, g.f1
-             FROM group_results g JOIN jobs j ON j.id = g.job_id JOIN sweep_jobs s ON s.job_id = j.id
-             WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position, g.step, g.test_set, g.grp",
-        ),
-        ExportWhat::Descriptions => (
-            &["sweep", "job_id", "arch", "seed_slot", "step", "test_set", "description", "category", "n_pos", "n_neg", "accuracy", "precision", "recall", "f1"],
-            "SELECT s.sweep, j.id, j.arch, j.seed_slot, d.step, d.test_set, d.description, d.category, d.n_pos, d.n_neg, d.accuracy, d.precision, d.recall, d.f1
-             FROM description_results d JOIN jobs j ON j.id = d.job_id JOIN sweep_jobs s ON s.job_id = j.id
-             WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position, d.step, d.test_set, d.description",
-        ),
-        ExportWhat::Curves => (
-            &["sweep", "job_id", "arch", "seed_slot", "step", "loss", "accuracy", "precision", "recall", "f1"],
-            "SELECT s.sweep, j.id, j.arch, j.seed_slot, c.step, c.loss, c.accuracy, c.precision, c.recall, c.f1
-             FROM curves c JOIN jobs j ON j.id = c.job_id JOIN sweep_jobs s ON s.job_id = j.id
-             WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position, c.step",
-        ),
-        ExportWhat::Slurm => (
-            &["sweep", "submission", "job_name", "state", "trials", "array_id", "first_shard", "tasks", "dir", "created_at", "ended_at"],
-            "SELECT s.sweep, s.id, s.job_name, s.state, s.trials, a.array_id, a.first_shard, a.tasks, s.dir, s.created_at, s.ended_at
-             FROM slurm_submissions s LEFT JOIN slurm_arrays a ON a.submission = s.id
-             WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.id, a.first_shard",
-        ),
+    let table = match what {
+        ExportWhat::Jobs => Table::Jobs,
+        ExportWhat::Groups => Table::Groups,
+        ExportWhat::Descriptions => Table::Descriptions,
+        ExportWhat::Curves => Table::Curves,
+        ExportWhat::Slurm => Table::Slurm,
     };
-    let rows = sqlx::query(sql)
-        .bind(sweep)
-        .fetch_all(&store.pool)
-        .await
-        .map_err(store.sql())?;
-    let value = |r: &sqlx::sqlite::SqliteRow, i: usize| -> serde_json::Value {
-        use sqlx::ValueRef;
-        let raw = r.try_get_raw(i).expect("column index in range");
-        if raw.is_null() {
-            return serde_json::Value::Null;
-        }
-        if let Ok(v) = r.try_get::<i64, _>(i) {
-            return v.into();
-        }
-        if let Ok(v) = r.try_get::<f64, _>(i) {
-            return v.into();
-        }
-        r.try_get::<String, _>(i)
-            .map(Into::into)
-            .unwrap_or(serde_json::Value::Null)
-    };
+    let (cols, rows) = store.table(sweep, table).await?;
     let mut out = String::new();
     match format {
         Format::Json | Format::Table => {
@@ -576,8 +459,8 @@ pub async fn export(
                 .iter()
                 .map(|r| {
                     cols.iter()
-                        .enumerate()
-                        .map(|(i, c)| (c.to_string(), value(r, i)))
+                        .zip(r)
+                        .map(|(c, v)| (c.to_string(), v.clone()))
                         .collect()
                 })
                 .collect();
@@ -587,8 +470,9 @@ pub async fn export(
         Format::Csv => {
             let _ = writeln!(out, "{}", cols.join(","));
             for r in &rows {
-                let f: Vec<String> = (0..cols.len())
-                    .map(|i| match value(r, i) {
+                let f: Vec<String> = r
+                    .iter()
+                    .map(|v| match v.clone() {
                         serde_json::Value::Null => String::new(),
                         serde_json::Value::String(s) => csv_field(&s),
                         v => v.to_string(),

@@ -287,20 +287,35 @@ impl Monitor for Live {
     }
 }
 
+/// What the caller of a sweep does with each sweep that finishes (all its jobs ended): the
+/// command line writes its report. The sweep itself knows nothing of reports.
+pub trait AfterSweep {
+    fn finished(&mut self, sweep: &str) -> impl std::future::Future<Output = ()>;
+}
+
+/// Nothing after a sweep.
+impl AfterSweep for () {
+    async fn finished(&mut self, _: &str) {}
+}
+
+/// Where the jobs' files go, from the command line.
+pub fn placement(a: &SweepArgs) -> Placement {
+    Placement {
+        runs_dir: a.runs_dir.clone(),
+        data_cache: a.data_cache.clone(),
+    }
+}
+
 /// The grid `coordinator sweep` runs when it is given none (the README's main job), and the
 /// name its errors and the database give it.
 pub const BUILT_IN_GRID: &str = include_str!("../../experiments/quick.toml");
 pub const BUILT_IN_GRID_NAME: &str = "built-in experiments/quick.toml";
 
-pub async fn run(a: SweepArgs) -> Result<()> {
-    let place = Placement {
-        runs_dir: a.runs_dir.clone(),
-        data_cache: a.data_cache.clone(),
-    };
+/// Runs (or resumes) the sweep of one grid file (without one, the built-in grid). Pipelines
+/// are the caller's (`pipeline::run`).
+pub async fn run(a: SweepArgs, after: &mut impl AfterSweep) -> Result<()> {
+    let place = placement(&a);
     let grid = match &a.grid {
-        Some(file) if crate::pipeline::is_pipeline(file) => {
-            return crate::pipeline::run(&a, file, &place).await;
-        }
         Some(file) => Grid::load(file, &place)?,
         None => {
             eprintln!("no grid file given: running the {BUILT_IN_GRID_NAME}");
@@ -319,12 +334,11 @@ pub async fn run(a: SweepArgs) -> Result<()> {
             if let Ok(st) = Store::open_reader(&a.db.db).await {
                 let mut done = 0;
                 for j in &grid.jobs {
-                    let s: Option<String> =
-                        sqlx::query_scalar("SELECT status FROM jobs WHERE id = ?")
-                            .bind(&j.id)
-                            .fetch_optional(&st.pool)
-                            .await?;
-                    if matches!(s.as_deref(), Some("completed" | "collapsed" | "failed")) {
+                    if st
+                        .job_status(&j.id)
+                        .await?
+                        .is_some_and(JobStatus::has_result)
+                    {
                         done += 1;
                     }
                 }
@@ -338,7 +352,7 @@ pub async fn run(a: SweepArgs) -> Result<()> {
         return Ok(());
     }
     let (store, worker_bin) = open_for_sweep(&a).await?;
-    execute(&a, &store, &grid, &worker_bin).await
+    execute(&a, &store, &grid, &worker_bin, after).await
 }
 
 /// Checks the options, takes the database (lock, migrations) and recovers jobs a killed
@@ -376,6 +390,7 @@ pub async fn execute(
     store: &Store,
     grid: &Grid,
     worker_bin: &std::path::Path,
+    after: &mut impl AfterSweep,
 ) -> Result<()> {
     let reg = store.register(grid).await?;
     eprintln!(
@@ -392,7 +407,7 @@ pub async fn execute(
         }
     );
     if a.slurm.backend == Backend::Slurm {
-        return execute_slurm(a, store, grid, worker_bin, reg).await;
+        return execute_slurm(a, store, grid, worker_bin, reg, after).await;
     }
     let queue: VecDeque<QueuedJob> = store.queue(&grid.name).await?.into();
     let cores = std::thread::available_parallelism()
@@ -433,20 +448,22 @@ pub async fn execute(
         per_job_ms(stats.dispatch_time, stats.finished + stats.errors),
         per_job_ms(stats.ingest_time, stats.finished),
     );
-    print_outcome(a, grid).await
+    print_outcome(a, grid, after).await
 }
 
-/// The sweep's results table (stdout), status (stderr) and report (`--report-dir`).
-async fn print_outcome(a: &SweepArgs, grid: &Grid) -> Result<()> {
-    let args = crate::cli::ResultsArgs {
-        db: a.db.clone(),
-        sweep: Some(grid.name.clone()),
-        split: None,
-        test_set: None,
-        group_by: "arch,test_set,category".into(),
-        format: query::Format::Table,
-    };
-    match crate::cli::results_text(&args).await {
+/// The sweep's results table (stdout) and status (stderr); then the caller's `after`.
+async fn print_outcome(a: &SweepArgs, grid: &Grid, after: &mut impl AfterSweep) -> Result<()> {
+    let keys: Vec<String> = ["arch", "test_set", "category"].map(String::from).into();
+    match query::results_text(
+        &a.db.db,
+        Some(&grid.name),
+        None,
+        None,
+        &keys,
+        query::Format::Table,
+    )
+    .await
+    {
         Ok(t) => print!("{t}"),
         Err(e) => eprintln!("{e:#}"),
     }
@@ -456,25 +473,8 @@ async fn print_outcome(a: &SweepArgs, grid: &Grid) -> Result<()> {
     print!("{}", query::chance_lines(&chance));
     let status = query::status(&st, Some(&grid.name)).await?;
     eprint!("{status}");
-    if !a.no_report {
-        write_report(&a.db, &a.report_dir, &grid.name).await;
-    }
+    after.finished(&grid.name).await;
     Ok(())
-}
-
-/// Writes sweep `name`'s report into `<dir>/<name>` and says where on stderr. The results
-/// are stored whatever happens here: a report that cannot be written (no results yet, a
-/// read-only directory) is a warning, not a failed sweep or sync.
-async fn write_report(db: &DbArg, dir: &Path, name: &str) {
-    let report = crate::report::ReportArgs {
-        db: db.clone(),
-        sweep: Some(name.to_string()),
-        out: dir.join(name),
-    };
-    match crate::report::run(&report).await {
-        Ok(wrote) => eprint!("report: {wrote}"),
-        Err(e) => eprintln!("warning: no report for sweep {name}: {e:#}"),
-    }
 }
 
 fn ctrl_c_flag() -> Arc<AtomicBool> {
@@ -494,6 +494,7 @@ async fn execute_slurm(
     grid: &Grid,
     worker_bin: &std::path::Path,
     reg: crate::store::Registered,
+    after: &mut impl AfterSweep,
 ) -> Result<()> {
     let sbatch = a.slurm.sbatch_options(a.threads)?;
     let max_array = crate::slurm::array_limit(&a.slurm)?;
@@ -550,7 +551,7 @@ async fn execute_slurm(
         s.ingested as f64 / secs.max(1e-9),
         per_job_ms(stats.ingest_time, s.ingested),
     );
-    print_outcome(a, grid).await
+    print_outcome(a, grid, after).await
 }
 
 #[derive(clap::Args, Debug)]
@@ -579,7 +580,7 @@ pub struct SyncArgs {
 }
 
 /// `coordinator sync`: results of `--no-wait` Slurm sweeps into the store.
-pub async fn sync(a: &SyncArgs) -> Result<()> {
+pub async fn sync(a: &SyncArgs, after: &mut impl AfterSweep) -> Result<()> {
     if !(a.poll > 0.0 && a.poll.is_finite()) {
         anyhow::bail!("--poll {}: must be a positive number of seconds", a.poll);
     }
@@ -590,11 +591,7 @@ pub async fn sync(a: &SyncArgs) -> Result<()> {
     let subs = crate::slurm::submissions(&store, a.sweep.as_deref(), true).await?;
     let n_subs = subs.len();
     let synced: BTreeSet<String> = subs.iter().map(|s| s.sweep.clone()).collect();
-    let total: i64 =
-        sqlx::query_scalar("SELECT COUNT(*) FROM slurm_held WHERE ?1 IS NULL OR sweep = ?1")
-            .bind(a.sweep.as_deref())
-            .fetch_one(&store.pool)
-            .await?;
+    let total = store.held_trials(a.sweep.as_deref()).await?;
     let stop = ctrl_c_flag();
     let mut live = Live::new(total as usize, 0, "task");
     let r = crate::slurm::sync(
@@ -621,16 +618,14 @@ pub async fn sync(a: &SyncArgs) -> Result<()> {
     let st = Store::open_reader(&a.db.db).await?;
     eprint!("{}", query::status(&st, a.sweep.as_deref()).await?);
     // A sweep whose last submission this sync ended is as finished as `sweep` would have
-    // left it in waiting mode: it gets the same report. (One that is still out on Slurm
-    // gets its report from the sync that ends it.)
-    if !a.no_report {
-        for name in &synced {
-            if crate::slurm::submissions(&store, Some(name), true)
-                .await?
-                .is_empty()
-            {
-                write_report(&a.db, &a.report_dir, name).await;
-            }
+    // left it in waiting mode: the caller's `after` sees it. (One that is still out on
+    // Slurm is seen by the sync that ends it.)
+    for name in &synced {
+        if crate::slurm::submissions(&store, Some(name), true)
+            .await?
+            .is_empty()
+        {
+            after.finished(name).await;
         }
     }
     Ok(())

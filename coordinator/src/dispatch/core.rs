@@ -50,11 +50,12 @@ pub enum Action {
     Kill {
         worker: usize,
     },
-    /// Record that `job` (its `attempts` already the new attempt) starts on `worker`; the
-    /// `Send` of the order follows.
+    /// Record that attempt `attempt` of job `job_id` starts on `worker`; the `Send` of the
+    /// order follows.
     StartAttempt {
         worker: usize,
-        job: QueuedJob,
+        job_id: String,
+        attempt: u32,
     },
     /// Store a result of the job's current attempt.
     Ingest {
@@ -457,7 +458,8 @@ impl Core {
                     job.attempts = attempt;
                     out.push(Action::StartAttempt {
                         worker: k,
-                        job: job.clone(),
+                        job_id: job.id.clone(),
+                        attempt,
                     });
                     out.push(Action::Send {
                         worker: k,

@@ -342,11 +342,13 @@ impl Driver<'_> {
                     }
                 }
                 Action::Kill { worker } => self.reap(worker),
-                Action::StartAttempt { worker, job } => {
+                Action::StartAttempt {
+                    worker,
+                    job_id,
+                    attempt,
+                } => {
                     let t0 = Instant::now();
-                    self.store
-                        .start_attempt(&job.id, job.attempts, worker)
-                        .await?;
+                    self.store.start_attempt(&job_id, attempt, worker).await?;
                     if self.cost.len() <= worker {
                         self.cost.resize(worker + 1, Duration::ZERO);
                     }

@@ -4,8 +4,14 @@
 //! holds it. Every change is one transaction, so a coordinator killed at any point leaves
 //! the database as it was before the change or after it, never between.
 
+mod results;
+mod selections;
 mod status;
 
+pub use results::{
+    DescriptionCount, FinalRow, OpenSubmission, RunningJob, StatusCount, Table, UnsuccessfulJob,
+};
+pub use selections::{ConfiguredResult, SelectionRow};
 pub use status::{after_lost_attempt, JobStatus};
 
 use crate::grid::{Grid, Job};

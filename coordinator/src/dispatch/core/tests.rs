@@ -103,7 +103,9 @@ fn running(ids: &[&str], workers: usize, r: Rules) -> (Core, Instant, Vec<Action
 fn dispatch_gives_each_idle_worker_the_next_job_and_records_the_attempt() {
     let (_, _, a) = running(&["a", "b", "c"], 2, rules(2));
     assert_eq!(orders(&a), [(0, "a".into(), 1), (1, "b".into(), 1)]);
-    assert!(matches!(&a[0], Action::StartAttempt { worker: 0, job } if job.attempts == 1));
+    assert!(
+        matches!(&a[0], Action::StartAttempt { worker: 0, job_id, attempt: 1 } if job_id == "a")
+    );
 }
 
 #[test]
