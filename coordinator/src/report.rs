@@ -316,7 +316,7 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
             .entry(r.category.clone())
             .or_default()
             .push(r.f1);
-        if r.status == "collapsed" {
+        if r.status == crate::store::JobStatus::Collapsed.as_str() {
             collapsed.entry(l).or_default().insert(r.job_id.clone());
         }
     }

@@ -258,16 +258,12 @@ impl Monitor for Live {
     }
     fn job_lost(&mut self, k: usize, job: &QueuedJob, reason: &str, status: Option<JobStatus>) {
         self.job_of.remove(&k);
-        let status = status.map_or("stale", JobStatus::as_str);
-        if status != "pending" {
+        let requeued = status == Some(JobStatus::Pending);
+        if !requeued {
             self.done += 1;
             self.overall.set_position(self.done as u64);
         }
-        let what = if status == "pending" {
-            "re-queued"
-        } else {
-            "gave up"
-        };
+        let what = if requeued { "re-queued" } else { "gave up" };
         self.line(format!(
             "{} {k}: job {} {}: {reason}; {what}",
             self.unit, job.id, job.arch

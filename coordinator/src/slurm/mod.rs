@@ -22,7 +22,6 @@ use cluster::SbatchOptions;
 use groundlab_shared::job::CODE_VERSION;
 use groundlab_shared::protocol::JobOrder;
 use groundlab_shared::shard::{self, Outcome, Plan, TaskProgress, TrialReport};
-use sqlx::Row;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -111,43 +110,7 @@ impl SlurmArgs {
     }
 }
 
-/// A submission as the store records it.
-#[derive(Clone, Debug)]
-pub struct Submission {
-    pub id: i64,
-    pub sweep: String,
-    pub dir: PathBuf,
-    pub job_name: String,
-    pub state: String,
-    /// (array job id, first shard, tasks).
-    pub arrays: Vec<(String, usize, usize)>,
-}
-
-impl Submission {
-    fn results_dir(&self) -> PathBuf {
-        self.dir.join("results")
-    }
-    fn array_of(&self, shard: usize) -> Option<(&str, usize)> {
-        self.arrays
-            .iter()
-            .find(|(_, first, n)| shard >= *first && shard < first + n)
-            .map(|(a, first, _)| (a.as_str(), shard - first))
-    }
-}
-
-/// A trial out on Slurm: the job and the shard that runs it.
-#[derive(Clone, Debug)]
-pub struct Held {
-    /// Its current attempt is `job.attempts` (the one the submission carries).
-    pub job: QueuedJob,
-    pub shard: usize,
-}
-
-impl Held {
-    pub fn attempt(&self) -> u32 {
-        self.job.attempts
-    }
-}
+pub use crate::store::{Held, Submission};
 
 fn absolute(p: &Path) -> Result<PathBuf> {
     Ok(if p.is_absolute() {
@@ -164,100 +127,22 @@ pub async fn submissions(
     sweep: Option<&str>,
     active_only: bool,
 ) -> Result<Vec<Submission>> {
-    let rows = sqlx::query(
-        "SELECT id, sweep, dir, job_name, state FROM slurm_submissions
-         WHERE (?1 IS NULL OR sweep = ?1) AND (?2 = 0 OR state != 'ended') ORDER BY id",
-    )
-    .bind(sweep)
-    .bind(active_only as i64)
-    .fetch_all(&store.pool)
-    .await
-    .map_err(store.sql())?;
-    let mut out = Vec::new();
-    for r in rows {
-        let id: i64 = r.get(0);
-        let arrays = sqlx::query(
-            "SELECT array_id, first_shard, tasks FROM slurm_arrays WHERE submission = ? ORDER BY first_shard",
-        )
-        .bind(id)
-        .fetch_all(&store.pool)
-        .await
-        .map_err(store.sql())?
-        .into_iter()
-        .map(|a| {
-            (
-                a.get::<String, _>(0),
-                a.get::<i64, _>(1) as usize,
-                a.get::<i64, _>(2) as usize,
-            )
-        })
-        .collect();
-        out.push(Submission {
-            id,
-            sweep: r.get(1),
-            dir: PathBuf::from(r.get::<String, _>(2)),
-            job_name: r.get(3),
-            state: r.get(4),
-            arrays,
-        });
-    }
-    Ok(out)
+    Ok(store.submissions(sweep, active_only).await?)
 }
 
 /// The trials a submission still carries (no result yet, attempt not given up).
 pub async fn held(store: &Store, submission: i64) -> Result<Vec<Held>> {
-    let rows = sqlx::query(
-        "SELECT j.id, j.spec, j.attempts, j.crashes, j.arch, h.shard FROM slurm_held h
-         JOIN jobs j ON j.id = h.job_id WHERE h.submission = ? ORDER BY h.shard, h.seq",
-    )
-    .bind(submission)
-    .fetch_all(&store.pool)
-    .await
-    .map_err(store.sql())?;
-    rows.iter()
-        .map(|r| {
-            let job = store.queued_job(r)?;
-            Ok(Held {
-                shard: r.get::<i64, _>(5) as usize,
-                job,
-            })
-        })
-        .collect()
+    Ok(store.held(submission).await?)
 }
 
 /// A trial that ended without a result and without a crash (its submission never reached
 /// Slurm): back to `pending`, the attempt closed as `interrupted`.
 async fn release(store: &Store, h: &Held, why: &str) -> Result<()> {
-    let sql = store.sql();
-    let mut tx = store.pool.begin().await.map_err(&sql)?;
-    sqlx::query("UPDATE jobs SET status = 'pending', worker = NULL WHERE id = ? AND attempts = ? AND status = 'running'")
-        .bind(&h.job.id)
-        .bind(h.attempt() as i64)
-        .execute(&mut *tx)
-        .await
-        .map_err(&sql)?;
-    sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'interrupted', detail = ? WHERE job_id = ? AND attempt = ?")
-        .bind(now())
-        .bind(why)
-        .bind(&h.job.id)
-        .bind(h.attempt() as i64)
-        .execute(&mut *tx)
-        .await
-        .map_err(&sql)?;
-    tx.commit().await.map_err(&sql)?;
-    Ok(())
+    Ok(store.release_trial(&h.job.id, h.attempt(), why).await?)
 }
 
 async fn set_state(store: &Store, id: i64, state: &str) -> Result<()> {
-    sqlx::query("UPDATE slurm_submissions SET state = ?, ended_at = CASE WHEN ? = 'ended' THEN ? END WHERE id = ?")
-        .bind(state)
-        .bind(state)
-        .bind(now())
-        .bind(id)
-        .execute(&store.pool)
-        .await
-        .map_err(store.sql())?;
-    Ok(())
+    Ok(store.set_submission_state(id, state).await?)
 }
 
 /// Where a sweep's submissions live: `<runs-dir>/<sweep>/slurm/<id>`.
@@ -287,67 +172,30 @@ pub struct SubmitSpec<'a> {
 
 /// Records, writes and submits one submission of `jobs`; returns it (active).
 pub async fn submit(store: &Store, s: &SubmitSpec<'_>, jobs: &[QueuedJob]) -> Result<Submission> {
-    let sql = store.sql();
     let runs_dir = absolute(s.runs_dir)?;
     let workdir = std::env::current_dir().context("cannot read the working directory")?;
     let shards: Vec<&[QueuedJob]> = jobs.chunks(s.per_task).collect();
-    let t = now();
     // 1. Record: the submission, its trials, each job's new attempt.
-    let mut tx = store.pool.begin().await.map_err(&sql)?;
-    let id: i64 = sqlx::query_scalar(
-        "INSERT INTO slurm_submissions (sweep, dir, job_name, trials, shards, created_at)
-         VALUES (?, '', '', ?, ?, ?) RETURNING id",
-    )
-    .bind(s.sweep)
-    .bind(jobs.len() as i64)
-    .bind(shards.len() as i64)
-    .bind(t)
-    .fetch_one(&mut *tx)
-    .await
-    .map_err(&sql)?;
-    let dir = submission_dir(&runs_dir, s.sweep, id);
-    let name = job_name(s.sweep, id, &dir);
-    sqlx::query("UPDATE slurm_submissions SET dir = ?, job_name = ? WHERE id = ?")
-        .bind(dir.display().to_string())
-        .bind(&name)
-        .bind(id)
-        .execute(&mut *tx)
-        .await
-        .map_err(&sql)?;
-    let mut plan_shards = Vec::with_capacity(shards.len());
-    for (k, chunk) in shards.iter().enumerate() {
-        let mut orders = Vec::with_capacity(chunk.len());
-        for j in chunk.iter() {
-            let attempt = j.attempts + 1;
-            sqlx::query(
-                "UPDATE jobs SET status = 'running', attempts = ?, worker = NULL,
-                   started_at = COALESCE(started_at, ?) WHERE id = ?",
-            )
-            .bind(attempt as i64)
-            .bind(t)
-            .bind(&j.id)
-            .execute(&mut *tx)
-            .await
-            .map_err(&sql)?;
-            sqlx::query(
-                "INSERT INTO slurm_trials (submission, job_id, attempt, shard) VALUES (?, ?, ?, ?)",
-            )
-            .bind(id)
-            .bind(&j.id)
-            .bind(attempt as i64)
-            .bind(k as i64)
-            .execute(&mut *tx)
-            .await
-            .map_err(&sql)?;
-            orders.push(JobOrder {
-                job_id: j.id.clone(),
-                attempt,
-                spec: j.spec.clone(),
-            });
-        }
-        plan_shards.push(orders);
-    }
-    tx.commit().await.map_err(&sql)?;
+    let (id, dir, name) = store
+        .record_submission(s.sweep, &shards, |id| {
+            let dir = submission_dir(&runs_dir, s.sweep, id);
+            let name = job_name(s.sweep, id, &dir);
+            (dir, name)
+        })
+        .await?;
+    let plan_shards: Vec<Vec<JobOrder>> = shards
+        .iter()
+        .map(|chunk| {
+            chunk
+                .iter()
+                .map(|j| JobOrder {
+                    job_id: j.id.clone(),
+                    attempt: j.attempts + 1,
+                    spec: j.spec.clone(),
+                })
+                .collect()
+        })
+        .collect();
 
     let sub = Submission {
         id,
@@ -438,14 +286,7 @@ async fn write_and_submit(
             .with_context(|| format!("cannot write {}", script.display()))?;
         let array = cluster::submit_array(&script, tasks, &sub.job_name, &logs, workdir, s.sbatch)
             .with_context(|| format!("submitting {}", script.display()))?;
-        sqlx::query("INSERT INTO slurm_arrays (submission, array_id, first_shard, tasks) VALUES (?, ?, ?, ?)")
-            .bind(sub.id)
-            .bind(&array)
-            .bind(first as i64)
-            .bind(tasks as i64)
-            .execute(&store.pool)
-            .await
-            .map_err(store.sql())?;
+        store.record_array(sub.id, &array, first, tasks).await?;
         tracing::info!(array = %array, first, tasks, "submitted");
         arrays.push((array, first, tasks));
         first += tasks;
@@ -527,12 +368,7 @@ pub async fn sync_once(
         let results = sub.results_dir();
         // Most polls find nothing new: look for files by (job, attempt) alone, and read
         // the jobs' specs only when some have arrived.
-        let keys: Vec<(String, i64)> =
-            sqlx::query_as("SELECT job_id, attempt FROM slurm_held WHERE submission = ?")
-                .bind(sub.id)
-                .fetch_all(&store.pool)
-                .await
-                .map_err(store.sql())?;
+        let keys = store.held_keys(sub.id).await?;
         let arrived: BTreeSet<String> = keys
             .into_iter()
             .filter(|(job, attempt)| shard::result_path(&results, job, *attempt as u32).exists())

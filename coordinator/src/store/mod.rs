@@ -6,12 +6,14 @@
 
 mod results;
 mod selections;
+mod slurm;
 mod status;
 
 pub use results::{
     DescriptionCount, FinalRow, OpenSubmission, RunningJob, StatusCount, Table, UnsuccessfulJob,
 };
 pub use selections::{ConfiguredResult, SelectionRow};
+pub use slurm::{Held, Submission};
 pub use status::{after_lost_attempt, JobStatus};
 
 use crate::grid::{Grid, Job};
@@ -83,7 +85,7 @@ pub fn now() -> f64 {
 
 /// The store, open for reading (queries) or writing (a sweep, holding the lock).
 pub struct Store {
-    pub pool: SqlitePool,
+    pool: SqlitePool,
     pub path: PathBuf,
     _lock: Option<File>,
     /// Description text → id in the `descriptions` table (filled as results arrive).
@@ -119,7 +121,7 @@ fn lock_path(db: &Path) -> PathBuf {
 
 impl Store {
     /// Wraps an sqlx error with the database's path.
-    pub fn sql(&self) -> impl Fn(sqlx::Error) -> StoreError + '_ {
+    fn sql(&self) -> impl Fn(sqlx::Error) -> StoreError + '_ {
         move |source| StoreError::Sql {
             path: self.path.display().to_string(),
             source,
@@ -283,19 +285,20 @@ impl Store {
             ..Default::default()
         };
         for (pos, job) in grid.jobs.iter().enumerate() {
-            let status: Option<String> = sqlx::query_scalar("SELECT status FROM jobs WHERE id = ?")
-                .bind(&job.id)
-                .fetch_optional(&mut *tx)
-                .await
-                .map_err(&sql)?;
-            match status.as_deref() {
+            let status: Option<JobStatus> =
+                sqlx::query_scalar("SELECT status FROM jobs WHERE id = ?")
+                    .bind(&job.id)
+                    .fetch_optional(&mut *tx)
+                    .await
+                    .map_err(&sql)?;
+            match status {
                 None => {
                     insert_job(&mut tx, job, t).await.map_err(&sql)?;
                     reg.new += 1;
                     reg.to_run += 1;
                 }
-                Some("completed" | "collapsed" | "failed") => reg.done += 1,
-                Some("error") => {
+                Some(s) if s.has_result() => reg.done += 1,
+                Some(JobStatus::Error) => {
                     sqlx::query(
                         "UPDATE jobs SET status = 'pending', crashes = 0, reason = NULL WHERE id = ?",
                     )
@@ -368,7 +371,7 @@ impl Store {
     }
 
     /// A job from a row whose first columns are `id, spec, attempts, crashes, arch`.
-    pub fn queued_job(&self, r: &sqlx::sqlite::SqliteRow) -> Result<QueuedJob, StoreError> {
+    fn queued_job(&self, r: &sqlx::sqlite::SqliteRow) -> Result<QueuedJob, StoreError> {
         let id: String = r.get(0);
         let spec = serde_json::from_str(r.get::<&str, _>(1)).map_err(|e| StoreError::Corrupt {
             path: self.path.display().to_string(),
@@ -489,10 +492,7 @@ impl Store {
     pub async fn ingest(&self, job: &str, attempt: u32, r: &RunResult) -> Result<bool, StoreError> {
         let sql = self.sql();
         let mut tx = self.pool.begin().await.map_err(&sql)?;
-        let status = serde_json::to_value(r.status)
-            .ok()
-            .and_then(|v| v.as_str().map(str::to_string))
-            .unwrap_or_else(|| "completed".into());
+        let status = JobStatus::from(r.status);
         let t = now();
         // Guarded: only the job's current attempt, and only once. Result rows are written in
         // this same transaction, so a job without its result has none to clean up.
@@ -501,7 +501,7 @@ impl Store {
                train_seconds = ?, eval_seconds = ?, result = ?, worker = NULL
              WHERE id = ? AND attempts = ? AND status IN ('running', 'pending')",
         )
-        .bind(&status)
+        .bind(status)
         .bind(&r.reason)
         .bind(t)
         .bind(r.steps_done as i64)
