@@ -143,6 +143,8 @@ fn a_tiny_sweep_completes_and_a_rerun_is_a_resume() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown key `colour`"));
 }
 
+/// Relies on bit-identity per CPU kind: the killed and the uninterrupted run are both on this
+/// machine.
 #[test]
 fn a_worker_killed_mid_job_costs_one_attempt_and_changes_no_result() {
     // Reference: the same grid, uninterrupted.
@@ -179,6 +181,7 @@ fn a_worker_killed_mid_job_costs_one_attempt_and_changes_no_result() {
     );
 }
 
+/// Relies on bit-identity per CPU kind, as the test above does.
 #[test]
 fn a_coordinator_killed_mid_sweep_resumes_to_the_uninterrupted_results() {
     let text = grid("ck", &["lstm_flat", "transformer_ut"], 1, 300);

@@ -225,7 +225,8 @@ fn models_lists_parameter_counts() {
 /// Same spec → same numbers on the CPU whatever the thread count: one run spec trained by
 /// separate processes with one and with two compute threads (and twice with two, where
 /// work stealing could reorder a parallel sum) gives byte-identical training curves and
-/// metrics. Sizes are chosen so that the parallel paths run: GEMMs above the threshold for
+/// metrics (bit-identity per CPU kind: all runs are on this machine, compared with each
+/// other, never with a recorded number). Sizes are chosen so that the parallel paths run: GEMMs above the threshold for
 /// threaded products and gradient column sums over many row blocks.
 #[test]
 fn training_gives_the_same_numbers_whatever_the_thread_count() {

@@ -1,5 +1,6 @@
-//! One training run end to end at toy scale: determinism, resume, learning on a step budget,
-//! failure and collapse as data, outputs, and config errors.
+//! One training run end to end at toy scale: determinism, resume, failure and collapse as
+//! data, outputs, the evaluation's shortcuts, and config errors. Learning on a step budget is
+//! in `learning.rs`.
 
 use candle_core::Device;
 use groundlab_shared::run::{RunSpec, RunStatus};
@@ -88,6 +89,8 @@ fn finals(r: &groundlab_shared::run::RunResult) -> String {
     .unwrap()
 }
 
+/// Relies on bit-identity per CPU kind: both runs are on this machine, so they must agree
+/// exactly; nothing here is compared with a number recorded elsewhere.
 #[test]
 fn same_spec_same_metrics() {
     let a = train(&spec("det-a", Arch::TransformerTft), false, &mut Quiet).unwrap();
@@ -108,6 +111,7 @@ impl Observer for StopAt {
     }
 }
 
+/// Relies on bit-identity per CPU kind, as `same_spec_same_metrics` does.
 #[test]
 fn resume_reaches_the_same_result() {
     for arch in [Arch::TransformerUt, Arch::LstmFactored] {
@@ -351,99 +355,6 @@ fn transformer_evaluation_by_trace_equals_forwards() {
             spread > 1e-4,
             "{}: the probabilities vary ({spread})",
             arch.name()
-        );
-    }
-}
-
-/// The basic-category F1 of a test set and, on the same descriptions and samples, that of
-/// a constant "always true" predictor (2p / (1 + p) per description, p its positive share).
-fn basic_f1_and_constant(set: &groundlab_shared::run::TestSetResult) -> (f64, f64) {
-    let constant: Vec<f64> = set
-        .descriptions
-        .iter()
-        .filter(|m| m.category == groundlab_shared::spec::DescrCategory::Basic)
-        .map(|m| {
-            let p = m.n_pos as f64 / (m.n_pos + m.n_neg) as f64;
-            2.0 * p / (1.0 + p)
-        })
-        .collect();
-    assert!(!constant.is_empty(), "{}: no basic description", set.name);
-    (
-        set.by_group["basic"],
-        constant.iter().sum::<f64>() / constant.len() as f64,
-    )
-}
-
-/// A learning test's run: B = 64, half the pairs positive (to learn quickly), one evaluation
-/// at the end with 50 samples per description.
-fn learning_spec(name: &str, model: ModelConfig, steps: usize, lr: f64) -> Run {
-    let mut s = spec(name, model.arch);
-    s.model = model;
-    s.steps = steps;
-    s.batch_size = 64;
-    s.eval_every = steps;
-    s.checkpoint_every = 0;
-    s.log_every = steps / 4;
-    s.lr = lr;
-    s.positive_ratio = 0.5;
-    s.eval.test_size = 50;
-    s
-}
-
-/// Learning, asserted on a step budget (never on time): an LSTM trained for 1,200 steps
-/// at B = 64 (half the pairs positive, to learn quickly) scores a basic-category F1 on
-/// held-out descriptions far above a constant "always true" predictor on the same sets.
-#[test]
-fn a_small_lstm_learns() {
-    let s = learning_spec(
-        "learn-lstm",
-        ModelConfig::new(Arch::LstmFlat, 32, 1, 1),
-        1200,
-        3e-3,
-    );
-    let r = train(&s, false, &mut Quiet).unwrap();
-    let set = &r.final_eval().unwrap().test_sets[0];
-    let (basic, constant) = basic_f1_and_constant(set);
-    eprintln!(
-        "LSTM: basic F1 {basic:.3} vs always-true {constant:.3}; groups {:?}",
-        set.by_group
-    );
-    assert!(
-        basic > 1.6 * constant,
-        "basic F1 {basic} vs constant predictor {constant}"
-    );
-}
-
-/// Likewise a Transformer: a UT 64/1/4 trained for 3,000 steps at B = 64 beats the constant
-/// predictor's basic F1 by a wide margin on the held-out descriptions of the random split
-/// and on the new-observation test (the training descriptions on fresh traces). At this
-/// scale a Transformer learns far more slowly than the LSTM (BENCHMARKS.md, "Small
-/// Transformers"): h = 32 needs about three times the steps, so the test uses h = 64. This
-/// run reaches 1.45× and 1.32× the constant predictor; runs of other seeds (or of builds that
-/// round differently) gave 1.3–1.9× at 3,000 steps, hence the bound of 1.25×, not the LSTM's
-/// 1.6×: a small Transformer's F1 still swings by ±0.2× from one evaluation to the next.
-#[test]
-fn a_small_transformer_learns() {
-    let model = ModelConfig::new(Arch::TransformerUt, 64, 1, 4);
-    let mut s = learning_spec("learn-ut", model, 3000, 1e-3);
-    s.eval.obs_test = true;
-    s.eval.obs_test_size = 50;
-    let r = train(&s, false, &mut Quiet).unwrap();
-    let sets = &r.final_eval().unwrap().test_sets;
-    assert_eq!(
-        sets.iter().map(|t| t.name.as_str()).collect::<Vec<_>>(),
-        ["random", "obs"]
-    );
-    for set in sets {
-        let (basic, constant) = basic_f1_and_constant(set);
-        eprintln!(
-            "UT, {}: basic F1 {basic:.3} vs always-true {constant:.3}; groups {:?}",
-            set.name, set.by_group
-        );
-        assert!(
-            basic > 1.25 * constant,
-            "{}: basic F1 {basic} vs constant predictor {constant}",
-            set.name
         );
     }
 }

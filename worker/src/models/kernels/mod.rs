@@ -501,6 +501,29 @@ pub(super) fn simd<R>(f: impl FnOnce() -> R) -> R {
     pulp::Arch::new().dispatch(f)
 }
 
+/// The instruction set the GEMM microkernels (and with them [`simd`]'s widest path) run on
+/// this CPU in this build: `avx512` where the CPU has AVX-512F and the `avx512` feature is
+/// on, `avx2+fma` where it has FMA (gemm's test for its AVX2 kernels), `baseline` otherwise.
+/// The two add in different orders, so training follows a different trajectory on each
+/// (bit-identity holds per ISA only); tests and benchmarks print it beside their figures.
+pub fn isa() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if cfg!(feature = "avx512") && std::arch::is_x86_feature_detected!("avx512f") {
+            return "avx512";
+        }
+        if std::arch::is_x86_feature_detected!("fma") {
+            return "avx2+fma";
+        }
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        return "neon";
+    }
+    #[allow(unreachable_code)]
+    "baseline"
+}
+
 pub(super) const LANES: usize = 16;
 
 /// `eˣ` to about one ulp (Cody–Waite reduction by ln 2, degree-7 Taylor polynomial on
