@@ -182,14 +182,14 @@ fn evidence(spec: &RunSpec, r: &RunResult) -> Evidence {
 fn check(e: &Evidence, b: &Bounds) -> Result<(), String> {
     let mut missed = Vec::new();
     if let Some(b) = b.tail_loss_share {
-        if !(e.tail_loss_share <= b) {
+        if e.tail_loss_share.is_nan() || e.tail_loss_share > b {
             missed.push(format!(
                 "last-quarter training loss {:.3} × the constant predictor's (bound {b})",
                 e.tail_loss_share
             ));
         }
     }
-    if !(e.f1_ratio >= b.f1_ratio) {
+    if e.f1_ratio.is_nan() || e.f1_ratio < b.f1_ratio {
         missed.push(format!(
             "basic F1 {:.3} × always-true's over the late evaluations (bound {})",
             e.f1_ratio, b.f1_ratio
