@@ -493,7 +493,8 @@ async fn execute_slurm(
     after: &mut impl AfterSweep,
 ) -> Result<()> {
     let sbatch = a.slurm.sbatch_options(a.threads)?;
-    let max_array = crate::slurm::array_limit(&a.slurm)?;
+    let slurm = crate::slurm::cluster::Slurm;
+    let max_array = crate::slurm::array_limit(&slurm, &a.slurm)?;
     let spec = crate::slurm::SubmitSpec {
         sweep: &grid.name,
         runs_dir: &a.runs_dir,
@@ -508,6 +509,7 @@ async fn execute_slurm(
     let mut live = Live::new(reg.total, reg.done, "task");
     let stats = crate::slurm::run(
         store,
+        &slurm,
         &grid.name,
         &spec,
         &a.slurm,
@@ -592,6 +594,7 @@ pub async fn sync(a: &SyncArgs, after: &mut impl AfterSweep) -> Result<()> {
     let mut live = Live::new(total as usize, 0, "task");
     let r = crate::slurm::sync(
         &store,
+        &crate::slurm::cluster::Slurm,
         subs,
         a.wait,
         Duration::from_secs_f64(a.poll),

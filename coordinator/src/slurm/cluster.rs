@@ -341,6 +341,59 @@ pub fn cancel_by_name(job_name: &str) -> Result<(), SlurmError> {
     run("scancel", &[format!("--name={job_name}")]).map(|_| ())
 }
 
+/// What the backend asks of a Slurm cluster. [`Slurm`] runs the real client programs; the
+/// backend's unit tests drive `sync` with a recording double.
+pub trait Cluster {
+    /// Submits `script` as an array of `tasks` tasks; returns the array's job id.
+    fn submit_array(
+        &self,
+        script: &Path,
+        tasks: usize,
+        job_name: &str,
+        log_dir: &Path,
+        workdir: &Path,
+        o: &SbatchOptions,
+    ) -> Result<String, SlurmError>;
+    /// The tasks of these arrays that Slurm has not finished with.
+    fn live_tasks(&self, arrays: &[String]) -> Result<Vec<LiveTask>, SlurmError>;
+    /// How an array's finished tasks ended (task → `STATE (exit a:b)`), as far as known.
+    fn final_states(&self, array: &str) -> BTreeMap<usize, String>;
+    /// Cancels every job with this name.
+    fn cancel_by_name(&self, job_name: &str) -> Result<(), SlurmError>;
+    /// The cluster's `MaxArraySize`.
+    fn max_array_size(&self) -> Result<usize, SlurmError>;
+}
+
+/// The cluster this machine's Slurm client programs reach: sbatch, squeue, sacct or
+/// scontrol, scancel.
+pub struct Slurm;
+
+impl Cluster for Slurm {
+    fn submit_array(
+        &self,
+        script: &Path,
+        tasks: usize,
+        job_name: &str,
+        log_dir: &Path,
+        workdir: &Path,
+        o: &SbatchOptions,
+    ) -> Result<String, SlurmError> {
+        submit_array(script, tasks, job_name, log_dir, workdir, o)
+    }
+    fn live_tasks(&self, arrays: &[String]) -> Result<Vec<LiveTask>, SlurmError> {
+        live_tasks(arrays)
+    }
+    fn final_states(&self, array: &str) -> BTreeMap<usize, String> {
+        final_states(array)
+    }
+    fn cancel_by_name(&self, job_name: &str) -> Result<(), SlurmError> {
+        cancel_by_name(job_name)
+    }
+    fn max_array_size(&self) -> Result<usize, SlurmError> {
+        max_array_size()
+    }
+}
+
 /// Whether Slurm's client programs are on PATH.
 pub fn available() -> bool {
     Command::new("sbatch")

@@ -18,7 +18,7 @@ pub mod cluster;
 use crate::dispatch::{Interrupted, Monitor};
 use crate::store::{now, JobStatus, QueuedJob, Store};
 use anyhow::{bail, Context, Result};
-use cluster::SbatchOptions;
+use cluster::{Cluster, SbatchOptions};
 use groundlab_shared::job::CODE_VERSION;
 use groundlab_shared::protocol::JobOrder;
 use groundlab_shared::shard::{self, Outcome, Plan, TaskProgress, TrialReport};
@@ -171,7 +171,12 @@ pub struct SubmitSpec<'a> {
 }
 
 /// Records, writes and submits one submission of `jobs`; returns it (active).
-pub async fn submit(store: &Store, s: &SubmitSpec<'_>, jobs: &[QueuedJob]) -> Result<Submission> {
+pub async fn submit(
+    store: &Store,
+    slurm: &dyn Cluster,
+    s: &SubmitSpec<'_>,
+    jobs: &[QueuedJob],
+) -> Result<Submission> {
     let runs_dir = absolute(s.runs_dir)?;
     let workdir = std::env::current_dir().context("cannot read the working directory")?;
     let shards: Vec<&[QueuedJob]> = jobs.chunks(s.per_task).collect();
@@ -205,7 +210,7 @@ pub async fn submit(store: &Store, s: &SubmitSpec<'_>, jobs: &[QueuedJob]) -> Re
         state: "preparing".into(),
         arrays: Vec::new(),
     };
-    match write_and_submit(store, s, &sub, plan_shards, &workdir).await {
+    match write_and_submit(store, slurm, s, &sub, plan_shards, &workdir).await {
         Ok(arrays) => {
             set_state(store, id, "active").await?;
             Ok(Submission {
@@ -217,7 +222,7 @@ pub async fn submit(store: &Store, s: &SubmitSpec<'_>, jobs: &[QueuedJob]) -> Re
         Err(e) => {
             // Nothing half-submitted stays behind: cancel what reached Slurm, hand the
             // trials back to the queue.
-            let _ = cluster::cancel_by_name(&name);
+            let _ = slurm.cancel_by_name(&name);
             for h in held(store, id).await? {
                 release(store, &h, "the submission failed").await?;
             }
@@ -229,6 +234,7 @@ pub async fn submit(store: &Store, s: &SubmitSpec<'_>, jobs: &[QueuedJob]) -> Re
 
 async fn write_and_submit(
     store: &Store,
+    slurm: &dyn Cluster,
     s: &SubmitSpec<'_>,
     sub: &Submission,
     shards: Vec<Vec<JobOrder>>,
@@ -284,7 +290,8 @@ async fn write_and_submit(
         );
         shard::write_atomic(&script, text.as_bytes())
             .with_context(|| format!("cannot write {}", script.display()))?;
-        let array = cluster::submit_array(&script, tasks, &sub.job_name, &logs, workdir, s.sbatch)
+        let array = slurm
+            .submit_array(&script, tasks, &sub.job_name, &logs, workdir, s.sbatch)
             .with_context(|| format!("submitting {}", script.display()))?;
         store.record_array(sub.id, &array, first, tasks).await?;
         tracing::info!(array = %array, first, tasks, "submitted");
@@ -333,6 +340,7 @@ fn read_report(path: &Path, h: &Held) -> std::result::Result<TrialReport, String
 /// submissions whose tasks are all over (their trials without a result lose the attempt).
 pub async fn sync_once(
     store: &Store,
+    slurm: &dyn Cluster,
     subs: &mut Vec<Submission>,
     crash_limit: u32,
     monitor: &mut dyn Monitor,
@@ -346,12 +354,12 @@ pub async fn sync_once(
         let live = if sub.state == "preparing" {
             // A coordinator died while submitting: what reached Slurm under this name is
             // cancelled, and the trials go back to the queue.
-            cluster::cancel_by_name(&sub.job_name).with_context(|| {
+            slurm.cancel_by_name(&sub.job_name).with_context(|| {
                 format!("cancelling the unfinished submission {}", sub.job_name)
             })?;
             Vec::new()
         } else {
-            cluster::live_tasks(&arrays)?
+            slurm.live_tasks(&arrays)?
         };
         out.live_tasks += live.len();
         for t in &live {
@@ -429,7 +437,7 @@ pub async fn sync_once(
                 } else {
                     arrays
                         .iter()
-                        .map(|a| (a.clone(), cluster::final_states(a)))
+                        .map(|a| (a.clone(), slurm.final_states(a)))
                         .collect()
                 };
             let mut charged = BTreeSet::new();
@@ -543,6 +551,7 @@ pub struct SlurmStats {
 #[allow(clippy::too_many_arguments)]
 pub async fn run(
     store: &Store,
+    slurm: &dyn Cluster,
     sweep: &str,
     spec: &SubmitSpec<'_>,
     args: &SlurmArgs,
@@ -565,14 +574,14 @@ pub async fn run(
     }
     let poll = Duration::from_secs_f64(args.poll);
     loop {
-        let s = sync_once(store, &mut subs, crash_limit, monitor, &mut follow).await?;
+        let s = sync_once(store, slurm, &mut subs, crash_limit, monitor, &mut follow).await?;
         add(&mut stats.synced, &s);
         if subs.is_empty() {
             let queue = store.queue(sweep).await?;
             if queue.is_empty() {
                 break;
             }
-            let sub = submit(store, spec, &queue).await?;
+            let sub = submit(store, slurm, spec, &queue).await?;
             stats.submissions += 1;
             stats.submitted_trials += queue.len();
             eprintln!(
@@ -610,6 +619,7 @@ fn add(a: &mut Synced, b: &Synced) {
 /// tasks are over; with `wait`, until none is left.
 pub async fn sync(
     store: &Store,
+    slurm: &dyn Cluster,
     mut subs: Vec<Submission>,
     wait: bool,
     poll: Duration,
@@ -620,7 +630,7 @@ pub async fn sync(
     let mut total = Synced::default();
     let mut follow = Follow::default();
     loop {
-        let s = sync_once(store, &mut subs, crash_limit, monitor, &mut follow).await?;
+        let s = sync_once(store, slurm, &mut subs, crash_limit, monitor, &mut follow).await?;
         add(&mut total, &s);
         if !wait || subs.is_empty() {
             return Ok(total);
@@ -644,11 +654,14 @@ async fn stopped_during(poll: Duration, stop: &AtomicBool) -> bool {
 }
 
 /// The largest array this cluster (and the user) allows.
-pub fn array_limit(args: &SlurmArgs) -> Result<usize> {
-    let cluster = cluster::max_array_size().context("reading MaxArraySize")?;
+pub fn array_limit(slurm: &dyn Cluster, args: &SlurmArgs) -> Result<usize> {
+    let cluster = slurm.max_array_size().context("reading MaxArraySize")?;
     Ok(args
         .max_array_size
         .unwrap_or(usize::MAX)
         .min(cluster)
         .max(1))
 }
+
+#[cfg(test)]
+mod tests;
