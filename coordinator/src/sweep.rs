@@ -596,9 +596,11 @@ pub async fn sync(a: &SyncArgs, after: &mut impl AfterSweep) -> Result<()> {
         &store,
         &crate::slurm::cluster::Slurm,
         subs,
-        a.wait,
-        Duration::from_secs_f64(a.poll),
-        a.crash_limit.max(1),
+        crate::slurm::Following {
+            wait: a.wait,
+            poll: Duration::from_secs_f64(a.poll),
+            crash_limit: a.crash_limit.max(1),
+        },
         &mut live,
         &stop,
     )

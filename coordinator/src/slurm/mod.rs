@@ -615,18 +615,32 @@ fn add(a: &mut Synced, b: &Synced) {
     a.ended_submissions += b.ended_submissions;
 }
 
+/// How `sync` follows the submissions.
+#[derive(Clone, Copy, Debug)]
+pub struct Following {
+    /// Keep following until every submission has ended.
+    pub wait: bool,
+    /// Between looks at Slurm.
+    pub poll: Duration,
+    /// A trial lost this many times ends in `error`.
+    pub crash_limit: u32,
+}
+
 /// `coordinator sync`: ingests what the open submissions' tasks wrote, ends those whose
 /// tasks are over; with `wait`, until none is left.
 pub async fn sync(
     store: &Store,
     slurm: &dyn Cluster,
     mut subs: Vec<Submission>,
-    wait: bool,
-    poll: Duration,
-    crash_limit: u32,
+    how: Following,
     monitor: &mut dyn Monitor,
     stop: &AtomicBool,
 ) -> Result<Synced> {
+    let Following {
+        wait,
+        poll,
+        crash_limit,
+    } = how;
     let mut total = Synced::default();
     let mut follow = Follow::default();
     loop {

@@ -327,7 +327,7 @@ async fn a_submission_left_preparing_is_cancelled_by_name_and_its_trials_release
     )
     .await
     .unwrap();
-    assert_eq!(*rec.cancelled.borrow(), [sub.job_name.clone()]);
+    assert_eq!(*rec.cancelled.borrow(), std::slice::from_ref(&sub.job_name));
     assert_eq!((s.lost, s.ended_submissions), (0, 1));
     let queue = store.queue(&grid.name).await.unwrap();
     assert_eq!(queue.len(), 2, "both trials back in the queue");
