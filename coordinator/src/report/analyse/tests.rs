@@ -1,0 +1,160 @@
+//! The analysis on data written by hand: no database, no files.
+
+use super::*;
+
+/// A final-evaluation row of job `job` (architecture `arch`) on `set`/`category`.
+fn row(job: &str, arch: &str, set: &str, category: &str, f1: f64, status: &str) -> FinalRow {
+    FinalRow {
+        job_id: job.into(),
+        sweep: "s".into(),
+        arch: arch.into(),
+        hidden: 64,
+        layers: 1,
+        heads: 4,
+        lr: 1e-4,
+        split: "random".into(),
+        seed_slot: 0,
+        condition: 0,
+        status: status.into(),
+        test_set: set.into(),
+        category: category.into(),
+        f1,
+    }
+}
+
+/// UT and LSTM, `n` seeds each, on the random split's spatio-temporal and basic groups.
+fn two_archs(n: usize, ut: &[f64], lstm: &[f64]) -> ReportData {
+    let mut rows = Vec::new();
+    for k in 0..n {
+        for (arch, xs) in [("transformer_ut", ut), ("lstm_flat", lstm)] {
+            let job = format!("{arch}-{k}");
+            rows.push(row(
+                &job,
+                arch,
+                "random",
+                "spatio-temporal",
+                xs[k],
+                "completed",
+            ));
+            rows.push(row(&job, arch, "random", "basic", 0.5, "completed"));
+        }
+    }
+    ReportData {
+        rows,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn one_holm_family_over_every_pairwise_test() {
+    let d = two_archs(
+        5,
+        &[0.9, 0.88, 0.91, 0.87, 0.9],
+        &[0.6, 0.62, 0.58, 0.61, 0.6],
+    );
+    let a = analyse(&d);
+    assert_eq!(a.runs, 10);
+    assert_eq!(a.sets, ["random"]);
+    // One test per group (basic, spatio-temporal), each UT against LSTM.
+    assert_eq!(a.tests.len(), 2);
+    let st = a
+        .find("random", "spatio-temporal", "lstm_flat", "transformer_ut")
+        .expect("either order finds it");
+    let w = st.result.as_ref().unwrap();
+    assert_eq!((w.n_a, w.n_b), (5, 5));
+    // The basic group has zero variance in both: undefined, left out of the family, so
+    // Holm over one p-value is the p-value itself.
+    let basic = a
+        .find("random", "basic", "transformer_ut", "lstm_flat")
+        .unwrap();
+    assert!(basic.result.is_err());
+    assert_eq!(st.p_holm, Some(w.p));
+    assert!(a.warnings.is_empty(), "{:?}", a.warnings);
+}
+
+#[test]
+fn holm_adjusts_each_p_value_upwards_across_sets() {
+    let mut d = two_archs(5, &[0.9, 0.8, 0.91, 0.7, 0.9], &[0.6, 0.7, 0.58, 0.75, 0.6]);
+    // The same runs also on new observations, so the family has two defined tests.
+    let obs: Vec<FinalRow> = d
+        .rows
+        .iter()
+        .filter(|r| r.category == "spatio-temporal")
+        .map(|r| FinalRow {
+            test_set: "obs".into(),
+            f1: r.f1 * 0.9,
+            ..r.clone()
+        })
+        .collect();
+    d.rows.extend(obs);
+    let a = analyse(&d);
+    assert_eq!(a.sets, ["random", "obs"], "the report's order");
+    let defined: Vec<&Test> = a.tests.iter().filter(|t| t.result.is_ok()).collect();
+    assert_eq!(defined.len(), 2);
+    for t in defined {
+        let p = t.result.as_ref().unwrap().p;
+        assert!(t.p_holm.unwrap() >= p && t.p_holm.unwrap() <= 1.0);
+    }
+}
+
+#[test]
+fn warnings_name_small_groups_and_collapsed_runs() {
+    let mut d = two_archs(2, &[0.9, 0.8], &[0.0, 0.6]);
+    for r in d.rows.iter_mut().filter(|r| r.job_id == "lstm_flat-0") {
+        r.status = "collapsed".into();
+    }
+    let a = analyse(&d);
+    assert!(a
+        .warnings
+        .contains(&"lstm_flat on random: n = 2 < 5 runs; tests have little power".to_string()));
+    assert!(a
+        .warnings
+        .iter()
+        .any(|w| w.starts_with("lstm_flat: 1 run(s) collapsed")));
+}
+
+#[test]
+fn only_the_papers_comparisons_this_data_can_answer() {
+    let a = analyse(&two_archs(5, &[0.9; 5], &[0.6; 5]));
+    let claims: Vec<(&str, &str, &str)> = a
+        .comparisons
+        .iter()
+        .map(|c| (c.a.as_str(), c.b.as_str(), c.claim))
+        .collect();
+    assert_eq!(
+        claims,
+        [(
+            "transformer_ut",
+            "lstm_flat",
+            "paper: Transformers beat LSTMs on spatio-temporal"
+        )]
+    );
+    let none = analyse(&ReportData {
+        rows: vec![row("j", "lstm_flat", "random", "basic", 0.5, "completed")],
+        ..Default::default()
+    });
+    assert!(none.comparisons.is_empty());
+}
+
+#[test]
+fn configurations_are_labelled_by_condition_only_where_an_arch_has_several() {
+    let mut d = two_archs(1, &[0.9], &[0.6]);
+    let mut wide = row(
+        "ut-wide",
+        "transformer_ut",
+        "random",
+        "basic",
+        0.7,
+        "completed",
+    );
+    wide.hidden = 256;
+    d.rows.push(wide);
+    let a = analyse(&d);
+    let labels: Vec<&String> = a.data["random"].keys().collect();
+    assert!(labels.contains(&&"lstm_flat".to_string()), "{labels:?}");
+    assert!(
+        labels.contains(&&"transformer_ut 256/1/4 lr 1e-4".to_string()),
+        "{labels:?}"
+    );
+    assert_eq!(a.pooled("random", &["transformer_ut"], "basic").len(), 2);
+}

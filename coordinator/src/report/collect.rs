@@ -1,0 +1,44 @@
+//! The report's first step: everything it shows, read from the store into plain data.
+
+use crate::pipeline::Selection;
+use crate::query::{self, FinalRow};
+use crate::store::Store;
+use anyhow::{bail, Result};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// What a report is made of: no database handle, so that the analysis is tested on data a
+/// test writes by hand.
+#[derive(Default)]
+pub struct ReportData {
+    /// The sweep reported on (`None`: every sweep of the database).
+    pub sweep: Option<String>,
+    /// The database, as the report names it.
+    pub source: String,
+    /// The final-evaluation F1 of every group of every job.
+    pub rows: Vec<FinalRow>,
+    /// Test set → group → the F1 of answering true to every pair of the same test sets.
+    pub chance: BTreeMap<String, BTreeMap<String, f64>>,
+    /// A pipeline's choices of configuration, with their rule.
+    pub selections: Vec<Selection>,
+}
+
+/// Reads sweep `sweep` (or all) of the database at `db`; an error where it has no results.
+pub async fn collect(db: &Path, sweep: Option<&str>) -> Result<ReportData> {
+    let st = Store::open_reader(db).await?;
+    let rows = query::final_rows(&st, sweep).await?;
+    if rows.is_empty() {
+        bail!(
+            "no results{} in {}",
+            sweep.map(|s| format!(" for sweep {s}")).unwrap_or_default(),
+            db.display()
+        );
+    }
+    Ok(ReportData {
+        sweep: sweep.map(String::from),
+        source: db.display().to_string(),
+        chance: query::always_true_f1(&st, sweep, &rows).await?,
+        selections: crate::pipeline::selections(&st, sweep).await?,
+        rows,
+    })
+}

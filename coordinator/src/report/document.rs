@@ -1,0 +1,411 @@
+//! The report's third step, shared by both formats: the analysis laid out as one document
+//! (headings, paragraphs, warnings, figures, tables of text cells). `markdown.rs` and
+//! `html.rs` each render it; neither decides what the report says.
+
+use super::analyse::{configs, groups, set_title, Analysis};
+use super::collect::ReportData;
+use super::figure::svg_bars;
+use crate::query::{self, ALWAYS_TRUE};
+use anyhow::Result;
+use std::collections::BTreeMap;
+
+pub struct Doc {
+    pub title: String,
+    pub blocks: Vec<Block>,
+}
+
+pub enum Block {
+    Heading(String),
+    Para(String),
+    Warnings(Vec<String>),
+    /// An SVG figure, also written beside the report as `file`.
+    Figure {
+        file: String,
+        title: String,
+        svg: String,
+    },
+    Table(Table),
+}
+
+pub struct Table {
+    pub caption: Option<String>,
+    /// An HTML class (`matrix` for the pairwise tests).
+    pub class: Option<&'static str>,
+    pub header: Vec<String>,
+    /// Each row: its label (a header cell), if any, and its cells.
+    pub rows: Vec<(Option<String>, Vec<String>)>,
+}
+
+impl Table {
+    fn new(header: Vec<String>) -> Table {
+        Table {
+            caption: None,
+            class: None,
+            header,
+            rows: Vec::new(),
+        }
+    }
+}
+
+fn fmt_p(p: Option<f64>) -> String {
+    match p {
+        Some(p) if p < 1e-3 => format!("{p:.2e}"),
+        Some(p) => format!("{p:.3}"),
+        None => "undefined".into(),
+    }
+}
+
+fn fmt_summary(xs: &[f64]) -> String {
+    let s = query::summarize(xs);
+    format!(
+        "{:.3}{} ({})",
+        s.mean,
+        s.sd.map(|x| format!(" ± {x:.3}")).unwrap_or_default(),
+        s.n
+    )
+}
+
+/// Mean ± sd (n) per configuration and group, and last the F1 of answering "true" to every
+/// pair of the same test sets (`chance`, group → F1).
+fn results_table(
+    d: &BTreeMap<String, BTreeMap<String, Vec<f64>>>,
+    chance: Option<&BTreeMap<String, f64>>,
+) -> Table {
+    let groups = groups(d);
+    let mut t = Table::new(
+        std::iter::once("configuration".to_string())
+            .chain(groups.iter().cloned())
+            .collect(),
+    );
+    for c in configs(d) {
+        let cells = groups
+            .iter()
+            .map(|g| d[c].get(g).map_or("–".into(), |xs| fmt_summary(xs)))
+            .collect();
+        t.rows.push((Some(c.clone()), cells));
+    }
+    if let Some(chance) = chance {
+        let cells = groups
+            .iter()
+            .map(|g| chance.get(g).map_or("–".into(), |x| format!("{x:.3}")))
+            .collect();
+        t.rows.push((Some(ALWAYS_TRUE.to_string()), cells));
+    }
+    t
+}
+
+/// Lays the report out. Figures are drawn here (their SVG text is part of the document).
+pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
+    let mut blocks = Vec::new();
+    let title = format!(
+        "groundlab report: {}",
+        d.sweep.as_deref().unwrap_or("all sweeps")
+    );
+    blocks.push(Block::Para(format!("{} runs from {}; F1 of each run's final evaluation. Groups are macro F1 per category (NaN counted as 0), or per systematic set. Tests: two-sided Welch t-tests, Holm–Bonferroni adjusted across all {} pairwise comparisons of this report; effect size Hedges' g. The last row of each table, \"{ALWAYS_TRUE}\", is the F1 of answering true to every pair of the same test sets: the level a run must beat (a run that always answers false scores 0).", a.runs, d.source, a.tests.len())));
+
+    if !a.warnings.is_empty() {
+        blocks.push(Block::Heading("Warnings".into()));
+        blocks.push(Block::Warnings(a.warnings.clone()));
+    }
+
+    // A pipeline's choice of configurations, with its rule.
+    if !d.selections.is_empty() {
+        blocks.push(Block::Heading("Selected configurations".into()));
+        let mut rules: Vec<(&str, &str, &str)> = d
+            .selections
+            .iter()
+            .map(|s| (s.sweep.as_str(), s.source.as_str(), s.rule.as_str()))
+            .collect();
+        rules.dedup();
+        for (sw, src, rule) in rules {
+            blocks.push(Block::Para(format!(
+                "{sw}: chosen from {src} by the rule: {rule}."
+            )));
+        }
+        let mut t = Table::new(
+            ["sweep", "architecture", "configuration", "score", "n"]
+                .map(String::from)
+                .into(),
+        );
+        for s in &d.selections {
+            t.rows.push((
+                None,
+                vec![
+                    s.sweep.clone(),
+                    s.arch.clone(),
+                    s.config.clone(),
+                    format!("{:.4}", s.score),
+                    s.n.to_string(),
+                ],
+            ));
+        }
+        blocks.push(Block::Table(t));
+    }
+
+    // Figures and tables per test set; systematic sets share one figure.
+    let mut figures = 0;
+    let mut figure = |name: &str,
+                      title: &str,
+                      data: &BTreeMap<String, BTreeMap<String, Vec<f64>>>,
+                      chance: Option<&BTreeMap<String, f64>>|
+     -> Result<Block> {
+        figures += 1;
+        Ok(Block::Figure {
+            file: format!("figure_{figures}_{name}.svg"),
+            title: title.to_string(),
+            svg: svg_bars(title, data, chance)?,
+        })
+    };
+    for set in &a.sets {
+        if a.systematic.contains(set) {
+            continue;
+        }
+        let t = set_title(set);
+        let chance = d.chance.get(set.as_str());
+        blocks.push(Block::Heading(t.clone()));
+        blocks.push(figure(set, &t, &a.data[set], chance)?);
+        blocks.push(Block::Table(results_table(&a.data[set], chance)));
+    }
+    if !a.systematic.is_empty() {
+        let t = "Systematic split: the five test sets".to_string();
+        let mut merged: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
+        let mut merged_chance: BTreeMap<String, f64> = BTreeMap::new();
+        for s in &a.systematic {
+            if let Some(c) = d.chance.get(s.as_str()) {
+                merged_chance.extend(c.iter().map(|(k, v)| (k.clone(), *v)));
+            }
+            for (c, g) in &a.data[s] {
+                for (k, v) in g {
+                    merged
+                        .entry(c.clone())
+                        .or_default()
+                        .insert(k.clone(), v.clone());
+                }
+            }
+        }
+        blocks.push(Block::Heading(t.clone()));
+        blocks.push(figure("systematic", &t, &merged, Some(&merged_chance))?);
+        blocks.push(Block::Table(results_table(&merged, Some(&merged_chance))));
+    }
+
+    blocks.push(Block::Heading("Pairwise tests".into()));
+    blocks.push(Block::Para(
+        "Holm-adjusted p-values; in brackets Hedges' g of the row against the column.".into(),
+    ));
+    for set in &a.sets {
+        let m = &a.data[set];
+        let configs = configs(m);
+        if configs.len() < 2 {
+            continue;
+        }
+        for g in &groups(m) {
+            let mut t = Table::new(
+                std::iter::once(String::new())
+                    .chain(configs[1..].iter().map(|c| c.to_string()))
+                    .collect(),
+            );
+            t.caption = Some(format!("{set} / {g}"));
+            t.class = Some("matrix");
+            for (i, r) in configs[..configs.len() - 1].iter().enumerate() {
+                let cells = configs[1..]
+                    .iter()
+                    .enumerate()
+                    .map(|(j, c)| {
+                        if j < i {
+                            return String::new();
+                        }
+                        match a.find(set, g, r, c) {
+                            Some(t) => match &t.result {
+                                Ok(w) => {
+                                    let sign = if &t.a == *r { 1.0 } else { -1.0 };
+                                    let gtxt = w
+                                        .hedges_g
+                                        .as_ref()
+                                        .map(|g| format!("{:.2}", sign * g))
+                                        .unwrap_or_else(|_| "–".into());
+                                    format!("{} ({gtxt})", fmt_p(t.p_holm))
+                                }
+                                Err(_) => "undefined".into(),
+                            },
+                            None => "–".into(),
+                        }
+                    })
+                    .collect();
+                t.rows.push((Some(r.to_string()), cells));
+            }
+            blocks.push(Block::Table(t));
+        }
+    }
+
+    blocks.push(Block::Heading("The paper's comparisons".into()));
+    if a.comparisons.is_empty() {
+        blocks.push(Block::Para(
+            "None of the paper's comparisons apply to the architectures and test sets here.".into(),
+        ));
+    } else {
+        let mut table = Table::new(
+            [
+                "test set",
+                "group",
+                "A",
+                "B",
+                "mean A",
+                "mean B",
+                "A − B [95 % CI]",
+                "p (Holm)",
+                "Hedges' g",
+                "claim",
+            ]
+            .map(String::from)
+            .into(),
+        );
+        for c in &a.comparisons {
+            let Some(t) = a.find(&c.set, &c.group, &c.a, &c.b) else {
+                continue;
+            };
+            let (set, g, x, y) = (c.set.clone(), c.group.clone(), c.a.clone(), c.b.clone());
+            let cells = match &t.result {
+                Ok(w) => {
+                    let s = if t.a == c.a { 1.0 } else { -1.0 };
+                    let (ma, mb) = if s > 0.0 {
+                        (w.mean_a, w.mean_b)
+                    } else {
+                        (w.mean_b, w.mean_a)
+                    };
+                    let (lo, hi) = if s > 0.0 {
+                        w.ci95
+                    } else {
+                        (-w.ci95.1, -w.ci95.0)
+                    };
+                    vec![
+                        set,
+                        g,
+                        x,
+                        y,
+                        format!("{ma:.3}"),
+                        format!("{mb:.3}"),
+                        format!("{:.3} [{lo:.3}, {hi:.3}]", s * w.diff),
+                        fmt_p(t.p_holm),
+                        w.hedges_g
+                            .as_ref()
+                            .map(|g| format!("{:.2}", s * g))
+                            .unwrap_or_else(|e| e.to_string()),
+                        c.claim.to_string(),
+                    ]
+                }
+                Err(e) => vec![
+                    set,
+                    g,
+                    x,
+                    y,
+                    "".into(),
+                    "".into(),
+                    e.to_string(),
+                    "undefined".into(),
+                    "".into(),
+                    c.claim.to_string(),
+                ],
+            };
+            table.rows.push((None, cells));
+        }
+        blocks.push(Block::Table(table));
+    }
+
+    blocks.push(Block::Heading(
+        "The paper's numbers (10 seeds) beside ours".into(),
+    ));
+    let mut numbers = Table::new(["what", "paper", "ours"].map(String::from).into());
+    let pooled = |set: &str, archs: &[&str], g: &str| {
+        let xs = a.pooled(set, archs, g);
+        if xs.is_empty() {
+            return "not in this sweep".to_string();
+        }
+        let s = query::summarize(&xs);
+        format!(
+            "{:.3}{} (n = {})",
+            s.mean,
+            s.sd.map(|d| format!(" ± {d:.3}")).unwrap_or_default(),
+            s.n
+        )
+    };
+    let tr = [
+        "transformer_ut",
+        "transformer_ut_wa",
+        "transformer_tft",
+        "transformer_tft_wa",
+    ];
+    let sft = ["transformer_sft", "transformer_sft_wa"];
+    let lstm = ["lstm_flat", "lstm_factored"];
+    for (what, paper, archs, g) in [
+        (
+            "random split, UT/TFT ± WA, basic",
+            "1.00 ± 0.003",
+            &tr[..],
+            "basic",
+        ),
+        (
+            "random split, UT/TFT ± WA, spatial",
+            "0.96 ± 0.020",
+            &tr[..],
+            "spatial",
+        ),
+        (
+            "random split, UT/TFT ± WA, temporal",
+            "0.96 ± 0.009",
+            &tr[..],
+            "temporal",
+        ),
+        (
+            "random split, UT/TFT ± WA, spatio-temporal",
+            "0.89 ± 0.027",
+            &tr[..],
+            "spatio-temporal",
+        ),
+        (
+            "random split, SFT ± WA, spatio-temporal",
+            "0.75 ± 0.020",
+            &sft[..],
+            "spatio-temporal",
+        ),
+        (
+            "random split, LSTMs, spatio-temporal",
+            "0.80 ± 0.019",
+            &lstm[..],
+            "spatio-temporal",
+        ),
+    ] {
+        numbers.rows.push((
+            None,
+            vec![
+                what.to_string(),
+                paper.to_string(),
+                pooled("random", archs, g),
+            ],
+        ));
+    }
+    for (set, paper) in [
+        ("3", "−0.14 / −0.15 / −0.20"),
+        ("5", "+0.71 / +0.45 / +0.52"),
+    ] {
+        let ours = ["ut", "sft", "tft"]
+            .map(|m| {
+                a.set_delta(
+                    set,
+                    &format!("transformer_{m}_wa"),
+                    &format!("transformer_{m}"),
+                )
+                .map_or("not in this sweep".into(), |x| format!("{x:+.2}"))
+            })
+            .join(" / ");
+        numbers.rows.push((
+            None,
+            vec![
+                format!("systematic split {set}: WA − non-WA (UT / SFT / TFT)"),
+                paper.to_string(),
+                ours,
+            ],
+        ));
+    }
+    blocks.push(Block::Table(numbers));
+    Ok(Doc { title, blocks })
+}

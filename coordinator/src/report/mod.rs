@@ -1,0 +1,72 @@
+//! `coordinator report --out DIR`: `report.md` and a self-contained `report.html` (inline
+//! SVG figures drawn with plotters, inline CSS, every text escaped) from the final
+//! evaluations of a sweep: F1 per category for every configuration with sd error bars and
+//! the chance level as a dashed line (the paper's random-split figure), the five
+//! systematic sets, new observations, hard negatives; tables of mean ± sd (n), each closed
+//! by the chance level (the F1 of answering true to every pair of the same test sets); per
+//! group a matrix of pairwise Welch tests with Holm-adjusted p-values (one family: every
+//! pairwise test of the report); the paper's own comparisons;
+//! the paper's numbers (EXPERIMENTS.md §8) beside ours; warnings where n < 5 or runs
+//! collapsed.
+//!
+//! Three steps: [`collect`] (the store → plain [`collect::ReportData`]), [`analyse`] (pure:
+//! the tests, Holm, the warnings, the paper's comparisons), and the rendering: [`document`]
+//! lays the analysis out once, [`markdown`] and [`html`] each render that layout.
+
+pub mod analyse;
+pub mod collect;
+pub mod document;
+pub mod figure;
+pub mod html;
+pub mod markdown;
+
+use crate::DbArg;
+use anyhow::{Context, Result};
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Args, Debug)]
+pub struct ReportArgs {
+    #[command(flatten)]
+    pub db: DbArg,
+    /// The sweep to report on (default: every sweep in the database).
+    #[arg(long)]
+    pub sweep: Option<String>,
+    /// Where report.md and report.html go (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Writes the report of a sweep (or all) of a database into `out`; says what it wrote.
+pub async fn run(a: &ReportArgs) -> Result<String> {
+    let data = collect::collect(&a.db.db, a.sweep.as_deref()).await?;
+    let analysis = analyse::analyse(&data);
+    let doc = document::layout(&data, &analysis)?;
+    write(&doc, &a.out)?;
+    Ok(format!(
+        "wrote {} and {} ({} figures, {} tests)\n",
+        a.out.join("report.md").display(),
+        a.out.join("report.html").display(),
+        doc.blocks
+            .iter()
+            .filter(|b| matches!(b, document::Block::Figure { .. }))
+            .count(),
+        analysis.tests.len()
+    ))
+}
+
+/// The figures' SVG files, `report.md` and `report.html`, each written atomically.
+fn write(doc: &document::Doc, out: &Path) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    for b in &doc.blocks {
+        if let document::Block::Figure { file, svg, .. } = b {
+            write_atomic(&out.join(file), svg.as_bytes())?;
+        }
+    }
+    write_atomic(&out.join("report.md"), markdown::render(doc).as_bytes())?;
+    write_atomic(&out.join("report.html"), html::render(doc).as_bytes())?;
+    Ok(())
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    Ok(groundlab_shared::atomic::write_atomic(path, bytes)?)
+}
