@@ -136,11 +136,12 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
                 dir: a.report_dir.clone(),
                 enabled: !a.no_report,
             };
-            match &a.grid {
+            let o = a.options()?;
+            match &o.grid {
                 Some(file) if pipeline::is_pipeline(file) => {
-                    pipeline::run(&a, file, &sweep::placement(&a), &mut reports).await
+                    pipeline::run(&o, file, &mut reports).await
                 }
-                _ => sweep::run(*a, &mut reports).await,
+                _ => sweep::run(&o, &mut reports).await,
             }
         }
         Command::Sync(a) => {
@@ -149,7 +150,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
                 dir: a.report_dir.clone(),
                 enabled: !a.no_report,
             };
-            sweep::sync(&a, &mut reports).await
+            sweep::sync(&a.db.db, a.sweep.as_deref(), a.following()?, &mut reports).await
         }
         Command::Status { db, sweep } => {
             let st = store::Store::open_reader(&db.db).await?;

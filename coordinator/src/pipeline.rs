@@ -6,9 +6,9 @@
 //! search, then the retraining on 10 seeds on the random and the systematic split, whose
 //! runs carry the new-observation test and the hard-negative control.
 
-use crate::grid::{Adjust, Grid, GridError, OverrideDef, Placement};
+use crate::grid::{Adjust, Grid, GridError, OverrideDef};
 use crate::store::{SelectionRow, Store};
-use crate::sweep::{self, AfterSweep, SweepArgs};
+use crate::sweep::{self, AfterSweep, SweepOptions};
 use anyhow::{bail, Context, Result};
 use groundlab_shared::run::RunResult;
 use groundlab_shared::spec::Arch;
@@ -227,12 +227,8 @@ async fn record_selection(
 }
 
 /// Runs a pipeline file's stages as sweeps, in order; `after` sees each stage that finishes.
-pub async fn run(
-    a: &SweepArgs,
-    file: &Path,
-    place: &Placement,
-    after: &mut impl AfterSweep,
-) -> Result<()> {
+pub async fn run(a: &SweepOptions, file: &Path, after: &mut impl AfterSweep) -> Result<()> {
+    let place = &a.place;
     let def = load(file)?;
     let base = file.parent().unwrap_or(Path::new("."));
     let stage_name = |s: &StageDef| format!("{}.{}", def.name, s.name);

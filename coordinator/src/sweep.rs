@@ -67,6 +67,65 @@ pub struct SweepArgs {
     pub slurm: crate::slurm::SlurmArgs,
 }
 
+/// A sweep's options as the library takes them: the command line parsed and checked once
+/// ([`SweepArgs::options`]).
+#[derive(Clone, Debug)]
+pub struct SweepOptions {
+    /// The grid or pipeline file; `None`: the built-in grid.
+    pub grid: Option<PathBuf>,
+    pub db: PathBuf,
+    pub dry_run: bool,
+    pub place: Placement,
+    /// Local worker processes.
+    pub workers: usize,
+    /// Compute threads per worker (or per Slurm task).
+    pub threads: usize,
+    pub lease: Duration,
+    pub job_timeout: Option<Duration>,
+    pub crash_limit: u32,
+    pub nice: u32,
+    /// `None`: `worker` beside this executable.
+    pub worker_bin: Option<PathBuf>,
+    pub slurm: crate::slurm::SlurmOptions,
+}
+
+impl SweepArgs {
+    /// The options, checked: a bad value is an error naming its flag.
+    pub fn options(&self) -> Result<SweepOptions> {
+        if self.lease <= 0.0 || !self.lease.is_finite() {
+            anyhow::bail!(
+                "--lease {}: must be a positive number of seconds",
+                self.lease
+            );
+        }
+        if let Some(t) = self.job_timeout {
+            if !(t > 0.0 && t.is_finite()) {
+                anyhow::bail!("--job-timeout {t}: must be a positive number of seconds");
+            }
+        }
+        let cores = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1);
+        Ok(SweepOptions {
+            grid: self.grid.clone(),
+            db: self.db.db.clone(),
+            dry_run: self.dry_run,
+            place: Placement {
+                runs_dir: self.runs_dir.clone(),
+                data_cache: self.data_cache.clone(),
+            },
+            workers: self.workers.unwrap_or(cores).max(1),
+            threads: self.threads.max(1),
+            lease: Duration::from_secs_f64(self.lease),
+            job_timeout: self.job_timeout.map(Duration::from_secs_f64),
+            crash_limit: self.crash_limit.max(1),
+            nice: self.worker_nice.min(19),
+            worker_bin: self.worker_bin.clone(),
+            slurm: self.slurm.options(self.threads)?,
+        })
+    }
+}
+
 fn default_worker_bin() -> Result<PathBuf> {
     let exe = std::env::current_exe().context("cannot find this executable")?;
     let p = exe.with_file_name("worker");
@@ -294,14 +353,6 @@ impl AfterSweep for () {
     async fn finished(&mut self, _: &str) {}
 }
 
-/// Where the jobs' files go, from the command line.
-pub fn placement(a: &SweepArgs) -> Placement {
-    Placement {
-        runs_dir: a.runs_dir.clone(),
-        data_cache: a.data_cache.clone(),
-    }
-}
-
 /// The grid `coordinator sweep` runs when it is given none (the README's main job), and the
 /// name its errors and the database give it.
 pub const BUILT_IN_GRID: &str = include_str!("../../experiments/quick.toml");
@@ -309,25 +360,25 @@ pub const BUILT_IN_GRID_NAME: &str = "built-in experiments/quick.toml";
 
 /// Runs (or resumes) the sweep of one grid file (without one, the built-in grid). Pipelines
 /// are the caller's (`pipeline::run`).
-pub async fn run(a: SweepArgs, after: &mut impl AfterSweep) -> Result<()> {
-    let place = placement(&a);
+pub async fn run(a: &SweepOptions, after: &mut impl AfterSweep) -> Result<()> {
+    let place = &a.place;
     let grid = match &a.grid {
-        Some(file) => Grid::load(file, &place)?,
+        Some(file) => Grid::load(file, place)?,
         None => {
             eprintln!("no grid file given: running the {BUILT_IN_GRID_NAME}");
             Grid::parse_adjusted(
                 BUILT_IN_GRID_NAME,
                 BUILT_IN_GRID,
                 Path::new(BUILT_IN_GRID_NAME),
-                &place,
+                place,
                 &Default::default(),
             )?
         }
     };
     if a.dry_run {
         print!("{}", dry_run(&grid));
-        if a.db.db.exists() {
-            if let Ok(st) = Store::open_reader(&a.db.db).await {
+        if a.db.exists() {
+            if let Ok(st) = Store::open_reader(&a.db).await {
                 let mut done = 0;
                 for j in &grid.jobs {
                     if st
@@ -340,39 +391,31 @@ pub async fn run(a: SweepArgs, after: &mut impl AfterSweep) -> Result<()> {
                 }
                 println!(
                     "already in {}: {done} of {} jobs have results",
-                    a.db.db.display(),
+                    a.db.display(),
                     grid.jobs.len()
                 );
             }
         }
         return Ok(());
     }
-    let (store, worker_bin) = open_for_sweep(&a).await?;
-    execute(&a, &store, &grid, &worker_bin, after).await
+    let (store, worker_bin) = open_for_sweep(a).await?;
+    execute(a, &store, &grid, &worker_bin, after).await
 }
 
 /// Checks the options, takes the database (lock, migrations) and recovers jobs a killed
 /// coordinator left running.
-pub async fn open_for_sweep(a: &SweepArgs) -> Result<(Store, PathBuf)> {
+pub async fn open_for_sweep(a: &SweepOptions) -> Result<(Store, PathBuf)> {
     let worker_bin = match &a.worker_bin {
         Some(p) => p.clone(),
         None => default_worker_bin()?,
     };
-    if a.lease <= 0.0 || !a.lease.is_finite() {
-        anyhow::bail!("--lease {}: must be a positive number of seconds", a.lease);
-    }
-    if a.slurm.backend == Backend::Slurm {
-        a.slurm.sbatch_options(a.threads)?;
-        if !crate::slurm::cluster::available() {
-            anyhow::bail!(
-                "--backend slurm: `sbatch` is not on PATH (run this on a Slurm login node)"
-            );
-        }
+    if a.slurm.backend == Backend::Slurm && !crate::slurm::cluster::available() {
+        anyhow::bail!("--backend slurm: `sbatch` is not on PATH (run this on a Slurm login node)");
     }
     // Array tasks run on other machines: they need the worker's absolute path.
     let worker_bin = std::fs::canonicalize(&worker_bin)
         .with_context(|| format!("no worker binary at {}", worker_bin.display()))?;
-    let store = Store::open_writer(&a.db.db).await?;
+    let store = Store::open_writer(&a.db).await?;
     let recovered = store.recover_running().await?;
     if recovered > 0 {
         eprintln!("{recovered} jobs were running when the last coordinator stopped; they resume from their checkpoints");
@@ -382,7 +425,7 @@ pub async fn open_for_sweep(a: &SweepArgs) -> Result<(Store, PathBuf)> {
 
 /// Records one grid as a sweep, runs what it lacks, prints its results table.
 pub async fn execute(
-    a: &SweepArgs,
+    a: &SweepOptions,
     store: &Store,
     grid: &Grid,
     worker_bin: &std::path::Path,
@@ -406,17 +449,14 @@ pub async fn execute(
         return execute_slurm(a, store, grid, worker_bin, reg, after).await;
     }
     let queue: VecDeque<QueuedJob> = store.queue(&grid.name).await?.into();
-    let cores = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1);
     let opts = DispatchOptions {
-        workers: a.workers.unwrap_or(cores).max(1),
+        workers: a.workers,
         worker_bin: worker_bin.to_path_buf(),
-        threads: a.threads.max(1),
-        lease: Duration::from_secs_f64(a.lease),
-        job_timeout: a.job_timeout.map(Duration::from_secs_f64),
-        crash_limit: a.crash_limit.max(1),
-        nice: a.worker_nice.min(19),
+        threads: a.threads,
+        lease: a.lease,
+        job_timeout: a.job_timeout,
+        crash_limit: a.crash_limit,
+        nice: a.nice,
     };
     let stop = ctrl_c_flag();
     let t0 = Instant::now();
@@ -448,10 +488,10 @@ pub async fn execute(
 }
 
 /// The sweep's results table (stdout) and status (stderr); then the caller's `after`.
-async fn print_outcome(a: &SweepArgs, grid: &Grid, after: &mut impl AfterSweep) -> Result<()> {
+async fn print_outcome(a: &SweepOptions, grid: &Grid, after: &mut impl AfterSweep) -> Result<()> {
     let keys: Vec<String> = ["arch", "test_set", "category"].map(String::from).into();
     match query::results_text(
-        &a.db.db,
+        &a.db,
         Some(&grid.name),
         None,
         None,
@@ -463,7 +503,7 @@ async fn print_outcome(a: &SweepArgs, grid: &Grid, after: &mut impl AfterSweep) 
         Ok(t) => print!("{t}"),
         Err(e) => eprintln!("{e:#}"),
     }
-    let st = Store::open_reader(&a.db.db).await?;
+    let st = Store::open_reader(&a.db).await?;
     let finals = query::final_rows(&st, Some(&grid.name)).await?;
     let chance = query::always_true_f1(&st, Some(&grid.name), &finals).await?;
     print!("{}", query::chance_lines(&chance));
@@ -485,24 +525,23 @@ fn ctrl_c_flag() -> Arc<AtomicBool> {
 }
 
 async fn execute_slurm(
-    a: &SweepArgs,
+    a: &SweepOptions,
     store: &Store,
     grid: &Grid,
     worker_bin: &std::path::Path,
     reg: crate::store::Registered,
     after: &mut impl AfterSweep,
 ) -> Result<()> {
-    let sbatch = a.slurm.sbatch_options(a.threads)?;
     let slurm = crate::slurm::cluster::Slurm;
-    let max_array = crate::slurm::array_limit(&slurm, &a.slurm)?;
+    let max_array = crate::slurm::array_limit(&slurm, a.slurm.max_array_size)?;
     let spec = crate::slurm::SubmitSpec {
         sweep: &grid.name,
-        runs_dir: &a.runs_dir,
+        runs_dir: &a.place.runs_dir,
         worker_bin,
-        threads: a.threads.max(1),
+        threads: a.threads,
         per_task: a.slurm.per_task,
         max_array,
-        sbatch: &sbatch,
+        sbatch: &a.slurm.sbatch,
     };
     let stop = ctrl_c_flag();
     let t0 = Instant::now();
@@ -513,7 +552,7 @@ async fn execute_slurm(
         &grid.name,
         &spec,
         &a.slurm,
-        a.crash_limit.max(1),
+        a.crash_limit,
         &mut live,
         &stop,
     )
@@ -528,13 +567,13 @@ async fn execute_slurm(
             grid.name,
             stats.submitted_trials,
             s.ingested,
-            if a.db.db == std::path::Path::new("groundlab.db") {
+            if a.db == std::path::Path::new("groundlab.db") {
                 String::new()
             } else {
-                format!(" --db {}", a.db.db.display())
+                format!(" --db {}", a.db.display())
             }
         );
-        let st = Store::open_reader(&a.db.db).await?;
+        let st = Store::open_reader(&a.db).await?;
         eprint!("{}", query::status(&st, Some(&grid.name)).await?);
         return Ok(());
     }
@@ -577,30 +616,43 @@ pub struct SyncArgs {
     pub no_report: bool,
 }
 
-/// `coordinator sync`: results of `--no-wait` Slurm sweeps into the store.
-pub async fn sync(a: &SyncArgs, after: &mut impl AfterSweep) -> Result<()> {
-    if !(a.poll > 0.0 && a.poll.is_finite()) {
-        anyhow::bail!("--poll {}: must be a positive number of seconds", a.poll);
+impl SyncArgs {
+    /// How the sync follows the submissions, checked.
+    pub fn following(&self) -> Result<crate::slurm::Following> {
+        if !(self.poll > 0.0 && self.poll.is_finite()) {
+            anyhow::bail!("--poll {}: must be a positive number of seconds", self.poll);
+        }
+        Ok(crate::slurm::Following {
+            wait: self.wait,
+            poll: Duration::from_secs_f64(self.poll),
+            crash_limit: self.crash_limit.max(1),
+        })
     }
-    if !a.db.db.exists() {
-        Store::open_reader(&a.db.db).await?;
+}
+
+/// `coordinator sync`: results of `--no-wait` Slurm sweeps (of `sweep`, or all) into the
+/// store at `db`; `after` sees each sweep whose last submission this sync ends.
+pub async fn sync(
+    db: &Path,
+    sweep: Option<&str>,
+    how: crate::slurm::Following,
+    after: &mut impl AfterSweep,
+) -> Result<()> {
+    if !db.exists() {
+        Store::open_reader(db).await?;
     }
-    let store = Store::open_writer(&a.db.db).await?;
-    let subs = crate::slurm::submissions(&store, a.sweep.as_deref(), true).await?;
+    let store = Store::open_writer(db).await?;
+    let subs = crate::slurm::submissions(&store, sweep, true).await?;
     let n_subs = subs.len();
     let synced: BTreeSet<String> = subs.iter().map(|s| s.sweep.clone()).collect();
-    let total = store.held_trials(a.sweep.as_deref()).await?;
+    let total = store.held_trials(sweep).await?;
     let stop = ctrl_c_flag();
     let mut live = Live::new(total as usize, 0, "task");
     let r = crate::slurm::sync(
         &store,
         &crate::slurm::cluster::Slurm,
         subs,
-        crate::slurm::Following {
-            wait: a.wait,
-            poll: Duration::from_secs_f64(a.poll),
-            crash_limit: a.crash_limit.max(1),
-        },
+        how,
         &mut live,
         &stop,
     )
@@ -616,8 +668,8 @@ pub async fn sync(a: &SyncArgs, after: &mut impl AfterSweep) -> Result<()> {
         r.ended_submissions,
         r.live_tasks
     );
-    let st = Store::open_reader(&a.db.db).await?;
-    eprint!("{}", query::status(&st, a.sweep.as_deref()).await?);
+    let st = Store::open_reader(db).await?;
+    eprint!("{}", query::status(&st, sweep).await?);
     // A sweep whose last submission this sync ended is as finished as `sweep` would have
     // left it in waiting mode: the caller's `after` sees it. (One that is still out on
     // Slurm is seen by the sync that ends it.)

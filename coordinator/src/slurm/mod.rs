@@ -84,9 +84,42 @@ pub struct SlurmArgs {
     pub poll: f64,
 }
 
+/// The Slurm options as the backend takes them ([`SlurmArgs::options`]).
+#[derive(Clone, Debug)]
+pub struct SlurmOptions {
+    pub backend: Backend,
+    pub sbatch: SbatchOptions,
+    pub per_task: usize,
+    /// The user's cap on array sizes (the cluster's `MaxArraySize` applies as well).
+    pub max_array_size: Option<usize>,
+    pub no_wait: bool,
+    pub poll: Duration,
+}
+
 impl SlurmArgs {
-    pub fn sbatch_options(&self, threads: usize) -> Result<SbatchOptions> {
-        let o = SbatchOptions {
+    /// The options; checked where the backend is Slurm (a local sweep ignores them).
+    pub fn options(&self, threads: usize) -> Result<SlurmOptions> {
+        let sbatch = if self.backend == Backend::Slurm {
+            self.sbatch_options(threads)?
+        } else {
+            self.unchecked_sbatch(threads)
+        };
+        Ok(SlurmOptions {
+            backend: self.backend,
+            sbatch,
+            per_task: self.per_task,
+            max_array_size: self.max_array_size,
+            no_wait: self.no_wait,
+            poll: Duration::from_secs_f64(if self.poll > 0.0 && self.poll.is_finite() {
+                self.poll
+            } else {
+                2.0
+            }),
+        })
+    }
+
+    fn unchecked_sbatch(&self, threads: usize) -> SbatchOptions {
+        SbatchOptions {
             partition: self.partition.clone(),
             account: self.account.clone(),
             time: self.time.clone(),
@@ -95,7 +128,11 @@ impl SlurmArgs {
             cpus_per_task: threads.max(1),
             max_concurrent: self.max_concurrent,
             extra: self.sbatch_args.clone(),
-        };
+        }
+    }
+
+    fn sbatch_options(&self, threads: usize) -> Result<SbatchOptions> {
+        let o = self.unchecked_sbatch(threads);
         o.validate().map_err(anyhow::Error::msg)?;
         if self.per_task == 0 {
             bail!("--per-task 0: an array task runs at least one trial");
@@ -554,7 +591,7 @@ pub async fn run(
     slurm: &dyn Cluster,
     sweep: &str,
     spec: &SubmitSpec<'_>,
-    args: &SlurmArgs,
+    args: &SlurmOptions,
     crash_limit: u32,
     monitor: &mut dyn Monitor,
     stop: &AtomicBool,
@@ -572,7 +609,7 @@ pub async fn run(
                 .join(", ")
         );
     }
-    let poll = Duration::from_secs_f64(args.poll);
+    let poll = args.poll;
     loop {
         let s = sync_once(store, slurm, &mut subs, crash_limit, monitor, &mut follow).await?;
         add(&mut stats.synced, &s);
@@ -668,13 +705,9 @@ async fn stopped_during(poll: Duration, stop: &AtomicBool) -> bool {
 }
 
 /// The largest array this cluster (and the user) allows.
-pub fn array_limit(slurm: &dyn Cluster, args: &SlurmArgs) -> Result<usize> {
+pub fn array_limit(slurm: &dyn Cluster, user: Option<usize>) -> Result<usize> {
     let cluster = slurm.max_array_size().context("reading MaxArraySize")?;
-    Ok(args
-        .max_array_size
-        .unwrap_or(usize::MAX)
-        .min(cluster)
-        .max(1))
+    Ok(user.unwrap_or(usize::MAX).min(cluster).max(1))
 }
 
 #[cfg(test)]

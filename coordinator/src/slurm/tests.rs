@@ -142,13 +142,7 @@ async fn arrays_are_split_under_the_clusters_max_array_size() {
         max_array: 2,
         ..Default::default()
     };
-    #[derive(clap::Parser)]
-    struct Cli {
-        #[command(flatten)]
-        slurm: SlurmArgs,
-    }
-    let args = <Cli as clap::Parser>::parse_from(["x", "--max-array-size", "4"]).slurm;
-    let limit = array_limit(&rec, &args).unwrap();
+    let limit = array_limit(&rec, Some(4)).unwrap();
     assert_eq!(limit, 2, "the cluster's limit is the lower");
     let o = sbatch();
     let queue = store.queue(&grid.name).await.unwrap();
