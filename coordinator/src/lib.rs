@@ -2,13 +2,15 @@
 //! its state machine, the Slurm backend, queries, statistics and reports. The `coordinator`
 //! binary (`main.rs`) parses the command line and calls [`cli::run`].
 //!
-//! Modules: [`grid`] (grid files → jobs), [`store`] (the SQLite results store),
-//! [`dispatch`] (worker processes over iceoryx2, driven by the pure [`dispatch::core`]),
-//! [`query`] (status, results, export), [`sweep`] (the `sweep` and `sync` commands and their
-//! live display), [`slurm`] (the Slurm backend), [`stats`] (Welch, Holm, Hedges' g),
-//! [`compare`] (the `compare` command), [`pipeline`] (multi-stage sweeps), [`report`]
-//! (report.md and report.html), [`cli`] (the command line).
+//! Modules, each depending only on those after it in this list: [`cli`] (the command line),
+//! [`report`] (report.md and report.html), [`compare`] (the `compare` command),
+//! [`pipeline`] (multi-stage sweeps), [`sweep`] (the `sweep` and `sync` commands and their
+//! live display), [`dispatch`] (worker processes over iceoryx2, driven by the pure
+//! [`dispatch::core`]), [`slurm`] (the Slurm backend), [`backend`] (what the two backends
+//! share), [`query`] (status, results, export), [`stats`] (Welch, Holm, Hedges' g),
+//! [`store`] (the SQLite results store: all SQL), [`grid`] (grid files → jobs).
 
+pub mod backend;
 pub mod cli;
 pub mod compare;
 pub mod dispatch;

@@ -12,11 +12,12 @@
 pub mod core;
 
 use self::core::{Action, Core, Rules};
+use crate::backend::MIMALLOC_PURGE;
+pub use crate::backend::{Interrupted, Monitor};
 use crate::store::{JobStatus, QueuedJob, Store};
 use anyhow::{Context, Result};
 use groundlab_shared::ipc::{self, Link, Side};
 use groundlab_shared::protocol::{ToCoordinator, ToWorker};
-use groundlab_shared::run::RunResult;
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
@@ -34,31 +35,6 @@ pub struct DispatchOptions {
     pub crash_limit: u32,
     /// Workers run this much below the coordinator's CPU priority (0: the same).
     pub nice: u32,
-}
-
-/// What a caller wants to see while a sweep runs.
-pub trait Monitor {
-    fn worker_started(&mut self, _worker: usize, _pid: u32) {}
-    fn job_started(
-        &mut self,
-        _worker: usize,
-        _job: &QueuedJob,
-        _attempt: u32,
-        _resumed_from: Option<usize>,
-    ) {
-    }
-    fn progress(&mut self, _worker: usize, _step: usize, _total: usize, _loss: f64) {}
-    fn job_finished(&mut self, _worker: usize, _job: &QueuedJob, _result: &RunResult) {}
-    /// `new_status`: the job's status now (`None`: the attempt was no longer current).
-    fn job_lost(
-        &mut self,
-        _worker: usize,
-        _job: &QueuedJob,
-        _reason: &str,
-        _new_status: Option<JobStatus>,
-    ) {
-    }
-    fn tick(&mut self) {}
 }
 
 /// Counters of a dispatch, and the time the coordinator itself spent per job.
@@ -446,21 +422,6 @@ impl Driver<'_> {
     }
 }
 
-/// The sweep was stopped by the user (Ctrl-C); what happens to its jobs depends on where
-/// they ran (the message says).
-#[derive(Debug, thiserror::Error)]
-#[error("interrupted: {0}")]
-pub struct Interrupted(pub &'static str);
-
-impl Interrupted {
-    pub const LOCAL: Interrupted = Interrupted(
-        "running jobs go back to the queue and resume from their checkpoints next time",
-    );
-    pub const SLURM: Interrupted = Interrupted(
-        "Slurm keeps running the submitted tasks; `coordinator sync` (or the same sweep command) collects their results, `scancel --name=<job name>` stops them",
-    );
-}
-
 fn describe_exit(status: std::process::ExitStatus) -> String {
     use std::os::unix::process::ExitStatusExt;
     match (status.code(), status.signal()) {
@@ -489,9 +450,8 @@ fn spawn(name: &str, k: usize, opts: &DispatchOptions) -> Result<Child> {
         .arg(k.to_string())
         .env("RAYON_NUM_THREADS", opts.threads.to_string())
         .env(
-            crate::slurm::cluster::MIMALLOC_PURGE.0,
-            std::env::var(crate::slurm::cluster::MIMALLOC_PURGE.0)
-                .unwrap_or_else(|_| crate::slurm::cluster::MIMALLOC_PURGE.1.into()),
+            MIMALLOC_PURGE.0,
+            std::env::var(MIMALLOC_PURGE.0).unwrap_or_else(|_| MIMALLOC_PURGE.1.into()),
         )
         .stdin(Stdio::null())
         .stdout(Stdio::null())

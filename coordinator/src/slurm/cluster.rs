@@ -167,11 +167,7 @@ pub fn submit_array(
     Ok(id)
 }
 
-/// Workers keep the memory they free: a training step frees and re-allocates the same
-/// tensor sizes, and memory handed back to the kernel is zero-filled again on its next page
-/// fault (≈ 15 % of a one-step job's time, measured in BENCHMARKS.md). A value the user
-/// set is kept.
-pub const MIMALLOC_PURGE: (&str, &str) = ("MIMALLOC_PURGE_DELAY", "-1");
+/// The batch script's form of [`crate::backend::MIMALLOC_PURGE`] (a value the user set is kept).
 const MIMALLOC: &str = "export MIMALLOC_PURGE_DELAY=\"${MIMALLOC_PURGE_DELAY:--1}\"";
 
 /// The batch script of one array: the worker runs shard `first_shard + $SLURM_ARRAY_TASK_ID`.

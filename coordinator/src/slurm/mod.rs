@@ -15,7 +15,7 @@
 
 pub mod cluster;
 
-use crate::dispatch::{Interrupted, Monitor};
+use crate::backend::{Interrupted, Monitor};
 use crate::store::{now, JobStatus, QueuedJob, Store};
 use anyhow::{bail, Context, Result};
 use cluster::{Cluster, SbatchOptions};

@@ -1,0 +1,53 @@
+//! What the two backends (local workers in `dispatch`, Slurm arrays in `slurm`) share with
+//! whoever runs them: the [`Monitor`] a display implements, the [`Interrupted`] error of a
+//! Ctrl-C, and the environment every worker process gets. Neither backend depends on the
+//! other.
+
+use crate::store::{JobStatus, QueuedJob};
+use groundlab_shared::run::RunResult;
+
+/// What a caller wants to see while a sweep runs.
+pub trait Monitor {
+    fn worker_started(&mut self, _worker: usize, _pid: u32) {}
+    fn job_started(
+        &mut self,
+        _worker: usize,
+        _job: &QueuedJob,
+        _attempt: u32,
+        _resumed_from: Option<usize>,
+    ) {
+    }
+    fn progress(&mut self, _worker: usize, _step: usize, _total: usize, _loss: f64) {}
+    fn job_finished(&mut self, _worker: usize, _job: &QueuedJob, _result: &RunResult) {}
+    /// `new_status`: the job's status now (`None`: the attempt was no longer current).
+    fn job_lost(
+        &mut self,
+        _worker: usize,
+        _job: &QueuedJob,
+        _reason: &str,
+        _new_status: Option<JobStatus>,
+    ) {
+    }
+    fn tick(&mut self) {}
+}
+
+/// The sweep was stopped by the user (Ctrl-C); what happens to its jobs depends on where
+/// they ran (the message says).
+#[derive(Debug, thiserror::Error)]
+#[error("interrupted: {0}")]
+pub struct Interrupted(pub &'static str);
+
+impl Interrupted {
+    pub const LOCAL: Interrupted = Interrupted(
+        "running jobs go back to the queue and resume from their checkpoints next time",
+    );
+    pub const SLURM: Interrupted = Interrupted(
+        "Slurm keeps running the submitted tasks; `coordinator sync` (or the same sweep command) collects their results, `scancel --name=<job name>` stops them",
+    );
+}
+
+/// Workers keep the memory they free: a training step frees and re-allocates the same
+/// tensor sizes, and memory handed back to the kernel is zero-filled again on its next page
+/// fault (≈ 15 % of a one-step job's time, measured in BENCHMARKS.md). A value the user
+/// set is kept.
+pub const MIMALLOC_PURGE: (&str, &str) = ("MIMALLOC_PURGE_DELAY", "-1");
