@@ -11,7 +11,7 @@ use crate::store::{SelectionRow, Store};
 use crate::sweep::{self, AfterSweep, SweepOptions};
 use anyhow::{bail, Context, Result};
 use groundlab_shared::run::RunResult;
-use groundlab_shared::spec::Arch;
+use groundlab_shared::spec::{Arch, TestSet};
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -158,9 +158,12 @@ async fn select(
         let score = match (status.has_result(), result) {
             (true, Some(text)) => {
                 let res: RunResult = serde_json::from_str(&text).context("a stored result")?;
-                let set = res
-                    .final_eval()
-                    .and_then(|e| e.test_sets.iter().find(|t| t.name == "random").cloned());
+                let set = res.final_eval().and_then(|e| {
+                    e.test_sets
+                        .iter()
+                        .find(|t| t.name == TestSet::Random.name())
+                        .cloned()
+                });
                 match (rule, set) {
                     (_, None) => 0.0, // failed before any evaluation: scores as nothing learnt
                     (Rule::MeanCategoryF1, Some(t)) => {

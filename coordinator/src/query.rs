@@ -2,7 +2,7 @@
 //! F1s) and `export`. They open the database read-only, so they work while a sweep runs.
 
 use crate::store::{JobStatus, Store, StoreError, Table};
-use groundlab_shared::spec::{Arch, DescrCategory};
+use groundlab_shared::spec::{Arch, DescrCategory, TestSet};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -185,10 +185,10 @@ fn order_key(k: &str, v: &str) -> (usize, String) {
             .ok()
             .and_then(|a| Arch::ALL.iter().position(|x| *x == a)),
         "category" => DescrCategory::ALL.iter().position(|c| c.name() == v),
-        "test_set" => Some(match v {
-            "random" => 0,
-            "obs" => 10,
-            x if x.starts_with("hard") => 20,
+        "test_set" => Some(match v.parse::<TestSet>() {
+            Ok(TestSet::Random) => 0,
+            Ok(TestSet::Obs) => 10,
+            Ok(TestSet::Hard(_)) => 20,
             _ => 5,
         }),
         _ => v.parse::<f64>().ok().map(|x| (x * 1e6) as usize),

@@ -5,6 +5,64 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
 
+/// A test set of the evaluation protocol, by the name results carry (`TestSetResult::name`,
+/// the store's `test_set`): `random`, `1`…`5`, `obs`, `hard_<set>`.
+#[derive(Clone, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum TestSet {
+    /// The random split's held-out descriptions.
+    Random,
+    /// One of the systematic split's five test sets.
+    Systematic(u8),
+    /// New observations: the training descriptions on fresh traces.
+    Obs,
+    /// The hard-negative control of another test set.
+    Hard(Box<TestSet>),
+}
+
+impl TestSet {
+    pub fn name(&self) -> String {
+        match self {
+            TestSet::Random => "random".into(),
+            TestSet::Systematic(k) => k.to_string(),
+            TestSet::Obs => "obs".into(),
+            TestSet::Hard(s) => format!("hard_{}", s.name()),
+        }
+    }
+
+    /// Whether this is a test set of held-out descriptions (random or systematic), not the
+    /// new-observation test or a hard-negative control.
+    pub fn is_held_out(&self) -> bool {
+        matches!(self, TestSet::Random | TestSet::Systematic(_))
+    }
+}
+
+impl fmt::Display for TestSet {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.name())
+    }
+}
+
+impl FromStr for TestSet {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "random" => Ok(TestSet::Random),
+            "obs" => Ok(TestSet::Obs),
+            _ => {
+                if let Some(base) = s.strip_prefix("hard_") {
+                    return Ok(TestSet::Hard(Box::new(base.parse()?)));
+                }
+                match s.parse::<u8>() {
+                    Ok(k) if (1..=5).contains(&k) => Ok(TestSet::Systematic(k)),
+                    _ => Err(format!(
+                        "unknown test set `{s}` (expected random, 1…5, obs or hard_<set>)"
+                    )),
+                }
+            }
+        }
+    }
+}
+
 /// The four description categories (LANGUAGE.md §7.2). The authors' code calls `Basic` `base`.
 #[derive(Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Debug, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -127,6 +185,18 @@ pub enum VocabSource {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn test_set_names_round_trip() {
+        for name in ["random", "1", "5", "obs", "hard_random", "hard_3"] {
+            assert_eq!(name.parse::<TestSet>().unwrap().name(), name);
+        }
+        assert!("6"
+            .parse::<TestSet>()
+            .unwrap_err()
+            .contains("unknown test set"));
+        assert!(TestSet::Systematic(2).is_held_out() && !TestSet::Obs.is_held_out());
+    }
 
     #[test]
     fn split_spec_round_trips_and_rejects_unknown_keys() {

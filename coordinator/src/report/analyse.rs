@@ -7,7 +7,7 @@ use super::collect::ReportData;
 use crate::query::FinalRow;
 use crate::stats::{self, Welch};
 use crate::store::JobStatus;
-use groundlab_shared::spec::{Arch, DescrCategory};
+use groundlab_shared::spec::{Arch, DescrCategory, TestSet};
 use std::collections::{BTreeMap, BTreeSet};
 use std::str::FromStr;
 
@@ -63,25 +63,27 @@ pub fn group_rank(g: &str) -> (usize, String) {
     }
 }
 
+/// Where a test set goes in the report: random, the systematic sets, new observations,
+/// then the hard-negative controls in the same order; names this build does not know last.
 pub fn set_rank(s: &str) -> (usize, String) {
-    let base = s.trim_start_matches("hard_");
-    let r = match base {
-        "random" => 0,
-        "obs" => 20,
-        _ => 10,
-    };
-    (
-        r + if s.starts_with("hard_") { 100 } else { 0 },
-        s.to_string(),
-    )
+    fn rank(t: &TestSet) -> usize {
+        match t {
+            TestSet::Random => 0,
+            TestSet::Systematic(_) => 10,
+            TestSet::Obs => 20,
+            TestSet::Hard(base) => 100 + rank(base),
+        }
+    }
+    (s.parse().map_or(1000, |t| rank(&t)), s.to_string())
 }
 
 pub fn set_title(s: &str) -> String {
-    match s {
-        "random" => "Random split: held-out descriptions".into(),
-        "obs" => "New observations (training descriptions, fresh traces)".into(),
-        x if x.starts_with("hard_") => format!("Hard negatives on test set {}", &x[5..]),
-        x => format!("Systematic split, test set {x}"),
+    match s.parse::<TestSet>() {
+        Ok(TestSet::Random) => "Random split: held-out descriptions".into(),
+        Ok(TestSet::Obs) => "New observations (training descriptions, fresh traces)".into(),
+        Ok(TestSet::Hard(base)) => format!("Hard negatives on test set {base}"),
+        Ok(TestSet::Systematic(k)) => format!("Systematic split, test set {k}"),
+        Err(_) => format!("Test set {s}"),
     }
 }
 
@@ -140,7 +142,7 @@ pub fn analyse(d: &ReportData) -> Analysis {
     sets.sort_by_key(|s| set_rank(s));
     let systematic = sets
         .iter()
-        .filter(|s| s.chars().all(|c| c.is_ascii_digit()))
+        .filter(|s| matches!(s.parse(), Ok(TestSet::Systematic(_))))
         .cloned()
         .collect();
 
@@ -260,14 +262,16 @@ impl Analysis {
 fn paper_comparisons(data: &Data) -> Vec<(String, String, String, String, &'static str)> {
     let has = |set: &str, c: &str| data.get(set).is_some_and(|m| m.contains_key(c));
     let mut out = Vec::new();
-    let st = "spatio-temporal".to_string();
+    let st = DescrCategory::SpatioTemporal.name().to_string();
+    let random = TestSet::Random.name();
+    let random = random.as_str();
     let mut push = |set: &str, group: String, a: &str, b: &str, why: &'static str| {
         if has(set, a) && has(set, b) {
             out.push((set.to_string(), group, a.to_string(), b.to_string(), why));
         }
     };
     push(
-        "random",
+        random,
         st.clone(),
         "transformer_ut",
         "transformer_ut_wa",
@@ -290,7 +294,7 @@ fn paper_comparisons(data: &Data) -> Vec<(String, String, String, String, &'stat
     }
     for x in ["transformer_ut", "transformer_tft"] {
         push(
-            "random",
+            random,
             st.clone(),
             x,
             "transformer_sft",
@@ -300,7 +304,7 @@ fn paper_comparisons(data: &Data) -> Vec<(String, String, String, String, &'stat
     for x in ["transformer_ut", "transformer_tft"] {
         for y in ["lstm_flat", "lstm_factored"] {
             push(
-                "random",
+                random,
                 st.clone(),
                 x,
                 y,

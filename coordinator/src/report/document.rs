@@ -7,6 +7,7 @@ use super::collect::ReportData;
 use super::figure::svg_bars;
 use crate::query::{self, ALWAYS_TRUE};
 use anyhow::Result;
+use groundlab_shared::spec::{DescrCategory, TestSet};
 use std::collections::BTreeMap;
 
 pub struct Doc {
@@ -341,37 +342,37 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
             "random split, UT/TFT ± WA, basic",
             "1.00 ± 0.003",
             &tr[..],
-            "basic",
+            DescrCategory::Basic,
         ),
         (
             "random split, UT/TFT ± WA, spatial",
             "0.96 ± 0.020",
             &tr[..],
-            "spatial",
+            DescrCategory::Spatial,
         ),
         (
             "random split, UT/TFT ± WA, temporal",
             "0.96 ± 0.009",
             &tr[..],
-            "temporal",
+            DescrCategory::Temporal,
         ),
         (
             "random split, UT/TFT ± WA, spatio-temporal",
             "0.89 ± 0.027",
             &tr[..],
-            "spatio-temporal",
+            DescrCategory::SpatioTemporal,
         ),
         (
             "random split, SFT ± WA, spatio-temporal",
             "0.75 ± 0.020",
             &sft[..],
-            "spatio-temporal",
+            DescrCategory::SpatioTemporal,
         ),
         (
             "random split, LSTMs, spatio-temporal",
             "0.80 ± 0.019",
             &lstm[..],
-            "spatio-temporal",
+            DescrCategory::SpatioTemporal,
         ),
     ] {
         numbers.rows.push((
@@ -379,7 +380,7 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
             vec![
                 what.to_string(),
                 paper.to_string(),
-                pooled("random", archs, g),
+                pooled(&TestSet::Random.name(), archs, g.name()),
             ],
         ));
     }

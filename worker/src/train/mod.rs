@@ -20,7 +20,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::Tensor;
 use checkpoint::{TrainState, Window};
 use groundlab_shared::run::{CurveRow, EvalRecord, RunResult, RunSpec, RunStatus, TestSetResult};
-use groundlab_shared::spec::DescrCategory;
+use groundlab_shared::spec::{DescrCategory, TestSet};
 use metrics::Counts;
 use std::collections::HashMap;
 use std::ops::ControlFlow;
@@ -279,7 +279,7 @@ fn collapsed(last: Option<&EvalRecord>) -> bool {
     let main: Vec<&TestSetResult> = e
         .test_sets
         .iter()
-        .filter(|s| !s.name.starts_with("hard_") && s.name != "obs")
+        .filter(|s| s.name.parse::<TestSet>().is_ok_and(|t| t.is_held_out()))
         .collect();
     !main.is_empty()
         && main
@@ -311,17 +311,17 @@ fn write_eval_outputs(out: &Path, evals: &[EvalRecord]) -> Result<()> {
             &serde_json::to_vec_pretty(last)?,
         )?;
     }
-    type Keep = fn(&str) -> bool;
+    type Keep = fn(&TestSet) -> bool;
     let kinds: [(&str, Keep); 3] = [
-        ("", |n| !n.starts_with("hard_") && n != "obs"),
-        ("_obs_test", |n| n == "obs"),
-        ("_hard", |n| n.starts_with("hard_")),
+        ("", TestSet::is_held_out),
+        ("_obs_test", |t| *t == TestSet::Obs),
+        ("_hard", |t| matches!(t, TestSet::Hard(_))),
     ];
     for (suffix, keep) in kinds {
         let sets = |e: &EvalRecord| -> Vec<TestSetResult> {
             e.test_sets
                 .iter()
-                .filter(|s| keep(&s.name))
+                .filter(|s| s.name.parse().is_ok_and(|t| keep(&t)))
                 .cloned()
                 .collect()
         };
