@@ -100,6 +100,18 @@ fn sbatch() -> SbatchOptions {
     }
 }
 
+/// One look at the submissions with a crash limit of 3, as a sync makes it.
+async fn look(
+    store: &Store,
+    rec: &Recorder,
+    subs: &mut Vec<Submission>,
+    follow: &mut Follow,
+) -> Synced {
+    sync_once(store, rec, subs, 3, &mut Quiet, follow)
+        .await
+        .unwrap()
+}
+
 /// Writes the result file that the array task running `job`'s `attempt` leaves.
 fn write_result(sub: &Submission, job: &str, attempt: u32) {
     let r = RunResult {
@@ -135,75 +147,96 @@ fn plan_of(sub: &Submission) -> Vec<(String, u32)> {
         .collect()
 }
 
-#[tokio::test]
-async fn arrays_are_split_under_the_clusters_max_array_size() {
-    let (store, grid, dir) = sweep_of("split", 5).await;
+/// A sweep of `seeds` jobs submitted once to a recorder with `max_array` (one trial per
+/// task).
+struct Submitted {
+    store: Store,
+    grid: Grid,
+    dir: Scratch,
+    rec: Recorder,
+    /// The jobs in queue order.
+    jobs: Vec<String>,
+    sub: Submission,
+}
+
+async fn submitted(name: &str, seeds: usize, max_array: usize) -> Submitted {
+    let (store, grid, dir) = sweep_of(name, seeds).await;
     let rec = Recorder {
-        max_array: 2,
+        max_array,
         ..Default::default()
     };
-    let limit = array_limit(&rec, Some(4)).unwrap();
-    assert_eq!(limit, 2, "the cluster's limit is the lower");
-    let o = sbatch();
+    let sub = submit_queue(&store, &grid, &dir, &rec).await;
+    let jobs = store
+        .held(sub.id)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|h| h.job.id)
+        .collect();
+    Submitted {
+        store,
+        grid,
+        dir,
+        rec,
+        jobs,
+        sub,
+    }
+}
+
+/// Submits what the sweep's queue holds, as the backend's next round does.
+async fn submit_queue(store: &Store, grid: &Grid, dir: &Scratch, rec: &Recorder) -> Submission {
+    let limit = array_limit(rec, None).unwrap();
     let queue = store.queue(&grid.name).await.unwrap();
-    let sub = submit(
-        &store,
-        &rec,
-        &spec(&grid, &dir.join("runs"), &o, limit),
+    let o = sbatch();
+    submit(
+        store,
+        rec,
+        &spec(grid, &dir.join("runs"), &o, limit),
         &queue,
     )
     .await
-    .unwrap();
-    let tasks: Vec<usize> = rec.submitted.borrow().iter().map(|s| s.1).collect();
+    .unwrap()
+}
+
+#[tokio::test]
+async fn arrays_are_split_under_the_clusters_max_array_size() {
+    let t = submitted("split", 5, 2).await;
+    assert_eq!(
+        array_limit(&t.rec, Some(4)).unwrap(),
+        2,
+        "the cluster's limit is the lower"
+    );
+    let tasks: Vec<usize> = t.rec.submitted.borrow().iter().map(|s| s.1).collect();
     assert_eq!(tasks, [2, 2, 1]);
     assert_eq!(
-        sub.arrays,
+        t.sub.arrays,
         [
             ("1001".to_string(), 0, 2),
             ("1002".to_string(), 2, 2),
             ("1003".to_string(), 4, 1)
         ]
     );
-    assert_eq!(sub.array_of(3), Some(("1002", 1)));
-    assert_eq!(sub.state, "active");
+    assert_eq!(t.sub.array_of(3), Some(("1002", 1)));
+    assert_eq!(t.sub.state, "active");
     // The store has the same arrays: a restarted coordinator follows them.
-    let again = store.submissions(Some(&grid.name), true).await.unwrap();
-    assert_eq!(again[0].arrays, sub.arrays);
-    assert_eq!(plan_of(&sub).len(), 5);
+    let again = t.store.submissions(Some(&t.grid.name), true).await.unwrap();
+    assert_eq!(again[0].arrays, t.sub.arrays);
+    assert_eq!(plan_of(&t.sub).len(), 5);
 }
 
 #[tokio::test]
 async fn a_lost_task_costs_its_trial_one_crash_and_the_trial_is_submitted_again() {
-    let (store, grid, dir) = sweep_of("lost", 2).await;
-    let rec = Recorder {
-        max_array: 100,
-        ..Default::default()
-    };
-    let o = sbatch();
-    let runs = dir.join("runs");
-    let queue = store.queue(&grid.name).await.unwrap();
-    let (a, b) = (queue[0].id.clone(), queue[1].id.clone());
-    let sub = submit(&store, &rec, &spec(&grid, &runs, &o, 100), &queue)
-        .await
-        .unwrap();
-    assert_eq!(plan_of(&sub), [(a.clone(), 1), (b.clone(), 1)]);
+    let t = submitted("lost", 2, 100).await;
+    let (a, b) = (t.jobs[0].clone(), t.jobs[1].clone());
+    assert_eq!(plan_of(&t.sub), [(a.clone(), 1), (b.clone(), 1)]);
     // Both tasks ran; task 0 left its result, task 1 was killed by the node's OOM killer.
-    write_result(&sub, &a, 1);
-    rec.states.borrow_mut().insert(
+    write_result(&t.sub, &a, 1);
+    t.rec.states.borrow_mut().insert(
         "1001".into(),
         [(1, "OUT_OF_MEMORY (exit 0:125)".to_string())].into(),
     );
-    let mut subs = vec![sub];
-    let s = sync_once(
-        &store,
-        &rec,
-        &mut subs,
-        3,
-        &mut Quiet,
-        &mut Follow::default(),
-    )
-    .await
-    .unwrap();
+    let mut subs = vec![t.sub.clone()];
+    let s = look(&t.store, &t.rec, &mut subs, &mut Follow::default()).await;
     assert_eq!(
         (s.ingested, s.lost, s.errors, s.ended_submissions),
         (1, 1, 0, 1)
@@ -213,69 +246,49 @@ async fn a_lost_task_costs_its_trial_one_crash_and_the_trial_is_submitted_again(
         "the ended submission is no longer followed"
     );
     assert_eq!(
-        store.job_status(&a).await.unwrap(),
+        t.store.job_status(&a).await.unwrap(),
         Some(JobStatus::Completed)
     );
     assert_eq!(
-        store.job_status(&b).await.unwrap(),
+        t.store.job_status(&b).await.unwrap(),
         Some(JobStatus::Pending)
     );
-    let status = crate::query::status(&store, Some(&grid.name))
+    let status = crate::query::status(&t.store, Some(&t.grid.name))
         .await
         .unwrap();
     assert!(status.contains("1 completed, 1 pending"), "{status}");
-    // The next round submits b alone, as attempt 2 (it resumes from its checkpoint).
-    let queue = store.queue(&grid.name).await.unwrap();
+    let queue = t.store.queue(&t.grid.name).await.unwrap();
     assert_eq!((queue.len(), queue[0].crashes), (1, 1));
-    let sub2 = submit(&store, &rec, &spec(&grid, &runs, &o, 100), &queue)
-        .await
-        .unwrap();
+    // The next round submits b alone, as attempt 2 (it resumes from its checkpoint).
+    let sub2 = submit_queue(&t.store, &t.grid, &t.dir, &t.rec).await;
     assert_eq!(plan_of(&sub2), [(b.clone(), 2)]);
-    assert_eq!(rec.submitted.borrow().len(), 2);
+    assert_eq!(t.rec.submitted.borrow().len(), 2);
 }
 
 #[tokio::test]
 async fn a_trial_that_slurm_ran_twice_is_ingested_once() {
-    let (store, grid, dir) = sweep_of("twice", 1).await;
-    let rec = Recorder {
-        max_array: 100,
-        ..Default::default()
-    };
-    let o = sbatch();
-    let queue = store.queue(&grid.name).await.unwrap();
-    let a = queue[0].id.clone();
-    let sub = submit(
-        &store,
-        &rec,
-        &spec(&grid, &dir.join("runs"), &o, 100),
-        &queue,
-    )
-    .await
-    .unwrap();
+    let t = submitted("twice", 1, 100).await;
+    let a = t.jobs[0].clone();
     // The task wrote its result, then Slurm requeued it (node failure): it is live again.
-    write_result(&sub, &a, 1);
-    rec.live.borrow_mut().push(LiveTask {
+    write_result(&t.sub, &a, 1);
+    t.rec.live.borrow_mut().push(LiveTask {
         array: "1001".into(),
         task: 0,
         state: "RUNNING".into(),
         reason: "None".into(),
     });
-    let mut subs = vec![sub.clone()];
+    let mut subs = vec![t.sub.clone()];
     let mut follow = Follow::default();
-    let s = sync_once(&store, &rec, &mut subs, 3, &mut Quiet, &mut follow)
-        .await
-        .unwrap();
+    let s = look(&t.store, &t.rec, &mut subs, &mut follow).await;
     assert_eq!((s.ingested, s.ended_submissions), (1, 0));
     // Its second run writes the same file again and ends.
-    write_result(&sub, &a, 1);
-    rec.live.borrow_mut().clear();
-    let s = sync_once(&store, &rec, &mut subs, 3, &mut Quiet, &mut follow)
-        .await
-        .unwrap();
+    write_result(&t.sub, &a, 1);
+    t.rec.live.borrow_mut().clear();
+    let s = look(&t.store, &t.rec, &mut subs, &mut follow).await;
     assert_eq!((s.ingested, s.lost, s.ended_submissions), (0, 0, 1));
     let jobs = crate::query::export(
-        &store,
-        Some(&grid.name),
+        &t.store,
+        Some(&t.grid.name),
         crate::query::ExportWhat::Jobs,
         crate::query::Format::Csv,
     )
@@ -290,40 +303,20 @@ async fn a_trial_that_slurm_ran_twice_is_ingested_once() {
 
 #[tokio::test]
 async fn a_submission_left_preparing_is_cancelled_by_name_and_its_trials_released() {
-    let (store, grid, dir) = sweep_of("prep", 2).await;
-    let rec = Recorder {
-        max_array: 100,
-        ..Default::default()
-    };
-    let o = sbatch();
-    let queue = store.queue(&grid.name).await.unwrap();
-    let sub = submit(
-        &store,
-        &rec,
-        &spec(&grid, &dir.join("runs"), &o, 100),
-        &queue,
-    )
-    .await
-    .unwrap();
+    let t = submitted("prep", 2, 100).await;
     // As if the coordinator had died between recording and the end of submitting.
-    store
-        .set_submission_state(sub.id, "preparing")
+    t.store
+        .set_submission_state(t.sub.id, "preparing")
         .await
         .unwrap();
-    let mut subs = store.submissions(Some(&grid.name), true).await.unwrap();
-    let s = sync_once(
-        &store,
-        &rec,
-        &mut subs,
-        3,
-        &mut Quiet,
-        &mut Follow::default(),
-    )
-    .await
-    .unwrap();
-    assert_eq!(*rec.cancelled.borrow(), std::slice::from_ref(&sub.job_name));
+    let mut subs = t.store.submissions(Some(&t.grid.name), true).await.unwrap();
+    let s = look(&t.store, &t.rec, &mut subs, &mut Follow::default()).await;
+    assert_eq!(
+        *t.rec.cancelled.borrow(),
+        std::slice::from_ref(&t.sub.job_name)
+    );
     assert_eq!((s.lost, s.ended_submissions), (0, 1));
-    let queue = store.queue(&grid.name).await.unwrap();
+    let queue = t.store.queue(&t.grid.name).await.unwrap();
     assert_eq!(queue.len(), 2, "both trials back in the queue");
     assert!(queue.iter().all(|j| j.crashes == 0), "uncharged");
 }

@@ -6,7 +6,7 @@ use serde::Serialize;
 use sqlx::Row;
 
 /// One final-evaluation F1 of one job.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
 pub struct FinalRow {
     pub job_id: String,
     pub sweep: String,
@@ -25,6 +25,7 @@ pub struct FinalRow {
 }
 
 /// A description's positives and negatives in a job's final evaluation of a test set.
+#[derive(sqlx::FromRow)]
 pub struct DescriptionCount {
     pub job_id: String,
     pub test_set: String,
@@ -34,6 +35,7 @@ pub struct DescriptionCount {
 }
 
 /// How many jobs of a sweep have a status, with their attempts and crashes.
+#[derive(sqlx::FromRow)]
 pub struct StatusCount {
     pub sweep: String,
     pub status: String,
@@ -43,6 +45,7 @@ pub struct StatusCount {
 }
 
 /// A Slurm submission that has not ended.
+#[derive(sqlx::FromRow)]
 pub struct OpenSubmission {
     pub job_name: String,
     pub dir: String,
@@ -52,6 +55,7 @@ pub struct OpenSubmission {
 }
 
 /// A running job and where it runs (a local worker, or a Slurm array task).
+#[derive(sqlx::FromRow)]
 pub struct RunningJob {
     pub id: String,
     pub arch: String,
@@ -62,6 +66,7 @@ pub struct RunningJob {
 }
 
 /// A job that ended in `error`, `failed` or `collapsed`, with its reason.
+#[derive(sqlx::FromRow)]
 pub struct UnsuccessfulJob {
     pub id: String,
     pub arch: String,
@@ -82,9 +87,9 @@ pub enum Table {
 impl Store {
     /// The F1 of every group of every job's last evaluation.
     pub async fn final_rows(&self, sweep: Option<&str>) -> Result<Vec<FinalRow>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT j.id, s.sweep, j.arch, j.hidden, j.layers, j.heads, j.lr, j.split, j.seed_slot,
-                    s.condition, j.status, g.test_set, g.grp, g.f1
+        sqlx::query_as(
+            "SELECT j.id AS job_id, s.sweep, j.arch, j.hidden, j.layers, j.heads, j.lr, j.split, j.seed_slot,
+                    s.condition, j.status, g.test_set, g.grp AS category, g.f1
              FROM group_results g
              JOIN jobs j ON j.id = g.job_id
              JOIN sweep_jobs s ON s.job_id = j.id
@@ -95,26 +100,7 @@ impl Store {
         .bind(sweep)
         .fetch_all(&self.pool)
         .await
-        .map_err(self.sql())?;
-        Ok(rows
-            .into_iter()
-            .map(|r| FinalRow {
-                job_id: r.get(0),
-                sweep: r.get(1),
-                arch: r.get(2),
-                hidden: r.get(3),
-                layers: r.get(4),
-                heads: r.get(5),
-                lr: r.get(6),
-                split: r.get(7),
-                seed_slot: r.get(8),
-                condition: r.get(9),
-                status: r.get(10),
-                test_set: r.get(11),
-                category: r.get(12),
-                f1: r.get(13),
-            })
-            .collect())
+        .map_err(self.sql())
     }
 
     /// Every description's counts in the final evaluations of a sweep's jobs (or all).
@@ -122,7 +108,7 @@ impl Store {
         &self,
         sweep: Option<&str>,
     ) -> Result<Vec<DescriptionCount>, StoreError> {
-        let rows = sqlx::query(
+        sqlx::query_as(
             "SELECT d.job_id, d.test_set, d.category, d.n_pos, d.n_neg
              FROM description_results d
              WHERE d.job_id IN (SELECT job_id FROM sweep_jobs WHERE ?1 IS NULL OR sweep = ?1)
@@ -131,23 +117,14 @@ impl Store {
         .bind(sweep)
         .fetch_all(&self.pool)
         .await
-        .map_err(self.sql())?;
-        Ok(rows
-            .iter()
-            .map(|r| DescriptionCount {
-                job_id: r.get(0),
-                test_set: r.get(1),
-                category: r.get(2),
-                n_pos: r.get(3),
-                n_neg: r.get(4),
-            })
-            .collect())
+        .map_err(self.sql())
     }
 
     /// Job counts per sweep (or one) and status.
     pub async fn status_counts(&self, sweep: Option<&str>) -> Result<Vec<StatusCount>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT s.sweep, j.status, COUNT(*), SUM(j.attempts), SUM(j.crashes)
+        sqlx::query_as(
+            "SELECT s.sweep, j.status, COUNT(*) AS jobs, SUM(j.attempts) AS attempts,
+                    SUM(j.crashes) AS crashes
              FROM sweep_jobs s JOIN jobs j ON j.id = s.job_id
              WHERE (?1 IS NULL OR s.sweep = ?1)
              GROUP BY s.sweep, j.status ORDER BY s.sweep",
@@ -155,46 +132,26 @@ impl Store {
         .bind(sweep)
         .fetch_all(&self.pool)
         .await
-        .map_err(self.sql())?;
-        Ok(rows
-            .iter()
-            .map(|r| StatusCount {
-                sweep: r.get(0),
-                status: r.get(1),
-                jobs: r.get(2),
-                attempts: r.get(3),
-                crashes: r.get(4),
-            })
-            .collect())
+        .map_err(self.sql())
     }
 
     /// A sweep's Slurm submissions that have not ended.
     pub async fn open_submissions(&self, sweep: &str) -> Result<Vec<OpenSubmission>, StoreError> {
-        let rows = sqlx::query(
+        sqlx::query_as(
             "SELECT s.job_name, s.dir, s.trials,
-               (SELECT COUNT(*) FROM slurm_held h WHERE h.submission = s.id),
-               (SELECT group_concat(a.array_id, ', ') FROM slurm_arrays a WHERE a.submission = s.id)
+               (SELECT COUNT(*) FROM slurm_held h WHERE h.submission = s.id) AS held,
+               (SELECT group_concat(a.array_id, ', ') FROM slurm_arrays a WHERE a.submission = s.id) AS arrays
              FROM slurm_submissions s WHERE s.sweep = ? AND s.state != 'ended' ORDER BY s.id",
         )
         .bind(sweep)
         .fetch_all(&self.pool)
         .await
-        .map_err(self.sql())?;
-        Ok(rows
-            .iter()
-            .map(|r| OpenSubmission {
-                job_name: r.get(0),
-                dir: r.get(1),
-                trials: r.get(2),
-                held: r.get(3),
-                arrays: r.get(4),
-            })
-            .collect())
+        .map_err(self.sql())
     }
 
     /// A sweep's running jobs, in grid order.
     pub async fn running_jobs(&self, sweep: &str) -> Result<Vec<RunningJob>, StoreError> {
-        let rows = sqlx::query(
+        sqlx::query_as(
             "SELECT j.id, j.arch, j.worker, j.attempts, h.array_id, h.task FROM jobs j
              JOIN sweep_jobs s ON s.job_id = j.id
              LEFT JOIN slurm_held h ON h.job_id = j.id
@@ -203,39 +160,19 @@ impl Store {
         .bind(sweep)
         .fetch_all(&self.pool)
         .await
-        .map_err(self.sql())?;
-        Ok(rows
-            .iter()
-            .map(|r| RunningJob {
-                id: r.get(0),
-                arch: r.get(1),
-                worker: r.get(2),
-                attempts: r.get(3),
-                array_id: r.get(4),
-                task: r.get(5),
-            })
-            .collect())
+        .map_err(self.sql())
     }
 
     /// A sweep's jobs that ended in `error`, `failed` or `collapsed`, in grid order.
     pub async fn unsuccessful_jobs(&self, sweep: &str) -> Result<Vec<UnsuccessfulJob>, StoreError> {
-        let rows = sqlx::query(
+        sqlx::query_as(
             "SELECT j.id, j.arch, j.status, j.reason FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id
              WHERE s.sweep = ? AND j.status IN ('error', 'failed', 'collapsed') ORDER BY s.position",
         )
         .bind(sweep)
         .fetch_all(&self.pool)
         .await
-        .map_err(self.sql())?;
-        Ok(rows
-            .iter()
-            .map(|r| UnsuccessfulJob {
-                id: r.get(0),
-                arch: r.get(1),
-                status: r.get(2),
-                reason: r.get(3),
-            })
-            .collect())
+        .map_err(self.sql())
     }
 
     /// How many trials of a sweep (or all) are held by Slurm submissions.

@@ -1,9 +1,9 @@
 //! A pipeline's selections: the configurations read for a stage and the choices recorded.
 
 use super::{JobStatus, Store, StoreError};
-use sqlx::Row;
 
 /// A job of a sweep with its configuration, its status and its stored result (JSON).
+#[derive(sqlx::FromRow)]
 pub struct ConfiguredResult {
     pub arch: String,
     pub hidden: i64,
@@ -15,6 +15,7 @@ pub struct ConfiguredResult {
 }
 
 /// One architecture's chosen configuration for a stage.
+#[derive(sqlx::FromRow)]
 pub struct SelectionRow {
     pub sweep: String,
     pub arch: String,
@@ -35,26 +36,14 @@ impl Store {
         &self,
         sweep: &str,
     ) -> Result<Vec<ConfiguredResult>, StoreError> {
-        let rows = sqlx::query(
+        sqlx::query_as(
             "SELECT j.arch, j.hidden, j.layers, j.heads, j.lr, j.status, j.result
              FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id WHERE s.sweep = ? ORDER BY s.position",
         )
         .bind(sweep)
         .fetch_all(&self.pool)
         .await
-        .map_err(self.sql())?;
-        Ok(rows
-            .iter()
-            .map(|r| ConfiguredResult {
-                arch: r.get(0),
-                hidden: r.get(1),
-                layers: r.get(2),
-                heads: r.get(3),
-                lr: r.get(4),
-                status: r.get(5),
-                result: r.get(6),
-            })
-            .collect())
+        .map_err(self.sql())
     }
 
     /// Replaces the selections recorded for `sweep`, in one transaction.
@@ -83,25 +72,10 @@ impl Store {
 
     /// The selections recorded for a sweep (or all), by sweep and architecture.
     pub async fn selections(&self, sweep: Option<&str>) -> Result<Vec<SelectionRow>, StoreError> {
-        let rows = sqlx::query("SELECT sweep, arch, hidden, layers, heads, lr, score, n, rule, source FROM selections WHERE (?1 IS NULL OR sweep = ?1) ORDER BY sweep, arch")
+        sqlx::query_as("SELECT sweep, arch, hidden, layers, heads, lr, score, n, rule, source FROM selections WHERE (?1 IS NULL OR sweep = ?1) ORDER BY sweep, arch")
             .bind(sweep)
             .fetch_all(&self.pool)
             .await
-            .map_err(self.sql())?;
-        Ok(rows
-            .iter()
-            .map(|r| SelectionRow {
-                sweep: r.get(0),
-                arch: r.get(1),
-                hidden: r.get(2),
-                layers: r.get(3),
-                heads: r.get(4),
-                lr: r.get(5),
-                score: r.get(6),
-                n: r.get(7),
-                rule: r.get(8),
-                source: r.get(9),
-            })
-            .collect())
+            .map_err(self.sql())
     }
 }
