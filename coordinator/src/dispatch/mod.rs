@@ -72,8 +72,9 @@ pub trait Transport {
     fn open(&mut self, k: usize, generation: usize) -> Result<String>;
     fn send(&mut self, k: usize, bytes: &[u8]) -> Result<()>;
     fn try_recv(&mut self, k: usize) -> Result<Option<Vec<u8>>>;
-    /// Slot `k`'s process is gone: drop its link.
-    fn close(&mut self, k: usize);
+    /// Slot `k`'s process is gone: drop its link. `died`: it exited or was killed before
+    /// the sweep ended (its leftovers are cleaned up now, as a replacement may follow).
+    fn close(&mut self, k: usize, died: bool);
 }
 
 /// One iceoryx2 [`Link`] per worker slot, under one node of the coordinator's.
@@ -126,12 +127,15 @@ impl Transport for IpcLinks {
             None => Ok(None),
         }
     }
-    fn close(&mut self, k: usize) {
+    fn close(&mut self, k: usize, died: bool) {
         if let Some(l) = self.links.get_mut(k) {
             *l = None;
         }
-        // What the dead worker's node left in shared memory goes now, not at the next sweep.
-        ipc::cleanup_dead_nodes();
+        // What a dead worker's node left in shared memory goes now, not at the next sweep.
+        // (Workers that exit at the end remove their own; the scan costs tens of ms.)
+        if died {
+            ipc::cleanup_dead_nodes();
+        }
     }
 }
 
@@ -213,7 +217,7 @@ pub async fn drive(
             };
             if let Some(how) = exited {
                 active = true;
-                d.reap(k);
+                d.reap(k, true);
                 let actions = core.on_exit(k, &how, Instant::now());
                 d.carry_out(actions).await?;
             }
@@ -272,18 +276,20 @@ struct Driver<'a> {
 }
 
 impl Driver<'_> {
-    /// Kills (if still running) and waits for slot `k`'s process; drops its link.
-    fn reap(&mut self, k: usize) {
+    /// Kills (if still running) and waits for slot `k`'s process; drops its link (`died`:
+    /// see [`Transport::close`]).
+    fn reap(&mut self, k: usize, died: bool) {
         if let Some(mut c) = self.children.get_mut(k).and_then(|c| c.take()) {
             let _ = c.kill();
             let _ = c.wait();
         }
-        self.links.close(k);
+        self.links.close(k, died);
     }
 
+    /// The end of the sweep: every worker process goes.
     fn reap_all(&mut self) {
         for k in 0..self.children.len() {
-            self.reap(k);
+            self.reap(k, false);
         }
     }
 
@@ -317,7 +323,7 @@ impl Driver<'_> {
                         self.stats.dispatch_time += t0.elapsed();
                     }
                 }
-                Action::Kill { worker } => self.reap(worker),
+                Action::Kill { worker } => self.reap(worker, true),
                 Action::StartAttempt {
                     worker,
                     job_id,
