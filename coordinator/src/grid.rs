@@ -3,7 +3,7 @@
 //! Parsed in passes. (1) The TOML text into raw structs that reject unknown keys; (2)
 //! validation of every value, each error naming the file, the key path and the line; (3) a
 //! deterministic expansion into jobs: the paper's order (lr × seed slot × architecture ×
-//! condition × split, EXPERIMENTS.md §7.1), per-architecture overrides applied last (§7.2),
+//! condition × split, docs/spec/EXPERIMENTS.md §7.1), per-architecture overrides applied last (§7.2),
 //! each job identified by [`groundlab_shared::job::identify`].
 
 use groundlab_shared::job::identify;

@@ -1,6 +1,6 @@
 //! Pipelines: a file of `[[stage]]`s, each a grid file run as the sweep
 //! `<pipeline>.<stage>`, one after the other. A stage with `select_from` takes, for every
-//! architecture, the best configuration of an earlier stage (EXPERIMENTS.md §7.4) in place
+//! architecture, the best configuration of an earlier stage (docs/spec/EXPERIMENTS.md §7.4) in place
 //! of its grid's `[arch.*]` table; the rule is named in the file, stored with the choice,
 //! and printed in the report. `experiments/paper/pipeline.toml` is the whole paper: the
 //! search, then the retraining on 10 seeds on the random and the systematic split, whose

@@ -1,4 +1,4 @@
-//! Statistics for comparing groups of runs (EXPERIMENTS.md §7.5): the two-sided Welch
+//! Statistics for comparing groups of runs (docs/spec/EXPERIMENTS.md §7.5): the two-sided Welch
 //! t-test with Welch–Satterthwaite degrees of freedom, Holm–Bonferroni adjustment across
 //! the comparisons of one report, Hedges' g, and the 95 % confidence interval of the
 //! difference of means. Pure functions, no I/O. Degenerate inputs give

@@ -3,7 +3,7 @@
 //! same ids (a resume), changing it adds only new ids, and a new groundlab version never
 //! mixes its numbers with an older one's. The run's seed is derived from the id and
 //! recorded with it: nothing random is left unrecorded (unlike the reference's
-//! `random.randint` seeds, EXPERIMENTS.md §7.1).
+//! `random.randint` seeds, docs/spec/EXPERIMENTS.md §7.1).
 
 use crate::run::RunSpec;
 use serde::Serialize;

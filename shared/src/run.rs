@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-/// Everything that determines a training run (EXPERIMENTS.md §3–§6).
+/// Everything that determines a training run (docs/spec/EXPERIMENTS.md §3–§6).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunSpec {
@@ -46,7 +46,7 @@ pub struct RunSpec {
     pub data_cache: PathBuf,
 }
 
-/// The evaluation protocol (EXPERIMENTS.md §6.2–§6.5).
+/// The evaluation protocol (docs/spec/EXPERIMENTS.md §6.2–§6.5).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EvalSpec {

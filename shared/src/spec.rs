@@ -63,7 +63,7 @@ impl FromStr for TestSet {
     }
 }
 
-/// The four description categories (LANGUAGE.md §7.2). The authors' code calls `Basic` `base`.
+/// The four description categories (docs/spec/LANGUAGE.md §7.2). The authors' code calls `Basic` `base`.
 #[derive(Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Debug, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum DescrCategory {
@@ -97,7 +97,7 @@ impl fmt::Display for DescrCategory {
     }
 }
 
-/// Which 30 observations a trace holds (ENVIRONMENT.md §9, [INFER]).
+/// Which 30 observations a trace holds (docs/spec/ENVIRONMENT.md §9, [INFER]).
 #[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TraceLayout {
@@ -108,7 +108,7 @@ pub enum TraceLayout {
     StepsOnly,
 }
 
-/// Which scripted-bot scenario an episode plays (ENVIRONMENT.md §10.1).
+/// Which scripted-bot scenario an episode plays (docs/spec/ENVIRONMENT.md §10.1).
 #[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Scenario {
@@ -139,7 +139,7 @@ impl FromStr for Scenario {
     }
 }
 
-/// The two systematic-split presets (LANGUAGE.md §8.2–§8.3).
+/// The two systematic-split presets (docs/spec/LANGUAGE.md §8.2–§8.3).
 #[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SystematicPreset {
@@ -171,7 +171,7 @@ impl Default for SplitSpec {
     }
 }
 
-/// Which word list the vocabulary is built from (LANGUAGE.md §2.2).
+/// Which word list the vocabulary is built from (docs/spec/LANGUAGE.md §2.2).
 #[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum VocabSource {
@@ -323,7 +323,7 @@ impl DataConfig {
     }
 }
 
-/// The eight architectures (MODELS.md), named as in the authors' code.
+/// The eight architectures (docs/spec/MODELS.md), named as in the authors' code.
 #[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Arch {
@@ -467,7 +467,7 @@ impl ModelConfig {
         Ok(())
     }
 
-    /// Trainable parameters by the closed forms of MODELS.md §8.
+    /// Trainable parameters by the closed forms of docs/spec/MODELS.md §8.
     pub fn parameter_count(&self) -> usize {
         let (h, l, v) = (self.hidden, self.layers, self.vocab_size);
         let tf = l * (6 * h * h + 10 * h) + 2 * h;

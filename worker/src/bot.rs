@@ -1,4 +1,4 @@
-//! The scripted bot (ENVIRONMENT.md §10.1, [INFER]): grasp, grow and shake scenarios, each
+//! The scripted bot (docs/spec/ENVIRONMENT.md §10.1, [INFER]): grasp, grow and shake scenarios, each
 //! ending with its predicate still true (present) or already over (past), driving the world
 //! for one episode and recording the trace and its final true descriptions.
 //!

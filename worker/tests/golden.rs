@@ -78,7 +78,7 @@ fn all_golden_episodes_replay_exactly() {
 }
 
 /// The reset scene's instantaneous sentences: ours are the recorded full set restricted to
-/// the helper families the temporal logic reads (LANGUAGE.md §6.3).
+/// the helper families the temporal logic reads (docs/spec/LANGUAGE.md §6.3).
 #[test]
 fn initial_instantaneous_sets_match_on_the_families_we_keep() {
     let types: Vec<&str> = groundlab_worker::env::TYPE_NAMES.to_vec();

@@ -1,4 +1,4 @@
-//! The models beyond parity: parameter counts (MODELS.md §8), PyTorch's initialisation from
+//! The models beyond parity: parameter counts (docs/spec/MODELS.md §8), PyTorch's initialisation from
 //! our seeded generator, gradients on every parameter in train mode, seeded dropout, and
 //! the state_dict round trip.
 

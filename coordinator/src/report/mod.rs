@@ -6,7 +6,7 @@
 //! by the chance level (the F1 of answering true to every pair of the same test sets); per
 //! group a matrix of pairwise Welch tests with Holm-adjusted p-values (one family: every
 //! pairwise test of the report); the paper's own comparisons;
-//! the paper's numbers (EXPERIMENTS.md §8) beside ours; warnings where n < 5 or runs
+//! the paper's numbers (docs/spec/EXPERIMENTS.md §8) beside ours; warnings where n < 5 or runs
 //! collapsed.
 //!
 //! Three steps: [`collect`] (the store → plain [`collect::ReportData`]), [`analyse`] (pure:

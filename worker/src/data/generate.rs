@@ -1,4 +1,4 @@
-//! Dataset generation (EXPERIMENTS.md §1, ENVIRONMENT.md §10): play bot episodes until every
+//! Dataset generation (docs/spec/EXPERIMENTS.md §1, docs/spec/ENVIRONMENT.md §10): play bot episodes until every
 //! description of the train and test sets has `min_positives` positive traces, keeping an
 //! episode only when it is needed for that coverage (plus an optional random share of the
 //! rest); then the new-observation test set and the hard negatives.

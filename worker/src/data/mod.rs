@@ -1,4 +1,4 @@
-//! Datasets (EXPERIMENTS.md §1–§3, §6): generation from the scripted bot with coverage and
+//! Datasets (docs/spec/EXPERIMENTS.md §1–§3, §6): generation from the scripted bot with coverage and
 //! pruning, labels, splits and evaluation sets, the on-disk format, and the modular-buffer
 //! batch sampler.
 

@@ -1,4 +1,4 @@
-//! The modular-buffer batch sampler (EXPERIMENTS.md §3): B distinct training descriptions per
+//! The modular-buffer batch sampler (docs/spec/EXPERIMENTS.md §3): B distinct training descriptions per
 //! batch, each paired with one of its positive traces with probability `p_pos` (else one of
 //! its negatives), deterministic from its seed.
 

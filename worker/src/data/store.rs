@@ -478,7 +478,7 @@ impl Dataset {
         })
     }
 
-    /// The evaluation set of EXPERIMENTS.md §6.2 for description `d` over `traces` with its
+    /// The evaluation set of docs/spec/EXPERIMENTS.md §6.2 for description `d` over `traces` with its
     /// positive list: the first `min(|pos|, ⌊m·prop/2⌋)` positives and the first
     /// `m − n_pos` negatives, in trace order.
     pub fn eval_set(
@@ -497,7 +497,7 @@ impl Dataset {
         (pos[..n_pos].to_vec(), negs)
     }
 
-    /// `n_pos = min(available, ⌊m · prop / 2⌋)` (EXPERIMENTS.md §6.2).
+    /// `n_pos = min(available, ⌊m · prop / 2⌋)` (docs/spec/EXPERIMENTS.md §6.2).
     pub fn n_positives(available: usize, m: usize, prop: f64) -> usize {
         available.min((m as f64 * prop / 2.0).floor() as usize)
     }

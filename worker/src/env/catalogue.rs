@@ -1,4 +1,4 @@
-//! The object catalogue (ENVIRONMENT.md §3) and the colour boxes (§5.1): 32 types whose
+//! The object catalogue (docs/spec/ENVIRONMENT.md §3) and the colour boxes (§5.1): 32 types whose
 //! one-hot index is their alphabetical rank, 4 disjoint categories plus `living thing`.
 
 use std::fmt;
@@ -188,7 +188,7 @@ impl Colour {
         }
     }
 
-    /// The colour whose light or dark box (closed) holds `rgb` (LANGUAGE.md §3.2).
+    /// The colour whose light or dark box (closed) holds `rgb` (docs/spec/LANGUAGE.md §3.2).
     pub fn of_rgb(rgb: [f64; 3]) -> Option<Colour> {
         COLOURS.into_iter().find(|c| {
             c.boxes()

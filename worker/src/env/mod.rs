@@ -1,4 +1,4 @@
-//! The Temporal Playground world (ENVIRONMENT.md §1–§9): constants, scenes, the exact order
+//! The Temporal Playground world (docs/spec/ENVIRONMENT.md §1–§9): constants, scenes, the exact order
 //! of operations inside a step, grasp/release, growth, the animal random walk, and the
 //! grasp/grow/shake predicates. No tensors and no language here.
 

@@ -1,4 +1,4 @@
-//! The description set D (LANGUAGE.md §7): 2,672 sentences in four categories, numbered by
+//! The description set D (docs/spec/LANGUAGE.md §7): 2,672 sentences in four categories, numbered by
 //! their rank in byte order of the text (the order `worker descriptions` prints). Built once.
 
 use super::bits::Bits;

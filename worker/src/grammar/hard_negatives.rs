@@ -1,4 +1,4 @@
-//! The hard-negative rule of the control experiment (LANGUAGE.md §10, [INFER]): a trace
+//! The hard-negative rule of the control experiment (docs/spec/LANGUAGE.md §10, [INFER]): a trace
 //! where description W is false is a *hard* negative for W when (a) some scene object
 //! matches W's noun phrase (the object noun with its colour, or the referent noun of a
 //! `thing R of N` form; `R most thing` names `thing`, which every object matches), or (b) the

@@ -1,4 +1,4 @@
-//! The instantaneous grammar evaluated on one scene (LANGUAGE.md §4–§5): every predicate
+//! The instantaneous grammar evaluated on one scene (docs/spec/LANGUAGE.md §4–§5): every predicate
 //! sentence, plus the helper sentences the temporal logic can use (§6.3: `N R of M` and
 //! `N R most` with N a type or `furniture`, M any noun but `thing` / `living thing`).
 //! Predicates and relations are computed once per step as 3-bit object masks; sentence

@@ -1,4 +1,4 @@
-//! The language of the Temporal Playground (LANGUAGE.md): vocabulary and encoding, the
+//! The language of the Temporal Playground (docs/spec/LANGUAGE.md): vocabulary and encoding, the
 //! instantaneous grammar, the temporal logic, the description set D, the splits and the
 //! hard-negative rule. Pure and deterministic; no tensors.
 

@@ -1,4 +1,4 @@
-//! Structured sentences (LANGUAGE.md §3–§5, §7): nouns, predicates, relations, their
+//! Structured sentences (docs/spec/LANGUAGE.md §3–§5, §7): nouns, predicates, relations, their
 //! rendering to the grammar's exact word order, and the dense indices that the per-step
 //! evaluation and the temporal logic use instead of strings.
 
@@ -82,7 +82,7 @@ impl Rel {
         ["left", "right", "top", "bottom"][self as usize]
     }
 
-    /// `R(a, b)` for one-to-one relations (strict, LANGUAGE.md §4.2).
+    /// `R(a, b)` for one-to-one relations (strict, docs/spec/LANGUAGE.md §4.2).
     #[inline]
     pub fn holds(self, a: [f64; 2], b: [f64; 2]) -> bool {
         match self {
@@ -229,7 +229,7 @@ impl Sentence {
     }
 
     /// "spatial": `of` or `most` among the words; "temporal": `grow`, `shake` or `was`
-    /// (LANGUAGE.md §7.2).
+    /// (docs/spec/LANGUAGE.md §7.2).
     pub fn is_spatial(&self) -> bool {
         self.obj.is_relational()
     }
@@ -277,7 +277,7 @@ pub fn nouns_of_type(t: ObjType) -> u64 {
         .fold(0, |m, n| m | 1 << n)
 }
 
-/// The "growable" rule of D (LANGUAGE.md §7.1 step 3): `grow N` / `grow C N` are dropped
+/// The "growable" rule of D (docs/spec/LANGUAGE.md §7.1 step 3): `grow N` / `grow C N` are dropped
 /// when N is a furniture or supply type, or the word `furniture` or `supply`.
 pub fn grow_noun_allowed(n: u8) -> bool {
     match n {

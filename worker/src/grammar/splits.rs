@@ -1,4 +1,4 @@
-//! Train/test splits of D (LANGUAGE.md §8): the seeded random split (15 % of each category)
+//! Train/test splits of D (docs/spec/LANGUAGE.md §8): the seeded random split (15 % of each category)
 //! and the systematic split with its two presets, defined by the code's string rules.
 
 use super::descriptions::{descriptions, DescrId};

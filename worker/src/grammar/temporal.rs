@@ -1,4 +1,4 @@
-//! The string-level temporal logic of LANGUAGE.md §6.1, with every quirk of §6.2, run on
+//! The string-level temporal logic of docs/spec/LANGUAGE.md §6.1, with every quirk of §6.2, run on
 //! interned indices. Sentence families map onto separate bitsets:
 //!
 //! | family (string form)                     | where it lives        |

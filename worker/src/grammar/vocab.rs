@@ -1,4 +1,4 @@
-//! The vocabulary and the one-hot sentence encoding (LANGUAGE.md §2): words sorted
+//! The vocabulary and the one-hot sentence encoding (docs/spec/LANGUAGE.md §2): words sorted
 //! alphabetically and numbered from 1, id 0 = `pad` (never set), at most 8 words, all-zero
 //! rows as padding.
 

@@ -1,4 +1,4 @@
-//! The two LSTM baselines (MODELS.md §6): `lstm_flat` reads the flat scene (obj0 | obj1 |
+//! The two LSTM baselines (docs/spec/MODELS.md §6): `lstm_flat` reads the flat scene (obj0 | obj1 |
 //! obj2 | body = 120 values per step) and the words with two LSTMs; `lstm_factored` runs one
 //! shared LSTM over each object's trace and the body's, after a linear projection, and a
 //! language LSTM over the words. Both read the one-hot rows including trailing zero pads

@@ -1,4 +1,4 @@
-//! The eight truth-function models (MODELS.md), weight-compatible with the authors' PyTorch
+//! The eight truth-function models (docs/spec/MODELS.md), weight-compatible with the authors' PyTorch
 //! classes: parameters carry the PyTorch `state_dict` names, so a safetensors file written by
 //! PyTorch loads as is and ours loads in PyTorch.
 
@@ -121,7 +121,7 @@ impl Model {
     }
 }
 
-/// The loss of EXPERIMENTS.md §4: mean of −[y log(p + 1e-7) + (1 − y) log(1 − p + 1e-7)].
+/// The loss of docs/spec/EXPERIMENTS.md §4: mean of −[y log(p + 1e-7) + (1 − y) log(1 − p + 1e-7)].
 pub fn bce_loss(prob: &Tensor, labels: &Tensor) -> Result<Tensor> {
     let p = prob.flatten_all()?;
     let y = labels.flatten_all()?.to_dtype(p.dtype())?;

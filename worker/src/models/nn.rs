@@ -76,7 +76,7 @@ fn uniform(b: f64) -> Init {
 }
 
 impl Linear {
-    /// `weight_bound` / `bias` as PyTorch initialises the layer (see MODELS.md §2).
+    /// `weight_bound` / `bias` as PyTorch initialises the layer (see docs/spec/MODELS.md §2).
     pub fn new(
         vb: VarBuilder,
         d_in: usize,

@@ -1,4 +1,4 @@
-//! The six Transformer truth functions (MODELS.md §2–§5): the unstructured Transformer (UT),
+//! The six Transformer truth functions (docs/spec/MODELS.md §2–§5): the unstructured Transformer (UT),
 //! the spatial-first (SFT, as coded or as in the paper) and the temporal-first (TFT), each
 //! with or without word aggregation (WA).
 //!

@@ -1,4 +1,4 @@
-//! Evaluation (EXPERIMENTS.md §6): per description the first `n_pos` positives and first
+//! Evaluation (docs/spec/EXPERIMENTS.md §6): per description the first `n_pos` positives and first
 //! `n_neg` negatives, eval-mode forwards in batches, metrics with the NaN conventions, and
 //! per-group macro F1. Test sets: the split's held-out sets, the new-observation set
 //! (training descriptions on fresh traces) and the hard-negative control.
@@ -105,7 +105,7 @@ impl Evaluator<'_> {
     }
 
     /// The same probabilities for an LSTM, whose scene and sentence summaries meet only in
-    /// the head (MODELS.md §6): every distinct trace and description of the pairs is
+    /// the head (docs/spec/MODELS.md §6): every distinct trace and description of the pairs is
     /// summarised once, then the head runs per pair. A test set pairs each description with
     /// its first traces, so the traces repeat across descriptions: at the paper's sizes the
     /// recurrences run for at most the 36k traces of the dataset instead of 3.19 M pairs.

@@ -1,4 +1,4 @@
-//! Classification metrics with the reference's conventions (EXPERIMENTS.md §5, §6.2–§6.3):
+//! Classification metrics with the reference's conventions (docs/spec/EXPERIMENTS.md §5, §6.2–§6.3):
 //! precision is undefined (NaN, here `None`) when nothing is predicted positive, recall when
 //! there is no positive, F1 when either is or when they sum to 0. A category's score is the
 //! macro mean with undefined counted as 0; `f1_mean` ignores undefined values.

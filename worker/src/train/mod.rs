@@ -1,4 +1,4 @@
-//! One training run end to end (EXPERIMENTS.md §3–§6): the dataset (generated into the
+//! One training run end to end (docs/spec/EXPERIMENTS.md §3–§6): the dataset (generated into the
 //! cache when missing), the model, the modular-buffer sampler, train-mode forwards, the BCE
 //! on the probability, Adam, windowed training metrics, evaluation at the configured steps
 //! and after the last, checkpoints that resume to the same result, and the outputs.

@@ -13,7 +13,7 @@
 use super::*;
 use std::mem::MaybeUninit;
 
-/// How the parts are laid out (MODELS.md §4, §5.1–5.3). Tokens of a sample at time t are
+/// How the parts are laid out (docs/spec/MODELS.md §4, §5.1–5.3). Tokens of a sample at time t are
 /// numbered k: the objects `0..N`, the body `N`, the tail's rows `N + 1 ..` (the same at
 /// every t).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
