@@ -167,7 +167,9 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Results(a) => {
             let keys = parse_group_by(&a.group_by)?;
+            let st = store::Store::open_reader(&a.db.db).await?;
             let text = query::results_text(
+                &st,
                 &a.db.db,
                 a.sweep.as_deref(),
                 a.split.as_deref(),

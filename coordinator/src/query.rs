@@ -57,8 +57,9 @@ pub async fn final_rows(store: &Store, sweep: Option<&str>) -> Result<Vec<FinalR
 }
 
 /// The `results` table: final-evaluation F1s of a sweep (or all), optionally of one split
-/// and test set, grouped by `keys`.
+/// and test set, grouped by `keys`. `db` names the database in the error where none match.
 pub async fn results_text(
+    st: &Store,
     db: &std::path::Path,
     sweep: Option<&str>,
     split: Option<&str>,
@@ -66,8 +67,7 @@ pub async fn results_text(
     keys: &[String],
     format: Format,
 ) -> anyhow::Result<String> {
-    let st = Store::open_reader(db).await?;
-    let mut rows = final_rows(&st, sweep).await?;
+    let mut rows = final_rows(st, sweep).await?;
     rows.retain(|r| split.is_none_or(|s| r.split == s) && test_set.is_none_or(|t| r.test_set == t));
     if rows.is_empty() {
         anyhow::bail!(

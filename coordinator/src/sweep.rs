@@ -489,8 +489,10 @@ pub async fn execute(
 
 /// The sweep's results table (stdout) and status (stderr); then the caller's `after`.
 async fn print_outcome(a: &SweepOptions, grid: &Grid, after: &mut impl AfterSweep) -> Result<()> {
+    let st = Store::open_reader(&a.db).await?;
     let keys: Vec<String> = ["arch", "test_set", "category"].map(String::from).into();
     match query::results_text(
+        &st,
         &a.db,
         Some(&grid.name),
         None,
@@ -503,7 +505,6 @@ async fn print_outcome(a: &SweepOptions, grid: &Grid, after: &mut impl AfterSwee
         Ok(t) => print!("{t}"),
         Err(e) => eprintln!("{e:#}"),
     }
-    let st = Store::open_reader(&a.db).await?;
     let finals = query::final_rows(&st, Some(&grid.name)).await?;
     let chance = query::always_true_f1(&st, Some(&grid.name), &finals).await?;
     print!("{}", query::chance_lines(&chance));

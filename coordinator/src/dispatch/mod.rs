@@ -14,7 +14,7 @@ pub mod core;
 use self::core::{Action, Core, Rules};
 use crate::backend::MIMALLOC_PURGE;
 pub use crate::backend::{Interrupted, Monitor};
-use crate::store::{JobStatus, QueuedJob, Store};
+use crate::store::{QueuedJob, Store};
 use anyhow::{Context, Result};
 use groundlab_shared::ipc::{self, Link, Side};
 use groundlab_shared::protocol::{ToCoordinator, ToWorker};
@@ -237,15 +237,15 @@ pub async fn drive(
             tokio::time::sleep(Duration::from_millis(1)).await;
         }
     }
-    let stats = d.stats.clone();
     match d.end.take().expect("ended") {
         End::Done => {
             let c = &core.counts;
-            debug_assert_eq!(
-                (stats.finished, stats.errors, stats.crashes),
-                (c.finished, c.errors, c.crashes)
-            );
-            Ok(stats)
+            Ok(DispatchStats {
+                finished: c.finished,
+                errors: c.errors,
+                crashes: c.crashes,
+                ..d.stats.clone()
+            })
         }
         End::Failed(m) => Err(anyhow::anyhow!(m)),
         End::Interrupted => Err(Interrupted::LOCAL.into()),
@@ -346,7 +346,6 @@ impl Driver<'_> {
                     let t0 = Instant::now();
                     self.store.ingest(&job.id, attempt, &result).await?;
                     self.stats.ingest_time += self.decode + t0.elapsed();
-                    self.stats.finished += 1;
                     let cost = self.cost.get(worker).copied().unwrap_or_default();
                     self.stats.per_job.push(cost + self.decode + t0.elapsed());
                     self.monitor.job_finished(worker, &job, &result);
@@ -371,12 +370,6 @@ impl Driver<'_> {
                         )
                         .await?;
                     debug_assert_eq!(stored, Some(status), "the store and the core agree");
-                    if crashed {
-                        self.stats.crashes += 1;
-                    }
-                    if status == JobStatus::Error {
-                        self.stats.errors += 1;
-                    }
                     if !crashed {
                         tracing::warn!(worker, job = %job.id, %reason, "job error");
                     }

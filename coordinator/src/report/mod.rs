@@ -22,6 +22,7 @@ pub mod markdown;
 
 use crate::DbArg;
 use anyhow::{Context, Result};
+use groundlab_shared::atomic::write_atomic;
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args, Debug)]
@@ -65,8 +66,4 @@ fn write(doc: &document::Doc, out: &Path) -> Result<()> {
     write_atomic(&out.join("report.md"), markdown::render(doc).as_bytes())?;
     write_atomic(&out.join("report.html"), html::render(doc).as_bytes())?;
     Ok(())
-}
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    Ok(groundlab_shared::atomic::write_atomic(path, bytes)?)
 }

@@ -55,7 +55,7 @@ fn finished(id: &str, attempt: u32) -> ToCoordinator {
     }
 }
 
-/// The one job order among `actions`: (worker, job id, attempt).
+/// The job orders among `actions`: (worker, job id, attempt) each.
 fn orders(actions: &[Action]) -> Vec<(usize, String, u32)> {
     actions
         .iter()
