@@ -9,12 +9,22 @@ use std::path::PathBuf;
 #[command(
     name = "coordinator",
     version,
-    about = "groundlab: sweeps of grounded-language training runs"
+    about = "groundlab: sweeps of grounded-language training runs",
+    after_help = EXIT_STATUS
 )]
 pub struct Cli {
     #[command(subcommand)]
     command: Command,
 }
+
+/// What the exit status means (shown under `--help`; the README says the same).
+pub const EXIT_STATUS: &str = "Exit status:
+  0    success; for a sweep: every job has a result (`completed`, `collapsed` and `failed`
+       are results: the model trained and was evaluated)
+  1    an error: bad input (named by file, key or flag), a database or worker failure
+  3    the sweep ran to its end but some jobs ended in `error` (no result: a bad device,
+       the crash limit, a timeout); running the same command again retries them
+  130  interrupted (Ctrl-C); running the same command again resumes";
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct DbArg {
@@ -27,9 +37,11 @@ pub struct DbArg {
 enum Command {
     /// Run (or resume) the sweep a grid file describes (without one, the built-in quick grid),
     /// print its results table and write its report.
+    #[command(after_help = EXIT_STATUS)]
     Sweep(Box<sweep::SweepArgs>),
     /// Ingest the results that Slurm array tasks wrote (sweeps run with `--backend slurm
     /// --no-wait`) and end the submissions whose tasks are over.
+    #[command(after_help = EXIT_STATUS)]
     Sync(sweep::SyncArgs),
     /// Job counts per status, running jobs, and the errors.
     Status {
@@ -198,5 +210,39 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
                 }
             }
         }
+    }
+}
+
+/// An error and its causes on one line, each cause once: library errors that print their
+/// source (`{path}: {source}`) would otherwise show it again in the chain (sqlx's errors
+/// came out three times).
+pub fn message(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_cause_the_message_already_says_is_not_repeated() {
+        let io = std::io::Error::other("disk image is malformed");
+        let e = anyhow::Error::new(crate::store::StoreError::Io {
+            path: "x.db".into(),
+            source: io,
+        })
+        .context("export");
+        assert_eq!(super::message(&e), "export: x.db: disk image is malformed");
+        let e = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(super::message(&e), "outer: inner");
     }
 }

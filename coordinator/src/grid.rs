@@ -38,7 +38,15 @@ struct GridDef {
     /// Run-spec keys every job shares.
     #[serde(default)]
     fixed: toml::Table,
+    /// Raises the limit on the number of jobs ([`MAX_JOBS`]).
+    #[serde(default)]
+    max_jobs: Option<Spanned<u64>>,
 }
+
+/// The most jobs a grid may expand to unless it says `max_jobs = N`: a grid is counted
+/// before it is expanded, so a typo (`seeds = 1000000000`) is refused at once instead of
+/// filling the memory. A million jobs is ~2,300 times the paper's first stage.
+pub const MAX_JOBS: u64 = 1_000_000;
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -365,6 +373,37 @@ impl Grid {
             ));
         }
 
+        // The size, counted before anything is expanded.
+        let sizes = [
+            ("grid.lrs", g.lrs.get_ref().len() as u64),
+            ("grid.seeds", u64::from(*g.seeds.get_ref())),
+            ("grid.archs", archs.len() as u64),
+            ("grid.conditions", g.conditions.get_ref().len() as u64),
+            ("grid.splits", splits.len() as u64),
+        ];
+        let count = sizes.iter().fold(1u64, |n, (_, k)| n.saturating_mul(*k));
+        let limit = def
+            .max_jobs
+            .as_ref()
+            .map(|m| *m.get_ref())
+            .unwrap_or(MAX_JOBS);
+        if count > limit {
+            let axes: Vec<String> = sizes.iter().map(|(k, n)| format!("{k} {n}")).collect();
+            return Err(err(
+                None,
+                "",
+                format!(
+                    "the grid expands to {count} jobs ({}), over the limit of {limit}{}",
+                    axes.join(" × "),
+                    if def.max_jobs.is_some() {
+                        " it sets (max_jobs)".to_string()
+                    } else {
+                        format!("; a grid meant to be this large says so with a top-level `max_jobs = {count}`")
+                    }
+                ),
+            ));
+        }
+
         // Pass 3: expansion, in the reference's order.
         let mut jobs = Vec::new();
         let mut seen = HashSet::new();
@@ -623,5 +662,26 @@ test_size = 20
             ]
         );
         assert_eq!(g.jobs[1].split, "systematic");
+    }
+
+    #[test]
+    fn a_huge_grid_is_refused_before_it_is_expanded() {
+        let huge = GOOD.replace("seeds = 2", "seeds = 1000000000");
+        let t0 = std::time::Instant::now();
+        let e = parse(&huge).unwrap_err().to_string();
+        assert!(t0.elapsed().as_secs() < 5, "refused at once");
+        assert!(e.starts_with("g.toml: "), "{e}");
+        assert!(
+            e.contains("8000000000 jobs (grid.lrs 2 × grid.seeds 1000000000 × grid.archs 2 × grid.conditions 2 × grid.splits 1), over the limit of 1000000")
+                && e.contains("max_jobs = 8000000000"),
+            "{e}"
+        );
+        // A grid may raise the limit, and lower it.
+        let raised = format!("max_jobs = 16\n{}", GOOD);
+        // 16 points; the override of transformer_ut's lr merges 4 of them.
+        assert_eq!(parse(&raised).unwrap().jobs.len(), 12);
+        let lowered = format!("max_jobs = 15\n{}", GOOD);
+        let e = parse(&lowered).unwrap_err().to_string();
+        assert!(e.contains("over the limit of 15 it sets"), "{e}");
     }
 }

@@ -1,9 +1,11 @@
 //! `coordinator`: runs sweeps of training jobs on local workers or Slurm and answers
 //! questions about their results. Everything is in the library; this parses the command
-//! line, runs it and maps errors to exit codes (130: interrupted).
+//! line, runs it and maps errors to exit codes: 0 success (every job of a sweep has a
+//! result), 1 an error (bad input, a failed command), 3 a sweep that ended with jobs in
+//! `error`, 130 interrupted (Ctrl-C).
 
 use clap::Parser;
-use groundlab_coordinator::{cli, dispatch};
+use groundlab_coordinator::{cli, dispatch, sweep};
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
@@ -24,9 +26,11 @@ fn main() -> ExitCode {
     match rt.block_on(cli::run(cli)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", cli::message(&e));
             if e.is::<dispatch::Interrupted>() {
                 ExitCode::from(130)
+            } else if e.is::<sweep::JobsFailed>() {
+                ExitCode::from(sweep::JobsFailed::EXIT_CODE)
             } else {
                 ExitCode::FAILURE
             }

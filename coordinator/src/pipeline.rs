@@ -278,6 +278,22 @@ pub async fn run(a: &SweepOptions, file: &Path, after: &mut impl AfterSweep) -> 
         );
     }
     let (store, worker_bin) = sweep::open_for_sweep(a).await?;
+    let r = stages(a, &def, base, &store, &worker_bin, after).await;
+    sweep::closing(store, r).await?.into_result()
+}
+
+/// Runs the stages in order; how their jobs ended, all stages together.
+async fn stages(
+    a: &SweepOptions,
+    def: &PipelineDef,
+    base: &Path,
+    store: &Store,
+    worker_bin: &Path,
+    after: &mut impl AfterSweep,
+) -> Result<sweep::Outcome> {
+    let place = &a.place;
+    let stage_name = |s: &StageDef| format!("{}.{}", def.name, s.name);
+    let mut outcome = sweep::Outcome::default();
     for s in &def.stage {
         let name = stage_name(s);
         let mut adjust = Adjust {
@@ -286,7 +302,7 @@ pub async fn run(a: &SweepOptions, file: &Path, after: &mut impl AfterSweep) -> 
         };
         if let Some(src) = &s.select_from {
             let source = format!("{}.{src}", def.name);
-            let sel = select(&store, &source, s.rule).await?;
+            let sel = select(store, &source, s.rule).await?;
             eprintln!(
                 "stage {}: configurations selected from {source} ({})",
                 s.name,
@@ -305,14 +321,14 @@ pub async fn run(a: &SweepOptions, file: &Path, after: &mut impl AfterSweep) -> 
             adjust.overrides = sel.iter().map(|(a, (o, _, _))| (*a, *o)).collect();
             let grid = Grid::load_adjusted(&base.join(&s.grid), place, &adjust)?;
             store.register(&grid).await?;
-            record_selection(&store, &name, &source, s.rule, &sel).await?;
-            sweep::execute(a, &store, &grid, &worker_bin, after).await?;
+            record_selection(store, &name, &source, s.rule, &sel).await?;
+            outcome.add(sweep::execute(a, store, &grid, worker_bin, after).await?);
         } else {
             let grid = Grid::load_adjusted(&base.join(&s.grid), place, &adjust)?;
-            sweep::execute(a, &store, &grid, &worker_bin, after).await?;
+            outcome.add(sweep::execute(a, store, &grid, worker_bin, after).await?);
         }
     }
-    Ok(())
+    Ok(outcome)
 }
 
 /// A configuration a pipeline chose for a stage, as the report shows it.

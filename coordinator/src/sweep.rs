@@ -103,6 +103,23 @@ impl SweepArgs {
                 anyhow::bail!("--job-timeout {t}: must be a positive number of seconds");
             }
         }
+        let at_least_one = |flag: &str, v: u64| -> Result<()> {
+            if v == 0 {
+                anyhow::bail!("{flag} 0: must be at least 1");
+            }
+            Ok(())
+        };
+        if let Some(w) = self.workers {
+            at_least_one("--workers", w as u64)?;
+        }
+        at_least_one("--threads", self.threads as u64)?;
+        at_least_one("--crash-limit", u64::from(self.crash_limit))?;
+        if self.worker_nice > 19 {
+            anyhow::bail!(
+                "--worker-nice {}: must be 0 (the coordinator's priority) to 19",
+                self.worker_nice
+            );
+        }
         let cores = std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1);
@@ -114,12 +131,12 @@ impl SweepArgs {
                 runs_dir: self.runs_dir.clone(),
                 data_cache: self.data_cache.clone(),
             },
-            workers: self.workers.unwrap_or(cores).max(1),
-            threads: self.threads.max(1),
+            workers: self.workers.unwrap_or(cores),
+            threads: self.threads,
             lease: Duration::from_secs_f64(self.lease),
             job_timeout: self.job_timeout.map(Duration::from_secs_f64),
-            crash_limit: self.crash_limit.max(1),
-            nice: self.worker_nice.min(19),
+            crash_limit: self.crash_limit,
+            nice: self.worker_nice,
             worker_bin: self.worker_bin.clone(),
             slurm: self.slurm.options(self.threads)?,
         })
@@ -399,8 +416,91 @@ pub async fn run(a: &SweepOptions, after: &mut impl AfterSweep) -> Result<()> {
         return Ok(());
     }
     let (store, worker_bin) = open_for_sweep(a).await?;
-    execute(a, &store, &grid, &worker_bin, after).await
+    let r = execute(a, &store, &grid, &worker_bin, after).await;
+    let r = closing(store, r).await?;
+    r.into_result()
 }
+
+/// Closes the writer `store` (its WAL checkpointed into the `.db` file) after `r`, whatever
+/// `r` is: an error of the work wins over one of the close.
+pub async fn closing<T>(store: Store, r: Result<T>) -> Result<T> {
+    let closed = store.close().await;
+    match (r, closed) {
+        (Err(e), Err(c)) => {
+            tracing::warn!("{c}");
+            Err(e)
+        }
+        (Err(e), Ok(())) => Err(e),
+        (Ok(_), Err(c)) => Err(c.into()),
+        (Ok(v), Ok(())) => Ok(v),
+    }
+}
+
+/// How a sweep's jobs ended: `collapsed` and `failed` are results (the model trained and was
+/// evaluated); `error` is not (the job could not run: a bad device, the crash limit, a
+/// timeout). Kept through a pipeline's stages.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Outcome {
+    /// (sweep, jobs in `error`, jobs in the sweep) for each sweep with errors.
+    pub errors: Vec<(String, i64, i64)>,
+}
+
+impl Outcome {
+    /// The outcome of `sweep` as stored now.
+    pub async fn of(store: &Store, sweep: &str) -> Result<Outcome> {
+        let counts = store.status_counts(Some(sweep)).await?;
+        let total: i64 = counts.iter().map(|c| c.jobs).sum();
+        let errors: i64 = counts
+            .iter()
+            .filter(|c| c.status == JobStatus::Error.as_str())
+            .map(|c| c.jobs)
+            .sum();
+        Ok(Outcome {
+            errors: if errors > 0 {
+                vec![(sweep.to_string(), errors, total)]
+            } else {
+                Vec::new()
+            },
+        })
+    }
+    pub fn add(&mut self, other: Outcome) {
+        self.errors.extend(other.errors);
+    }
+    /// `Ok` when every job has a result; else [`JobsFailed`] (exit code 3).
+    pub fn into_result(self) -> Result<()> {
+        if self.errors.is_empty() {
+            Ok(())
+        } else {
+            Err(JobsFailed(self.errors).into())
+        }
+    }
+}
+
+/// The sweep ran to its end but some jobs have no result (status `error`): the command exits
+/// with [`JobsFailed::EXIT_CODE`].
+#[derive(Debug)]
+pub struct JobsFailed(pub Vec<(String, i64, i64)>);
+
+impl JobsFailed {
+    pub const EXIT_CODE: u8 = 3;
+}
+
+impl std::fmt::Display for JobsFailed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let parts: Vec<String> = self
+            .0
+            .iter()
+            .map(|(s, e, n)| format!("sweep {s}: {e} of {n} jobs ended in `error`"))
+            .collect();
+        write!(
+            f,
+            "{} (they have no result; `coordinator status` gives their reasons, and the same command retries them)",
+            parts.join("; ")
+        )
+    }
+}
+
+impl std::error::Error for JobsFailed {}
 
 /// Checks the options, takes the database (lock, migrations) and recovers jobs a killed
 /// coordinator left running.
@@ -430,7 +530,7 @@ pub async fn execute(
     grid: &Grid,
     worker_bin: &std::path::Path,
     after: &mut impl AfterSweep,
-) -> Result<()> {
+) -> Result<Outcome> {
     let reg = store.register(grid).await?;
     eprintln!(
         "sweep {}: {} jobs ({} new, {} with results, {} to run{})",
@@ -484,12 +584,18 @@ pub async fn execute(
         per_job_ms(stats.dispatch_time, stats.finished + stats.errors),
         per_job_ms(stats.ingest_time, stats.finished),
     );
-    print_outcome(a, grid, after).await
+    print_outcome(a, store, grid, after).await
 }
 
-/// The sweep's results table (stdout) and status (stderr); then the caller's `after`.
-async fn print_outcome(a: &SweepOptions, grid: &Grid, after: &mut impl AfterSweep) -> Result<()> {
-    let st = Store::open_reader(&a.db).await?;
+/// The sweep's results table (stdout) and status (stderr); then the caller's `after`; then
+/// how its jobs ended.
+async fn print_outcome(
+    a: &SweepOptions,
+    store: &Store,
+    grid: &Grid,
+    after: &mut impl AfterSweep,
+) -> Result<Outcome> {
+    let st = store;
     let keys: Vec<String> = ["arch", "test_set", "category"].map(String::from).into();
     match query::results_text(
         &st,
@@ -511,7 +617,7 @@ async fn print_outcome(a: &SweepOptions, grid: &Grid, after: &mut impl AfterSwee
     let status = query::status(&st, Some(&grid.name)).await?;
     eprint!("{status}");
     after.finished(&grid.name).await;
-    Ok(())
+    Outcome::of(store, &grid.name).await
 }
 
 fn ctrl_c_flag() -> Arc<AtomicBool> {
@@ -532,7 +638,7 @@ async fn execute_slurm(
     worker_bin: &std::path::Path,
     reg: crate::store::Registered,
     after: &mut impl AfterSweep,
-) -> Result<()> {
+) -> Result<Outcome> {
     let slurm = crate::slurm::cluster::Slurm;
     let max_array = crate::slurm::array_limit(&slurm, a.slurm.max_array_size)?;
     let spec = crate::slurm::SubmitSpec {
@@ -576,7 +682,8 @@ async fn execute_slurm(
         );
         let st = Store::open_reader(&a.db).await?;
         eprint!("{}", query::status(&st, Some(&grid.name)).await?);
-        return Ok(());
+        // Not yet ended: the trials that run on are no error; `sync` tells how they end.
+        return Ok(Outcome::default());
     }
     eprintln!(
         "sweep {}: {} results ingested, {} errors, {} trials lost (re-submitted up to the crash limit) in {:.1} s over {} submission(s); {:.1} trials/s; ingest {:.2} ms per result",
@@ -589,7 +696,7 @@ async fn execute_slurm(
         s.ingested as f64 / secs.max(1e-9),
         per_job_ms(stats.ingest_time, s.ingested),
     );
-    print_outcome(a, grid, after).await
+    print_outcome(a, store, grid, after).await
 }
 
 #[derive(clap::Args, Debug)]
@@ -623,10 +730,13 @@ impl SyncArgs {
         if !(self.poll > 0.0 && self.poll.is_finite()) {
             anyhow::bail!("--poll {}: must be a positive number of seconds", self.poll);
         }
+        if self.crash_limit == 0 {
+            anyhow::bail!("--crash-limit 0: must be at least 1");
+        }
         Ok(crate::slurm::Following {
             wait: self.wait,
             poll: Duration::from_secs_f64(self.poll),
-            crash_limit: self.crash_limit.max(1),
+            crash_limit: self.crash_limit,
         })
     }
 }
@@ -643,14 +753,25 @@ pub async fn sync(
         Store::open_reader(db).await?;
     }
     let store = Store::open_writer(db).await?;
-    let subs = crate::slurm::submissions(&store, sweep, true).await?;
+    let r = sync_with(&store, db, sweep, how, after).await;
+    closing(store, r).await?.into_result()
+}
+
+async fn sync_with(
+    store: &Store,
+    db: &Path,
+    sweep: Option<&str>,
+    how: crate::slurm::Following,
+    after: &mut impl AfterSweep,
+) -> Result<Outcome> {
+    let subs = crate::slurm::submissions(store, sweep, true).await?;
     let n_subs = subs.len();
     let synced: BTreeSet<String> = subs.iter().map(|s| s.sweep.clone()).collect();
     let total = store.held_trials(sweep).await?;
     let stop = ctrl_c_flag();
     let mut live = Live::new(total as usize, 0, "task");
     let r = crate::slurm::sync(
-        &store,
+        store,
         &crate::slurm::cluster::Slurm,
         subs,
         how,
@@ -674,15 +795,17 @@ pub async fn sync(
     // A sweep whose last submission this sync ended is as finished as `sweep` would have
     // left it in waiting mode: the caller's `after` sees it. (One that is still out on
     // Slurm is seen by the sync that ends it.)
+    let mut outcome = Outcome::default();
     for name in &synced {
-        if crate::slurm::submissions(&store, Some(name), true)
+        if crate::slurm::submissions(store, Some(name), true)
             .await?
             .is_empty()
         {
             after.finished(name).await;
+            outcome.add(Outcome::of(store, name).await?);
         }
     }
-    Ok(())
+    Ok(outcome)
 }
 
 fn per_job_ms(d: Duration, n: usize) -> f64 {

@@ -1,8 +1,14 @@
 //! The results store: one SQLite file through sqlx. Embedded migrations, WAL, and the
-//! coordinator as its only writer: a sweep holds an exclusive OS lock on `<db>.lock` (which
-//! the kernel releases when the process dies, however it dies), and the lock file says who
-//! holds it. Every change is one transaction, so a coordinator killed at any point leaves
-//! the database as it was before the change or after it, never between.
+//! coordinator as its only writer: a sweep holds an exclusive OS lock on `<db>.lock` beside
+//! the database's *canonical* path (so a symlink or a symlinked directory names the same
+//! lock; the kernel releases it when the process dies, however it dies), and the lock file
+//! says who holds it. Every change is one transaction, committed with `synchronous = FULL`
+//! (the WAL is fsynced at each commit, so a committed result survives a power cut), so a
+//! coordinator killed at any point leaves the database as it was before the change or after
+//! it, never between. [`Store::close`] checkpoints the WAL into the `.db` file and empties
+//! it: after a sweep that ended (normally, with an error or by Ctrl-C) the `.db` file alone
+//! is the whole database, to copy, attach or commit. Only a coordinator killed outright
+//! leaves results in `<db>-wal`, which the next open folds back in.
 
 mod results;
 mod selections;
@@ -76,6 +82,28 @@ fn sql_at(path: &str) -> impl Fn(sqlx::Error) -> StoreError + '_ {
     }
 }
 
+/// `secs` since the epoch as `YYYY-MM-DD HH:MM:SS UTC`, for messages people read.
+pub fn utc_time(secs: f64) -> String {
+    let t = secs.max(0.0) as i64;
+    let (days, rem) = (t.div_euclid(86_400), t.rem_euclid(86_400));
+    // Howard Hinnant's civil-from-days.
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02} {:02}:{:02}:{:02} UTC",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}
+
 pub fn now() -> f64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -113,10 +141,38 @@ pub struct Registered {
     pub retried: usize,
 }
 
-fn lock_path(db: &Path) -> PathBuf {
-    let mut s = db.as_os_str().to_os_string();
+/// The lock file of the database at `db`: beside its canonical path, so that every spelling
+/// of one file (a symlink to it, a symlinked directory, `./x/../db`) takes the same lock. The
+/// database's directory must exist; the database itself need not yet.
+fn lock_path(db: &Path) -> std::io::Result<PathBuf> {
+    let real = match std::fs::canonicalize(db) {
+        Ok(p) => p,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            let parent = db.parent().filter(|d| !d.as_os_str().is_empty());
+            let dir = std::fs::canonicalize(parent.unwrap_or(Path::new(".")))?;
+            dir.join(db.file_name().ok_or_else(|| {
+                std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file name")
+            })?)
+        }
+        Err(e) => return Err(e),
+    };
+    let mut s = real.into_os_string();
     s.push(".lock");
-    PathBuf::from(s)
+    Ok(PathBuf::from(s))
+}
+
+/// A database path that names a directory: said plainly (SQLite says "disk I/O error").
+fn refuse_directory(path: &Path) -> Result<(), StoreError> {
+    if path.is_dir() {
+        return Err(StoreError::Io {
+            path: path.display().to_string(),
+            source: std::io::Error::new(
+                std::io::ErrorKind::IsADirectory,
+                "is a directory, not a database file (pass --db DIR/groundlab.db)",
+            ),
+        });
+    }
+    Ok(())
 }
 
 impl Store {
@@ -153,10 +209,11 @@ impl Store {
             path: p.clone(),
             source,
         };
+        refuse_directory(path)?;
         if let Some(parent) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent).map_err(io)?;
         }
-        let lp = lock_path(path);
+        let lp = lock_path(path).map_err(io)?;
         let mut lock = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
@@ -183,10 +240,10 @@ impl Store {
         let _ = lock.set_len(0);
         let _ = write!(
             lock,
-            "pid {} on {}, since {:.0}",
+            "pid {} on {}, since {}",
             std::process::id(),
             host.trim(),
-            now()
+            utc_time(now())
         );
         let _ = lock.flush();
 
@@ -194,7 +251,11 @@ impl Store {
             .filename(path)
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Normal)
+            // FULL: in WAL mode, the WAL is fsynced at every commit, so a result the store
+            // has acknowledged survives a power loss (NORMAL keeps the database consistent
+            // but may lose the last commits). One fsync per ingested result is far below a
+            // training job's cost (BENCHMARKS.md: coordinator overhead per job).
+            .synchronous(SqliteSynchronous::Full)
             .foreign_keys(true)
             .busy_timeout(Duration::from_secs(10));
         // One connection, never pinged before use: every round trip to sqlx's SQLite thread
@@ -225,6 +286,7 @@ impl Store {
     /// Opens an existing database read-only (allowed while a sweep writes to it).
     pub async fn open_reader(path: &Path) -> Result<Store, StoreError> {
         let p = path.display().to_string();
+        refuse_directory(path)?;
         if !path.exists() {
             return Err(StoreError::Missing { path: p });
         }
@@ -250,6 +312,30 @@ impl Store {
             _lock: None,
             descr_ids: Default::default(),
         })
+    }
+
+    /// Closes the store. A writer first checkpoints the WAL into the database file and
+    /// truncates it (`wal_checkpoint(TRUNCATE)`), so the `.db` file alone holds every
+    /// result; then the connections close (SQLite removes the empty WAL) and the lock is
+    /// released. Every command that opened a writer calls this on every way out.
+    pub async fn close(self) -> Result<(), StoreError> {
+        if self._lock.is_some() {
+            let (busy, _, _): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
+                .fetch_one(&self.pool)
+                .await
+                .map_err(self.sql())?;
+            if busy != 0 {
+                // A reader held the WAL open past the busy timeout: the results are safe
+                // in the WAL and the next writer's checkpoint folds them in.
+                tracing::warn!(
+                    "{}: a reader kept the write-ahead log busy; it was not emptied (the results in {}-wal are safe)",
+                    self.path.display(),
+                    self.path.display()
+                );
+            }
+        }
+        self.pool.close().await;
+        Ok(())
     }
 
     /// Records the grid as a sweep: new jobs are added, jobs already stored keep their
@@ -847,5 +933,93 @@ mod tests {
         Store::open_reader(&p).await.expect("readers are welcome");
         drop(w);
         Store::open_writer(&p).await.expect("free again");
+    }
+
+    #[tokio::test]
+    async fn the_lock_is_the_files_whatever_its_spelling() {
+        let (p, dir) = temp_db("lock-spelling");
+        let w = Store::open_writer(&p).await.unwrap();
+        // A symlink to the file, a symlinked directory, and a detour through `..`.
+        let link = dir.join("link.db");
+        std::os::unix::fs::symlink(&p, &link).unwrap();
+        let dlink = dir.join("dirlink");
+        std::os::unix::fs::symlink(p.parent().unwrap(), &dlink).unwrap();
+        std::fs::create_dir(dir.join("sub")).unwrap();
+        let detour = dir.join("sub/..").join(p.file_name().unwrap());
+        for other in [link, dlink.join(p.file_name().unwrap()), detour] {
+            let e = Store::open_writer(&other)
+                .await
+                .err()
+                .unwrap_or_else(|| panic!("{} opened beside the writer", other.display()))
+                .to_string();
+            assert!(e.contains("in use by another coordinator"), "{e}");
+            assert!(
+                e.contains(" UTC"),
+                "a readable time, not epoch seconds: {e}"
+            );
+        }
+        w.close().await.unwrap();
+        Store::open_writer(&dir.join("link.db"))
+            .await
+            .expect("free again, through the link")
+            .close()
+            .await
+            .unwrap();
+    }
+
+    #[tokio::test]
+    async fn a_closed_store_is_one_self_contained_file() {
+        let (p, dir) = temp_db("self-contained");
+        let w = Store::open_writer(&p).await.unwrap();
+        for i in 0..50 {
+            sqlx::query(
+                "INSERT INTO jobs (id, spec, arch, hidden, layers, heads, lr, split, seed_slot, seed, created_at, status, attempts)
+                 VALUES (?, '{}', 'lstm_flat', 8, 1, 1, 0.001, 'random', ?, ?, 0, 'pending', 0)",
+            )
+            .bind(format!("j{i}"))
+            .bind(i)
+            .bind(i + 1)
+            .execute(&w.pool)
+            .await
+            .unwrap();
+        }
+        let mut wal = p.clone().into_os_string();
+        wal.push("-wal");
+        assert!(
+            std::fs::metadata(&wal).map(|m| m.len()).unwrap_or(0) > 0,
+            "the writes are in the WAL while the store is open"
+        );
+        w.close().await.unwrap();
+        assert_eq!(std::fs::metadata(&wal).map(|m| m.len()).unwrap_or(0), 0);
+        // The `.db` file alone, copied elsewhere, is the database.
+        std::fs::create_dir(dir.join("copy")).unwrap();
+        let copy = dir.join("copy/alone.db");
+        std::fs::copy(&p, &copy).unwrap();
+        let r = Store::open_reader(&copy).await.unwrap();
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs")
+            .fetch_one(&r.pool)
+            .await
+            .unwrap();
+        assert_eq!(n, 50, "every row, from the .db file alone");
+    }
+
+    #[tokio::test]
+    async fn a_directory_is_not_a_database() {
+        let (_, dir) = temp_db("dir-db");
+        for e in [
+            Store::open_reader(&dir).await.err().unwrap(),
+            Store::open_writer(&dir).await.err().unwrap(),
+        ] {
+            let e = e.to_string();
+            assert!(e.contains("is a directory"), "{e}");
+        }
+    }
+
+    #[test]
+    fn utc_times_read_as_dates() {
+        assert_eq!(utc_time(0.0), "1970-01-01 00:00:00 UTC");
+        assert_eq!(utc_time(951_782_400.0), "2000-02-29 00:00:00 UTC");
+        // Checked against Python's datetime.fromtimestamp(1797603723, UTC).
+        assert_eq!(utc_time(1_797_603_723.9), "2026-12-18 14:22:03 UTC");
     }
 }
