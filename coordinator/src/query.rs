@@ -395,19 +395,30 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
                 r.dir,
             );
         }
+        // Local workers die with their coordinator; Slurm tasks run on without it.
+        let coordinator_alive = store.writer_alive();
         for r in store.running_jobs(name).await? {
-            let place = match r.array_id {
-                Some(a) => format!("Slurm task {a}_{}", r.task.unwrap_or(0)),
-                None => format!(
-                    "worker {}",
-                    r.worker.map(|w| w.to_string()).unwrap_or("?".into())
+            let line = match (r.array_id, coordinator_alive) {
+                (Some(a), _) => format!(
+                    "running {} {} on Slurm task {a}_{} (attempt {})",
+                    r.id,
+                    r.arch,
+                    r.task.unwrap_or(0),
+                    r.attempts
+                ),
+                (None, true) => format!(
+                    "running {} {} on worker {} (attempt {})",
+                    r.id,
+                    r.arch,
+                    r.worker.map(|w| w.to_string()).unwrap_or("?".into()),
+                    r.attempts
+                ),
+                (None, false) => format!(
+                    "stopped {} {} (attempt {}): its coordinator is gone; the same sweep command resumes it from its checkpoint",
+                    r.id, r.arch, r.attempts
                 ),
             };
-            let _ = writeln!(
-                out,
-                "  running {} {} on {place} (attempt {})",
-                r.id, r.arch, r.attempts
-            );
+            let _ = writeln!(out, "  {line}");
         }
         for r in store.unsuccessful_jobs(name).await? {
             let _ = writeln!(

@@ -20,6 +20,35 @@ pub fn write_atomic_unsynced(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     replace(path, bytes, false)
 }
 
+/// Writes a *new* file `path` (inside a directory that is still to be renamed into place)
+/// and flushes it to disk; the caller flushes the directory and renames it. The error names
+/// the file.
+pub fn write_new_synced(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    (|| {
+        let mut f = std::fs::File::create(path)?;
+        f.write_all(bytes)?;
+        f.sync_all()
+    })()
+    .map_err(|e| std::io::Error::new(e.kind(), format!("cannot write {}: {e}", path.display())))
+}
+
+/// Renames the finished, flushed directory (or file) `from` to `to` and flushes the
+/// parent directory, so that the rename survives a power cut.
+pub fn rename_durable(from: &Path, to: &Path) -> std::io::Result<()> {
+    let named = |e: std::io::Error, what: &Path| {
+        std::io::Error::new(
+            e.kind(),
+            format!("cannot rename to {}: {e}", what.display()),
+        )
+    };
+    std::fs::rename(from, to).map_err(|e| named(e, to))?;
+    let dir = match to.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    sync_dir(dir).map_err(|e| named(e, dir))
+}
+
 /// Flushes directory `dir` itself (its entries: a rename or a new file in it) to disk.
 pub fn sync_dir(dir: &Path) -> std::io::Result<()> {
     std::fs::File::open(dir)?.sync_all()

@@ -1,8 +1,10 @@
 //! What crosses the process boundary between the groundlab coordinator and its workers:
 //! run specs and results, job identity, the protocol messages and their iceoryx2 transport,
-//! the Slurm plan and result files, and the one atomic file write. No candle, no sqlx.
+//! the Slurm plan and result files, the one atomic file write, and the crash points of the
+//! durability tests. No candle, no sqlx.
 
 pub mod atomic;
+pub mod fault;
 pub mod ipc;
 pub mod job;
 pub mod protocol;
@@ -11,4 +13,4 @@ pub mod shard;
 pub mod spec;
 
 /// Bumped whenever a serialized type shared by the two binaries changes.
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;

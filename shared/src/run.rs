@@ -216,6 +216,12 @@ pub struct RunResult {
     pub curve: Vec<CurveRow>,
     pub train_seconds: f64,
     pub eval_seconds: f64,
+    /// What computed it: the device and, on the CPU, the instruction set the kernels ran
+    /// with (`cpu avx2+fma`, `cpu avx512`). Results are bit-identical only between runs with
+    /// the same value (any thread count); across CPU kinds they differ in the last bits,
+    /// and a trajectory can diverge from there. Empty in results of older groundlabs.
+    #[serde(default)]
+    pub compute: String,
 }
 
 impl RunResult {

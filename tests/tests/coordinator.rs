@@ -219,6 +219,12 @@ fn a_coordinator_killed_mid_sweep_resumes_to_the_uninterrupted_results() {
             || groundlab_tests::ppid(w).is_none(),
         );
     }
+    // `status` does not claim a dead coordinator's job is running on its worker.
+    let st = ok(&env.cmd(&["status"]).output().unwrap());
+    assert!(
+        st.contains("its coordinator is gone") && !st.contains("on worker"),
+        "{st}"
+    );
     let resumed = env.sweep(&g, 1);
     let stderr = String::from_utf8_lossy(&resumed.stderr).to_string();
     ok(&resumed);

@@ -172,11 +172,10 @@ pub fn run(cli: Cli) -> Result<()> {
                     e.scenario.name(),
                     if e.present { "present" } else { "past" }
                 );
-                let tmp = path.with_extension("svg.tmp");
-                std::fs::write(&tmp, crate::svg::render(&e, &title))
-                    .with_context(|| format!("cannot write {}", tmp.display()))?;
-                std::fs::rename(&tmp, &path)
-                    .with_context(|| format!("cannot write {}", path.display()))?;
+                groundlab_shared::atomic::write_atomic(
+                    &path,
+                    crate::svg::render(&e, &title).as_bytes(),
+                )?;
             }
         }
     }

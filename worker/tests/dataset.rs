@@ -148,6 +148,16 @@ fn store_round_trip_reuse_and_refusals() {
     std::fs::write(&mp, text).unwrap();
     let e = Dataset::load(&old).err().unwrap().to_string();
     assert!(e.contains("manifest.json") && e.contains("99"), "{e}");
+
+    // A directory in the dataset's place without a manifest (a leftover) is replaced.
+    let cache2 = tmpdir("store-leftover");
+    let place = cache2.join(store::config_hash(&cfg));
+    std::fs::create_dir_all(&place).unwrap();
+    std::fs::write(place.join("partial.bin"), b"half").unwrap();
+    let dir2 = store::save(&cache2, &cfg, g).unwrap();
+    assert_eq!(dir2, place);
+    assert!(!place.join("partial.bin").exists());
+    assert_eq!(Dataset::load(&dir2).unwrap().traces, g.traces);
 }
 
 #[test]

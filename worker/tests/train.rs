@@ -162,7 +162,7 @@ fn outputs_have_the_reference_columns_and_loadable_weights() {
     assert_eq!(*header.last().unwrap(), "f1_mean");
     let curve = std::fs::read_to_string(d.join("train_curve.csv")).unwrap();
     assert_eq!(curve.lines().count(), 1 + 3);
-    let ck = groundlab_worker::train::checkpoint::load_latest(d)
+    let ck = groundlab_worker::train::checkpoint::load_newest_intact(d)
         .unwrap()
         .unwrap();
     let w = candle_core::safetensors::load_buffer(&ck.model, &candle_core::Device::Cpu).unwrap();
@@ -172,17 +172,76 @@ fn outputs_have_the_reference_columns_and_loadable_weights() {
     let res: groundlab_shared::run::RunResult =
         serde_json::from_slice(&std::fs::read(d.join("result.json")).unwrap()).unwrap();
     assert_eq!(res, r);
-    // A corrupted checkpoint is refused, naming the file.
-    let p = ck.dir.join("model.safetensors");
-    let mut b = std::fs::read(&p).unwrap();
+}
+
+fn corrupt(file: &std::path::Path) {
+    let mut b = std::fs::read(file).unwrap();
     let n = b.len();
     b[n - 3] ^= 1;
-    std::fs::write(&p, b).unwrap();
-    let e = train(&s, true, &mut Quiet).unwrap_err().to_string();
-    assert!(
-        e.contains("model.safetensors") && e.contains("checksum"),
-        "{e}"
+    std::fs::write(file, b).unwrap();
+}
+
+/// Relies on bit-identity per CPU kind, as `same_spec_same_metrics` does.
+#[test]
+fn a_damaged_checkpoint_falls_back_to_the_previous_one_and_then_to_the_start() {
+    use groundlab_worker::train::checkpoint::{checkpoints_dir, latest_step, load_newest_intact};
+    let arch = Arch::LstmFlat;
+    let fs = spec("fallback-full", arch);
+    let full = train(&fs, false, &mut Quiet).unwrap();
+    let s = spec("fallback", arch);
+    // Stopped at step 10: the two newest checkpoints are on disk.
+    train(&s, false, &mut StopAt(10)).unwrap_err();
+    let root = checkpoints_dir(&s.out_dir);
+    let steps = |root: &std::path::Path| {
+        let mut v: Vec<std::path::PathBuf> = std::fs::read_dir(root)
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| {
+                p.file_name()
+                    .unwrap()
+                    .to_str()
+                    .unwrap()
+                    .starts_with("step_")
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let [previous, newest] = <[_; 2]>::try_from(steps(&root)).unwrap();
+    corrupt(&newest.join("model.safetensors"));
+    let ck = load_newest_intact(&s.out_dir)
+        .unwrap()
+        .expect("the previous one");
+    assert_eq!(ck.dir, previous);
+    assert!(!newest.exists(), "the damaged checkpoint is removed");
+    // `LATEST` is never followed out of the run.
+    let latest = root.join("LATEST");
+    let named = std::fs::read_to_string(&latest).unwrap();
+    std::fs::write(&latest, "../..").unwrap();
+    assert_eq!(latest_step(&s.out_dir), None);
+    std::fs::write(&latest, named).unwrap();
+    let resumed = train(&s, true, &mut Quiet).unwrap();
+    assert_eq!(
+        finals(&full),
+        finals(&resumed),
+        "from the previous checkpoint to the same end"
     );
+
+    // Every checkpoint damaged (a truncated optimizer, a corrupt state): the run starts over.
+    let s = spec("fallback-none", arch);
+    train(&s, false, &mut StopAt(10)).unwrap_err();
+    let [previous, newest] = <[_; 2]>::try_from(steps(&checkpoints_dir(&s.out_dir))).unwrap();
+    std::fs::write(newest.join("optimizer.safetensors"), b"").unwrap();
+    std::fs::write(previous.join("state.json"), b"{").unwrap();
+    assert!(load_newest_intact(&s.out_dir).unwrap().is_none());
+    let restarted = train(&s, true, &mut Quiet).unwrap();
+    assert_eq!(
+        finals(&full),
+        finals(&restarted),
+        "from step 0 to the same end"
+    );
+    assert_eq!(restarted.steps_done, 12);
 }
 
 #[test]

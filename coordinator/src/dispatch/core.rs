@@ -320,15 +320,23 @@ impl Core {
 
     /// Worker `k` sent bytes that are no message of this protocol. As its first message,
     /// that is a worker of another groundlab build: the sweep stops.
-    pub fn on_unreadable(&mut self, k: usize, error: &str) -> Vec<Action> {
+    pub fn on_unreadable(&mut self, k: usize, error: &str, now: Instant) -> Vec<Action> {
         match self.slots.get(k).and_then(|s| s.as_ref()) {
+            // One garbled hello is one bad start (the worker is replaced); only a run of them
+            // — a worker binary of another groundlab version — stops the sweep.
             Some(Slot {
                 phase: Phase::Handshake,
                 ..
-            }) => self.fail(format!(
-                "{} sent a hello this coordinator cannot read ({error}); it is from another groundlab version: rebuild the workspace",
-                self.rules.worker_bin
-            )),
+            }) => {
+                let mut out = vec![Action::Kill { worker: k }];
+                self.lose(
+                    k,
+                    &format!("sent a hello this coordinator cannot read ({error}): a worker of another groundlab version? rebuild the workspace"),
+                    now,
+                    &mut out,
+                );
+                out
+            }
             _ => {
                 tracing::warn!(worker = k, "unreadable message: {error}");
                 Vec::new()

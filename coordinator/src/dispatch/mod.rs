@@ -196,7 +196,7 @@ pub async fn drive(
                 let t0 = Instant::now();
                 let actions = match ToCoordinator::decode(&bytes) {
                     Ok(msg) => core.on_message(k, msg, Instant::now()),
-                    Err(e) => core.on_unreadable(k, &e.to_string()),
+                    Err(e) => core.on_unreadable(k, &e.to_string(), Instant::now()),
                 };
                 d.decode = t0.elapsed();
                 d.carry_out(actions).await?;

@@ -123,6 +123,7 @@ fn write_result(sub: &Submission, job: &str, attempt: u32) {
         curve: Vec::new(),
         train_seconds: 0.0,
         eval_seconds: 0.0,
+        compute: String::new(),
     };
     let report = TrialReport {
         job_id: job.into(),

@@ -32,7 +32,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 /// The schema this build writes (`PRAGMA user_version`, set by the last migration).
-pub const SCHEMA_VERSION: i64 = 2;
+pub const SCHEMA_VERSION: i64 = 3;
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
@@ -314,6 +314,22 @@ impl Store {
         })
     }
 
+    /// Whether a coordinator holds this database's writer lock now (this process's own
+    /// writer included). A shared lock is tried and dropped at once: it succeeds only when
+    /// no writer holds the exclusive one.
+    pub fn writer_alive(&self) -> bool {
+        if self._lock.is_some() {
+            return true;
+        }
+        let Ok(lp) = lock_path(&self.path) else {
+            return false;
+        };
+        match File::open(&lp) {
+            Ok(f) => f.try_lock_shared().is_err(),
+            Err(_) => false,
+        }
+    }
+
     /// Closes the store. A writer first checkpoints the WAL into the database file and
     /// truncates it (`wal_checkpoint(TRUNCATE)`), so the `.db` file alone holds every
     /// result; then the connections close (SQLite removes the empty WAL) and the lock is
@@ -584,7 +600,7 @@ impl Store {
         // this same transaction, so a job without its result has none to clean up.
         let changed = sqlx::query(
             "UPDATE jobs SET status = ?, reason = ?, finished_at = ?, steps_done = ?, parameters = ?,
-               train_seconds = ?, eval_seconds = ?, result = ?, worker = NULL
+               train_seconds = ?, eval_seconds = ?, result = ?, compute = ?, worker = NULL
              WHERE id = ? AND attempts = ? AND status IN ('running', 'pending')",
         )
         .bind(status)
@@ -595,6 +611,7 @@ impl Store {
         .bind(r.train_seconds)
         .bind(r.eval_seconds)
         .bind(serde_json::to_string(&summary_of(r)).expect("results serialize"))
+        .bind(&r.compute)
         .bind(job)
         .bind(attempt as i64)
         .execute(&mut *tx)
@@ -660,6 +677,7 @@ impl Store {
         .await
         .map_err(&sql)?;
         tx.commit().await.map_err(&sql)?;
+        groundlab_shared::fault::point("result-committed");
         Ok(true)
     }
 }
@@ -694,6 +712,7 @@ fn summary_of(r: &RunResult) -> RunResult {
         curve: Vec::new(),
         train_seconds: r.train_seconds,
         eval_seconds: r.eval_seconds,
+        compute: r.compute.clone(),
     }
 }
 
@@ -854,6 +873,7 @@ mod tests {
             }],
             train_seconds: 1.0,
             eval_seconds: 0.1,
+            compute: "cpu avx2+fma".into(),
         };
         let count = |table: &'static str| {
             let pool = st.pool.clone();

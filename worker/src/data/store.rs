@@ -132,7 +132,7 @@ fn write_tensors(
     meta.insert("format_version".to_string(), FORMAT_VERSION.to_string());
     let bytes = safetensors::serialize(views, Some(meta))
         .map_err(|e| invalid(path, format!("cannot serialize: {e}")))?;
-    std::fs::write(path, &bytes).map_err(io(path))?;
+    groundlab_shared::atomic::write_new_synced(path, &bytes).map_err(io(path))?;
     Ok(FileInfo {
         bytes: bytes.len() as u64,
         sha256: hex(&Sha256::digest(&bytes)),
@@ -258,19 +258,39 @@ pub fn save(cache: &Path, cfg: &DataConfig, g: &Generated) -> Result<PathBuf, St
     };
     let mpath = tmp.join(MANIFEST);
     let json = serde_json::to_vec_pretty(&manifest).expect("manifest serializes");
-    std::fs::write(&mpath, json).map_err(io(&mpath))?;
-    match std::fs::rename(&tmp, &dir) {
-        Ok(()) => Ok(dir),
-        // Another process finished the same dataset first: keep theirs.
-        Err(_) if dir.join(MANIFEST).exists() => {
-            std::fs::remove_dir_all(&tmp).ok();
-            Dataset::load(&dir)?;
-            Ok(dir)
+    groundlab_shared::atomic::write_new_synced(&mpath, &json).map_err(io(&mpath))?;
+    groundlab_shared::atomic::sync_dir(&tmp).map_err(io(&tmp))?;
+    let mut moved_stale = false;
+    loop {
+        match groundlab_shared::atomic::rename_durable(&tmp, &dir) {
+            Ok(()) => return Ok(dir),
+            // Another process finished the same dataset first: keep theirs.
+            Err(_) if dir.join(MANIFEST).exists() => {
+                std::fs::remove_dir_all(&tmp).ok();
+                Dataset::load(&dir)?;
+                return Ok(dir);
+            }
+            // A directory without a manifest is no dataset (ours are renamed into place
+            // whole): a leftover of something else. It is moved aside and removed, once.
+            Err(_) if dir.is_dir() && !moved_stale => {
+                moved_stale = true;
+                let stale = cache.join(format!(".stale-{hash}-{}-{seq}", std::process::id()));
+                tracing::warn!(
+                    "{}: no {MANIFEST}, not a dataset; replacing it",
+                    dir.display()
+                );
+                if std::fs::rename(&dir, &stale).is_ok() {
+                    std::fs::remove_dir_all(&stale).ok();
+                }
+            }
+            Err(e) => {
+                std::fs::remove_dir_all(&tmp).ok();
+                return Err(StoreError::Io {
+                    path: dir,
+                    source: e,
+                });
+            }
         }
-        Err(e) => Err(StoreError::Io {
-            path: dir,
-            source: e,
-        }),
     }
 }
 

@@ -130,6 +130,15 @@ pub fn bce_loss(prob: &Tensor, labels: &Tensor) -> Result<Tensor> {
     (pos + neg)?.mean_all()?.neg()
 }
 
+/// What computes on `dev`, as a result records it: `cpu <isa>` (the instruction set the
+/// kernels dispatch to, [`kernels::isa`]) or the CUDA device.
+pub fn compute_of(dev: &Device) -> String {
+    match dev {
+        Device::Cpu => format!("cpu {}", kernels::isa()),
+        other => format!("{:?}", other.location()),
+    }
+}
+
 /// `cpu` or `cuda:N` (the latter needs the `cuda` feature).
 pub fn device(spec: &str) -> anyhow::Result<Device> {
     if spec == "cpu" {

@@ -1,7 +1,10 @@
 //! Checkpoints: the weights (PyTorch names, `pe.pe` included, loadable by the PyTorch twin),
 //! the optimizer's moments, every generator's state, the step and the history so far. A
-//! checkpoint is a directory written under a temporary name and renamed into place; `LATEST`
-//! (rewritten atomically) names the newest. Files carry SHA-256 sums, checked on load.
+//! checkpoint is a directory written under a temporary name — each file flushed to disk, then
+//! the directory — and renamed into place (the rename flushed too); `LATEST` (rewritten
+//! atomically) names the newest. The previous checkpoint is kept: files carry SHA-256 sums,
+//! checked on load, and a damaged newest checkpoint falls back to the previous one
+//! ([`load_newest_intact`]), so a run is never stuck on a bad file.
 
 use crate::rng::RngState;
 use groundlab_shared::run::{CurveRow, EvalRecord};
@@ -48,6 +51,7 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 }
 
 pub use groundlab_shared::atomic::write_atomic;
+use groundlab_shared::atomic::{rename_durable, sync_dir, write_new_synced};
 
 pub fn checkpoints_dir(out: &Path) -> PathBuf {
     out.join("checkpoints")
@@ -68,19 +72,21 @@ pub fn save(
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)?;
     }
+    remove_abandoned(&root);
     std::fs::create_dir(&tmp)?;
     state.files = BTreeMap::from([
         (MODEL_FILE.into(), sha256_hex(&model)),
         (OPTIM_FILE.into(), sha256_hex(&optim)),
     ]);
-    std::fs::write(tmp.join(MODEL_FILE), &model)?;
-    std::fs::write(tmp.join(OPTIM_FILE), &optim)?;
-    std::fs::write(tmp.join(STATE_FILE), serde_json::to_vec_pretty(&state)?)?;
+    write_new_synced(&tmp.join(MODEL_FILE), &model)?;
+    write_new_synced(&tmp.join(OPTIM_FILE), &optim)?;
+    write_new_synced(&tmp.join(STATE_FILE), &serde_json::to_vec_pretty(&state)?)?;
+    sync_dir(&tmp)?;
     let dir = root.join(&name);
     if dir.exists() {
         std::fs::remove_dir_all(&dir)?;
     }
-    std::fs::rename(&tmp, &dir)?;
+    rename_durable(&tmp, &dir)?;
     write_atomic(&root.join(LATEST), name.as_bytes())?;
     let mut old: Vec<PathBuf> = std::fs::read_dir(&root)?
         .flatten()
@@ -96,7 +102,31 @@ pub fn save(
     while old.len() > 1 {
         std::fs::remove_dir_all(old.remove(0)).ok();
     }
+    groundlab_shared::fault::point("checkpoint-written");
     Ok(dir)
+}
+
+/// Removes the temporary directories of writers that died mid-checkpoint (`kill -9`, a node
+/// lost): `.tmp-<name>-<pid>` of a pid that is no longer alive. Never read, they only take
+/// space. A live writer's (an orphaned worker finishing its write) is left alone.
+fn remove_abandoned(root: &Path) {
+    let Ok(rd) = std::fs::read_dir(root) else {
+        return;
+    };
+    for e in rd.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let pid = name
+            .strip_prefix(".tmp-")
+            .and_then(|rest| rest.rsplit('-').next())
+            .and_then(|p| p.parse::<u32>().ok());
+        if let Some(pid) = pid {
+            let alive = Path::new("/proc").join(pid.to_string()).exists()
+                || !Path::new("/proc/self").exists();
+            if !alive {
+                std::fs::remove_dir_all(e.path()).ok();
+            }
+        }
+    }
 }
 
 /// A verified checkpoint: its state and the bytes of its two tensor files.
@@ -108,25 +138,74 @@ pub struct Loaded {
 }
 
 /// The step of the newest checkpoint, for display (what a resume will continue from): reads
-/// only `LATEST` and its state file, not the tensors; [`load_latest`] verifies those.
+/// only `LATEST` and its state file, not the tensors; [`load_newest_intact`] verifies those.
 pub fn latest_step(out: &Path) -> Option<usize> {
     let root = checkpoints_dir(out);
     let name = std::fs::read_to_string(root.join(LATEST)).ok()?;
-    let text = std::fs::read(root.join(name.trim()).join(STATE_FILE)).ok()?;
+    let name = name.trim();
+    // Only a checkpoint of this run: `LATEST` is never followed out of it.
+    if !name.starts_with("step_") || name.contains(['/', '\\']) {
+        return None;
+    }
+    let text = std::fs::read(root.join(name).join(STATE_FILE)).ok()?;
     serde_json::from_slice::<TrainState>(&text)
         .ok()
         .map(|s| s.step)
 }
 
-/// The newest checkpoint, or `None` when there is none; a damaged one is an error naming it.
-pub fn load_latest(out: &Path) -> anyhow::Result<Option<Loaded>> {
-    let root = checkpoints_dir(out);
-    let latest = root.join(LATEST);
-    if !latest.exists() {
-        return Ok(None);
+/// Whether `out` holds any checkpoint (intact or not).
+pub fn any(out: &Path) -> bool {
+    !step_dirs(&checkpoints_dir(out)).is_empty()
+}
+
+/// The checkpoint directories under `root`, newest (highest step) first. Only complete
+/// ones carry the `step_` name: a directory is renamed to it after its files are on disk.
+fn step_dirs(root: &Path) -> Vec<PathBuf> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(root)
+        .map(|rd| {
+            rd.flatten()
+                .map(|e| e.path())
+                .filter(|p| {
+                    p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with("step_"))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    // Zero-padded steps: the names sort as the steps do.
+    dirs.sort();
+    dirs.reverse();
+    dirs
+}
+
+/// The newest intact checkpoint, or `None` when there is none. A damaged one (a missing or
+/// truncated file, a checksum that does not match) is logged with its step, removed, and
+/// the previous one tried; when none is intact the run starts over (logged too).
+pub fn load_newest_intact(out: &Path) -> anyhow::Result<Option<Loaded>> {
+    let dirs = step_dirs(&checkpoints_dir(out));
+    let n = dirs.len();
+    for dir in dirs {
+        match load(&dir) {
+            Ok(ck) => return Ok(Some(ck)),
+            Err(e) => {
+                tracing::warn!("{e:#}; removing it and trying the previous checkpoint");
+                std::fs::remove_dir_all(&dir).ok();
+            }
+        }
     }
-    let name = std::fs::read_to_string(&latest)?;
-    let dir = root.join(name.trim());
+    if n > 0 {
+        tracing::warn!(
+            "{}: none of its {n} checkpoints is intact; the run starts over from step 0",
+            out.display()
+        );
+    }
+    Ok(None)
+}
+
+/// One checkpoint directory, verified.
+fn load(dir: &Path) -> anyhow::Result<Loaded> {
+    let dir = dir.to_path_buf();
     let spath = dir.join(STATE_FILE);
     let text = std::fs::read(&spath)
         .map_err(|e| anyhow::anyhow!("checkpoint {}: {e}", spath.display()))?;
@@ -140,16 +219,20 @@ pub fn load_latest(out: &Path) -> anyhow::Result<Option<Loaded>> {
             anyhow::anyhow!("checkpoint {}: no checksum for {f}", spath.display())
         })?;
         if &sha256_hex(&b) != want {
-            anyhow::bail!("checkpoint {}: checksum mismatch (corrupt or truncated); refusing to resume from it", p.display());
+            anyhow::bail!(
+                "checkpoint {} (step {}): checksum mismatch (corrupt or truncated)",
+                p.display(),
+                state.step
+            );
         }
         Ok(b)
     };
     let model = read(MODEL_FILE)?;
     let optim = read(OPTIM_FILE)?;
-    Ok(Some(Loaded {
+    Ok(Loaded {
         dir,
         state,
         model,
         optim,
-    }))
+    })
 }

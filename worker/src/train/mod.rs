@@ -104,7 +104,7 @@ pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<Run
                 spec_path.display()
             );
         }
-        if !resume && checkpoint::load_latest(out)?.is_some() {
+        if !resume && checkpoint::any(out) {
             bail!(
                 "{} already has checkpoints: pass --resume to continue, or use a new out_dir",
                 out.display()
@@ -151,7 +151,7 @@ pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<Run
         files: Default::default(),
     };
     if resume {
-        if let Some(ck) = checkpoint::load_latest(out)? {
+        if let Some(ck) = checkpoint::load_newest_intact(out)? {
             let weights = candle_core::safetensors::load_buffer(&ck.model, &dev)?;
             model
                 .load_tensors(&weights)
@@ -265,6 +265,7 @@ pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<Run
         curve: st.curve,
         train_seconds: st.train_seconds,
         eval_seconds: st.eval_seconds,
+        compute: crate::models::compute_of(&dev),
     };
     checkpoint::write_atomic(
         &out.join("result.json"),

@@ -44,6 +44,7 @@ fn result() -> Box<RunResult> {
         curve: Vec::new(),
         train_seconds: 0.0,
         eval_seconds: 0.0,
+        compute: String::new(),
     })
 }
 
@@ -334,11 +335,25 @@ fn dispatch_refuses_a_handshake_from_another_code_version() {
 }
 
 #[test]
-fn dispatch_an_unreadable_hello_stops_the_sweep() {
+fn dispatch_one_unreadable_hello_replaces_the_worker_and_a_run_of_them_stops_the_sweep() {
     let t0 = Instant::now();
     let (mut core, _) = Core::new([job("a")].into(), rules(1), t0);
-    match &core.on_unreadable(0, "expected value at line 1")[..] {
-        [Action::Fail(m)] => assert!(m.contains("another groundlab version"), "{m}"),
+    let a = core.on_unreadable(0, "expected value at line 1", t0);
+    assert!(
+        matches!(
+            &a[..],
+            [Action::Kill { worker: 0 }, Action::Spawn { worker: 0, .. }]
+        ),
+        "{a:?}"
+    );
+    core.on_unreadable(0, "expected value at line 1", t0);
+    match &core.on_unreadable(0, "expected value at line 1", t0)[..] {
+        [Action::Kill { worker: 0 }, Action::Fail(m), ..] => {
+            assert!(
+                m.contains("3 workers in a row") && m.contains("another groundlab version"),
+                "{m}"
+            )
+        }
         other => panic!("{other:?}"),
     }
 }
