@@ -5,7 +5,7 @@ Runs, for each cell, our `train_step` bench and then (when a Python with torch a
 folder are given or found) `torch_train_step.py` on the same configuration, alternately, and
 prints a Markdown table with the ratios. Run it on an otherwise idle machine:
 
-    python3 scripts/bench_train_step.py [--torch-python PY] [--twin ../shared/bench] [--out results.jsonl]
+    python3 scripts/bench_train_step.py [--torch-python PY] [--twin scripts/twin] [--out results.jsonl]
                                         [--before OLD_TRAIN_STEP_EXE] [--pairs-per-trace K]
                                         [--rounds N] [--only arch:batch:mode,...]
 
@@ -80,7 +80,7 @@ def main():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     ap = argparse.ArgumentParser()
     ap.add_argument("--torch-python", default=os.environ.get("TORCH_PYTHON", "python3"))
-    ap.add_argument("--twin", default=os.path.join(root, "..", "shared", "bench"))
+    ap.add_argument("--twin", default=os.path.join(root, "scripts", "twin"))
     ap.add_argument("--out", default=None)
     ap.add_argument("--batches", default="64,512")
     ap.add_argument("--skip", default="", help="comma list of arch:batch:mode cells to skip")

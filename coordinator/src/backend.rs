@@ -48,6 +48,6 @@ impl Interrupted {
 
 /// Workers keep the memory they free: a training step frees and re-allocates the same
 /// tensor sizes, and memory handed back to the kernel is zero-filled again on its next page
-/// fault (≈ 15 % of a one-step job's time, measured in BENCHMARKS.md). A value the user
+/// fault (≈ 15 % of a one-step job's time, measured in docs/perf-history.md, "Trials per second through Slurm"). A value the user
 /// set is kept.
 pub const MIMALLOC_PURGE: (&str, &str) = ("MIMALLOC_PURGE_DELAY", "-1");

@@ -128,7 +128,7 @@ fn a_sweep_under_two_dozen_kill9s_ends_with_the_uninterrupted_results() {
     let mut rng = SplitMix(0x5eed_c4a0);
     // Never under 0.3 s: a worker killed before its handshake is a bad start, and three in a
     // row stop a sweep (rightly: that is a broken worker binary).
-    let mean_gap = (uninterrupted.as_secs_f64() / 30.0).clamp(0.3, 1.5);
+    let mean_gap = (uninterrupted.as_secs_f64() / 60.0).clamp(0.3, 1.5);
     let mut coord = env.spawn_sweep(&g, 2, &extra, "sweep-0.log");
     let (mut worker_kills, mut coordinator_kills) = (0, 0);
     let mut log = 0;

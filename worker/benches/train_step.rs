@@ -1,5 +1,5 @@
 //! One training step (train-mode forward + BCE + backward + Adam) or one eval forward,
-//! timed like `shared/bench/torch_train_step.py` so the two can be compared; one JSON line
+//! timed like `scripts/twin/torch_train_step.py` so the two can be compared; one JSON line
 //! per configuration.
 //!
 //! `cargo bench -p groundlab-worker --bench train_step -- --arch transformer_ut --hidden 256

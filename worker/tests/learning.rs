@@ -103,7 +103,7 @@ fn lstm() -> Case {
 }
 
 /// A UT 64/1/4 for 3,000 steps at lr 1e-3. At this scale a Transformer learns far more
-/// slowly than the LSTM (BENCHMARKS.md, "Small Transformers"): h = 32 needs about three
+/// slowly than the LSTM (docs/perf-history.md, "Small Transformers"): h = 32 needs about three
 /// times the steps, so the test uses h = 64. The new-observation test set (training
 /// descriptions on fresh traces) is checked too.
 fn ut() -> Case {

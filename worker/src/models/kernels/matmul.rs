@@ -1,0 +1,350 @@
+//! The GEMM calls of every kernel: strided matrix views, the `gemm` crate (the one candle
+//! uses) called on them without copying heads or time steps out, row-blocked where that is
+//! faster, the thread count per product, and the FLOP counter the benchmarks read.
+#![allow(unsafe_code)]
+
+use super::*;
+
+/// A row-major-or-strided matrix view: `rows × cols`, element `(r, c)` at `off + r·rs + c·cs`.
+#[derive(Clone, Copy)]
+pub(super) struct View {
+    pub off: usize,
+    pub rows: usize,
+    pub cols: usize,
+    pub rs: usize,
+    pub cs: usize,
+}
+
+impl View {
+    pub fn dense(off: usize, rows: usize, cols: usize, rs: usize) -> View {
+        View {
+            off,
+            rows,
+            cols,
+            rs,
+            cs: 1,
+        }
+    }
+    pub fn t(self) -> View {
+        View {
+            off: self.off,
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+        }
+    }
+    /// One past the last element the view touches (0 for an empty view).
+    fn end(&self) -> usize {
+        if self.rows == 0 || self.cols == 0 {
+            return self.off;
+        }
+        self.off + (self.rows - 1) * self.rs + (self.cols - 1) * self.cs + 1
+    }
+}
+
+/// Floating-point operations issued by the kernels' GEMMs since the process started (one
+/// relaxed atomic add per call), for the benchmark's FLOP rate.
+static GEMM_FLOPS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// See [`GEMM_FLOPS`].
+pub fn gemm_flops() -> u64 {
+    GEMM_FLOPS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Multiply-adds from which a GEMM is worth sharing between threads (by gemm's own split or
+/// in row blocks); smaller ones run on the calling thread.
+const PARALLEL_MACS: usize = 1 << 21;
+
+/// Threads for one GEMM: the pool's size for large products, one for small ones (and always
+/// one inside an already parallel loop).
+pub(super) fn threads_for(m: usize, n: usize, k: usize) -> gemm::Parallelism {
+    let t = candle_core::utils::get_num_threads();
+    if t > 1 && m * n * k >= PARALLEL_MACS {
+        gemm::Parallelism::Rayon(t)
+    } else {
+        gemm::Parallelism::None
+    }
+}
+
+/// `c = [c +] beta · a · b`, bounds-checked against the slices so that the unsafe call
+/// below only ever touches memory inside them.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn gemm(
+    c: &mut [f32],
+    cv: View,
+    accumulate: bool,
+    a: &[f32],
+    av: View,
+    b: &[f32],
+    bv: View,
+    beta: f32,
+    par: gemm::Parallelism,
+) {
+    // SAFETY: `c` is a borrowed, initialised slice of `c.len()` floats, aliasing neither
+    // `a` nor `b`.
+    unsafe {
+        gemm_at(
+            c.as_mut_ptr(),
+            c.len(),
+            cv,
+            accumulate,
+            a,
+            av,
+            b,
+            bv,
+            beta,
+            par,
+        )
+    }
+}
+
+/// A new dense `[rows, cols]` buffer `beta · a · b`, written by the GEMM without being
+/// zero-filled first (a fresh output zeroed and then overwritten was written twice).
+pub(super) fn gemm_new(
+    (rows, cols): (usize, usize),
+    a: &[f32],
+    av: View,
+    b: &[f32],
+    bv: View,
+    beta: f32,
+    par: gemm::Parallelism,
+) -> Vec<f32> {
+    let n = rows * cols;
+    let mut c = Vec::<f32>::with_capacity(n);
+    let cv = View::dense(0, rows, cols, cols);
+    gemm_uninit(
+        &mut c.spare_capacity_mut()[..n],
+        cv,
+        a,
+        av,
+        b,
+        bv,
+        beta,
+        par,
+    );
+    // SAFETY: a dense view of `rows · cols` covers each of the `n` elements, all of which
+    // `gemm_uninit` wrote.
+    unsafe { c.set_len(n) };
+    c
+}
+
+/// `c = beta · a · b` into possibly uninitialised memory: writes every element of the view
+/// `cv` of `c` and reads none, so a caller whose views tile `c` may then treat it as
+/// initialised.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn gemm_uninit(
+    c: &mut [std::mem::MaybeUninit<f32>],
+    cv: View,
+    a: &[f32],
+    av: View,
+    b: &[f32],
+    bv: View,
+    beta: f32,
+    par: gemm::Parallelism,
+) {
+    // SAFETY: `c` is borrowed mutably (valid for writes, aliasing neither `a` nor `b`);
+    // without `accumulate` nothing is read from it.
+    unsafe {
+        gemm_at(
+            c.as_mut_ptr().cast(),
+            c.len(),
+            cv,
+            false,
+            a,
+            av,
+            b,
+            bv,
+            beta,
+            par,
+        )
+    }
+}
+
+/// The checked GEMM behind [`gemm`], [`gemm_new`] and [`gemm_uninit`]. Without
+/// `accumulate` every element of the view is written and none is read (`gemm`'s
+/// `read_dst = false`; zeros for depth 0).
+///
+/// # Safety
+/// `c` must be valid for writes of `c_len` floats (and, with `accumulate`, for reads of
+/// initialised ones) and must not overlap `a` or `b`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_at(
+    c: *mut f32,
+    c_len: usize,
+    cv: View,
+    accumulate: bool,
+    a: &[f32],
+    av: View,
+    b: &[f32],
+    bv: View,
+    beta: f32,
+    par: gemm::Parallelism,
+) {
+    assert!(
+        av.rows == cv.rows && bv.cols == cv.cols && av.cols == bv.rows,
+        "gemm shapes"
+    );
+    assert!(
+        cv.end() <= c_len && av.end() <= a.len() && bv.end() <= b.len(),
+        "gemm bounds"
+    );
+    // No two output elements may share memory: the GEMM writes them from several threads.
+    assert!(
+        cv.rows <= 1
+            || cv.cols <= 1
+            || (cv.cs >= 1 && cv.rs >= cv.cols * cv.cs)
+            || (cv.rs >= 1 && cv.cs >= cv.rows * cv.rs),
+        "gemm output view overlaps itself"
+    );
+    if cv.rows == 0 || cv.cols == 0 {
+        return;
+    }
+    GEMM_FLOPS.fetch_add(
+        2 * (cv.rows * cv.cols * av.cols) as u64,
+        std::sync::atomic::Ordering::Relaxed,
+    );
+    if av.cols == 0 {
+        if !accumulate {
+            for r in 0..cv.rows {
+                for k in 0..cv.cols {
+                    // SAFETY: inside the view, which `end()` bounds by `c_len`.
+                    unsafe { c.add(cv.off + r * cv.rs + k * cv.cs).write(0.0) };
+                }
+            }
+        }
+        return;
+    }
+    if let Some(block) = row_block(cv.rows, cv.cols, av.cols) {
+        let c = SendPtr(c);
+        let one = |r0: usize| {
+            let rows = block.min(cv.rows - r0);
+            let cb = View {
+                off: cv.off + r0 * cv.rs,
+                rows,
+                ..cv
+            };
+            let ab = View {
+                off: av.off + r0 * av.rs,
+                rows,
+                ..av
+            };
+            let c = c.get();
+            // SAFETY: the blocks are disjoint sets of the view's rows (no two elements of
+            // the view share memory, asserted above), each inside the checked view, so each
+            // call stays within what the caller made valid and no two calls write the same
+            // element.
+            unsafe {
+                gemm_one(
+                    c,
+                    cb,
+                    accumulate,
+                    a,
+                    ab,
+                    b,
+                    bv,
+                    beta,
+                    gemm::Parallelism::None,
+                )
+            };
+        };
+        match par {
+            gemm::Parallelism::None => (0..cv.rows).step_by(block).for_each(one),
+            _ => (0..cv.rows).into_par_iter().step_by(block).for_each(one),
+        }
+        return;
+    }
+    // SAFETY: the checks above, passed on.
+    unsafe { gemm_one(c, cv, accumulate, a, av, b, bv, beta, par) }
+}
+
+/// Rows per block when a GEMM's output is split into row blocks, each one single-threaded
+/// GEMM, the blocks shared out by the pool; `None` keeps it whole for gemm to split between
+/// the threads itself (small products, and fewer than 1,024 rows: the weight gradients,
+/// `[h, B·len] · [B·len, h]`, ran as fast or faster that way). The blocks come in an even
+/// number of at most about 512 rows, so that two threads get equal shares. On the models'
+/// token-wise products (`[B·len, h] · [h, 3h]` and the like, 2 cores; `cargo run --release
+/// -p groundlab-worker --example gemm_row_blocks`, docs/perf-history.md, seventh round) blocks ran
+/// 6–49 % faster than gemm's own split, which shares each of its blocks out between the
+/// threads and synchronises them for every one. A function of the shape alone, never of
+/// the thread count, so that each element is summed the same way on any pool.
+fn row_block(rows: usize, cols: usize, depth: usize) -> Option<usize> {
+    if !ROW_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
+        || rows * cols * depth < PARALLEL_MACS
+        || rows < 1024
+    {
+        return None;
+    }
+    let blocks = 2 * rows.div_ceil(2 * 512);
+    Some(rows.div_ceil(blocks).next_multiple_of(16))
+}
+
+/// Whether [`row_block`] splits (on unless a benchmark turned it off).
+static ROW_BLOCKS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Turns the row-blocked GEMMs off and on again, for the benchmark to compare both in one
+/// process, step by step (this VM's speed drifts by more than the difference between
+/// separate runs). Both give the same numbers on any thread count, not the same as each
+/// other: only float rounding differs.
+pub fn set_row_blocks(on: bool) {
+    ROW_BLOCKS.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// A raw output pointer the row blocks share (each writes its own rows).
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: only ever used for disjoint writes, one block of rows per task.
+unsafe impl Send for SendPtr {}
+// SAFETY: as above.
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    /// The pointer (a method, so that a closure captures the whole `Sync` wrapper).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// One call of gemm on checked views.
+///
+/// # Safety
+/// As for [`gemm_at`], with the views already checked against the slices.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_one(
+    c: *mut f32,
+    cv: View,
+    accumulate: bool,
+    a: &[f32],
+    av: View,
+    b: &[f32],
+    bv: View,
+    beta: f32,
+    par: gemm::Parallelism,
+) {
+    // SAFETY: every index the GEMM forms is `off + r·rs + k·cs` with r, k inside the view's
+    // shape, and `end()` (checked by the caller) bounds the largest of them by each slice's
+    // length; the caller guarantees `c` aliases neither `a` nor `b`.
+    unsafe {
+        gemm::gemm(
+            cv.rows,
+            cv.cols,
+            av.cols,
+            c.add(cv.off),
+            cv.cs as isize,
+            cv.rs as isize,
+            accumulate,
+            a.as_ptr().add(av.off),
+            av.cs as isize,
+            av.rs as isize,
+            b.as_ptr().add(bv.off),
+            bv.cs as isize,
+            bv.rs as isize,
+            1.0,
+            beta,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
