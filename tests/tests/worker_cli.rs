@@ -160,31 +160,48 @@ fn forward_reproduces_a_parity_fixture_and_refuses_mismatches() {
         .map(|s| s.to_string())
         .collect()
     };
-    let ok = Command::new(bin("worker"))
-        .args(args("32", "transformer_tft"))
-        .output()
-        .unwrap();
-    assert!(
-        ok.status.success(),
-        "{}",
-        String::from_utf8_lossy(&ok.stderr)
-    );
-    let py = format!(
+    // Both paths of the ops: the fused CPU kernels (default) and candle's composite
+    // primitives, which CUDA runs (`GROUNDLAB_KERNELS=composite`).
+    for kernels in ["fused", "composite"] {
+        let ok = Command::new(bin("worker"))
+            .args(args("32", "transformer_tft"))
+            .env("GROUNDLAB_KERNELS", kernels)
+            .output()
+            .unwrap();
+        assert!(
+            ok.status.success(),
+            "{kernels}: {}",
+            String::from_utf8_lossy(&ok.stderr)
+        );
+        let py = format!(
         "from safetensors.numpy import load_file\nimport numpy as np\na=load_file({:?})['output.prob']\nb=load_file({:?})['output.prob']\nassert np.abs(a-b).max() <= 1e-5, np.abs(a-b).max()\n",
         out.to_str().unwrap(), f
     );
-    if Command::new("python3")
-        .args(["-c", "import safetensors.numpy"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false)
-    {
-        let r = Command::new("python3").args(["-c", &py]).output().unwrap();
-        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    } else {
-        eprintln!("SKIPPED the numeric comparison: python3 with safetensors is not installed");
-        assert!(std::fs::metadata(&out).unwrap().len() > 0);
+        if Command::new("python3")
+            .args(["-c", "import safetensors.numpy"])
+            .output()
+            .map(|o| o.status.success())
+            .unwrap_or(false)
+        {
+            let r = Command::new("python3").args(["-c", &py]).output().unwrap();
+            assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        } else {
+            eprintln!("SKIPPED the numeric comparison: python3 with safetensors is not installed");
+            assert!(std::fs::metadata(&out).unwrap().len() > 0);
+        }
     }
+    let bad_switch = Command::new(bin("worker"))
+        .args(args("32", "transformer_tft"))
+        .env("GROUNDLAB_KERNELS", "fast")
+        .output()
+        .unwrap();
+    assert_eq!(bad_switch.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&bad_switch.stderr)
+            .contains("GROUNDLAB_KERNELS=fast: expected `fused` or `composite`"),
+        "{}",
+        String::from_utf8_lossy(&bad_switch.stderr)
+    );
     let wrong = Command::new(bin("worker"))
         .args(args("64", "transformer_tft"))
         .output()

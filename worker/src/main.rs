@@ -17,6 +17,11 @@ fn main() -> ExitCode {
         // Colour codes only for a terminal: Slurm task logs and redirected output stay text.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
+    // The kernels switch is read deep inside the ops: a bad value is refused here, once.
+    if let Err(e) = groundlab_worker::models::ops::Backend::from_env() {
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
     match groundlab_worker::cli::run(groundlab_worker::cli::Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -1,10 +1,12 @@
 //! Parity with the PyTorch twin (fixtures/parity, format in its README): strict weight
-//! loading, eval-mode probabilities and loss, and every parameter's gradient.
+//! loading, eval-mode probabilities and loss, and every parameter's gradient — on both paths
+//! of the ops: the fused CPU kernels and candle's composite primitives (what CUDA runs).
 
 mod common;
 use candle_core::{Device, Tensor};
 use common::max_abs;
 use groundlab_shared::spec::{Arch, ModelConfig, SftVariant};
+use groundlab_worker::models::ops::{with_backend, Backend};
 use groundlab_worker::models::{bce_loss, Mode, Model};
 use std::collections::HashMap;
 
@@ -52,8 +54,19 @@ fn fixture(name: &str) -> (ModelConfig, HashMap<String, Tensor>) {
 
 #[test]
 fn every_model_matches_pytorch_outputs_loss_and_gradients() {
+    matches_pytorch(Backend::Fused);
+}
+
+#[test]
+fn every_model_matches_pytorch_on_the_composite_path_too() {
+    with_backend(Backend::Composite, || matches_pytorch(Backend::Composite));
+}
+
+fn matches_pytorch(backend: Backend) {
     for name in FIXTURES {
-        let (cfg, t) = fixture(name);
+        let name = &format!("{name} ({})", backend.name())[..];
+        let name_only = name.split(' ').next().unwrap();
+        let (cfg, t) = fixture(name_only);
         let model = Model::new(&cfg, 0, &Device::Cpu).unwrap();
         model
             .load_tensors(&t)

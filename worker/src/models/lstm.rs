@@ -4,8 +4,8 @@
 //! language LSTM over the words. Both read the one-hot rows including trailing zero pads
 //! and take the last output; `nn.LSTM` semantics (gates i, f, g, o; two biases; zero state).
 
-use super::kernels;
 use super::nn::{default_bound, sigmoid, Linear, Mlp};
+use super::ops;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use groundlab_shared::spec::{Arch, ModelConfig};
@@ -14,7 +14,6 @@ use groundlab_shared::spec::{Arch, ModelConfig};
 #[derive(Clone, Debug)]
 pub struct Lstm {
     layers: Vec<(Linear, Linear)>,
-    h: usize,
 }
 
 impl Lstm {
@@ -35,56 +34,23 @@ impl Lstm {
                 Ok((ih, hh))
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Lstm { layers: ls, h })
+        Ok(Lstm { layers: ls })
     }
 
     /// `xs`: `[batch, len, d_in]` → the top layer's output at the last step, `[batch, h]`.
     pub fn last(&self, xs: &Tensor) -> Result<Tensor> {
-        let (b, len, _) = xs.dims3()?;
-        let h = self.h;
         let mut seq = xs.clone();
-        let mut last = None;
         for (li, (ih, hh)) in self.layers.iter().enumerate() {
             let top = li + 1 == self.layers.len();
-            if kernels::applies(xs) {
-                // All input projections of the layer in one GEMM, both biases folded in;
-                // the recurrence and its backward through time in one fused op.
-                let bias = match (&ih.bias, &hh.bias) {
-                    (Some(a), Some(b)) => (a + b)?,
-                    _ => candle_core::bail!("LSTM layers have both biases"),
-                };
-                let out = kernels::lstm_layer(&seq, &ih.weight, &bias, &hh.weight)?;
-                if top {
-                    last = Some(out.narrow(1, len - 1, 1)?.squeeze(1)?);
-                } else {
-                    seq = out;
-                }
-                continue;
-            }
-            // All input projections of the layer in one GEMM.
-            let xi = ih.forward(&seq)?; // [B, len, 4h]
-            let mut hs = Tensor::zeros((b, h), xs.dtype(), xs.device())?;
-            let mut cs = hs.clone();
-            let mut outs = Vec::with_capacity(if top { 0 } else { len });
-            for t in 0..len {
-                let g = (xi.narrow(1, t, 1)?.squeeze(1)? + hh.forward(&hs)?)?;
-                let i = sigmoid(&g.narrow(1, 0, h)?)?;
-                let f = sigmoid(&g.narrow(1, h, h)?)?;
-                let gg = g.narrow(1, 2 * h, h)?.tanh()?;
-                let o = sigmoid(&g.narrow(1, 3 * h, h)?)?;
-                cs = ((f * &cs)? + (i * gg)?)?;
-                hs = (o * cs.tanh()?)?;
-                if !top {
-                    outs.push(hs.clone());
-                }
-            }
-            if top {
-                last = Some(hs);
-            } else {
-                seq = Tensor::stack(&outs, 1)?;
-            }
+            let both = |l: &'_ Linear| -> Result<Tensor> {
+                l.bias
+                    .clone()
+                    .ok_or_else(|| candle_core::Error::Msg("LSTM layers have both biases".into()))
+            };
+            let (bi, bh) = (both(ih)?, both(hh)?);
+            seq = ops::lstm_layer(&seq, (&ih.weight, &bi), (&hh.weight, &bh), top)?;
         }
-        Ok(last.expect("at least one layer"))
+        Ok(seq)
     }
 }
 

@@ -5,13 +5,14 @@
 pub mod kernels;
 pub mod lstm;
 pub mod nn;
+pub mod ops;
 pub mod params;
 pub mod transformer;
 
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarMap;
 use groundlab_shared::spec::ModelConfig;
-pub use nn::Mode;
+pub use ops::Mode;
 pub use params::WeightsError;
 use std::collections::HashMap;
 use std::path::Path;
@@ -131,11 +132,14 @@ pub fn bce_loss(prob: &Tensor, labels: &Tensor) -> Result<Tensor> {
 }
 
 /// What computes on `dev`, as a result records it: `cpu <isa>` (the instruction set the
-/// kernels dispatch to, [`kernels::isa`]) or the CUDA device.
+/// fused kernels dispatch to, [`kernels::isa`]), `cpu composite` (`GROUNDLAB_KERNELS=
+/// composite`: candle's primitives) or the CUDA device.
 pub fn compute_of(dev: &Device) -> String {
-    match dev {
-        Device::Cpu => format!("cpu {}", kernels::isa()),
-        other => format!("{:?}", other.location()),
+    match (dev, ops::backend()) {
+        (Device::Cpu, ops::Backend::Fused) => format!("cpu {}", kernels::isa()),
+        // candle's own CPU kernels, whatever our ISA dispatch would pick.
+        (Device::Cpu, ops::Backend::Composite) => "cpu composite".to_string(),
+        (other, _) => format!("{:?}", other.location()),
     }
 }
 

@@ -11,8 +11,9 @@
 //! Internally every sequence is batch-first (`[n_seq, len, h]`); the token orders are those
 //! of the reference, so results differ from PyTorch only by float rounding.
 
-use super::kernels::{self, Assembly};
+use super::kernels::Assembly;
 use super::nn::{dropout, positional_table, sigmoid, Linear, Mlp, Mode, Stack};
+use super::ops;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use groundlab_shared::spec::{Arch, ModelConfig, SftVariant};
@@ -90,33 +91,15 @@ impl Transformer {
         positional_table(5000, self.h, self.pe.device())?.unsqueeze(1)
     }
 
-    /// Appends the modality flag and applies the shared projection (h + 2 → h).
+    /// Appends the modality flag (sensory or words) and applies the shared projection
+    /// (h + 2 → h).
     fn tag(&self, xs: &Tensor, sensory: bool) -> Result<Tensor> {
         let proj = &self.dim_adjust_proj;
-        if let (true, Some(bias)) = (kernels::applies(xs), &proj.bias) {
-            // [x, flag] Wᵀ + b = x W[:, :h]ᵀ + (b + W[:, h + k]) for the flag's hot column k:
-            // no concatenated copy of every token, and a GEMM of depth h instead of h + 2.
-            let h = self.h;
-            let col = proj
-                .weight
-                .narrow(1, h + usize::from(!sensory), 1)?
-                .squeeze(1)?;
-            let folded = Linear {
-                weight: proj.weight.narrow(1, 0, h)?.contiguous()?,
-                bias: Some((bias + col)?),
-            };
-            return folded.forward(xs);
-        }
-        let mut shape = xs.dims().to_vec();
-        *shape.last_mut().expect("rank") = 2;
-        let flag = Tensor::new(
-            if sensory { &[1f32, 0.0] } else { &[0f32, 1.0] },
-            xs.device(),
-        )?
-        .to_dtype(xs.dtype())?
-        .broadcast_as(shape)?;
-        self.dim_adjust_proj
-            .forward(&Tensor::cat(&[xs, &flag], xs.rank() - 1)?)
+        let bias = proj
+            .bias
+            .as_ref()
+            .ok_or_else(|| candle_core::Error::Msg("dim_adjust_proj has a bias".into()))?;
+        ops::linear_flagged(xs, &proj.weight, bias, usize::from(!sensory))
     }
 
     /// The query broadcast to `[n, 1, h]`.
@@ -221,7 +204,7 @@ impl Transformer {
         let (o, bd) = self.encode_trace(objs, body, mode)?;
         let tail = self.encode_tail(descr, mode)?;
         let (first, how, second) = self.stages();
-        let st = first.reduce(&assemble(&o, &bd, &tail, how)?, mode)?;
+        let st = first.reduce(&ops::sequences(&o, &bd, &tail, how)?, mode)?;
         self.head(st, second, b, mode)
     }
 
@@ -247,106 +230,26 @@ impl Transformer {
         let (o, bd) = self.encode_trace(objs, body, mode)?;
         let tail = self.encode_tail(descr, mode)?;
         let (first, how, second) = self.stages();
-        let st = if kernels::applies(&o) {
+        let x = ops::gathered_sequences(&o, &bd, which, &tail, how)?;
+        let st = if ops::shares_trace_work(&o) {
             let proj = |x: &Tensor| first.first_projection(x);
-            let x = kernels::gathered_sequences(&o, &bd, which, &tail, how)?;
             let (po, pb, pt) = (proj(&o)?, proj(&bd)?, proj(&tail)?);
             // UT's and TFT's sequences start with their trace's rows: the first layer then
             // attends grouped by trace, the trace rows' attention among themselves once.
-            let grouped = match kernels::trace_prefix(&po, &pb, which, how)? {
+            let grouped = match ops::trace_prefix(&po, &pb, which, how)? {
                 Some(prefix) => first.reduce_grouped(&x, &prefix, &pt)?,
                 None => None,
             };
             match grouped {
                 Some(st) => st,
                 None => {
-                    let qkv = kernels::gathered_sequences(&po, &pb, which, &pt, how)?;
+                    let qkv = ops::gathered_sequences(&po, &pb, which, &pt, how)?;
                     first.reduce_projected(&x, &qkv)?
                 }
             }
         } else {
-            let idx = Tensor::from_slice(which, b, o.device())?;
-            let (o, bd) = (o.index_select(&idx, 0)?, bd.index_select(&idx, 0)?);
-            first.reduce(&assemble_composite(&o, &bd, &tail, how)?, mode)?
+            first.reduce(&x, mode)?
         };
         self.head(st, second, b, mode)
-    }
-}
-
-/// The attended sequences (see [`Assembly`]) from the objects `[B, T, N, h]`, the body
-/// `[B, T, 1, h]` and the tail `[B, R, h]`: one fused op on the CPU, candle's
-/// concatenations, permutations and broadcasts elsewhere.
-fn assemble(o: &Tensor, bd: &Tensor, tail: &Tensor, how: Assembly) -> Result<Tensor> {
-    if kernels::applies(o) {
-        return kernels::sequences(o, bd, tail, how);
-    }
-    assemble_composite(o, bd, tail, how)
-}
-
-/// [`assemble`] in candle ops, for devices without the fused op.
-fn assemble_composite(o: &Tensor, bd: &Tensor, tail: &Tensor, how: Assembly) -> Result<Tensor> {
-    let (b, t, n, h) = o.dims4()?;
-    let (e, r) = (n + 1, tail.dim(1)?);
-    // [B, T, E + R, h]: every tail row repeated at each step.
-    let per_step = || -> Result<Tensor> {
-        let tb = tail.unsqueeze(1)?.broadcast_as((b, t, r, h))?;
-        Tensor::cat(&[o, bd, &tb], 2)
-    };
-    match how {
-        Assembly::Joint => Tensor::cat(
-            &[&o.reshape((b, t * n, h))?, &bd.reshape((b, t, h))?, tail],
-            1,
-        ),
-        Assembly::PerEntity => {
-            let x = Tensor::cat(&[o, bd], 2)?
-                .permute((0, 2, 1, 3))?
-                .reshape((b * e, t, h))?;
-            let tb = tail
-                .unsqueeze(1)?
-                .broadcast_as((b, e, r, h))?
-                .reshape((b * e, r, h))?;
-            Tensor::cat(&[&x, &tb], 1)
-        }
-        Assembly::PerToken => per_step()?
-            .permute((0, 2, 1, 3))?
-            .reshape((b * (e + r), t, h)),
-        Assembly::PerStep => per_step()?.reshape((b * t, e + r, h)),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use candle_core::Device;
-
-    /// The candle form other devices run gives the fused op's sequences, value for value,
-    /// in every layout (the fused op's gradients are checked in `tests/kernels.rs`).
-    #[test]
-    fn the_composite_assembly_equals_the_fused_one() {
-        let dev = Device::Cpu;
-        let (b, t, n, r, h) = (2, 3, 3, 2, 5);
-        let ramp = |dims: &[usize], at: f32| {
-            let len: usize = dims.iter().product();
-            let v: Vec<f32> = (0..len).map(|i| at + i as f32).collect();
-            Tensor::from_vec(v, dims, &dev).unwrap()
-        };
-        let o = ramp(&[b, t, n, h], 0.0);
-        let bd = ramp(&[b, t, 1, h], 1000.0);
-        let tail = ramp(&[b, r, h], 2000.0);
-        for how in [
-            Assembly::Joint,
-            Assembly::PerEntity,
-            Assembly::PerToken,
-            Assembly::PerStep,
-        ] {
-            let fused = kernels::sequences(&o, &bd, &tail, how).unwrap();
-            let composite = assemble_composite(&o, &bd, &tail, how).unwrap();
-            assert_eq!(fused.dims(), composite.dims(), "{how:?}");
-            let (f, c): (Vec<f32>, Vec<f32>) = (
-                fused.flatten_all().unwrap().to_vec1().unwrap(),
-                composite.flatten_all().unwrap().to_vec1().unwrap(),
-            );
-            assert_eq!(f, c, "{how:?}");
-        }
     }
 }

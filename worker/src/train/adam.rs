@@ -48,26 +48,15 @@ impl Adam {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            if crate::models::kernels::applies(var.as_tensor()) && var.as_tensor().is_contiguous() {
-                // One pass per tensor, in place, instead of a dozen temporaries.
-                crate::models::kernels::adam_update(
-                    var.as_tensor(),
-                    g,
-                    &self.m[k],
-                    &self.v[k],
-                    (self.b1, self.b2, self.eps),
-                    self.lr / bc1,
-                    bc2,
-                )?;
-                continue;
-            }
-            let m = ((&self.m[k] * self.b1)? + (g * (1.0 - self.b1))?)?;
-            let v = ((&self.v[k] * self.b2)? + (g.sqr()? * (1.0 - self.b2))?)?;
-            let denom = ((v.sqrt()? / bc2.sqrt())? + self.eps)?;
-            let update = ((&m / denom)? * (self.lr / bc1))?;
-            var.set(&(var.as_tensor() - update)?)?;
-            self.m[k] = m;
-            self.v[k] = v;
+            crate::models::ops::adam_update(
+                var,
+                g,
+                &mut self.m[k],
+                &mut self.v[k],
+                (self.b1, self.b2, self.eps),
+                self.lr / bc1,
+                bc2,
+            )?;
         }
         Ok(())
     }

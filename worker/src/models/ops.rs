@@ -1,0 +1,516 @@
+//! The ops the models are built from, each choosing its own path, as candle-nn's ops do: the
+//! fused CPU kernel of [`kernels`] where it applies (f32 on the CPU), candle's
+//! differentiable primitives otherwise — the composite path, which CUDA runs. Model files
+//! call these and never ask which path runs.
+//!
+//! One switch for the whole worker: `GROUNDLAB_KERNELS=composite` (default `fused`) forces
+//! the composite path on the CPU too — to check it against the fused one (the parity
+//! fixtures pass on both) and to time the two — and the run's result records it (`compute`).
+//! candle's own fused `softmax_last_dim`, `layer_norm` and `sdpa` have no backward pass, so
+//! the composite path never uses them.
+
+use super::kernels::{self, Assembly, EncoderParams, Mask, Rows, TracePrefix};
+use crate::rng::Seeded;
+use candle_core::{Result, Tensor, Var, D};
+use std::cell::Cell;
+use std::sync::OnceLock;
+
+/// Which implementation the ops run where both exist.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    /// Our fused CPU kernels (the default; off the CPU the composite path runs anyway).
+    Fused,
+    /// candle's differentiable primitives everywhere.
+    Composite,
+}
+
+/// The environment variable that chooses the [`Backend`].
+pub const ENV: &str = "GROUNDLAB_KERNELS";
+
+impl Backend {
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Fused => "fused",
+            Backend::Composite => "composite",
+        }
+    }
+
+    /// The backend `GROUNDLAB_KERNELS` asks for; an unknown value is an error naming it.
+    pub fn from_env() -> std::result::Result<Backend, String> {
+        match std::env::var(ENV) {
+            Err(_) => Ok(Backend::Fused),
+            Ok(v) => match v.trim() {
+                "" | "fused" => Ok(Backend::Fused),
+                "composite" => Ok(Backend::Composite),
+                other => Err(format!("{ENV}={other}: expected `fused` or `composite`")),
+            },
+        }
+    }
+}
+
+thread_local! {
+    static OVERRIDE: Cell<Option<Backend>> = const { Cell::new(None) };
+}
+
+/// The backend the ops of this thread run: [`with_backend`]'s if inside one, else the
+/// environment's (read once; the worker refuses a bad value at start).
+pub fn backend() -> Backend {
+    static GLOBAL: OnceLock<Backend> = OnceLock::new();
+    OVERRIDE
+        .with(|o| o.get())
+        .unwrap_or_else(|| *GLOBAL.get_or_init(|| Backend::from_env().unwrap_or(Backend::Fused)))
+}
+
+/// Runs `f` with the ops of the calling thread on `b` (tests compare the two paths in one
+/// process; the model code runs on the calling thread, the kernels' own threads decide
+/// nothing).
+pub fn with_backend<R>(b: Backend, f: impl FnOnce() -> R) -> R {
+    let before = OVERRIDE.with(|o| o.replace(Some(b)));
+    let r = f();
+    OVERRIDE.with(|o| o.set(before));
+    r
+}
+
+/// Whether the fused kernel runs on `t`.
+fn fused(t: &Tensor) -> bool {
+    backend() == Backend::Fused && kernels::applies(t)
+}
+
+/// Whether the evaluation's shortcuts for pairs that share a trace (the first layer's
+/// projection computed once per trace, and that layer attending grouped by trace) exist for
+/// `t`: they are fused kernels only, and on the composite path their inputs would be work
+/// thrown away.
+pub fn shares_trace_work(t: &Tensor) -> bool {
+    fused(t)
+}
+
+/// Train mode carries the generator of the dropout masks; eval mode draws none.
+pub enum Mode<'a> {
+    Eval,
+    Train(&'a mut Seeded),
+}
+
+impl Mode<'_> {
+    pub fn is_train(&self) -> bool {
+        matches!(self, Mode::Train(_))
+    }
+
+    /// A dropout mask's seed from the generator, in train mode with `p > 0`.
+    fn mask(&mut self, p: f64) -> Option<Mask> {
+        match self {
+            Mode::Train(rng) if p > 0.0 => Some(Mask {
+                seed: rng.next_u64(),
+                p,
+            }),
+            _ => None,
+        }
+    }
+}
+
+/// Inverted dropout. Fused: a mask that is a hash of (a seed drawn from the generator,
+/// element index), regenerated in backward. Composite: a mask drawn element by element from
+/// the generator.
+pub fn dropout(xs: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
+    let Mode::Train(rng) = mode else {
+        return Ok(xs.clone());
+    };
+    if p <= 0.0 {
+        return Ok(xs.clone());
+    }
+    if fused(xs) {
+        return kernels::dropout(
+            xs,
+            Mask {
+                seed: rng.next_u64(),
+                p,
+            },
+        );
+    }
+    let n = xs.elem_count();
+    let keep = (1.0 - p) as f32;
+    let scale = 1.0 / keep;
+    // 32-bit uniforms, two per ChaCha word.
+    let threshold = (keep as f64 * 4294967296.0) as u64;
+    let mut mask = Vec::with_capacity(n);
+    while mask.len() < n {
+        let w = rng.next_u64();
+        for u in [w & 0xFFFF_FFFF, w >> 32] {
+            if mask.len() < n {
+                mask.push(if u < threshold { scale } else { 0.0 });
+            }
+        }
+    }
+    let mask = Tensor::from_vec(mask, xs.shape(), xs.device())?.to_dtype(xs.dtype())?;
+    xs * mask
+}
+
+/// `act(x Wᵀ + b)` over the last axis of `xs`. Fused (with a bias): one op, the bias and
+/// ReLU applied as the GEMM's rows are written, backward by two GEMMs and a column sum.
+pub fn linear(xs: &Tensor, weight: &Tensor, bias: Option<&Tensor>, relu: bool) -> Result<Tensor> {
+    let dims = xs.dims().to_vec();
+    let d_in = *dims.last().expect("rank ≥ 1");
+    let m = xs.elem_count() / d_in;
+    let x2 = xs.reshape((m, d_in))?;
+    let y = match bias {
+        Some(b) if fused(xs) => kernels::linear(&x2, weight, b, relu)?,
+        bias => {
+            let y = x2.matmul(&weight.t()?)?;
+            let y = match bias {
+                Some(b) => y.broadcast_add(b)?,
+                None => y,
+            };
+            if relu {
+                y.relu()?
+            } else {
+                y
+            }
+        }
+    };
+    let mut out = dims;
+    *out.last_mut().expect("rank ≥ 1") = weight.dim(0)?;
+    y.reshape(out)
+}
+
+/// `[x, e_hot] Wᵀ + b` for the one-hot flag `e_hot` of width `W.cols − x.cols` (the
+/// Transformers' modality flag). Fused: the flag's column folded into the bias — no
+/// concatenated copy of every row, and a GEMM of depth h instead of h + 2.
+pub fn linear_flagged(xs: &Tensor, weight: &Tensor, bias: &Tensor, hot: usize) -> Result<Tensor> {
+    let h = *xs.dims().last().expect("rank ≥ 1");
+    let flags = weight.dim(1)? - h;
+    if fused(xs) {
+        let col = weight.narrow(1, h + hot, 1)?.squeeze(1)?;
+        let folded = weight.narrow(1, 0, h)?.contiguous()?;
+        return linear(xs, &folded, Some(&(bias + col)?), false);
+    }
+    let mut shape = xs.dims().to_vec();
+    *shape.last_mut().expect("rank") = flags;
+    let one_hot: Vec<f32> = (0..flags).map(|k| f32::from(u8::from(k == hot))).collect();
+    let flag = Tensor::from_vec(one_hot, flags, xs.device())?
+        .to_dtype(xs.dtype())?
+        .broadcast_as(shape)?;
+    linear(
+        &Tensor::cat(&[xs, &flag], xs.rank() - 1)?,
+        weight,
+        Some(bias),
+        false,
+    )
+}
+
+/// LayerNorm over the last axis.
+pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    if fused(xs) {
+        return kernels::layer_norm(xs, weight, bias, eps);
+    }
+    let mean = xs.mean_keepdim(D::Minus1)?;
+    let xc = xs.broadcast_sub(&mean)?;
+    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+    let y = xc.broadcast_div(&(var + eps)?.sqrt()?)?;
+    y.broadcast_mul(weight)?.broadcast_add(bias)
+}
+
+/// Softmax over the last axis from differentiable primitives.
+pub fn softmax_last(xs: &Tensor) -> Result<Tensor> {
+    let max = xs.max_keepdim(D::Minus1)?.detach();
+    let e = xs.broadcast_sub(&max)?.exp()?;
+    let s = e.sum_keepdim(D::Minus1)?;
+    e.broadcast_div(&s)
+}
+
+pub fn sigmoid(xs: &Tensor) -> Result<Tensor> {
+    (xs.neg()?.exp()? + 1.0)?.recip()
+}
+
+/// Multi-head attention without masks from the packed projection `qkv [n, l, 3h]` (each
+/// row's queries, keys and values) → `[n, l, h]`, before the output projection; dropout `p`
+/// on the probabilities.
+pub fn attention(qkv: &Tensor, heads: usize, p: f64, mode: &mut Mode) -> Result<Tensor> {
+    if fused(qkv) {
+        return kernels::attention(qkv, heads, mode.mask(p));
+    }
+    let (n, l, h3) = qkv.dims3()?;
+    let h = h3 / 3;
+    let dh = h / heads;
+    let split = |k: usize| -> Result<Tensor> {
+        qkv.narrow(2, k * h, h)?
+            .reshape((n, l, heads, dh))?
+            .transpose(1, 2)?
+            .contiguous()
+    };
+    let (q, k, v) = (split(0)?, split(1)?, split(2)?);
+    // Scaling q (L × dh) rather than the scores (L × L), as PyTorch does.
+    let q = (q * (1.0 / (dh as f64).sqrt()))?;
+    let scores = q.matmul(&k.t()?)?;
+    let pr = dropout(&softmax_last(&scores)?, p, mode)?;
+    pr.matmul(&v)?.transpose(1, 2)?.reshape((n, l, h))
+}
+
+const LN_EPS: f64 = 1e-5;
+
+/// One post-norm encoder layer (ReLU feed-forward of width h, dropout `p` in four places) of
+/// `xs [n, l, h]`; `Rows::Last`: only the last position's output, `[n, 1, h]`. Fused: the
+/// whole layer as one op, its four dropout seeds drawn in the order the composite form
+/// draws its masks (attention, after attention, inside and after the feed-forward).
+pub fn encoder_layer(
+    xs: &Tensor,
+    w: &EncoderParams,
+    heads: usize,
+    p: f64,
+    mode: &mut Mode,
+    rows: Rows,
+) -> Result<Tensor> {
+    if fused(xs) {
+        let masks = match mode {
+            Mode::Train(_) if p > 0.0 => Some([(); 4].map(|_| mode.mask(p).expect("train"))),
+            _ => None,
+        };
+        let (n, len, _) = xs.dims3()?;
+        let keep = mode.is_train() && kernels::keep_softmax(n, heads, len);
+        return kernels::encoder_layer(xs, w, heads, masks, rows, keep);
+    }
+    let qkv = linear(xs, w.in_proj_weight, Some(w.in_proj_bias), false)?;
+    let o = attention(&qkv, heads, p, mode)?;
+    let a = linear(&o, w.out_proj_weight, Some(w.out_proj_bias), false)?;
+    let a = dropout(&a, p, mode)?;
+    let x = layer_norm(&(xs + a)?, w.norm1_weight, w.norm1_bias, LN_EPS)?;
+    let f = dropout(
+        &linear(&x, w.linear1_weight, Some(w.linear1_bias), true)?,
+        p,
+        mode,
+    )?;
+    let f = dropout(
+        &linear(&f, w.linear2_weight, Some(w.linear2_bias), false)?,
+        p,
+        mode,
+    )?;
+    let y = layer_norm(&(x + f)?, w.norm2_weight, w.norm2_bias, LN_EPS)?;
+    match rows {
+        Rows::All => Ok(y),
+        Rows::Last => {
+            let l = y.dim(1)?;
+            y.narrow(1, l - 1, 1)
+        }
+    }
+}
+
+/// [`encoder_layer`] in inference with the input projection given (`qkv`, as `linear` of
+/// the layer's input projection gives it; rows that many sequences share projected once).
+/// The composite path does not need it.
+pub fn encoder_layer_projected(
+    xs: &Tensor,
+    qkv: &Tensor,
+    w: &EncoderParams,
+    heads: usize,
+    rows: Rows,
+) -> Result<Tensor> {
+    if fused(xs) {
+        return kernels::encoder_layer_projected(xs, qkv, w, heads, rows);
+    }
+    encoder_layer(xs, w, heads, 0.0, &mut Mode::Eval, rows)
+}
+
+/// [`encoder_layer`] in inference over sequences of a trace prefix and their pair's tail,
+/// attending grouped by trace (see [`kernels::encoder_layer_grouped`]); the composite path
+/// runs the plain layer.
+pub fn encoder_layer_grouped(
+    xs: &Tensor,
+    prefix: &TracePrefix,
+    tail_qkv: &Tensor,
+    w: &EncoderParams,
+    heads: usize,
+) -> Result<Tensor> {
+    if fused(xs) {
+        return kernels::encoder_layer_grouped(xs, prefix, tail_qkv, w, heads);
+    }
+    encoder_layer(xs, w, heads, 0.0, &mut Mode::Eval, Rows::All)
+}
+
+/// One LSTM layer (PyTorch's gate order i, f, g, o; zero initial state) over
+/// `seq [B, len, d_in]`: every step's output `[B, len, h]`, or with `last_only` the last
+/// step's `[B, h]`. Fused: all input projections in one GEMM with both biases folded in, the
+/// recurrence and its backward through time in one op.
+pub fn lstm_layer(
+    seq: &Tensor,
+    (w_ih, b_ih): (&Tensor, &Tensor),
+    (w_hh, b_hh): (&Tensor, &Tensor),
+    last_only: bool,
+) -> Result<Tensor> {
+    let (b, len, _) = seq.dims3()?;
+    if fused(seq) {
+        let out = kernels::lstm_layer(seq, w_ih, &(b_ih + b_hh)?, w_hh)?;
+        return if last_only {
+            out.narrow(1, len - 1, 1)?.squeeze(1)
+        } else {
+            Ok(out)
+        };
+    }
+    let h = w_hh.dim(1)?;
+    // All input projections of the layer in one GEMM.
+    let xi = linear(seq, w_ih, Some(b_ih), false)?; // [B, len, 4h]
+    let mut hs = Tensor::zeros((b, h), seq.dtype(), seq.device())?;
+    let mut cs = hs.clone();
+    let mut outs = Vec::with_capacity(if last_only { 0 } else { len });
+    for t in 0..len {
+        let g = (xi.narrow(1, t, 1)?.squeeze(1)? + linear(&hs, w_hh, Some(b_hh), false)?)?;
+        let i = sigmoid(&g.narrow(1, 0, h)?)?;
+        let f = sigmoid(&g.narrow(1, h, h)?)?;
+        let gg = g.narrow(1, 2 * h, h)?.tanh()?;
+        let o = sigmoid(&g.narrow(1, 3 * h, h)?)?;
+        cs = ((f * &cs)? + (i * gg)?)?;
+        hs = (o * cs.tanh()?)?;
+        if !last_only {
+            outs.push(hs.clone());
+        }
+    }
+    if last_only {
+        Ok(hs)
+    } else {
+        Tensor::stack(&outs, 1)
+    }
+}
+
+/// The attended sequences (see [`Assembly`]) from the objects `[B, T, N, h]`, the body
+/// `[B, T, 1, h]` and the tail `[B, R, h]`. Fused: one op; composite: candle's
+/// concatenations, permutations and broadcasts.
+pub fn sequences(o: &Tensor, bd: &Tensor, tail: &Tensor, how: Assembly) -> Result<Tensor> {
+    if fused(o) {
+        return kernels::sequences(o, bd, tail, how);
+    }
+    sequences_composite(o, bd, tail, how)
+}
+
+/// [`sequences`] of pair k's trace `which[k]` (`o`, `bd` hold each distinct trace once) and
+/// its tail `tail [B, R, h]`.
+pub fn gathered_sequences(
+    o: &Tensor,
+    bd: &Tensor,
+    which: &[u32],
+    tail: &Tensor,
+    how: Assembly,
+) -> Result<Tensor> {
+    if fused(o) {
+        return kernels::gathered_sequences(o, bd, which, tail, how);
+    }
+    let idx = Tensor::from_slice(which, which.len(), o.device())?;
+    let (o, bd) = (o.index_select(&idx, 0)?, bd.index_select(&idx, 0)?);
+    sequences_composite(&o, &bd, tail, how)
+}
+
+/// The trace prefixes of the gathered sequences, where the layout starts each sequence
+/// with its trace's rows (see [`kernels::trace_prefix`]); `None` on the composite path,
+/// which has no grouped layer.
+pub fn trace_prefix(
+    po: &Tensor,
+    pb: &Tensor,
+    which: &[u32],
+    how: Assembly,
+) -> Result<Option<TracePrefix>> {
+    if fused(po) {
+        return kernels::trace_prefix(po, pb, which, how);
+    }
+    Ok(None)
+}
+
+fn sequences_composite(o: &Tensor, bd: &Tensor, tail: &Tensor, how: Assembly) -> Result<Tensor> {
+    let (b, t, n, h) = o.dims4()?;
+    let (e, r) = (n + 1, tail.dim(1)?);
+    // [B, T, E + R, h]: every tail row repeated at each step.
+    let per_step = || -> Result<Tensor> {
+        let tb = tail.unsqueeze(1)?.broadcast_as((b, t, r, h))?;
+        Tensor::cat(&[o, bd, &tb], 2)
+    };
+    match how {
+        Assembly::Joint => Tensor::cat(
+            &[&o.reshape((b, t * n, h))?, &bd.reshape((b, t, h))?, tail],
+            1,
+        ),
+        Assembly::PerEntity => {
+            let x = Tensor::cat(&[o, bd], 2)?
+                .permute((0, 2, 1, 3))?
+                .reshape((b * e, t, h))?;
+            let tb = tail
+                .unsqueeze(1)?
+                .broadcast_as((b, e, r, h))?
+                .reshape((b * e, r, h))?;
+            Tensor::cat(&[&x, &tb], 1)
+        }
+        Assembly::PerToken => per_step()?
+            .permute((0, 2, 1, 3))?
+            .reshape((b * (e + r), t, h)),
+        Assembly::PerStep => per_step()?.reshape((b * t, e + r, h)),
+    }
+}
+
+/// Adam's moments and a parameter, updated by one step with gradient `g` (`lr_t`: the
+/// learning rate over the first moment's bias correction; `bc2`: the second's). Fused: one
+/// pass in place; composite: new tensors for the moments, the parameter set.
+#[allow(clippy::too_many_arguments)]
+pub fn adam_update(
+    var: &Var,
+    g: &Tensor,
+    m: &mut Tensor,
+    v: &mut Tensor,
+    (b1, b2, eps): (f64, f64, f64),
+    lr_t: f64,
+    bc2: f64,
+) -> Result<()> {
+    let t = var.as_tensor();
+    if fused(t) && t.is_contiguous() {
+        return kernels::adam_update(t, g, m, v, (b1, b2, eps), lr_t, bc2);
+    }
+    let m2 = ((&*m * b1)? + (g * (1.0 - b1))?)?;
+    let v2 = ((&*v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+    let denom = ((v2.sqrt()? / bc2.sqrt())? + eps)?;
+    let update = ((&m2 / denom)? * lr_t)?;
+    var.set(&(t - update)?)?;
+    *m = m2;
+    *v = v2;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// The composite assembly gives the fused op's sequences, value for value, in every
+    /// layout (the fused op's gradients are checked in `tests/kernels.rs`).
+    #[test]
+    fn the_composite_assembly_equals_the_fused_one() {
+        let dev = Device::Cpu;
+        let (b, t, n, r, h) = (2, 3, 3, 2, 5);
+        let ramp = |dims: &[usize], at: f32| {
+            let len: usize = dims.iter().product();
+            let v: Vec<f32> = (0..len).map(|i| at + i as f32).collect();
+            Tensor::from_vec(v, dims, &dev).unwrap()
+        };
+        let o = ramp(&[b, t, n, h], 0.0);
+        let bd = ramp(&[b, t, 1, h], 1000.0);
+        let tail = ramp(&[b, r, h], 2000.0);
+        for how in [
+            Assembly::Joint,
+            Assembly::PerEntity,
+            Assembly::PerToken,
+            Assembly::PerStep,
+        ] {
+            let fused = sequences(&o, &bd, &tail, how).unwrap();
+            let composite =
+                with_backend(Backend::Composite, || sequences(&o, &bd, &tail, how)).unwrap();
+            assert_eq!(fused.dims(), composite.dims(), "{how:?}");
+            let (f, c): (Vec<f32>, Vec<f32>) = (
+                fused.flatten_all().unwrap().to_vec1().unwrap(),
+                composite.flatten_all().unwrap().to_vec1().unwrap(),
+            );
+            assert_eq!(f, c, "{how:?}");
+        }
+    }
+
+    #[test]
+    fn the_switch_reads_fused_or_composite_and_refuses_the_rest() {
+        assert_eq!(backend(), Backend::Fused, "the default");
+        assert_eq!(
+            with_backend(Backend::Composite, backend),
+            Backend::Composite
+        );
+        assert_eq!(backend(), Backend::Fused, "restored");
+    }
+}
