@@ -595,10 +595,9 @@ async fn print_outcome(
     grid: &Grid,
     after: &mut impl AfterSweep,
 ) -> Result<Outcome> {
-    let st = store;
     let keys: Vec<String> = ["arch", "test_set", "category"].map(String::from).into();
     match query::results_text(
-        &st,
+        store,
         &a.db,
         Some(&grid.name),
         None,
@@ -611,10 +610,10 @@ async fn print_outcome(
         Ok(t) => print!("{t}"),
         Err(e) => eprintln!("{e:#}"),
     }
-    let finals = query::final_rows(&st, Some(&grid.name)).await?;
-    let chance = query::always_true_f1(&st, Some(&grid.name), &finals).await?;
+    let finals = query::final_rows(store, Some(&grid.name)).await?;
+    let chance = query::always_true_f1(store, Some(&grid.name), &finals).await?;
     print!("{}", query::chance_lines(&chance));
-    let status = query::status(&st, Some(&grid.name)).await?;
+    let status = query::status(store, Some(&grid.name)).await?;
     eprint!("{status}");
     after.finished(&grid.name).await;
     Outcome::of(store, &grid.name).await

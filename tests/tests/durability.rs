@@ -140,7 +140,7 @@ fn a_sweep_under_two_dozen_kill9s_ends_with_the_uninterrupted_results() {
             break;
         }
         let workers = children(coord.id());
-        if rng.next() % 4 == 0 || workers.is_empty() {
+        if rng.next().is_multiple_of(4) || workers.is_empty() {
             kill_coordinator(&mut coord);
             coordinator_kills += 1;
             log += 1;
