@@ -7,8 +7,8 @@
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use groundlab_shared::spec::Scenario;
-use groundlab_worker::bot::{play, BotConfig};
 use groundlab_worker::env::World;
+use groundlab_worker::episode::bot::{play, BotConfig};
 use groundlab_worker::grammar::{instant, Temporal};
 use groundlab_worker::rng::{Seeded, Source};
 use std::hint::black_box;

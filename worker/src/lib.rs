@@ -1,19 +1,17 @@
-//! The groundlab worker: the Temporal Playground (environment, scripted bot, language), and
-//! the command-line tools that check the port against the authors' recordings.
+//! The groundlab worker: the Temporal Playground (environment, scripted bot, language),
+//! datasets, the eight models, training and evaluation, and the `worker` command line.
+//!
+//! Domain modules first; `cli` (the command files: one per command group, the `serve` loop
+//! of local sweeps and the `run-shard` loop of Slurm tasks) depends on them, never the other
+//! way.
 
 pub mod alloc;
-pub mod bot;
-pub mod cli;
 pub mod data;
-pub mod data_cli;
 pub mod env;
+pub mod episode;
 pub mod grammar;
-pub mod model_cli;
 pub mod models;
-pub mod replay;
 pub mod rng;
-pub mod serve;
-pub mod shard;
-pub mod svg;
 pub mod train;
-pub mod train_cli;
+
+pub mod cli;

@@ -1,8 +1,8 @@
 //! Replays the 40 golden episodes recorded from the authors' environment and compares every
 //! step: agent, gripper, object positions, sizes and flags, and the true description set.
 
+use groundlab_worker::episode::replay::{initial_world, parse_line, replay, RecordedEpisode};
 use groundlab_worker::grammar::instant;
-use groundlab_worker::replay::{initial_world, parse_line, replay, RecordedEpisode};
 
 fn golden() -> Vec<(usize, RecordedEpisode)> {
     let path = concat!(

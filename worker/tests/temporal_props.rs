@@ -23,7 +23,7 @@ fn run(seed: u64, actions: &[[f64; 3]]) -> Vec<DBits> {
 
 fn bot_run(seed: u64) -> Vec<DBits> {
     let mut sets = Vec::new();
-    groundlab_worker::bot::play_with(seed, 0, None, &Default::default(), |_, l| {
+    groundlab_worker::episode::bot::play_with(seed, 0, None, &Default::default(), |_, l| {
         sets.push(l.true_descriptions())
     });
     sets

@@ -6,12 +6,12 @@ use candle_core::Device;
 use groundlab_shared::run::{RunSpec, RunStatus};
 use groundlab_shared::spec::{Arch, DataConfig, ModelConfig};
 use groundlab_tests::Scratch;
+use groundlab_worker::cli::train::read_spec;
 use groundlab_worker::data::Sampler;
 use groundlab_worker::grammar::Vocab;
 use groundlab_worker::models::{Model, Net};
 use groundlab_worker::train::eval::Evaluator;
 use groundlab_worker::train::{dataset_for, train, Observer, Quiet};
-use groundlab_worker::train_cli::read_spec;
 use std::ops::ControlFlow;
 use std::path::PathBuf;
 

@@ -11,8 +11,8 @@
 //! output does not depend on the thread count.
 
 use super::traces::Traces;
-use crate::bot::{play, BotConfig, Episode};
 use crate::env::{Colour, ObjType, COLOURS, N_OBJECTS};
+use crate::episode::bot::{play, BotConfig, Episode};
 use crate::grammar::hard_negatives::is_hard_negative;
 use crate::grammar::{descriptions, DBits, DescrId, Split, N_DESCRIPTIONS};
 use crate::rng::{mix_seed, Seeded, Source};

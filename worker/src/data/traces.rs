@@ -2,8 +2,8 @@
 //! RGB) once, and per step only what changes (x, y, size, grasped; the body). Expanded to the
 //! models' `objs [T, 3, 39]` / `body [T, 1, 3]` on demand.
 
-use crate::bot::Episode;
 use crate::env::{N_OBJECTS, OBJ_FEATURES};
+use crate::episode::bot::Episode;
 use crate::grammar::{DBits, N_DESCRIPTIONS};
 
 /// Static features per object: 32-way type one-hot, then r, g, b.

@@ -1,8 +1,14 @@
 //! The `worker` command line: tools for users and for checking the port.
 
-use crate::bot::{self, BotConfig, Episode};
+pub mod data;
+pub mod model;
+pub mod serve;
+pub mod shard;
+pub mod train;
+
+use crate::episode::bot::{self, BotConfig, Episode};
+use crate::episode::replay;
 use crate::grammar::descriptions;
-use crate::replay;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use groundlab_shared::spec::{Scenario, TraceLayout};
@@ -51,20 +57,20 @@ pub enum Command {
         steps_only: bool,
     },
     /// Run a model's eval-mode forward on inputs from a safetensors file.
-    Forward(crate::model_cli::ForwardArgs),
+    Forward(crate::cli::model::ForwardArgs),
     /// List each architecture with its parameter count.
-    Models(crate::model_cli::ModelsArgs),
+    Models(crate::cli::model::ModelsArgs),
     /// Train one model (one run of a sweep).
-    Train(crate::train_cli::TrainArgs),
+    Train(crate::cli::train::TrainArgs),
     /// Serve a coordinator's jobs over iceoryx2 (started by `coordinator sweep`).
-    Serve(crate::serve::ServeArgs),
+    Serve(crate::cli::serve::ServeArgs),
     /// Run one Slurm array task's share of a submission's trials (started by the batch
     /// scripts of `coordinator sweep --backend slurm`).
-    RunShard(crate::shard::RunShardArgs),
+    RunShard(crate::cli::shard::RunShardArgs),
     /// Generate or inspect datasets.
     Dataset {
         #[command(subcommand)]
-        command: crate::data_cli::DatasetCommand,
+        command: crate::cli::data::DatasetCommand,
     },
 }
 
@@ -137,12 +143,12 @@ pub fn run(cli: Cli) -> Result<()> {
             .map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
             tracing::info!(episodes = n, "replayed");
         }
-        Command::Dataset { command } => crate::data_cli::run(command, &mut out)?,
-        Command::Forward(args) => crate::model_cli::forward(args, &mut out)?,
-        Command::Train(args) => crate::train_cli::run(args, &mut out)?,
-        Command::Serve(args) => crate::serve::run(args)?,
-        Command::RunShard(args) => crate::shard::run(args)?,
-        Command::Models(args) => crate::model_cli::models(args, &mut out)?,
+        Command::Dataset { command } => crate::cli::data::run(command, &mut out)?,
+        Command::Forward(args) => crate::cli::model::forward(args, &mut out)?,
+        Command::Train(args) => crate::cli::train::run(args, &mut out)?,
+        Command::Serve(args) => crate::cli::serve::run(args)?,
+        Command::RunShard(args) => crate::cli::shard::run(args)?,
+        Command::Models(args) => crate::cli::model::models(args, &mut out)?,
         Command::Episode {
             seed,
             scenario,
@@ -174,7 +180,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 );
                 groundlab_shared::atomic::write_atomic(
                     &path,
-                    crate::svg::render(&e, &title).as_bytes(),
+                    crate::episode::svg::render(&e, &title).as_bytes(),
                 )?;
             }
         }

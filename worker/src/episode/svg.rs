@@ -2,8 +2,8 @@
 //! its final size with its path, the agent's path, grasp (▲) and release (▼) marks, and the
 //! final true descriptions listed beside it.
 
-use crate::bot::Episode;
 use crate::env::{Category, CLIP};
+use crate::episode::bot::Episode;
 use crate::grammar::descriptions;
 use std::fmt::Write;
 
@@ -207,7 +207,7 @@ mod tests {
 
     #[test]
     fn renders_every_object_and_escapes() {
-        let e = crate::bot::play(3, 0, None, &Default::default());
+        let e = crate::episode::bot::play(3, 0, None, &Default::default());
         let svg = render(&e, "a <test> & more");
         assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
         assert!(svg.contains("a &lt;test&gt; &amp; more"));
