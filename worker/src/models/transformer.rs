@@ -21,15 +21,29 @@ use groundlab_shared::spec::{Arch, ModelConfig, SftVariant};
 const OBJ: usize = 39;
 const BODY: usize = 3;
 
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum Kind {
-    Ut,
-    Sft(SftVariant),
-    Tft,
+/// What attends over the assembled sequences, with the stacks each shape has: one stack, or
+/// two in sequence. Only these three can be built.
+enum Body {
+    /// UT: `transformer` over every token of the trace and the tail at once.
+    Unstructured { transformer: Stack },
+    /// SFT: `spatial_transformer` first — as coded, over time for each token, read at the
+    /// last step; as in the paper, across tokens within each step, read at the query — then
+    /// `temporal_transformer` over its summaries.
+    SpatialFirst {
+        variant: SftVariant,
+        spatial: Stack,
+        temporal: Stack,
+    },
+    /// TFT: `temporal_transformer` over each entity's steps first, then
+    /// `spatial_transformer` over the entities' summaries.
+    TemporalFirst { temporal: Stack, spatial: Stack },
 }
 
 pub struct Transformer {
-    kind: Kind,
+    body: Body,
+    /// Word aggregation (the `_wa` architectures): `word_transformer` summarises the words
+    /// into one token before they join the sequences.
+    word: Option<Stack>,
     h: usize,
     dropout: f64,
     fc_cast_obj: Mlp,
@@ -38,34 +52,38 @@ pub struct Transformer {
     query: Tensor,
     dim_adjust_proj: Linear,
     fc_out: Mlp,
-    /// UT: `transformer`; SFT/TFT: (`spatial_transformer`, `temporal_transformer`).
-    main: Option<Stack>,
-    spatial: Option<Stack>,
-    temporal: Option<Stack>,
-    word: Option<Stack>,
     pe: Tensor,
 }
 
 impl Transformer {
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Transformer> {
         let (h, l, heads, p) = (cfg.hidden, cfg.layers, cfg.heads, cfg.dropout);
-        let kind = match cfg.arch {
-            Arch::TransformerUt | Arch::TransformerUtWa => Kind::Ut,
-            Arch::TransformerSft | Arch::TransformerSftWa => Kind::Sft(cfg.sft_variant),
-            Arch::TransformerTft | Arch::TransformerTftWa => Kind::Tft,
+        let stack = |name: &str| Stack::new(vb.pp(name), h, heads, l, p);
+        // The stacks are made in the reference's order (spatial before temporal), whatever
+        // order the shape attends them in.
+        let body = match cfg.arch {
+            Arch::TransformerUt | Arch::TransformerUtWa => Body::Unstructured {
+                transformer: stack("transformer")?,
+            },
+            Arch::TransformerSft | Arch::TransformerSftWa => {
+                let spatial = stack("spatial_transformer")?;
+                Body::SpatialFirst {
+                    variant: cfg.sft_variant,
+                    spatial,
+                    temporal: stack("temporal_transformer")?,
+                }
+            }
+            Arch::TransformerTft | Arch::TransformerTftWa => {
+                let spatial = stack("spatial_transformer")?;
+                Body::TemporalFirst {
+                    spatial,
+                    temporal: stack("temporal_transformer")?,
+                }
+            }
             a => candle_core::bail!("{a} is not a Transformer"),
         };
-        let stack = |name: &str| Stack::new(vb.pp(name), h, heads, l, p);
-        let (main, spatial, temporal) = match kind {
-            Kind::Ut => (Some(stack("transformer")?), None, None),
-            _ => (
-                None,
-                Some(stack("spatial_transformer")?),
-                Some(stack("temporal_transformer")?),
-            ),
-        };
         Ok(Transformer {
-            kind,
+            body,
             h,
             dropout: p,
             fc_cast_obj: Mlp::new(vb.pp("fc_cast_obj"), OBJ, h, h)?,
@@ -74,9 +92,6 @@ impl Transformer {
             query: vb.get_with_hints(h, "query", Init::Const(0.0))?,
             dim_adjust_proj: Linear::torch_default(vb.pp("dim_adjust_proj"), h + 2, h)?,
             fc_out: Mlp::new(vb.pp("fc_out"), h, h, 1)?,
-            main,
-            spatial,
-            temporal,
             word: if cfg.arch.word_aggregation() {
                 Some(stack("word_transformer")?)
             } else {
@@ -160,21 +175,25 @@ impl Transformer {
     /// The stack that attends over the assembled sequences, their layout, and the second
     /// stage of the two-stage models.
     fn stages(&self) -> (&Stack, Assembly, Option<&Stack>) {
-        let (main, spatial, temporal) = (
-            self.main.as_ref(),
-            self.spatial.as_ref(),
-            self.temporal.as_ref(),
-        );
-        let (first, how, second) = match self.kind {
-            Kind::Ut => (main, Assembly::Joint, None),
-            Kind::Tft => (temporal, Assembly::PerEntity, spatial),
+        match &self.body {
+            Body::Unstructured { transformer } => (transformer, Assembly::Joint, None),
+            Body::TemporalFirst { temporal, spatial } => {
+                (temporal, Assembly::PerEntity, Some(spatial))
+            }
             // As coded: the transpose is discarded, so stage 1 attends over time for each
             // token and is read at the last time step.
-            Kind::Sft(SftVariant::Coded) => (spatial, Assembly::PerToken, temporal),
+            Body::SpatialFirst {
+                variant: SftVariant::Coded,
+                spatial,
+                temporal,
+            } => (spatial, Assembly::PerToken, Some(temporal)),
             // As in the paper: attend across tokens within each time step, read the query.
-            Kind::Sft(SftVariant::Paper) => (spatial, Assembly::PerStep, temporal),
-        };
-        (first.expect("the first stack"), how, second)
+            Body::SpatialFirst {
+                variant: SftVariant::Paper,
+                spatial,
+                temporal,
+            } => (spatial, Assembly::PerStep, Some(temporal)),
+        }
     }
 
     /// From the first stack's summaries to the probabilities `[B,1]`.
