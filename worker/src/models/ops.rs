@@ -473,7 +473,7 @@ mod tests {
     use candle_core::Device;
 
     /// The composite assembly gives the fused op's sequences, value for value, in every
-    /// layout (the fused op's gradients are checked in `tests/kernels.rs`).
+    /// layout (the fused op's gradients are checked in `worker/tests/kernels.rs`).
     #[test]
     fn the_composite_assembly_equals_the_fused_one() {
         let dev = Device::Cpu;

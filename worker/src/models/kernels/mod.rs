@@ -10,9 +10,9 @@
 //! uses), calls the GEMM of the `gemm` crate (the one candle uses) on strided views instead
 //! of copying heads or time steps out, and keeps for backward only what backward needs (the
 //! encoder layer 8 h floats per token and, in training, the attention softmax; the LSTM its
-//! gates and cells). The composite forms stay in `nn.rs` and `lstm.rs` for
-//! other devices; `tests/kernels.rs` checks every op against candle primitives, output and
-//! gradients.
+//! gates and cells). Each op of `models/ops.rs` runs one of these or its composite form
+//! (candle's primitives, for other devices and for `GROUNDLAB_KERNELS=composite`);
+//! `worker/tests/kernels.rs` checks every op against candle primitives, output and gradients.
 //!
 //! Dropout masks come from a counter-based hash of (seed, element index) so that backward
 //! regenerates them instead of storing them, and so that any chunking gives the same mask.
