@@ -47,8 +47,8 @@ enum Command {
     Status {
         #[command(flatten)]
         db: DbArg,
-        #[arg(long)]
-        sweep: Option<String>,
+        #[command(flatten)]
+        sweep: query::SweepArg,
     },
     /// Mean ± sd (n) of the final-evaluation F1 per group.
     Results(ResultsArgs),
@@ -61,12 +61,14 @@ enum Command {
     Export {
         #[command(flatten)]
         db: DbArg,
-        #[arg(long)]
-        sweep: Option<String>,
+        #[command(flatten)]
+        sweep: query::SweepArg,
+        /// Which table.
         #[arg(long, value_enum, default_value_t = query::ExportWhat::Jobs)]
         what: query::ExportWhat,
-        #[arg(long, value_enum, default_value_t = query::Format::Csv)]
-        format: query::Format,
+        /// CSV (one header line) or JSON (an array of records).
+        #[arg(long, value_enum, default_value_t = query::ExportFormat::Csv)]
+        format: query::ExportFormat,
         /// Write here (atomically) instead of to stdout.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -77,8 +79,8 @@ enum Command {
 pub struct ResultsArgs {
     #[command(flatten)]
     pub db: DbArg,
-    #[arg(long)]
-    pub sweep: Option<String>,
+    #[command(flatten)]
+    pub sweep: query::SweepArg,
     /// Only this split (`random`, `systematic`).
     #[arg(long)]
     pub split: Option<String>,
@@ -89,6 +91,7 @@ pub struct ResultsArgs {
     /// seed_slot, condition, status.
     #[arg(long, default_value = "arch,test_set,category")]
     pub group_by: String,
+    /// A table to read, or CSV / JSON (long: one row per group) for other tools.
     #[arg(long, value_enum, default_value_t = query::Format::Table)]
     pub format: query::Format,
 }
@@ -129,8 +132,10 @@ impl sweep::AfterSweep for Reports {
         }
         let report = report::ReportArgs {
             db: self.db.clone(),
-            sweep: Some(name.to_string()),
-            out: self.dir.join(name),
+            sweep: query::SweepArg {
+                sweep: Some(name.to_string()),
+            },
+            out: Some(self.dir.join(name)),
         };
         match report::run(&report).await {
             Ok(wrote) => eprint!("report: {wrote}"),
@@ -166,32 +171,39 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Status { db, sweep } => {
             let st = store::Store::open_reader(&db.db).await?;
-            print!("{}", query::status(&st, sweep.as_deref()).await?);
-            Ok(())
+            let chosen = query::choose(&st, sweep.sweep.as_deref()).await?;
+            if chosen.notable {
+                emit(&format!("{}\n", chosen.line))?;
+            }
+            emit(&query::status(&st, chosen.sweep.as_deref()).await?)
         }
         Command::Report(a) => {
             eprint!("{}", report::run(&a).await?);
             Ok(())
         }
-        Command::Compare(a) => {
-            print!("{}", compare::run(&a).await?);
-            Ok(())
-        }
+        Command::Compare(a) => emit(&compare::run(&a).await?),
         Command::Results(a) => {
             let keys = parse_group_by(&a.group_by)?;
             let st = store::Store::open_reader(&a.db.db).await?;
+            let chosen = query::choose(&st, a.sweep.sweep.as_deref()).await?;
             let text = query::results_text(
                 &st,
                 &a.db.db,
-                a.sweep.as_deref(),
+                chosen.sweep.as_deref(),
                 a.split.as_deref(),
                 a.test_set.as_deref(),
                 &keys,
                 a.format,
             )
             .await?;
-            print!("{text}");
-            Ok(())
+            // A table says what it reads in its first line; CSV and JSON stay plain data
+            // (the line goes to stderr).
+            if a.format == query::Format::Table {
+                emit(&format!("{}\n{text}", chosen.line))
+            } else {
+                eprintln!("{}", chosen.line);
+                emit(&text)
+            }
         }
         Command::Export {
             db,
@@ -201,16 +213,33 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
             out,
         } => {
             let st = store::Store::open_reader(&db.db).await?;
-            let text = query::export(&st, sweep.as_deref(), what, format).await?;
+            let chosen = query::choose(&st, sweep.sweep.as_deref()).await?;
+            eprintln!("{}", chosen.line);
+            let text = query::export(&st, chosen.sweep.as_deref(), what, format).await?;
             match out {
                 Some(p) => Ok(groundlab_shared::atomic::write_atomic(&p, text.as_bytes())?),
-                None => {
-                    print!("{text}");
-                    Ok(())
-                }
+                None => emit(&text),
             }
         }
     }
+}
+
+/// Writes `text` to stdout. A reader that went away (`| head`) is a normal end, not an
+/// error: [`is_broken_pipe`] lets `main` exit quietly.
+pub fn emit(text: &str) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    out.write_all(text.as_bytes())?;
+    out.flush()?;
+    Ok(())
+}
+
+/// Whether `e` is a write to a closed pipe.
+pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
 }
 
 /// An error and its causes on one line, each cause once: library errors that print their

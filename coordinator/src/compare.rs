@@ -18,13 +18,15 @@ pub struct CompareArgs {
     pub b: String,
     #[command(flatten)]
     pub db: DbArg,
-    #[arg(long)]
-    pub sweep: Option<String>,
+    #[command(flatten)]
+    pub sweep: query::SweepArg,
     /// The category (`basic`, `spatial`, `temporal`, `spatio-temporal`) or systematic set.
     #[arg(long)]
     pub category: String,
+    /// The test set (`random`, `1`…`5`, `obs`, `hard_…`).
     #[arg(long, default_value = "random")]
     pub test_set: String,
+    /// A text summary, or JSON (CSV gives the text too).
     #[arg(long, value_enum, default_value_t = Format::Table)]
     pub format: Format,
 }
@@ -66,7 +68,8 @@ pub async fn run(a: &CompareArgs) -> Result<String> {
     let sa = parse_selector(&a.a)?;
     let sb = parse_selector(&a.b)?;
     let st = Store::open_reader(&a.db.db).await?;
-    let rows = query::final_rows(&st, a.sweep.as_deref()).await?;
+    let chosen = query::choose(&st, a.sweep.sweep.as_deref()).await?;
+    let rows = query::final_rows(&st, chosen.sweep.as_deref()).await?;
     let pick = |sel: &[(String, String)]| -> Vec<f64> {
         rows.iter()
             .filter(|r| r.test_set == a.test_set && r.category == a.category && matches(r, sel))
@@ -93,6 +96,7 @@ pub async fn run(a: &CompareArgs) -> Result<String> {
     match a.format {
         Format::Json => {
             let v = serde_json::json!({
+                "sweep": chosen.sweep, "scope": chosen.line,
                 "a": a.a, "b": a.b, "test_set": a.test_set, "category": a.category,
                 "n_a": xa.len(), "n_b": xb.len(),
                 "mean_a": stats::mean(&xa), "mean_b": stats::mean(&xb),
@@ -110,13 +114,8 @@ pub async fn run(a: &CompareArgs) -> Result<String> {
                     String::new()
                 }
             };
-            let _ = writeln!(
-                out,
-                "{} on {} ({}):",
-                a.category,
-                a.test_set,
-                a.sweep.as_deref().unwrap_or("all sweeps")
-            );
+            let _ = writeln!(out, "{}", chosen.line);
+            let _ = writeln!(out, "{} on {}:", a.category, a.test_set);
             let _ = writeln!(
                 out,
                 "  A {}: {:.4}{} (n = {})",

@@ -161,6 +161,14 @@ pub fn read(path: &Path) -> Result<(String, String), GridError> {
     }
 }
 
+/// A key path as the user wrote it: serde's path through `toml::Spanned` values carries a
+/// private field name (`grid.seeds.$__serde_spanned_private_value`) that is not theirs.
+fn user_key_path(path: &str) -> String {
+    path.replace(".$__serde_spanned_private_value", "")
+        .replace("$__serde_spanned_private_value.", "")
+        .replace("$__serde_spanned_private_value", "")
+}
+
 pub fn line_of(text: &str, offset: usize) -> usize {
     text[..offset.min(text.len())].matches('\n').count() + 1
 }
@@ -232,7 +240,7 @@ impl Grid {
         // Pass 1: structure, unknown keys, types.
         let def: GridDef = serde_path_to_error::deserialize(toml::Deserializer::new(text))
             .map_err(|e| {
-                let key = e.path().to_string();
+                let key = user_key_path(&e.path().to_string());
                 let inner = e.into_inner();
                 let line = inner.span().map(|s| line_of(text, s.start));
                 err(
@@ -464,12 +472,27 @@ impl Grid {
                                 )
                             })?;
                             spec.validate().map_err(|e| {
-                                let line = ["", "data.", "model.", "eval."]
+                                // The key the user wrote: under [fixed] if it is there, else
+                                // the condition that set it.
+                                let fixed = ["", "data.", "model.", "eval."]
                                     .iter()
-                                    .find_map(|p| line_of_key(text, &format!("fixed.{p}{}", e.key)))
-                                    .or_else(|| line_of_key(text, "grid.conditions"));
-                                let k = format!("condition {ci} ({arch})");
-                                err(line, &k, format!("`{}` = {}: {}", e.key, e.value, e.reason))
+                                    .map(|p| format!("fixed.{p}{}", e.key))
+                                    .find(|k| line_of_key(text, k).is_some());
+                                let (k, line, of) = match fixed {
+                                    Some(k) => {
+                                        let line = line_of_key(text, &k);
+                                        (k, line, String::new())
+                                    }
+                                    None => (
+                                        format!(
+                                            "grid.conditions[{ci}].{}",
+                                            e.key.trim_start_matches("model.")
+                                        ),
+                                        line_of_key(text, "grid.conditions"),
+                                        format!(" ({arch})"),
+                                    ),
+                                };
+                                err(line, &k, format!("{}{of}: {}", e.value, e.reason))
                             })?;
                             let ident = identify(&spec, slot);
                             if !seen.insert(ident.id.clone()) {
@@ -621,7 +644,10 @@ test_size = 20
             "{e}"
         );
         let e = error(&GOOD.replace("heads = 4 }", "heads = 5 }"));
-        assert!(e.contains("heads") && e.contains("condition 1"), "{e}");
+        assert!(
+            e.contains("key `grid.conditions[1].heads`: 5 (transformer_ut)"),
+            "{e}"
+        );
         let e = error(&GOOD.replace("[arch.transformer_ut]", "[arch.transformer_tft]"));
         assert!(
             e.contains("arch.transformer_tft") && e.contains("does not list"),
@@ -683,5 +709,35 @@ test_size = 20
         let lowered = format!("max_jobs = 15\n{}", GOOD);
         let e = parse(&lowered).unwrap_err().to_string();
         assert!(e.contains("over the limit of 15 it sets"), "{e}");
+    }
+
+    #[test]
+    fn errors_name_the_key_path_the_user_wrote() {
+        let cases = [
+            (
+                GOOD.replace("seeds = 2", "seeds = \"5\""),
+                "key `grid.seeds`: invalid type: string \"5\"",
+            ),
+            (
+                GOOD.replace("hidden = 16, layers = 1", "hidden = \"16\", layers = 1"),
+                "key `grid.conditions[0].hidden`: invalid type: string \"16\"",
+            ),
+            (
+                GOOD.replace("steps = 10", "steps = 0"),
+                "key `fixed.steps`: 0: must be ≥ 1",
+            ),
+            (
+                GOOD.replace(
+                    "hidden = 32, layers = 2, heads = 4",
+                    "hidden = 30, layers = 2, heads = 4",
+                ),
+                "key `grid.conditions[1].heads`: 4 (transformer_ut): must divide hidden",
+            ),
+        ];
+        for (text, want) in cases {
+            let e = parse(&text).unwrap_err().to_string();
+            assert!(e.contains(want), "want `{want}` in: {e}");
+            assert!(!e.contains("$__"), "{e}");
+        }
     }
 }

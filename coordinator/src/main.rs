@@ -25,6 +25,8 @@ fn main() -> ExitCode {
         .expect("a tokio runtime");
     match rt.block_on(cli::run(cli)) {
         Ok(()) => ExitCode::SUCCESS,
+        // `coordinator export | head`: the reader has what it wanted.
+        Err(e) if cli::is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {}", cli::message(&e));
             if e.is::<dispatch::Interrupted>() {

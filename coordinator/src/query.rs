@@ -30,6 +30,13 @@ pub enum Format {
     Json,
 }
 
+/// What `export` writes: data for other tools, no table.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExportFormat {
+    Csv,
+    Json,
+}
+
 pub use crate::store::FinalRow;
 
 impl FinalRow {
@@ -52,8 +59,94 @@ impl FinalRow {
 }
 
 /// The F1 of every group of every job's last evaluation.
+/// Which sweep a query reads: one — named, or by default the most recent — or, only when
+/// asked (`--sweep all`), every sweep of the database pooled. Results of different sweeps
+/// are never pooled silently.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct SweepArg {
+    /// The sweep to read: its name, or `all` to pool every sweep of the database (the
+    /// output says so). Default: the most recent sweep.
+    #[arg(long, value_name = "NAME|all")]
+    pub sweep: Option<String>,
+}
+
+/// The sweep a query reads, as [`choose`] resolved it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Chosen {
+    /// `None`: every sweep, pooled (`--sweep all`).
+    pub sweep: Option<String>,
+    /// What was read, for the output's first line: `sweep quick`, `sweep quick (the most
+    /// recent of 2; …)`, `all 2 sweeps, pooled (--sweep all)`.
+    pub line: String,
+    /// Whether the line says more than the sweep's name (a default among several, or
+    /// pooling): outputs that name their sweep anyway show it only then.
+    pub notable: bool,
+}
+
+/// Resolves `--sweep` against the sweeps of `store` (most recent first).
+pub fn choose_among(names: &[String], arg: Option<&str>) -> anyhow::Result<Chosen> {
+    let list = || names.join(", ");
+    match arg {
+        _ if names.is_empty() => anyhow::bail!("no sweeps in the database yet"),
+        Some("all") => Ok(Chosen {
+            sweep: None,
+            line: if names.len() == 1 {
+                format!("all sweeps (--sweep all): the one, {}", names[0])
+            } else {
+                format!(
+                    "all {} sweeps, pooled (--sweep all): {}",
+                    names.len(),
+                    list()
+                )
+            },
+            notable: true,
+        }),
+        Some(name) => {
+            if !names.iter().any(|n| n == name) {
+                anyhow::bail!(
+                    "--sweep {name}: no such sweep (the database has: {})",
+                    list()
+                );
+            }
+            Ok(Chosen {
+                sweep: Some(name.to_string()),
+                line: format!("sweep {name}"),
+                notable: false,
+            })
+        }
+        None => {
+            let latest = &names[0];
+            Ok(Chosen {
+                sweep: Some(latest.clone()),
+                line: if names.len() == 1 {
+                    format!("sweep {latest}")
+                } else {
+                    format!(
+                        "sweep {latest} (the most recent of {}: --sweep NAME for another of {}, --sweep all to pool them)",
+                        names.len(),
+                        list()
+                    )
+                },
+                notable: names.len() > 1,
+            })
+        }
+    }
+}
+
+/// [`choose_among`] the sweeps of `store`.
+pub async fn choose(store: &Store, arg: Option<&str>) -> anyhow::Result<Chosen> {
+    choose_among(&store.sweeps_by_recency().await?, arg)
+}
+
+/// Every group F1 of the final evaluations of a sweep's jobs, or of every sweep's. A job
+/// that several sweeps list (the same spec and seed slot) is one run: pooled, it counts once.
 pub async fn final_rows(store: &Store, sweep: Option<&str>) -> Result<Vec<FinalRow>, StoreError> {
-    store.final_rows(sweep).await
+    let mut rows = store.final_rows(sweep).await?;
+    if sweep.is_none() {
+        let mut seen = std::collections::HashSet::new();
+        rows.retain(|r| seen.insert((r.job_id.clone(), r.test_set.clone(), r.category.clone())));
+    }
+    Ok(rows)
 }
 
 /// The `results` table: final-evaluation F1s of a sweep (or all), optionally of one split
@@ -80,7 +173,87 @@ pub async fn results_text(
             db.display()
         );
     }
-    Ok(render(&group(&rows, keys), keys, format))
+    // Test sets and categories are different measurements: averaging over them means
+    // nothing, so a grouping that would is refused.
+    for (key, what, flag) in [
+        ("test_set", "test sets", "--test-set"),
+        ("category", "categories", ""),
+    ] {
+        if keys.iter().any(|k| k == key) {
+            continue;
+        }
+        let distinct: std::collections::BTreeSet<&str> = rows
+            .iter()
+            .map(|r| {
+                if key == "test_set" {
+                    r.test_set.as_str()
+                } else {
+                    r.category.as_str()
+                }
+            })
+            .collect();
+        if distinct.len() > 1 {
+            let names: Vec<&str> = distinct.into_iter().collect();
+            anyhow::bail!(
+                "--group-by {}: these results span {what} ({}); add `{key}` to --group-by{}",
+                keys.join(","),
+                names.join(", "),
+                if flag.is_empty() {
+                    String::new()
+                } else {
+                    format!(", or choose one with {flag}")
+                }
+            );
+        }
+    }
+    let groups = group(&rows, keys);
+    let mut text = render(&groups, keys, format);
+    if format == Format::Table {
+        text.push_str(&unsuccessful_lines(&rows, keys));
+    }
+    Ok(text)
+}
+
+/// Under a results table: the groups whose runs include collapsed or failed ones (their
+/// F1 is in the mean — they are results — but a reader should know).
+fn unsuccessful_lines(rows: &[FinalRow], keys: &[String]) -> String {
+    let mut per: BTreeMap<Vec<String>, (std::collections::BTreeSet<&str>, usize)> = BTreeMap::new();
+    for r in rows {
+        let k: Vec<String> = keys
+            .iter()
+            .filter(|k| *k != "category")
+            .map(|k| format!("{k} {}", r.key(k)))
+            .collect();
+        let e = per.entry(k).or_default();
+        e.1 += 1;
+        if r.status == "collapsed" || r.status == "failed" {
+            e.0.insert(r.job_id.as_str());
+        }
+    }
+    let mut out = String::new();
+    for (k, (bad, _)) in per {
+        if !bad.is_empty() {
+            let jobs: std::collections::BTreeSet<&str> = rows
+                .iter()
+                .filter(|r| {
+                    keys.iter()
+                        .filter(|x| *x != "category")
+                        .map(|x| format!("{x} {}", r.key(x)))
+                        .collect::<Vec<_>>()
+                        == k
+                })
+                .map(|r| r.job_id.as_str())
+                .collect();
+            let _ = writeln!(
+                out,
+                "note: {}: {} of its {} runs collapsed or failed (counted in the means: `coordinator status` lists them)",
+                if k.is_empty() { "the group".to_string() } else { k.join(", ") },
+                bad.len(),
+                jobs.len()
+            );
+        }
+    }
+    out
 }
 
 /// The F1 of the predictor that says "true" to every pair of the final evaluations' test
@@ -453,7 +626,7 @@ pub async fn export(
     store: &Store,
     sweep: Option<&str>,
     what: ExportWhat,
-    format: Format,
+    format: ExportFormat,
 ) -> Result<String, StoreError> {
     let table = match what {
         ExportWhat::Jobs => Table::Jobs,
@@ -465,7 +638,7 @@ pub async fn export(
     let (cols, rows) = store.table(sweep, table).await?;
     let mut out = String::new();
     match format {
-        Format::Json | Format::Table => {
+        ExportFormat::Json => {
             let recs: Vec<serde_json::Map<String, serde_json::Value>> = rows
                 .iter()
                 .map(|r| {
@@ -478,7 +651,7 @@ pub async fn export(
             out = serde_json::to_string_pretty(&recs).expect("records serialize");
             out.push('\n');
         }
-        Format::Csv => {
+        ExportFormat::Csv => {
             let _ = writeln!(out, "{}", cols.join(","));
             for r in &rows {
                 let f: Vec<String> = r

@@ -789,8 +789,11 @@ async fn sync_with(
         r.ended_submissions,
         r.live_tasks
     );
+    // The status of the sweeps this sync followed, not of every sweep in the database.
     let st = Store::open_reader(db).await?;
-    eprint!("{}", query::status(&st, sweep).await?);
+    for name in &synced {
+        eprint!("{}", query::status(&st, Some(name)).await?);
+    }
     // A sweep whose last submission this sync ended is as finished as `sweep` would have
     // left it in waiting mode: the caller's `after` sees it. (One that is still out on
     // Slurm is seen by the sync that ends it.)

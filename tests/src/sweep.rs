@@ -94,7 +94,10 @@ impl Env {
     }
     pub fn export(&self, what: &str) -> Vec<Value> {
         let out = self
-            .cmd(&["export", "--what", what, "--format", "json"])
+            // Every sweep of the test's database: the tests that hold several read them all.
+            .cmd(&[
+                "export", "--what", what, "--format", "json", "--sweep", "all",
+            ])
             .output()
             .unwrap();
         assert!(

@@ -406,7 +406,13 @@ fn a_silent_worker_loses_its_lease_and_a_slow_job_times_out() {
         ])
         .output()
         .unwrap();
-    ok(&out);
+    // The sweep ran to its end, but a job has no result: exit 3.
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let jobs = env.export("jobs");
     assert_eq!(jobs[0]["status"], "error");
     assert_eq!(jobs[0]["reason"], "timed out after 3 s");
@@ -447,7 +453,9 @@ fn a_pipeline_selects_the_best_search_configuration_and_retrains_it() {
         "{log}"
     );
 
-    // The expected choice, from the search's results: the best mean per (arch, hidden).
+    // The expected choice, from the search's results: the best mean over the four
+    // categories of the per-category means over seeds, per (arch, hidden) (the rule's
+    // score; `results` itself never averages over categories).
     let res = ok(&env
         .cmd(&[
             "results",
@@ -456,20 +464,28 @@ fn a_pipeline_selects_the_best_search_configuration_and_retrains_it() {
             "--test-set",
             "random",
             "--group-by",
-            "arch,hidden",
+            "arch,hidden,category",
             "--format",
             "json",
         ])
         .output()
         .unwrap());
     let groups: Vec<Value> = serde_json::from_str(&res).unwrap();
-    let mut best: BTreeMap<String, (f64, String)> = BTreeMap::new();
+    // Keyed by the numeric width: ties go to the first in grid order (the smaller here).
+    let mut per: BTreeMap<(String, i64), Vec<f64>> = BTreeMap::new();
     for g in &groups {
         let arch = g["keys"]["arch"].as_str().unwrap().to_string();
-        let mean = g["mean"].as_f64().unwrap();
-        let hidden = g["keys"]["hidden"].as_str().unwrap().to_string();
+        let hidden: i64 = g["keys"]["hidden"].as_str().unwrap().parse().unwrap();
+        per.entry((arch, hidden))
+            .or_default()
+            .push(g["mean"].as_f64().unwrap());
+    }
+    let mut best: BTreeMap<String, (f64, String)> = BTreeMap::new();
+    for ((arch, hidden), means) in per {
+        assert_eq!(means.len(), 4, "four categories");
+        let mean = means.iter().sum::<f64>() / 4.0;
         if best.get(&arch).is_none_or(|b| mean > b.0 + 1e-12) {
-            best.insert(arch, (mean, hidden));
+            best.insert(arch, (mean, hidden.to_string()));
         }
     }
     let jobs = ok(&env
@@ -514,4 +530,133 @@ fn a_pipeline_selects_the_best_search_configuration_and_retrains_it() {
             .count(),
         2
     );
+}
+
+/// Two sweeps in one database: every query reads one — the most recent unless named — and
+/// says which in its first line; `--sweep all` pools them and says so. `results` never
+/// averages over test sets or categories it was not asked to.
+#[test]
+fn two_sweeps_are_never_pooled_unless_asked() {
+    let env = Env::new("two-sweeps");
+    // Other steps: other jobs (a job's id is its spec and seed slot, not its sweep).
+    let one = env.write(
+        "one.toml",
+        &grid("one", &["lstm_flat", "transformer_ut"], 2, 24),
+    );
+    ok(&env.sweep(&one, 2));
+    let two = env.write(
+        "two.toml",
+        &grid("two", &["lstm_flat", "transformer_ut"], 3, 20),
+    );
+    ok(&env.sweep(&two, 2));
+    let run = |args: &[&str]| {
+        let out = env.cmd(args).output().unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stdout).to_string(),
+            String::from_utf8_lossy(&out.stderr).to_string(),
+        )
+    };
+    let n_of = |csv: &str| -> Vec<String> {
+        csv.lines()
+            .skip(1)
+            .map(|l| l.rsplit(',').next().unwrap().to_string())
+            .collect()
+    };
+    // The default: the most recent sweep, named.
+    let (_, table, _) = run(&["results"]);
+    assert!(
+        table.starts_with("sweep two (the most recent of 2: --sweep NAME for another of two, one, --sweep all to pool them)"),
+        "{table}"
+    );
+    let (_, csv, err) = run(&["results", "--format", "csv"]);
+    assert!(err.contains("sweep two (the most recent"), "{err}");
+    assert!(
+        n_of(&csv).iter().all(|n| n == "3"),
+        "3 seeds of sweep two only:\n{csv}"
+    );
+    let (_, csv, _) = run(&["results", "--format", "csv", "--sweep", "one"]);
+    assert!(n_of(&csv).iter().all(|n| n == "2"), "{csv}");
+    // Pooling, when asked: jobs of the same configuration from both sweeps.
+    let (_, table, _) = run(&["results", "--sweep", "all"]);
+    assert!(
+        table.starts_with("all 2 sweeps, pooled (--sweep all): two, one"),
+        "{table}"
+    );
+    let (_, csv, _) = run(&["results", "--format", "csv", "--sweep", "all"]);
+    assert!(n_of(&csv).iter().all(|n| n == "5"), "{csv}");
+    // compare reads one sweep too.
+    let (code, text, err) = run(&[
+        "compare",
+        "arch=lstm_flat",
+        "arch=transformer_ut",
+        "--category",
+        "basic",
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(text.starts_with("sweep two (the most recent"), "{text}");
+    assert!(
+        text.contains("(n = 3)") && !text.contains("(n = 5)"),
+        "{text}"
+    );
+    // status and export.
+    let (_, st, _) = run(&["status"]);
+    assert!(
+        st.contains("sweep two: 6 jobs") && !st.contains("sweep one:"),
+        "{st}"
+    );
+    let (_, st, _) = run(&["status", "--sweep", "all"]);
+    assert!(
+        st.contains("sweep two: 6 jobs") && st.contains("sweep one: 4 jobs"),
+        "{st}"
+    );
+    let (_, jobs, _) = run(&["export"]);
+    assert_eq!(jobs.lines().count(), 1 + 6, "{jobs}");
+    // No averaging over categories or test sets that are not group keys.
+    let (code, _, err) = run(&["results", "--group-by", "arch"]);
+    assert_eq!(code, Some(1));
+    assert!(
+        err.contains("these results span categories (basic, spatial, spatio-temporal, temporal); add `category` to --group-by"),
+        "{err}"
+    );
+    let (code, _, err) = run(&["results", "--sweep", "three"]);
+    assert_eq!(code, Some(1));
+    assert!(
+        err.contains("--sweep three: no such sweep (the database has: two, one)"),
+        "{err}"
+    );
+    // A sweep of the same jobs under another name runs nothing, and pooled, its jobs count
+    // once.
+    let again = env.write(
+        "again.toml",
+        &grid("again", &["lstm_flat", "transformer_ut"], 3, 20),
+    );
+    let out = env.sweep(&again, 2);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("0 new, 6 with results, 0 to run"));
+    let (_, csv, _) = run(&["results", "--format", "csv", "--sweep", "all"]);
+    assert!(
+        n_of(&csv).iter().all(|n| n == "5"),
+        "no job counted twice:\n{csv}"
+    );
+    // A reader that goes away is a normal end, in both binaries.
+    for (bin_name, args) in [
+        ("coordinator", "export --what descriptions --sweep all"),
+        ("worker", "descriptions"),
+    ] {
+        let out = std::process::Command::new("bash")
+            .arg("-c")
+            .arg(format!(
+                "\"$0\" {args} | head -1 >/dev/null; exit ${{PIPESTATUS[0]}}"
+            ))
+            .arg(bin(bin_name))
+            .env("GROUNDLAB_DB", env.db())
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            out.status.success() && !err.contains("panicked") && !err.contains("Broken pipe"),
+            "{bin_name} {args} | head: {:?}\n{err}",
+            out.status
+        );
+    }
 }

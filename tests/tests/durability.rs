@@ -380,6 +380,48 @@ fn the_db_file_alone_is_the_database_and_exit_codes_tell_errors_from_results() {
     }
 }
 
+/// Ctrl-C (SIGINT) mid-sweep: exit 130, the running jobs back in the queue, and the WAL
+/// checkpointed into the `.db` file as at a normal end; the same command then completes.
+#[test]
+fn ctrl_c_leaves_a_self_contained_database_and_the_sweep_resumes() {
+    let env = Env::new("ctrl-c");
+    let g = env.write("g.toml", &grid("ctrlc", &["lstm_flat"], 2, 2000));
+    let mut coord = env.spawn_sweep(&g, 2, &[], "sweep.log");
+    wait_for("a checkpoint", Duration::from_secs(120), || {
+        std::fs::read_dir(env.dir.join("runs/ctrlc"))
+            .map(|rd| {
+                rd.flatten()
+                    .any(|j| j.path().join("checkpoints/LATEST").exists())
+            })
+            .unwrap_or(false)
+    });
+    assert!(Command::new("kill")
+        .args(["-INT", &coord.id().to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let status = coord.wait().unwrap();
+    let log = std::fs::read_to_string(env.dir.join("sweep.log")).unwrap();
+    assert_eq!(status.code(), Some(130), "{log}");
+    assert!(log.contains("interrupted"), "{log}");
+    let mut wal = env.db().into_os_string();
+    wal.push("-wal");
+    assert_eq!(
+        std::fs::metadata(&wal).map(|m| m.len()).unwrap_or(0),
+        0,
+        "the WAL is checkpointed on Ctrl-C too"
+    );
+    let st = ok(&env.cmd(&["status"]).output().unwrap());
+    assert!(st.contains("pending"), "{st}");
+    ok(&env.sweep(&g, 2));
+    let js = jobs(&env);
+    assert!(
+        js.values()
+            .all(|(s, _)| s == "completed" || s == "collapsed"),
+        "{js:?}"
+    );
+}
+
 /// `strace` counts the fsyncs of a real training run with two checkpoints: each checkpoint's
 /// files and directories, the run's outputs.
 #[test]

@@ -24,6 +24,15 @@ fn main() -> ExitCode {
     }
     match groundlab_worker::cli::run(groundlab_worker::cli::Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
+        // `worker descriptions | head`: the reader has what it wanted.
+        Err(e)
+            if e.chain().any(|c| {
+                c.downcast_ref::<std::io::Error>()
+                    .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+            }) =>
+        {
+            ExitCode::SUCCESS
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE

@@ -11,8 +11,10 @@ use std::path::Path;
 /// test writes by hand.
 #[derive(Default)]
 pub struct ReportData {
-    /// The sweep reported on (`None`: every sweep of the database).
+    /// The sweep reported on (`None`: every sweep of the database, pooled as asked).
     pub sweep: Option<String>,
+    /// What the report covers, in words (`sweep quick`, `all 2 sweeps, pooled …`).
+    pub scope: String,
     /// The database, as the report names it.
     pub source: String,
     /// The final-evaluation F1 of every group of every job.
@@ -23,8 +25,10 @@ pub struct ReportData {
     pub selections: Vec<Selection>,
 }
 
-/// Reads sweep `sweep` (or all) of the database at `db`; an error where it has no results.
-pub async fn collect(db: &Path, sweep: Option<&str>) -> Result<ReportData> {
+/// Reads the chosen sweep (or all) of the database at `db`; an error where it has no
+/// results.
+pub async fn collect(db: &Path, chosen: &query::Chosen) -> Result<ReportData> {
+    let sweep = chosen.sweep.as_deref();
     let st = Store::open_reader(db).await?;
     let rows = query::final_rows(&st, sweep).await?;
     if rows.is_empty() {
@@ -36,6 +40,7 @@ pub async fn collect(db: &Path, sweep: Option<&str>) -> Result<ReportData> {
     }
     Ok(ReportData {
         sweep: sweep.map(String::from),
+        scope: chosen.line.clone(),
         source: db.display().to_string(),
         chance: query::always_true_f1(&st, sweep, &rows).await?,
         selections: crate::pipeline::selections(&st, sweep).await?,

@@ -100,7 +100,11 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
     let mut blocks = Vec::new();
     let title = format!(
         "groundlab report: {}",
-        d.sweep.as_deref().unwrap_or("all sweeps")
+        if d.scope.is_empty() {
+            d.sweep.as_deref().unwrap_or("all sweeps")
+        } else {
+            &d.scope
+        }
     );
     blocks.push(Block::Para(format!("{} runs from {}; F1 of each run's final evaluation. Groups are macro F1 per category (NaN counted as 0), or per systematic set. Tests: two-sided Welch t-tests, Holm–Bonferroni adjusted across all {} pairwise comparisons of this report; effect size Hedges' g. The last row of each table, \"{ALWAYS_TRUE}\", is the F1 of answering true to every pair of the same test sets: the level a run must beat (a run that always answers false scores 0).", a.runs, d.source, a.tests.len())));
 

@@ -29,24 +29,34 @@ use std::path::{Path, PathBuf};
 pub struct ReportArgs {
     #[command(flatten)]
     pub db: DbArg,
-    /// The sweep to report on (default: every sweep in the database).
+    #[command(flatten)]
+    pub sweep: crate::query::SweepArg,
+    /// Where report.md and report.html go (created if missing). Default:
+    /// `reports/<sweep>`, as `sweep` writes it (`reports/all` for `--sweep all`).
     #[arg(long)]
-    pub sweep: Option<String>,
-    /// Where report.md and report.html go (created if missing).
-    #[arg(long)]
-    pub out: PathBuf,
+    pub out: Option<PathBuf>,
 }
 
-/// Writes the report of a sweep (or all) of a database into `out`; says what it wrote.
+/// Writes the report of a sweep (or all, pooled, when asked) of a database into its `out`;
+/// says what it wrote.
 pub async fn run(a: &ReportArgs) -> Result<String> {
-    let data = collect::collect(&a.db.db, a.sweep.as_deref()).await?;
+    let chosen = {
+        let st = crate::store::Store::open_reader(&a.db.db).await?;
+        crate::query::choose(&st, a.sweep.sweep.as_deref()).await?
+    };
+    let data = collect::collect(&a.db.db, &chosen).await?;
     let analysis = analyse::analyse(&data);
     let doc = document::layout(&data, &analysis)?;
-    write(&doc, &a.out)?;
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| Path::new("reports").join(chosen.sweep.as_deref().unwrap_or("all")));
+    write(&doc, &out)?;
     Ok(format!(
-        "wrote {} and {} ({} figures, {} tests)\n",
-        a.out.join("report.md").display(),
-        a.out.join("report.html").display(),
+        "wrote {} and {} ({}; {} figures, {} tests)\n",
+        out.join("report.md").display(),
+        out.join("report.html").display(),
+        chosen.line,
         doc.blocks
             .iter()
             .filter(|b| matches!(b, document::Block::Figure { .. }))

@@ -291,7 +291,7 @@ async fn a_trial_that_slurm_ran_twice_is_ingested_once() {
         &t.store,
         Some(&t.grid.name),
         crate::query::ExportWhat::Jobs,
-        crate::query::Format::Csv,
+        crate::query::ExportFormat::Csv,
     )
     .await
     .unwrap();

@@ -120,6 +120,16 @@ impl Store {
         .map_err(self.sql())
     }
 
+    /// The names of the sweeps, the most recently run (registered) first.
+    pub async fn sweeps_by_recency(&self) -> Result<Vec<String>, StoreError> {
+        sqlx::query_scalar(
+            "SELECT name FROM sweeps ORDER BY updated_at DESC, created_at DESC, name",
+        )
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.sql())
+    }
+
     /// Job counts per sweep (or one) and status.
     pub async fn status_counts(&self, sweep: Option<&str>) -> Result<Vec<StatusCount>, StoreError> {
         sqlx::query_as(
