@@ -136,6 +136,7 @@ impl sweep::AfterSweep for Reports {
                 sweep: Some(name.to_string()),
             },
             out: Some(self.dir.join(name)),
+            alpha: 0.05,
         };
         match report::run(&report).await {
             Ok(wrote) => eprint!("report: {wrote}"),

@@ -29,6 +29,9 @@ pub struct CompareArgs {
     /// A text summary, or JSON (CSV gives the text too).
     #[arg(long, value_enum, default_value_t = Format::Table)]
     pub format: Format,
+    /// The significance level of the verdict.
+    #[arg(long, default_value_t = 0.05)]
+    pub alpha: f64,
 }
 
 /// A parsed selector: every `key=value` must match.
@@ -91,7 +94,10 @@ pub async fn run(a: &CompareArgs) -> Result<String> {
             cats.into_iter().collect::<Vec<_>>().join(", ")
         );
     }
+    let alpha = crate::verdict::check_alpha(a.alpha).map_err(anyhow::Error::msg)?;
     let w = stats::welch(&xa, &xb);
+    // One test, no family to adjust for.
+    let verdict = crate::verdict::judge(&w, None, None, alpha);
     let mut out = String::new();
     match a.format {
         Format::Json => {
@@ -102,6 +108,9 @@ pub async fn run(a: &CompareArgs) -> Result<String> {
                 "mean_a": stats::mean(&xa), "mean_b": stats::mean(&xb),
                 "welch": w.as_ref().ok(),
                 "undefined": w.as_ref().err().map(|e| e.0.clone()),
+                "alpha": alpha,
+                "verdict": verdict.word(),
+                "verdict_explained": verdict.explained(),
             });
             out = serde_json::to_string_pretty(&v)?;
             out.push('\n');
@@ -146,7 +155,9 @@ pub async fn run(a: &CompareArgs) -> Result<String> {
                     );
                     match &w.hedges_g {
                         Ok(g) => {
-                            let _ = writeln!(out, "  Hedges' g = {g:.3}");
+                            let (lo, hi) = stats::hedges_g_ci(*g, w.n_a, w.n_b);
+                            let _ =
+                                writeln!(out, "  Hedges' g = {g:.3}, 95 % CI [{lo:.3}, {hi:.3}]");
                         }
                         Err(e) => {
                             let _ = writeln!(out, "  Hedges' g {e}");
@@ -163,6 +174,7 @@ pub async fn run(a: &CompareArgs) -> Result<String> {
                     let _ = writeln!(out, "  Welch's test is {e}");
                 }
             }
+            let _ = writeln!(out, "  verdict at α = {alpha}: {}", verdict.explained());
         }
     }
     Ok(out)

@@ -7,8 +7,8 @@
 //! [`pipeline`] (multi-stage sweeps), [`sweep`] (the `sweep` and `sync` commands and their
 //! live display), [`dispatch`] (worker processes over iceoryx2, driven by the pure
 //! [`dispatch::core`]), [`slurm`] (the Slurm backend), [`backend`] (what the two backends
-//! share), [`query`] (status, results, export), [`stats`] (Welch, Holm, Hedges' g),
-//! [`store`] (the SQLite results store: all SQL), [`grid`] (grid files → jobs).
+//! share), [`query`] (status, results, export), [`verdict`] (a test's decision, its power
+//! and the n it would need), [`stats`] (Welch, Holm, Hedges' g), [`store`] (the SQLite results store: all SQL), [`grid`] (grid files → jobs).
 
 pub mod backend;
 pub mod cli;
@@ -22,5 +22,6 @@ pub mod slurm;
 pub mod stats;
 pub mod store;
 pub mod sweep;
+pub mod verdict;
 
 pub use cli::DbArg;

@@ -19,6 +19,9 @@ pub struct Welch {
     pub n_b: usize,
     pub mean_a: f64,
     pub mean_b: f64,
+    /// The groups' sample sds (ddof = 1).
+    pub sd_a: f64,
+    pub sd_b: f64,
     /// mean_a − mean_b
     pub diff: f64,
     pub t: f64,
@@ -71,6 +74,34 @@ pub fn hedges_g(a: &[f64], b: &[f64]) -> Result<f64, Undefined> {
     Ok(j * d)
 }
 
+/// The approximate 95 % interval of Hedges' g for groups of `n_a` and `n_b` (Hedges & Olkin
+/// 1985: se² = (n_a + n_b) / (n_a n_b) + g² / (2 (n_a + n_b))).
+pub fn hedges_g_ci(g: f64, n_a: usize, n_b: usize) -> (f64, f64) {
+    let (na, nb) = (n_a as f64, n_b as f64);
+    let se = ((na + nb) / (na * nb) + g * g / (2.0 * (na + nb))).sqrt();
+    (
+        g - 1.959_963_984_540_054 * se,
+        g + 1.959_963_984_540_054 * se,
+    )
+}
+
+/// One-sample t-test of `x` against the value `mu`: (t, df, two-sided p, one-sided p for
+/// mean > mu).
+pub fn one_sample(x: &[f64], mu: f64) -> Result<(f64, f64, f64, f64), Undefined> {
+    if x.len() < 2 {
+        return Err(Undefined(format!("n = {} (a t-test needs n ≥ 2)", x.len())));
+    }
+    let v = variance(x);
+    if v.is_nan() || v <= 0.0 {
+        return Err(Undefined("zero variance".into()));
+    }
+    let df = x.len() as f64 - 1.0;
+    let t = (mean(x) - mu) / (v / x.len() as f64).sqrt();
+    let dist = StudentsT::new(0.0, 1.0, df)
+        .map_err(|e| Undefined(format!("Student t with df = {df}: {e}")))?;
+    Ok((t, df, (2.0 * dist.sf(t.abs())).min(1.0), dist.sf(t)))
+}
+
 /// The two-sided Welch t-test of `a` against `b` (as `scipy.stats.ttest_ind(a, b,
 /// equal_var=False)`).
 pub fn welch(a: &[f64], b: &[f64]) -> Result<Welch, Undefined> {
@@ -97,6 +128,8 @@ pub fn welch(a: &[f64], b: &[f64]) -> Result<Welch, Undefined> {
         n_b: b.len(),
         mean_a: ma,
         mean_b: mb,
+        sd_a: variance(a).sqrt(),
+        sd_b: variance(b).sqrt(),
         diff,
         t,
         df,
@@ -210,6 +243,24 @@ mod tests {
         let s = welch(&b, &a).unwrap();
         assert_eq!(s.p, w.p);
         assert!((s.t + w.t).abs() < 1e-12);
+    }
+
+    #[test]
+    fn one_sample_and_the_interval_of_g_by_hand() {
+        // x = [1, 2, 3], mu = 1: mean 2, sd 1, t = 1 / (1/√3) = √3, df 2; scipy
+        // ttest_1samp gives p = 0.2254033307585166.
+        let (t, df, p, p_up) = one_sample(&[1.0, 2.0, 3.0], 1.0).unwrap();
+        assert!((t - 3f64.sqrt()).abs() < 1e-12 && df == 2.0);
+        assert!((p - 0.225_403_330_758_516_6).abs() < 1e-9, "{p}");
+        assert!((p_up - p / 2.0).abs() < 1e-12);
+        assert!(one_sample(&[0.2], 0.1).is_err());
+        assert!(one_sample(&[0.2, 0.2], 0.1).is_err());
+        // g = 1 at n = 10 + 10: se = √(0.2 + 1/40) = 0.4743; interval 1 ± 0.9297.
+        let (lo, hi) = hedges_g_ci(1.0, 10, 10);
+        assert!(
+            (lo - 0.070_3).abs() < 1e-3 && (hi - 1.929_7).abs() < 1e-3,
+            "{lo} {hi}"
+        );
     }
 
     #[test]

@@ -615,6 +615,23 @@ async fn print_outcome(
     print!("{}", query::chance_lines(&chance));
     let status = query::status(store, Some(&grid.name)).await?;
     eprint!("{status}");
+    let counts = store.status_counts(Some(&grid.name)).await?;
+    let of = |s: JobStatus| -> i64 {
+        counts
+            .iter()
+            .filter(|c| c.status == s.as_str())
+            .map(|c| c.jobs)
+            .sum()
+    };
+    let (collapsed, total) = (
+        of(JobStatus::Collapsed),
+        counts.iter().map(|c| c.jobs).sum::<i64>(),
+    );
+    if collapsed > 0 {
+        eprintln!(
+            "{collapsed} of {total} runs collapsed (they predict no positive; F1 0). Likely the budget: at the paper's 10 % positive pairs a small budget stays on the always-false plateau (the authors' code does the same); half the pairs positive (`positive_ratio = 0.5` in [fixed]) and lr 1e-3 learn at small budgets, as experiments/quick.toml does. The paper's regime is 150,000 steps × 512 per run."
+        );
+    }
     after.finished(&grid.name).await;
     Outcome::of(store, &grid.name).await
 }

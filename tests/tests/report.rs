@@ -16,8 +16,8 @@ conditions = [{ hidden = 8, layers = 1, heads = 2 }]
 [fixed]
 steps = 20
 batch_size = 16
-eval_every = 20
-log_every = 10
+eval_every = 10
+log_every = 5
 
 [fixed.data]
 min_positives = 2
@@ -77,6 +77,12 @@ fn the_report_of_a_real_sweep_renders_in_chromium() {
     let md = std::fs::read_to_string(dir.join("rep/report.md")).unwrap();
     let html = std::fs::read_to_string(dir.join("rep/report.html")).unwrap();
     for needle in [
+        "Summary",
+        "The paper's numbers come from 150,000 steps",
+        "Learning curves",
+        "Learning curves: training loss",
+        "Learning curves: F1 on the random split",
+        "verdict",
         "Random split: held-out descriptions",
         "New observations",
         "Hard negatives on test set random",
@@ -91,7 +97,11 @@ fn the_report_of_a_real_sweep_renders_in_chromium() {
             "report.html lacks {needle}"
         );
     }
-    assert_eq!(html.matches("<svg").count(), 3, "one figure per test set");
+    assert_eq!(
+        html.matches("<svg").count(),
+        5,
+        "one figure per test set, and the two learning-curve figures"
+    );
     assert!(
         !html.contains("src=\"http") && !html.contains("<link"),
         "self-contained"
@@ -118,6 +128,7 @@ fn the_report_of_a_real_sweep_renders_in_chromium() {
         text.contains("(n = 2)") && (text.contains("Welch: t =") || text.contains("undefined")),
         "{text}"
     );
+    assert!(text.contains("verdict at α = 0.05: "), "{text}");
     let bad = coordinator(
         &dir,
         &[
@@ -171,9 +182,10 @@ fn the_report_of_a_real_sweep_renders_in_chromium() {
     let dom_text = String::from_utf8_lossy(&dom.stdout);
     assert_eq!(
         dom_text.matches("<svg").count(),
-        3,
-        "figures in the rendered DOM"
+        5,
+        "figures in the rendered DOM, the learning curves among them"
     );
+    assert!(dom_text.contains("Learning curves: training loss"));
     assert!(
         dom_text.matches("<table").count() >= 5,
         "tables in the rendered DOM"

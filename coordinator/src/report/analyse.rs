@@ -7,6 +7,7 @@ use super::collect::ReportData;
 use crate::query::FinalRow;
 use crate::stats::{self, Welch};
 use crate::store::JobStatus;
+use crate::verdict::{self, Claim, Verdict};
 use groundlab_shared::spec::{Arch, DescrCategory, TestSet};
 use std::collections::{BTreeMap, BTreeSet};
 use std::str::FromStr;
@@ -23,6 +24,8 @@ pub struct Test {
     pub result: Result<Welch, stats::Undefined>,
     /// Holm-adjusted over every test of the report.
     pub p_holm: Option<f64>,
+    /// A against B at the report's α (no claim: A > B, A < B, …).
+    pub verdict: Verdict,
 }
 
 /// One of the paper's comparisons this data can answer: A against B on a set's group.
@@ -33,6 +36,23 @@ pub struct Comparison {
     pub b: String,
     /// The paper's claim.
     pub claim: &'static str,
+    /// What the paper found for A against B (`None`: it gives no direction).
+    pub direction: Option<Claim>,
+    /// The decision on these data.
+    pub verdict: Verdict,
+}
+
+/// A configuration against the always-true predictor on one test set's group.
+pub struct ChanceCheck {
+    pub set: String,
+    pub config: String,
+    pub group: String,
+    pub mean: f64,
+    pub chance: f64,
+    pub n: usize,
+    /// One-sided p of the one-sample t-test of the runs' F1 against the chance F1
+    /// (mean > chance), or why there is none.
+    pub p_above: Result<f64, stats::Undefined>,
 }
 
 /// What the report shows, as numbers.
@@ -46,6 +66,39 @@ pub struct Analysis {
     pub tests: Vec<Test>,
     pub warnings: Vec<String>,
     pub comparisons: Vec<Comparison>,
+    /// Every configuration's groups against the chance level, where it is known.
+    pub chance: Vec<ChanceCheck>,
+    /// The significance level of every verdict.
+    pub alpha: f64,
+    /// Runs that collapsed, of all runs.
+    pub collapsed_runs: usize,
+    /// Per configuration, the training loss by step: mean ± sd over its runs.
+    pub loss_curves: Vec<(String, Curve)>,
+    /// Per configuration, the random split's F1 (mean over its groups) at each evaluation,
+    /// mean ± sd over runs; empty unless some configuration was evaluated more than once.
+    pub f1_curves: Vec<(String, Curve)>,
+}
+
+/// (step, mean, sd over runs — 0 for one run) points.
+pub type Curve = Vec<(f64, f64, f64)>;
+
+/// Config label → step → one value per run, as curves.
+fn curves_of(m: BTreeMap<String, BTreeMap<i64, Vec<f64>>>) -> Vec<(String, Curve)> {
+    let mut out: Vec<(String, Curve)> = m
+        .into_iter()
+        .map(|(c, steps)| {
+            let pts = steps
+                .into_iter()
+                .map(|(s, xs)| {
+                    let q = crate::query::summarize(&xs);
+                    (s as f64, q.mean, q.sd.unwrap_or(0.0))
+                })
+                .collect();
+            (c, pts)
+        })
+        .collect();
+    out.sort_by_key(|(c, _)| (arch_rank(c), c.clone()));
+    out
 }
 
 pub fn arch_rank(label: &str) -> usize {
@@ -121,7 +174,8 @@ pub fn groups(m: &BTreeMap<String, BTreeMap<String, Vec<f64>>>) -> Vec<String> {
     groups
 }
 
-pub fn analyse(d: &ReportData) -> Analysis {
+/// The analysis at significance level `alpha` (every verdict and chance check uses it).
+pub fn analyse(d: &ReportData, alpha: f64) -> Analysis {
     let labels = label_rows(&d.rows);
     let mut data: Data = BTreeMap::new();
     let mut collapsed: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
@@ -164,6 +218,7 @@ pub fn analyse(d: &ReportData) -> Analysis {
                         b: configs[j].clone(),
                         result: stats::welch(x, y),
                         p_holm: None,
+                        verdict: Verdict::NotTestable(String::new()),
                     });
                 }
             }
@@ -177,6 +232,7 @@ pub fn analyse(d: &ReportData) -> Analysis {
     );
     for (t, p) in tests.iter_mut().zip(adj) {
         t.p_holm = p;
+        t.verdict = verdict::judge(&t.result, p, None, alpha);
     }
 
     let mut warnings = Vec::new();
@@ -195,16 +251,104 @@ pub fn analyse(d: &ReportData) -> Analysis {
     for (c, jobs) in &collapsed {
         warnings.push(format!("{c}: {} run(s) collapsed (predict no positive on any test description; counted as F1 0)", jobs.len()));
     }
+    let find = |set: &str, g: &str, x: &str, y: &str| {
+        tests.iter().find(|t| {
+            t.set == set && t.group == g && ((t.a == x && t.b == y) || (t.a == y && t.b == x))
+        })
+    };
     let comparisons = paper_comparisons(&data)
         .into_iter()
-        .map(|(set, group, a, b, claim)| Comparison {
-            set,
-            group,
-            a,
-            b,
-            claim,
+        .filter_map(|(set, group, a, b, claim, direction)| {
+            let t = find(&set, &group, &a, &b)?;
+            // The test may hold the pair the other way round: the claim is about A − B.
+            let flipped = t.a != a;
+            let result = t.result.clone().map(|w| if flipped { flip(&w) } else { w });
+            let verdict = verdict::judge(&result, t.p_holm, direction, alpha);
+            Some(Comparison {
+                set,
+                group,
+                a,
+                b,
+                claim,
+                direction,
+                verdict,
+            })
         })
         .collect();
+    let mut chance = Vec::new();
+    for set in &sets {
+        let Some(levels) = d.chance.get(set) else {
+            continue;
+        };
+        for (config, gs) in &data[set] {
+            let mut low = Vec::new();
+            for (g, xs) in gs {
+                let Some(&c) = levels.get(g) else { continue };
+                let mean = stats::mean(xs);
+                chance.push(ChanceCheck {
+                    set: set.clone(),
+                    config: config.clone(),
+                    group: g.clone(),
+                    mean,
+                    chance: c,
+                    n: xs.len(),
+                    p_above: stats::one_sample(xs, c).map(|(_, _, _, p)| p),
+                });
+                if mean <= c {
+                    low.push((g.clone(), mean, c));
+                }
+            }
+            if !low.is_empty() {
+                low.sort_by_key(|(g, _, _)| group_rank(g));
+                let parts: Vec<String> = low
+                    .iter()
+                    .map(|(g, m, c)| format!("{g} {m:.3} ≤ {c:.3}"))
+                    .collect();
+                warnings.push(format!(
+                    "{config} on {set}: mean F1 at or below the chance level (the F1 of answering true to every pair) in {}",
+                    parts.join(", ")
+                ));
+            }
+        }
+    }
+    let collapsed_runs = collapsed.values().map(BTreeSet::len).sum();
+    let mut losses: BTreeMap<String, BTreeMap<i64, Vec<f64>>> = BTreeMap::new();
+    for p in &d.curves {
+        if let Some(l) = labels.get(&p.job_id) {
+            losses
+                .entry(l.clone())
+                .or_default()
+                .entry(p.step)
+                .or_default()
+                .push(p.loss);
+        }
+    }
+    // The random split's categories, averaged per run and evaluation.
+    let random = TestSet::Random.name();
+    let mut per_run: BTreeMap<(String, i64), Vec<f64>> = BTreeMap::new();
+    for p in d.evals.iter().filter(|p| p.test_set == random) {
+        if DescrCategory::ALL.iter().any(|c| c.name() == p.category) {
+            per_run
+                .entry((p.job_id.clone(), p.step))
+                .or_default()
+                .push(p.f1);
+        }
+    }
+    let mut f1s: BTreeMap<String, BTreeMap<i64, Vec<f64>>> = BTreeMap::new();
+    for ((job, step), xs) in per_run {
+        if let Some(l) = labels.get(&job) {
+            f1s.entry(l.clone())
+                .or_default()
+                .entry(step)
+                .or_default()
+                .push(stats::mean(&xs));
+        }
+    }
+    let f1_curves = if f1s.values().any(|s| s.len() > 1) {
+        curves_of(f1s)
+    } else {
+        Vec::new()
+    };
     let runs = d
         .rows
         .iter()
@@ -219,10 +363,149 @@ pub fn analyse(d: &ReportData) -> Analysis {
         tests,
         warnings,
         comparisons,
+        chance,
+        alpha,
+        collapsed_runs,
+        loss_curves: curves_of(losses),
+        f1_curves,
+    }
+}
+
+/// `w` with its groups swapped (B against A).
+fn flip(w: &Welch) -> Welch {
+    Welch {
+        n_a: w.n_b,
+        n_b: w.n_a,
+        mean_a: w.mean_b,
+        mean_b: w.mean_a,
+        sd_a: w.sd_b,
+        sd_b: w.sd_a,
+        diff: -w.diff,
+        t: -w.t,
+        df: w.df,
+        p: w.p,
+        ci95: (-w.ci95.1, -w.ci95.0),
+        hedges_g: w.hedges_g.clone().map(|g| -g),
     }
 }
 
 impl Analysis {
+    /// The report's opening: a few sentences built from the numbers — what beat chance and
+    /// what did not, how the paper's comparisons came out, collapsed runs and why they are
+    /// likely, and the budget the paper's numbers need.
+    pub fn summary(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        let alpha = self.alpha;
+        for set in &self.sets {
+            let checks: Vec<&ChanceCheck> = self.chance.iter().filter(|c| &c.set == set).collect();
+            if checks.is_empty() || self.systematic.contains(set) {
+                continue;
+            }
+            let mut configs: Vec<&String> = checks.iter().map(|c| &c.config).collect();
+            configs.sort_by_key(|c| (arch_rank(c), c.to_string()));
+            configs.dedup();
+            let mut beat = Vec::new();
+            let mut unsure = Vec::new();
+            let mut below = Vec::new();
+            for c in configs {
+                let mine: Vec<&&ChanceCheck> = checks.iter().filter(|x| &x.config == c).collect();
+                let low: Vec<String> = mine
+                    .iter()
+                    .filter(|x| x.mean <= x.chance)
+                    .map(|x| format!("{} ({:.3} ≤ {:.3})", x.group, x.mean, x.chance))
+                    .collect();
+                let worst_p = mine
+                    .iter()
+                    .map(|x| x.p_above.as_ref().copied().unwrap_or(1.0))
+                    .fold(0.0, f64::max);
+                let n = mine.iter().map(|x| x.n).min().unwrap_or(0);
+                if !low.is_empty() {
+                    below.push(format!("{c} on {}", low.join(", ")));
+                } else if worst_p < alpha {
+                    beat.push(format!("{c} (one-sided p ≤ {worst_p:.2e}, n = {n})"));
+                } else {
+                    unsure.push(format!("{c} (n = {n}; largest one-sided p {worst_p:.3})"));
+                }
+            }
+            let title = set_title(set);
+            if !beat.is_empty() {
+                out.push(format!(
+                    "{title}: {} beat the always-true predictor in every group (one-sample t-tests of the runs' F1 against its F1, α = {alpha}).",
+                    beat.join("; ")
+                ));
+            }
+            if !unsure.is_empty() {
+                out.push(format!(
+                    "{title}: {} score above the always-true predictor in every group by their means, but not significantly at this n.",
+                    unsure.join("; ")
+                ));
+            }
+            if !below.is_empty() {
+                out.push(format!(
+                    "{title}: at or below the chance level — {}.",
+                    below.join("; ")
+                ));
+            }
+        }
+        if self.comparisons.is_empty() {
+            out.push(
+                "None of the paper's comparisons apply to the architectures and test sets here."
+                    .into(),
+            );
+        } else {
+            let count =
+                |f: fn(&Verdict) -> bool| self.comparisons.iter().filter(|c| f(&c.verdict)).count();
+            let rep = count(|v| matches!(v, Verdict::Reproduced));
+            let opp = count(|v| matches!(v, Verdict::Opposite));
+            let ns = count(|v| matches!(v, Verdict::NotSignificant(_)));
+            let sig = count(|v| matches!(v, Verdict::Significant { .. }));
+            let nt = count(|v| matches!(v, Verdict::NotTestable(_)));
+            let mut s = format!(
+                "The paper's comparisons that these architectures and test sets allow ({}): {rep} reproduced, {opp} opposite, {ns} not significant, {nt} not testable",
+                self.comparisons.len()
+            );
+            if sig > 0 {
+                s.push_str(&format!(
+                    ", {sig} significant where the paper gives no direction"
+                ));
+            }
+            s.push('.');
+            let powers: Vec<&verdict::Power> = self
+                .comparisons
+                .iter()
+                .filter_map(|c| match &c.verdict {
+                    Verdict::NotSignificant(p) => Some(p),
+                    _ => None,
+                })
+                .collect();
+            if let Some(best) = powers
+                .iter()
+                .map(|p| p.power)
+                .filter(|p| p.is_finite())
+                .reduce(f64::max)
+            {
+                let most = powers.iter().filter_map(|p| p.n_for_80).max();
+                s.push_str(&format!(
+                    " The non-significant ones had power ≤ {best:.2} to detect the paper's effects{}.",
+                    most.map(|n| format!("; 80 % power would need up to n ≈ {n} runs per group at the observed spread"))
+                        .unwrap_or_default()
+                ));
+            }
+            if nt == self.comparisons.len() {
+                s.push_str(" None is testable here: each group needs n ≥ 2 runs with some spread.");
+            }
+            out.push(s);
+        }
+        if self.collapsed_runs > 0 {
+            out.push(format!(
+                "{} of {} runs collapsed: they predict no positive on any test description and count as F1 0. At the paper's 10 % positive pairs a small budget stays on the always-false plateau — the task, not a defect (the authors' code does the same on the same budget); half the pairs positive (`positive_ratio = 0.5`) and lr 1e-3 learn at small budgets, as `experiments/quick.toml` does.",
+                self.collapsed_runs, self.runs
+            ));
+        }
+        out.push("The paper's numbers come from 150,000 steps × 512 pairs per run and 10 seeds; runs on a smaller budget say what learns, not whether the paper's numbers hold.".into());
+        out
+    }
+
     /// The test of `x` against `y` (either way round) on a set's group.
     pub fn find(&self, set: &str, g: &str, x: &str, y: &str) -> Option<&Test> {
         self.tests.iter().find(|t| {
@@ -258,17 +541,28 @@ impl Analysis {
     }
 }
 
-/// The paper's comparisons that this data can answer: (set, group, a, b, why).
-fn paper_comparisons(data: &Data) -> Vec<(String, String, String, String, &'static str)> {
+/// A paper comparison: (set, group, A, B, the claim in words, what it found for A − B).
+type PaperComparison = (String, String, String, String, &'static str, Option<Claim>);
+
+/// The paper's comparisons that this data can answer, with the direction and, where the
+/// paper gives the numbers (docs/spec/EXPERIMENTS.md §7.5, §8), the size it found.
+fn paper_comparisons(data: &Data) -> Vec<PaperComparison> {
     let has = |set: &str, c: &str| data.get(set).is_some_and(|m| m.contains_key(c));
     let mut out = Vec::new();
     let st = DescrCategory::SpatioTemporal.name().to_string();
     let random = TestSet::Random.name();
     let random = random.as_str();
-    let mut push = |set: &str, group: String, a: &str, b: &str, why: &'static str| {
-        if has(set, a) && has(set, b) {
-            out.push((set.to_string(), group, a.to_string(), b.to_string(), why));
-        }
+    let mut push =
+        |set: &str, group: String, a: &str, b: &str, why: &'static str, c: Option<Claim>| {
+            if has(set, a) && has(set, b) {
+                out.push((set.to_string(), group, a.to_string(), b.to_string(), why, c));
+            }
+        };
+    let greater = |effect: Option<f64>| {
+        Some(Claim {
+            a_greater: effect.is_none_or(|e| e > 0.0),
+            effect,
+        })
     };
     push(
         random,
@@ -276,22 +570,38 @@ fn paper_comparisons(data: &Data) -> Vec<(String, String, String, String, &'stat
         "transformer_ut",
         "transformer_ut_wa",
         "paper: UT-WA is worse than UT on spatio-temporal (p = 2.38e-10)",
+        greater(None),
     );
-    for s in ["3", "4", "5"] {
-        for (x, y) in [
+    // WA − non-WA: split 3 −0.14 / −0.15 / −0.20, split 5 +0.71 / +0.45 / +0.52 (UT / SFT /
+    // TFT); split 4 significant, its direction not given.
+    for (s, effects) in [
+        ("3", Some([-0.14, -0.15, -0.20])),
+        ("4", None),
+        ("5", Some([0.71, 0.45, 0.52])),
+    ] {
+        for (k, (x, y)) in [
             ("transformer_ut_wa", "transformer_ut"),
             ("transformer_sft_wa", "transformer_sft"),
             ("transformer_tft_wa", "transformer_tft"),
-        ] {
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let claim = effects.map(|e| Claim {
+                a_greater: e[k] > 0.0,
+                effect: Some(e[k]),
+            });
             push(
                 s,
                 s.to_string(),
                 x,
                 y,
                 "paper: WA vs non-WA on systematic splits 3–5 (p < 1e-4)",
+                claim,
             );
         }
     }
+    // Random split, spatio-temporal: UT/TFT ± WA 0.89, SFT 0.75, LSTMs 0.80.
     for x in ["transformer_ut", "transformer_tft"] {
         push(
             random,
@@ -299,6 +609,7 @@ fn paper_comparisons(data: &Data) -> Vec<(String, String, String, String, &'stat
             x,
             "transformer_sft",
             "paper: UT/TFT beat SFT on spatio-temporal",
+            greater(Some(0.89 - 0.75)),
         );
     }
     for x in ["transformer_ut", "transformer_tft"] {
@@ -309,6 +620,7 @@ fn paper_comparisons(data: &Data) -> Vec<(String, String, String, String, &'stat
                 x,
                 y,
                 "paper: Transformers beat LSTMs on spatio-temporal",
+                greater(Some(0.89 - 0.80)),
             );
         }
     }

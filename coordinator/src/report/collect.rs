@@ -23,6 +23,10 @@ pub struct ReportData {
     pub chance: BTreeMap<String, BTreeMap<String, f64>>,
     /// A pipeline's choices of configuration, with their rule.
     pub selections: Vec<Selection>,
+    /// Every job's training curve.
+    pub curves: Vec<crate::store::CurvePoint>,
+    /// Every job's evaluations (each step's group F1s).
+    pub evals: Vec<crate::store::EvalPoint>,
 }
 
 /// Reads the chosen sweep (or all) of the database at `db`; an error where it has no
@@ -44,6 +48,8 @@ pub async fn collect(db: &Path, chosen: &query::Chosen) -> Result<ReportData> {
         source: db.display().to_string(),
         chance: query::always_true_f1(&st, sweep, &rows).await?,
         selections: crate::pipeline::selections(&st, sweep).await?,
+        curves: st.curve_points(sweep).await?,
+        evals: st.eval_points(sweep).await?,
         rows,
     })
 }

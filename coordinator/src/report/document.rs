@@ -4,7 +4,7 @@
 
 use super::analyse::{configs, groups, set_title, Analysis};
 use super::collect::ReportData;
-use super::figure::svg_bars;
+use super::figure::{svg_bars, svg_curves};
 use crate::query::{self, ALWAYS_TRUE};
 use anyhow::Result;
 use groundlab_shared::spec::{DescrCategory, TestSet};
@@ -45,6 +45,17 @@ impl Table {
             header,
             rows: Vec::new(),
         }
+    }
+}
+
+/// Hedges' g with its 95 % interval, or a dash where it is undefined.
+fn fmt_g(g: Option<f64>, n_a: usize, n_b: usize) -> String {
+    match g {
+        Some(g) => {
+            let (lo, hi) = crate::stats::hedges_g_ci(g, n_a, n_b);
+            format!("{g:.2} [{lo:.2}, {hi:.2}]")
+        }
+        None => "–".into(),
     }
 }
 
@@ -108,6 +119,11 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
     );
     blocks.push(Block::Para(format!("{} runs from {}; F1 of each run's final evaluation. Groups are macro F1 per category (NaN counted as 0), or per systematic set. Tests: two-sided Welch t-tests, Holm–Bonferroni adjusted across all {} pairwise comparisons of this report; effect size Hedges' g. The last row of each table, \"{ALWAYS_TRUE}\", is the F1 of answering true to every pair of the same test sets: the level a run must beat (a run that always answers false scores 0).", a.runs, d.source, a.tests.len())));
 
+    blocks.push(Block::Heading("Summary".into()));
+    for s in a.summary() {
+        blocks.push(Block::Para(s));
+    }
+
     if !a.warnings.is_empty() {
         blocks.push(Block::Heading("Warnings".into()));
         blocks.push(Block::Warnings(a.warnings.clone()));
@@ -158,7 +174,7 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
         Ok(Block::Figure {
             file: format!("figure_{figures}_{name}.svg"),
             title: title.to_string(),
-            svg: svg_bars(title, data, chance)?,
+            svg: svg_bars(data, chance)?,
         })
     };
     for set in &a.sets {
@@ -193,9 +209,29 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
         blocks.push(Block::Table(results_table(&merged, Some(&merged_chance))));
     }
 
+    // Learning curves from the stored training curves and evaluations.
+    if !a.loss_curves.is_empty() {
+        blocks.push(Block::Heading("Learning curves".into()));
+        blocks.push(Block::Para(
+            "Training loss (the mean BCE of each logging window), mean ± sd over each configuration's runs; ln 2 ≈ 0.693 is the constant predictor's at half the pairs positive.".into(),
+        ));
+        blocks.push(Block::Figure {
+            file: "figure_learning_loss.svg".into(),
+            title: "Learning curves: training loss".into(),
+            svg: svg_curves(&a.loss_curves, "training step", "training loss")?,
+        });
+        if !a.f1_curves.is_empty() {
+            blocks.push(Block::Figure {
+                file: "figure_learning_f1.svg".into(),
+                title: "Learning curves: F1 on the random split's held-out descriptions (mean over categories)".into(),
+                svg: svg_curves(&a.f1_curves, "training step", "F1 (mean over categories)")?,
+            });
+        }
+    }
+
     blocks.push(Block::Heading("Pairwise tests".into()));
     blocks.push(Block::Para(
-        "Holm-adjusted p-values; in brackets Hedges' g of the row against the column.".into(),
+        "Each cell: the Holm-adjusted p of the row against the column, Hedges' g with its 95 % interval, and the verdict at the report's α (n.s.: not significant, with the runs per group that 80 % power to detect the observed difference would need).".into(),
     ));
     for set in &a.sets {
         let m = &a.data[set];
@@ -223,14 +259,31 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
                             Some(t) => match &t.result {
                                 Ok(w) => {
                                     let sign = if &t.a == *r { 1.0 } else { -1.0 };
-                                    let gtxt = w
-                                        .hedges_g
-                                        .as_ref()
-                                        .map(|g| format!("{:.2}", sign * g))
-                                        .unwrap_or_else(|_| "–".into());
-                                    format!("{} ({gtxt})", fmt_p(t.p_holm))
+                                    let gtxt = fmt_g(
+                                        w.hedges_g.as_ref().ok().map(|g| sign * g),
+                                        w.n_a,
+                                        w.n_b,
+                                    );
+                                    // The verdict is of t.a against t.b: read for the row.
+                                    let v = match &t.verdict {
+                                        crate::verdict::Verdict::Significant { a_greater } => {
+                                            if *a_greater == (sign > 0.0) {
+                                                "row > column".to_string()
+                                            } else {
+                                                "row < column".to_string()
+                                            }
+                                        }
+                                        crate::verdict::Verdict::NotSignificant(p) => {
+                                            match p.n_for_80 {
+                                                Some(n) => format!("n.s.; 80 % power: n ≈ {n}"),
+                                                None => "n.s.".into(),
+                                            }
+                                        }
+                                        other => other.word(),
+                                    };
+                                    format!("{}, g {gtxt}: {v}", fmt_p(t.p_holm))
                                 }
-                                Err(_) => "undefined".into(),
+                                Err(e) => format!("not testable ({})", e.0),
                             },
                             None => "–".into(),
                         }
@@ -258,8 +311,9 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
                 "mean B",
                 "A − B [95 % CI]",
                 "p (Holm)",
-                "Hedges' g",
+                "Hedges' g [95 % CI]",
                 "claim",
+                "verdict",
             ]
             .map(String::from)
             .into(),
@@ -291,24 +345,23 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
                         format!("{mb:.3}"),
                         format!("{:.3} [{lo:.3}, {hi:.3}]", s * w.diff),
                         fmt_p(t.p_holm),
-                        w.hedges_g
-                            .as_ref()
-                            .map(|g| format!("{:.2}", s * g))
-                            .unwrap_or_else(|e| e.to_string()),
+                        fmt_g(w.hedges_g.as_ref().ok().map(|g| s * g), w.n_a, w.n_b),
                         c.claim.to_string(),
+                        c.verdict.explained(),
                     ]
                 }
-                Err(e) => vec![
+                Err(_) => vec![
                     set,
                     g,
                     x,
                     y,
                     "".into(),
                     "".into(),
-                    e.to_string(),
-                    "undefined".into(),
+                    "".into(),
+                    "".into(),
                     "".into(),
                     c.claim.to_string(),
+                    c.verdict.explained(),
                 ],
             };
             table.rows.push((None, cells));

@@ -35,6 +35,9 @@ pub struct ReportArgs {
     /// `reports/<sweep>`, as `sweep` writes it (`reports/all` for `--sweep all`).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// The significance level of every verdict (Holm-adjusted p < α).
+    #[arg(long, default_value_t = 0.05)]
+    pub alpha: f64,
 }
 
 /// Writes the report of a sweep (or all, pooled, when asked) of a database into its `out`;
@@ -45,7 +48,8 @@ pub async fn run(a: &ReportArgs) -> Result<String> {
         crate::query::choose(&st, a.sweep.sweep.as_deref()).await?
     };
     let data = collect::collect(&a.db.db, &chosen).await?;
-    let analysis = analyse::analyse(&data);
+    let alpha = crate::verdict::check_alpha(a.alpha).map_err(anyhow::Error::msg)?;
+    let analysis = analyse::analyse(&data, alpha);
     let doc = document::layout(&data, &analysis)?;
     let out = a
         .out

@@ -16,7 +16,8 @@ mod slurm;
 mod status;
 
 pub use results::{
-    DescriptionCount, FinalRow, OpenSubmission, RunningJob, StatusCount, Table, UnsuccessfulJob,
+    CurvePoint, DescriptionCount, EvalPoint, FinalRow, OpenSubmission, RunningJob, StatusCount,
+    Table, UnsuccessfulJob,
 };
 pub use selections::{ConfiguredResult, SelectionRow};
 pub use slurm::{Held, Submission};

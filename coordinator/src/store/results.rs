@@ -24,6 +24,24 @@ pub struct FinalRow {
     pub f1: f64,
 }
 
+/// One point of a job's training curve: the mean loss of the window ending at `step`.
+#[derive(Clone, Debug, PartialEq, sqlx::FromRow)]
+pub struct CurvePoint {
+    pub job_id: String,
+    pub step: i64,
+    pub loss: f64,
+}
+
+/// A group's F1 in one of a job's evaluations (not only the final one).
+#[derive(Clone, Debug, PartialEq, sqlx::FromRow)]
+pub struct EvalPoint {
+    pub job_id: String,
+    pub step: i64,
+    pub test_set: String,
+    pub category: String,
+    pub f1: f64,
+}
+
 /// A description's positives and negatives in a job's final evaluation of a test set.
 #[derive(sqlx::FromRow)]
 pub struct DescriptionCount {
@@ -96,6 +114,32 @@ impl Store {
              WHERE (?1 IS NULL OR s.sweep = ?1)
                AND g.step = (SELECT MAX(step) FROM group_results g2 WHERE g2.job_id = g.job_id)
              ORDER BY s.sweep, s.position, g.test_set, g.grp",
+        )
+        .bind(sweep)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.sql())
+    }
+
+    /// The training curves of a sweep's jobs (or all), by job and step.
+    pub async fn curve_points(&self, sweep: Option<&str>) -> Result<Vec<CurvePoint>, StoreError> {
+        sqlx::query_as(
+            "SELECT DISTINCT c.job_id, c.step, c.loss FROM curves c
+             JOIN sweep_jobs s ON s.job_id = c.job_id
+             WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY c.job_id, c.step",
+        )
+        .bind(sweep)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.sql())
+    }
+
+    /// Every evaluation's group F1s of a sweep's jobs (or all), by job and step.
+    pub async fn eval_points(&self, sweep: Option<&str>) -> Result<Vec<EvalPoint>, StoreError> {
+        sqlx::query_as(
+            "SELECT DISTINCT g.job_id, g.step, g.test_set, g.grp AS category, g.f1
+             FROM group_results g JOIN sweep_jobs s ON s.job_id = g.job_id
+             WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY g.job_id, g.step",
         )
         .bind(sweep)
         .fetch_all(&self.pool)

@@ -52,7 +52,7 @@ fn one_holm_family_over_every_pairwise_test() {
         &[0.9, 0.88, 0.91, 0.87, 0.9],
         &[0.6, 0.62, 0.58, 0.61, 0.6],
     );
-    let a = analyse(&d);
+    let a = analyse(&d, 0.05);
     assert_eq!(a.runs, 10);
     assert_eq!(a.sets, ["random"]);
     // One test per group (basic, spatio-temporal), each UT against LSTM.
@@ -87,7 +87,7 @@ fn holm_adjusts_each_p_value_upwards_across_sets() {
         })
         .collect();
     d.rows.extend(obs);
-    let a = analyse(&d);
+    let a = analyse(&d, 0.05);
     assert_eq!(a.sets, ["random", "obs"], "the report's order");
     let defined: Vec<&Test> = a.tests.iter().filter(|t| t.result.is_ok()).collect();
     assert_eq!(defined.len(), 2);
@@ -103,7 +103,7 @@ fn warnings_name_small_groups_and_collapsed_runs() {
     for r in d.rows.iter_mut().filter(|r| r.job_id == "lstm_flat-0") {
         r.status = "collapsed".into();
     }
-    let a = analyse(&d);
+    let a = analyse(&d, 0.05);
     assert!(a
         .warnings
         .contains(&"lstm_flat on random: n = 2 < 5 runs; tests have little power".to_string()));
@@ -115,7 +115,7 @@ fn warnings_name_small_groups_and_collapsed_runs() {
 
 #[test]
 fn only_the_papers_comparisons_this_data_can_answer() {
-    let a = analyse(&two_archs(5, &[0.9; 5], &[0.6; 5]));
+    let a = analyse(&two_archs(5, &[0.9; 5], &[0.6; 5]), 0.05);
     let claims: Vec<(&str, &str, &str)> = a
         .comparisons
         .iter()
@@ -129,10 +129,13 @@ fn only_the_papers_comparisons_this_data_can_answer() {
             "paper: Transformers beat LSTMs on spatio-temporal"
         )]
     );
-    let none = analyse(&ReportData {
-        rows: vec![row("j", "lstm_flat", "random", "basic", 0.5, "completed")],
-        ..Default::default()
-    });
+    let none = analyse(
+        &ReportData {
+            rows: vec![row("j", "lstm_flat", "random", "basic", 0.5, "completed")],
+            ..Default::default()
+        },
+        0.05,
+    );
     assert!(none.comparisons.is_empty());
 }
 
@@ -149,7 +152,7 @@ fn configurations_are_labelled_by_condition_only_where_an_arch_has_several() {
     );
     wide.hidden = 256;
     d.rows.push(wide);
-    let a = analyse(&d);
+    let a = analyse(&d, 0.05);
     let labels: Vec<&String> = a.data["random"].keys().collect();
     assert!(labels.contains(&&"lstm_flat".to_string()), "{labels:?}");
     assert!(
@@ -157,4 +160,74 @@ fn configurations_are_labelled_by_condition_only_where_an_arch_has_several() {
         "{labels:?}"
     );
     assert_eq!(a.pooled("random", &["transformer_ut"], "basic").len(), 2);
+}
+
+#[test]
+fn the_papers_comparisons_get_verdicts_and_the_summary_says_them() {
+    let ut = [0.9, 0.88, 0.91, 0.87, 0.9];
+    let lstm = [0.6, 0.62, 0.58, 0.61, 0.6];
+    let a = analyse(&two_archs(5, &ut, &lstm), 0.05);
+    assert_eq!(a.comparisons.len(), 1);
+    assert_eq!(a.comparisons[0].verdict, Verdict::Reproduced);
+    // The other way round: the paper's direction is not ours.
+    let b = analyse(&two_archs(5, &lstm, &ut), 0.05);
+    assert_eq!(b.comparisons[0].verdict, Verdict::Opposite);
+    let s = b.summary().join("\n");
+    assert!(
+        s.contains("(1): 0 reproduced, 1 opposite, 0 not significant, 0 not testable"),
+        "{s}"
+    );
+    // Two runs a side that overlap: not significant, with the power for the paper's +0.09.
+    let c = analyse(&two_archs(2, &[0.30, 0.36], &[0.33, 0.28]), 0.05);
+    match &c.comparisons[0].verdict {
+        Verdict::NotSignificant(p) => {
+            assert!(p.effect_is_papers && (p.effect - 0.09).abs() < 1e-12);
+            assert!(p.power < 0.5 && p.n_for_80.is_some(), "{p:?}");
+        }
+        v => panic!("{v:?}"),
+    }
+    let s = c.summary().join("\n");
+    assert!(
+        s.contains("1 not significant") && s.contains("power ≤ 0."),
+        "{s}"
+    );
+    // One run a side: not testable, and the summary says why.
+    let d = analyse(&two_archs(1, &[0.3], &[0.2]), 0.05);
+    assert!(matches!(d.comparisons[0].verdict, Verdict::NotTestable(_)));
+    assert!(d.summary().join("\n").contains("None is testable here"));
+    // α is the caller's: the same data at α = 1e-30 are not significant.
+    let strict = analyse(&two_archs(5, &ut, &lstm), 1e-30);
+    assert!(matches!(
+        strict.comparisons[0].verdict,
+        Verdict::NotSignificant(_)
+    ));
+}
+
+#[test]
+fn groups_at_or_below_chance_are_flagged_and_the_summary_says_what_beat_it() {
+    let mut d = two_archs(3, &[0.9, 0.88, 0.91], &[0.10, 0.12, 0.11]);
+    d.chance = BTreeMap::from([(
+        "random".to_string(),
+        BTreeMap::from([
+            ("basic".to_string(), 0.18),
+            ("spatio-temporal".to_string(), 0.16),
+        ]),
+    )]);
+    // basic is 0.5 for every run of both (two_archs): above 0.18, but zero variance.
+    let a = analyse(&d, 0.05);
+    assert!(
+        a.warnings.iter().any(|w| w.starts_with(
+            "lstm_flat on random: mean F1 at or below the chance level (the F1 of answering true to every pair) in spatio-temporal 0.110 ≤ 0.160"
+        )),
+        "{:?}",
+        a.warnings
+    );
+    let s = a.summary().join("\n");
+    assert!(
+        s.contains("at or below the chance level — lstm_flat on spatio-temporal (0.110 ≤ 0.160)"),
+        "{s}"
+    );
+    // UT's basic runs have no spread: above chance by the mean, no test.
+    assert!(s.contains("transformer_ut (n = 3"), "{s}");
+    assert!(s.contains("150,000 steps × 512"), "{s}");
 }
