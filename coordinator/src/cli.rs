@@ -2,7 +2,7 @@
 //! command.
 
 use crate::{compare, pipeline, query, report, store, sweep};
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, Parser, Subcommand};
 use std::path::PathBuf;
 
 #[derive(Parser, Debug)]
@@ -72,6 +72,12 @@ enum Command {
         /// Write here (atomically) instead of to stdout.
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+    /// Print the shell completion script for SHELL, e.g. `coordinator completions bash >
+    /// ~/.local/share/bash-completion/completions/coordinator`.
+    Completions {
+        #[arg(value_enum)]
+        shell: clap_complete::Shell,
     },
 }
 
@@ -205,6 +211,11 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
                 eprintln!("{}", chosen.line);
                 emit(&text)
             }
+        }
+        Command::Completions { shell } => {
+            let mut script = Vec::new();
+            clap_complete::generate(shell, &mut Cli::command(), "coordinator", &mut script);
+            emit(&String::from_utf8_lossy(&script))
         }
         Command::Export {
             db,

@@ -101,6 +101,8 @@ pub struct Adjust {
     pub name: Option<String>,
     /// Replace the grid's `[arch.*]` overrides for these architectures.
     pub overrides: BTreeMap<Arch, OverrideDef>,
+    /// `key.path=value` settings from the command line ([`apply_overrides`]).
+    pub sets: Vec<String>,
 }
 
 /// One job of a sweep.
@@ -146,6 +148,62 @@ const RESERVED: [&str; 8] = [
     "model.layers",
     "model.heads",
 ];
+
+/// A grid's text with `key.path=value` overrides applied (Hydra style: `fixed.steps=500`,
+/// `grid.seeds=5`, `grid.archs=["lstm_flat"]`; a value that is not TOML is a string), and
+/// the overrides listed in a closing comment so that the text stored with the sweep says
+/// how it was run. The result is checked as any grid file is, so a misspelt key is an
+/// error naming it.
+pub fn apply_overrides(file: &str, text: &str, overrides: &[String]) -> Result<String, GridError> {
+    let bad = |o: &str, message: String| GridError {
+        file: file.to_string(),
+        line: None,
+        key: None,
+        message: format!("override `{o}`: {message}"),
+    };
+    if overrides.is_empty() {
+        return Ok(text.to_string());
+    }
+    let mut doc: toml_edit::DocumentMut = text
+        .parse()
+        .map_err(|e| bad("", format!("the grid is not TOML: {e}")))?;
+    for o in overrides {
+        let (k, v) = o
+            .split_once('=')
+            .ok_or_else(|| bad(o, "expected KEY=VALUE, e.g. fixed.steps=500".into()))?;
+        let v = v.trim();
+        let value = v
+            .parse::<toml_edit::Value>()
+            .unwrap_or_else(|_| toml_edit::Value::from(v));
+        let parts: Vec<&str> = k.trim().split('.').collect();
+        if parts.iter().any(|p| p.is_empty()) {
+            return Err(bad(o, format!("`{k}` is not a key path")));
+        }
+        let (last, path) = parts.split_last().expect("one part at least");
+        let mut item = doc.as_item_mut();
+        for p in path {
+            let t = item
+                .as_table_like_mut()
+                .ok_or_else(|| bad(o, format!("`{p}` is inside a value, not a table")))?;
+            if t.get(p).is_none() {
+                let mut new = toml_edit::Table::new();
+                new.set_implicit(true);
+                t.insert(p, toml_edit::Item::Table(new));
+            }
+            item = t.get_mut(p).expect("just inserted");
+        }
+        let t = item
+            .as_table_like_mut()
+            .ok_or_else(|| bad(o, format!("`{}` is not a table", path.join("."))))?;
+        t.insert(last, toml_edit::value(value));
+    }
+    let mut out = doc.to_string();
+    out.push_str(&format!(
+        "\n# run with overrides: {}\n",
+        overrides.join(" ")
+    ));
+    Ok(out)
+}
 
 /// A grid or pipeline file's name and text.
 pub fn read(path: &Path) -> Result<(String, String), GridError> {
@@ -229,6 +287,7 @@ impl Grid {
         place: &Placement,
         adjust: &Adjust,
     ) -> Result<Grid, GridError> {
+        let text = &apply_overrides(file, text, &adjust.sets)?;
         let err = |line: Option<usize>, key: &str, message: String| GridError {
             file: file.to_string(),
             line,

@@ -232,6 +232,12 @@ async fn record_selection(
 /// Runs a pipeline file's stages as sweeps, in order; `after` sees each stage that finishes.
 pub async fn run(a: &SweepOptions, file: &Path, after: &mut impl AfterSweep) -> Result<()> {
     let place = &a.place;
+    if !a.sets.is_empty() {
+        anyhow::bail!(
+            "{}: KEY=VALUE settings apply to a grid file; a pipeline's stages are grid files of their own (set them there)",
+            file.display()
+        );
+    }
     let def = load(file)?;
     let base = file.parent().unwrap_or(Path::new("."));
     let stage_name = |s: &StageDef| format!("{}.{}", def.name, s.name);

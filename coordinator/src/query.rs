@@ -609,6 +609,8 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum ExportWhat {
+    /// One row per sweep: the grid file it ran, as it ran it (overrides applied and listed).
+    Sweeps,
     /// One row per job: its labels, status, timings and seed.
     Jobs,
     /// Every group F1 of every evaluation.
@@ -629,6 +631,7 @@ pub async fn export(
     format: ExportFormat,
 ) -> Result<String, StoreError> {
     let table = match what {
+        ExportWhat::Sweeps => Table::Sweeps,
         ExportWhat::Jobs => Table::Jobs,
         ExportWhat::Groups => Table::Groups,
         ExportWhat::Descriptions => Table::Descriptions,

@@ -22,6 +22,10 @@ pub struct SweepArgs {
     /// The grid file (TOML; schema in experiments/README.md). Without it, the built-in copy
     /// of experiments/quick.toml: a small real sweep, about 4 minutes on 2 cores.
     pub grid: Option<PathBuf>,
+    /// Settings over the grid file's, Hydra style: `fixed.steps=500 grid.seeds=5
+    /// 'grid.archs=["lstm_flat"]'`; recorded with the sweep (`export --what sweeps`).
+    #[arg(value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
     #[command(flatten)]
     pub db: DbArg,
     /// Where the report of each finished sweep goes (report.md and report.html in
@@ -73,6 +77,8 @@ pub struct SweepArgs {
 pub struct SweepOptions {
     /// The grid or pipeline file; `None`: the built-in grid.
     pub grid: Option<PathBuf>,
+    /// `key.path=value` settings over the grid's.
+    pub sets: Vec<String>,
     pub db: PathBuf,
     pub dry_run: bool,
     pub place: Placement,
@@ -123,8 +129,17 @@ impl SweepArgs {
         let cores = std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1);
+        // `coordinator sweep fixed.steps=50`: settings for the built-in grid, no file.
+        let (grid, mut sets) = match &self.grid {
+            Some(g) if g.to_string_lossy().contains('=') && !g.exists() => {
+                (None, vec![g.to_string_lossy().into_owned()])
+            }
+            g => (g.clone(), Vec::new()),
+        };
+        sets.extend(self.sets.iter().cloned());
         Ok(SweepOptions {
-            grid: self.grid.clone(),
+            grid,
+            sets,
             db: self.db.db.clone(),
             dry_run: self.dry_run,
             place: Placement {
@@ -200,8 +215,75 @@ pub fn dry_run(grid: &Grid) -> String {
     out
 }
 
-/// Progress on a terminal: an overall bar and one line per worker. Elsewhere: plain lines.
+/// Step rates of the running jobs and the ETA they give: the remaining steps of the running
+/// jobs and of the queued ones (each as long as the jobs seen so far) over the measured
+/// steps per second. Pure: fed the progress reports and the clock.
+#[derive(Default)]
+struct Rates {
+    /// Worker → (step, total, when, steps/s smoothed).
+    running: BTreeMap<usize, (usize, usize, Instant, Option<f64>)>,
+    /// Total steps of every job seen, for the queued ones' length.
+    seen_steps: Vec<usize>,
+}
+
+impl Rates {
+    fn update(&mut self, k: usize, step: usize, total: usize, now: Instant) -> Option<f64> {
+        let new_job = self
+            .running
+            .get(&k)
+            .is_none_or(|e| e.1 != total || step < e.0);
+        if new_job {
+            self.running.insert(k, (step, total, now, None));
+            self.seen_steps.push(total);
+            return None;
+        }
+        let e = self.running.get_mut(&k).expect("present");
+        let dt = now.saturating_duration_since(e.2).as_secs_f64();
+        if dt > 0.0 && step > e.0 {
+            let r = (step - e.0) as f64 / dt;
+            // Smoothed over about four reports.
+            e.3 = Some(e.3.map_or(r, |old| 0.75 * old + 0.25 * r));
+            e.0 = step;
+            e.2 = now;
+        }
+        e.3
+    }
+
+    fn finished(&mut self, k: usize) {
+        self.running.remove(&k);
+    }
+
+    /// The time left with `queued` jobs not yet started, if any rate is known.
+    fn eta(&self, queued: usize) -> Option<Duration> {
+        let rate: f64 = self.running.values().filter_map(|e| e.3).sum();
+        if rate <= 0.0 {
+            return None;
+        }
+        let left: usize = self.running.values().map(|e| e.1.saturating_sub(e.0)).sum();
+        let mean = if self.seen_steps.is_empty() {
+            0.0
+        } else {
+            self.seen_steps.iter().sum::<usize>() as f64 / self.seen_steps.len() as f64
+        };
+        Some(Duration::from_secs_f64(
+            (left as f64 + queued as f64 * mean) / rate,
+        ))
+    }
+}
+
+fn human(d: Duration) -> String {
+    let s = d.as_secs();
+    match s {
+        0..=59 => format!("{s}s"),
+        60..=3599 => format!("{}m {:02}s", s / 60, s % 60),
+        _ => format!("{}h {:02}m", s / 3600, s % 3600 / 60),
+    }
+}
+
+/// Progress on a terminal: an overall bar (elapsed and ETA ticking every second) and one
+/// line per worker (job, step/total, steps/s, last loss). Elsewhere: plain lines.
 struct Live {
+    rates: Rates,
     multi: MultiProgress,
     overall: ProgressBar,
     workers: BTreeMap<usize, ProgressBar>,
@@ -224,13 +306,16 @@ impl Live {
         });
         let overall = multi.add(ProgressBar::new(total as u64));
         overall.set_style(
-            ProgressStyle::with_template(
-                "{bar:30} {pos}/{len} jobs [{elapsed_precise}, eta {eta}] {msg}",
-            )
-            .expect("template"),
+            ProgressStyle::with_template("{bar:30} {pos}/{len} jobs [{elapsed_precise}] {msg}")
+                .expect("template"),
         );
         overall.set_position(done as u64);
+        overall.set_message("eta: measuring step rates");
+        if term {
+            overall.enable_steady_tick(Duration::from_secs(1));
+        }
         Live {
+            rates: Rates::default(),
             multi,
             overall,
             workers: BTreeMap::new(),
@@ -242,6 +327,14 @@ impl Live {
             last_line: Instant::now(),
         }
     }
+    fn show_eta(&self) {
+        let queued = self.total.saturating_sub(self.done + self.job_of.len());
+        if let Some(eta) = self.rates.eta(queued) {
+            self.overall
+                .set_message(format!("eta ~{} (measured step rates)", human(eta)));
+        }
+    }
+
     fn line(&self, s: String) {
         if self.term {
             self.multi.suspend(|| eprintln!("{s}"));
@@ -309,12 +402,18 @@ impl Monitor for Live {
     }
     fn progress(&mut self, k: usize, step: usize, total: usize, loss: f64) {
         let label = self.job_of.get(&k).cloned().unwrap_or_default();
+        let rate = self.rates.update(k, step, total, Instant::now());
         let b = self.bar(k);
         b.set_length(total as u64);
         b.set_position(step as u64);
-        b.set_message(format!("{label} loss {loss:.4}"));
+        let rate = rate
+            .map(|r| format!(", {r:.0} steps/s"))
+            .unwrap_or_default();
+        b.set_message(format!("{label}{rate}, loss {loss:.4}"));
+        self.show_eta();
     }
     fn job_finished(&mut self, k: usize, job: &QueuedJob, r: &RunResult) {
+        self.rates.finished(k);
         self.done += 1;
         self.overall.set_position(self.done as u64);
         self.line(format!(
@@ -333,6 +432,7 @@ impl Monitor for Live {
         }
     }
     fn job_lost(&mut self, k: usize, job: &QueuedJob, reason: &str, status: Option<JobStatus>) {
+        self.rates.finished(k);
         self.job_of.remove(&k);
         let requeued = status == Some(JobStatus::Pending);
         if !requeued {
@@ -349,8 +449,14 @@ impl Monitor for Live {
         if !self.term && self.last_line.elapsed() > Duration::from_secs(30) {
             self.last_line = Instant::now();
             let busy: Vec<String> = self.job_of.values().cloned().collect();
+            let queued = self.total.saturating_sub(self.done + self.job_of.len());
+            let eta = self
+                .rates
+                .eta(queued)
+                .map(|e| format!("; eta ~{}", human(e)))
+                .unwrap_or_default();
             eprintln!(
-                "{}/{} jobs done; running: {}",
+                "{}/{} jobs done; running: {}{eta}",
                 self.done,
                 self.total,
                 busy.join(", ")
@@ -379,8 +485,12 @@ pub const BUILT_IN_GRID_NAME: &str = "built-in experiments/quick.toml";
 /// are the caller's (`pipeline::run`).
 pub async fn run(a: &SweepOptions, after: &mut impl AfterSweep) -> Result<()> {
     let place = &a.place;
+    let adjust = crate::grid::Adjust {
+        sets: a.sets.clone(),
+        ..Default::default()
+    };
     let grid = match &a.grid {
-        Some(file) => Grid::load(file, place)?,
+        Some(file) => Grid::load_adjusted(file, place, &adjust)?,
         None => {
             eprintln!("no grid file given: running the {BUILT_IN_GRID_NAME}");
             Grid::parse_adjusted(
@@ -388,10 +498,13 @@ pub async fn run(a: &SweepOptions, after: &mut impl AfterSweep) -> Result<()> {
                 BUILT_IN_GRID,
                 Path::new(BUILT_IN_GRID_NAME),
                 place,
-                &Default::default(),
+                &adjust,
             )?
         }
     };
+    if !a.sets.is_empty() {
+        eprintln!("settings over the grid's: {}", a.sets.join(" "));
+    }
     if a.dry_run {
         print!("{}", dry_run(&grid));
         if a.db.exists() {
@@ -829,4 +942,36 @@ async fn sync_with(
 
 fn per_job_ms(d: Duration, n: usize) -> f64 {
     d.as_secs_f64() * 1e3 / n.max(1) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_eta_comes_from_measured_step_rates() {
+        let t0 = Instant::now();
+        let mut r = Rates::default();
+        assert_eq!(r.update(0, 0, 1000, t0), None, "no rate from one report");
+        assert_eq!(r.eta(3), None);
+        // 100 steps in 1 s: 100 steps/s; 900 left here and 3 queued jobs of 1,000.
+        let rate = r.update(0, 100, 1000, t0 + Duration::from_secs(1)).unwrap();
+        assert!((rate - 100.0).abs() < 1e-9);
+        let eta = r.eta(3).unwrap().as_secs_f64();
+        assert!((eta - 39.0).abs() < 1e-6, "{eta}");
+        // A second worker at 50 steps/s shares the queue.
+        r.update(1, 0, 1000, t0);
+        r.update(1, 50, 1000, t0 + Duration::from_secs(1));
+        let eta = r.eta(3).unwrap().as_secs_f64();
+        assert!(
+            (eta - (900.0 + 950.0 + 3000.0) / 150.0).abs() < 1e-6,
+            "{eta}"
+        );
+        // A finished job leaves the rates; a new job on the worker starts afresh.
+        r.finished(1);
+        assert_eq!(r.update(0, 5, 2000, t0 + Duration::from_secs(2)), None);
+        assert_eq!(human(Duration::from_secs(59)), "59s");
+        assert_eq!(human(Duration::from_secs(200)), "3m 20s");
+        assert_eq!(human(Duration::from_secs(7300)), "2h 01m");
+    }
 }

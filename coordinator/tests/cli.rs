@@ -54,3 +54,65 @@ fn status_without_a_database_says_so() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("no such database"), "{err}");
 }
+
+#[test]
+fn completions_generate_for_every_shell() {
+    for shell in ["bash", "zsh", "fish", "elvish", "powershell"] {
+        let out = coordinator(&["completions", shell]);
+        assert!(out.status.success(), "{shell}");
+        let script = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            script.contains("coordinator")
+                && script.contains("sweep")
+                && script.contains("--sweep"),
+            "{shell}: {}",
+            &script[..script.len().min(300)]
+        );
+    }
+    let bad = coordinator(&["completions", "tcsh"]);
+    assert_eq!(bad.status.code(), Some(2), "clap's usage error");
+}
+
+/// `KEY=VALUE` settings over the grid's: applied (the built-in grid too), and a misspelt
+/// key is an error naming it, as in a grid file.
+#[test]
+fn settings_over_the_grid_apply_and_misspelt_keys_are_refused() {
+    let out = coordinator(&[
+        "sweep",
+        "../experiments/quick.toml",
+        "grid.seeds=1",
+        "grid.archs=[\"lstm_flat\"]",
+        "--dry-run",
+    ]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.starts_with("sweep quick: 1 jobs"), "{text}");
+    let out = coordinator(&["sweep", "grid.seeds=3", "--dry-run"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.starts_with("sweep quick: 9 jobs"),
+        "the built-in grid, 3 seeds: {text}"
+    );
+    let out = coordinator(&[
+        "sweep",
+        "../experiments/quick.toml",
+        "fixed.stepz=5",
+        "--dry-run",
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("key `fixed.stepz`: unknown field `stepz`"),
+        "{err}"
+    );
+    let out = coordinator(&["sweep", "../experiments/quick.toml", "steps", "--dry-run"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("override `steps`: expected KEY=VALUE"),
+        "{err}"
+    );
+}

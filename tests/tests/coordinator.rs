@@ -660,3 +660,28 @@ fn two_sweeps_are_never_pooled_unless_asked() {
         );
     }
 }
+
+/// Settings over the grid's are what runs, and the sweep records them with its grid text.
+#[test]
+fn settings_over_the_grid_run_and_are_recorded() {
+    let env = Env::new("sets");
+    let g = env.write(
+        "g.toml",
+        &grid("sets", &["lstm_flat", "transformer_ut"], 3, 40),
+    );
+    let mut args = env.sweep_args(&g, 2);
+    args.extend(["fixed.steps=10".into(), "grid.seeds=1".into()]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = env.cmd(&args).output().unwrap();
+    ok(&out);
+    let jobs = env.export("jobs");
+    assert_eq!(jobs.len(), 2, "one seed of each arch");
+    assert!(jobs.iter().all(|j| j["steps_done"] == 10), "{jobs:?}");
+    let sweeps = env.export("sweeps");
+    let text = sweeps[0]["grid_text"].as_str().unwrap();
+    assert!(
+        text.contains("steps = 10")
+            && text.contains("# run with overrides: fixed.steps=10 grid.seeds=1"),
+        "{text}"
+    );
+}

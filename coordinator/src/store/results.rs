@@ -95,6 +95,7 @@ pub struct UnsuccessfulJob {
 /// The tables `export` writes, each joined to its sweep's jobs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Table {
+    Sweeps,
     Jobs,
     Groups,
     Descriptions,
@@ -308,6 +309,11 @@ fn export_sql(table: Table) -> (&'static [&'static str], &'static str) {
             "SELECT s.sweep, j.id, j.arch, j.seed_slot, c.step, c.loss, c.accuracy, c.precision, c.recall, c.f1
              FROM curves c JOIN jobs j ON j.id = c.job_id JOIN sweep_jobs s ON s.job_id = j.id
              WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position, c.step",
+        ),
+        Table::Sweeps => (
+            &["sweep", "grid_path", "grid_text", "description", "created_at", "updated_at"],
+            "SELECT name, grid_path, grid_text, description, created_at, updated_at FROM sweeps
+             WHERE (?1 IS NULL OR name = ?1) ORDER BY updated_at DESC",
         ),
         Table::Slurm => (
             &["sweep", "submission", "job_name", "state", "trials", "array_id", "first_shard", "tasks", "dir", "created_at", "ended_at"],
