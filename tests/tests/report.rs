@@ -79,6 +79,7 @@ fn the_report_of_a_real_sweep_renders_in_chromium() {
     for needle in [
         "Summary",
         "The paper's numbers come from 150,000 steps",
+        "these runs had 20 steps × 16",
         "Learning curves",
         "Learning curves: training loss",
         "Learning curves: F1 on the random split",

@@ -74,6 +74,8 @@ pub struct Analysis {
     pub collapsed_runs: usize,
     /// Per configuration, the training loss by step: mean ± sd over its runs.
     pub loss_curves: Vec<(String, Curve)>,
+    /// (steps, batch size, jobs) of the runs.
+    pub budgets: Vec<(i64, i64, i64)>,
     /// Per configuration, the random split's F1 (mean over its groups) at each evaluation,
     /// mean ± sd over runs; empty unless some configuration was evaluated more than once.
     pub f1_curves: Vec<(String, Curve)>,
@@ -368,6 +370,7 @@ pub fn analyse(d: &ReportData, alpha: f64) -> Analysis {
         collapsed_runs,
         loss_curves: curves_of(losses),
         f1_curves,
+        budgets: d.budgets.clone(),
     }
 }
 
@@ -502,7 +505,29 @@ impl Analysis {
                 self.collapsed_runs, self.runs
             ));
         }
-        out.push("The paper's numbers come from 150,000 steps × 512 pairs per run and 10 seeds; runs on a smaller budget say what learns, not whether the paper's numbers hold.".into());
+        let ours: Vec<String> = self
+            .budgets
+            .iter()
+            .map(|(s, b, n)| {
+                let share = (*s as f64 * *b as f64) / (150_000.0 * 512.0) * 100.0;
+                format!(
+                    "{s} steps × {b} ({share:.2} % of the paper's pairs{})",
+                    if self.budgets.len() > 1 {
+                        format!(", {n} runs")
+                    } else {
+                        String::new()
+                    }
+                )
+            })
+            .collect();
+        out.push(format!(
+            "The paper's numbers come from 150,000 steps × 512 pairs per run and 10 seeds{}; runs on a smaller budget say what learns, not whether the paper's numbers hold.",
+            if ours.is_empty() {
+                String::new()
+            } else {
+                format!("; these runs had {}", ours.join("; "))
+            }
+        ));
         out
     }
 

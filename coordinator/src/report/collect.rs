@@ -27,6 +27,8 @@ pub struct ReportData {
     pub curves: Vec<crate::store::CurvePoint>,
     /// Every job's evaluations (each step's group F1s).
     pub evals: Vec<crate::store::EvalPoint>,
+    /// (steps, batch size, jobs) of the runs.
+    pub budgets: Vec<(i64, i64, i64)>,
 }
 
 /// Reads the chosen sweep (or all) of the database at `db`; an error where it has no
@@ -50,6 +52,7 @@ pub async fn collect(db: &Path, chosen: &query::Chosen) -> Result<ReportData> {
         selections: crate::pipeline::selections(&st, sweep).await?,
         curves: st.curve_points(sweep).await?,
         evals: st.eval_points(sweep).await?,
+        budgets: st.budgets(sweep).await?,
         rows,
     })
 }

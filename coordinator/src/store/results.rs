@@ -122,6 +122,20 @@ impl Store {
         .map_err(self.sql())
     }
 
+    /// The training budgets of a sweep's jobs (or all): each distinct (steps, batch size)
+    /// and how many jobs have it.
+    pub async fn budgets(&self, sweep: Option<&str>) -> Result<Vec<(i64, i64, i64)>, StoreError> {
+        sqlx::query_as(
+            "SELECT j.spec ->> '$.steps' AS steps, j.spec ->> '$.batch_size' AS batch, COUNT(DISTINCT j.id)
+             FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id
+             WHERE (?1 IS NULL OR s.sweep = ?1) GROUP BY steps, batch ORDER BY steps, batch",
+        )
+        .bind(sweep)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.sql())
+    }
+
     /// The training curves of a sweep's jobs (or all), by job and step.
     pub async fn curve_points(&self, sweep: Option<&str>) -> Result<Vec<CurvePoint>, StoreError> {
         sqlx::query_as(

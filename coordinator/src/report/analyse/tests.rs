@@ -230,4 +230,11 @@ fn groups_at_or_below_chance_are_flagged_and_the_summary_says_what_beat_it() {
     // UT's basic runs have no spread: above chance by the mean, no test.
     assert!(s.contains("transformer_ut (n = 3"), "{s}");
     assert!(s.contains("150,000 steps × 512"), "{s}");
+    let mut d2 = two_archs(2, &[0.3, 0.4], &[0.2, 0.1]);
+    d2.budgets = vec![(3000, 64, 4)];
+    let s = analyse(&d2, 0.05).summary().join("\n");
+    assert!(
+        s.contains("these runs had 3000 steps × 64 (0.25 % of the paper's pairs)"),
+        "{s}"
+    );
 }
