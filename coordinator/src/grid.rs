@@ -164,9 +164,10 @@ pub fn apply_overrides(file: &str, text: &str, overrides: &[String]) -> Result<S
     if overrides.is_empty() {
         return Ok(text.to_string());
     }
-    let mut doc: toml_edit::DocumentMut = text
-        .parse()
-        .map_err(|e| bad("", format!("the grid is not TOML: {e}")))?;
+    // A file that is not TOML is left to the grid's own parser, which names the line.
+    let Ok(mut doc) = text.parse::<toml_edit::DocumentMut>() else {
+        return Ok(text.to_string());
+    };
     for o in overrides {
         let (k, v) = o
             .split_once('=')

@@ -58,7 +58,6 @@ impl FinalRow {
     }
 }
 
-/// The F1 of every group of every job's last evaluation.
 /// Which sweep a query reads: one — named, or by default the most recent — or, only when
 /// asked (`--sweep all`), every sweep of the database pooled. Results of different sweeps
 /// are never pooled silently.
@@ -215,43 +214,33 @@ pub async fn results_text(
 }
 
 /// Under a results table: the groups whose runs include collapsed or failed ones (their
-/// F1 is in the mean — they are results — but a reader should know).
+/// F1 is in the mean — they are results — but a reader should know). Groups are the
+/// table's rows: the keys but `category`, which the table spreads into columns.
 fn unsuccessful_lines(rows: &[FinalRow], keys: &[String]) -> String {
-    let mut per: BTreeMap<Vec<String>, (std::collections::BTreeSet<&str>, usize)> = BTreeMap::new();
+    use std::collections::BTreeSet;
+    // Row label → (its jobs, those that collapsed or failed).
+    let mut per: BTreeMap<Vec<String>, (BTreeSet<&str>, BTreeSet<&str>)> = BTreeMap::new();
     for r in rows {
         let k: Vec<String> = keys
             .iter()
             .filter(|k| *k != "category")
             .map(|k| format!("{k} {}", r.key(k)))
             .collect();
-        let e = per.entry(k).or_default();
-        e.1 += 1;
-        if r.status == "collapsed" || r.status == "failed" {
-            e.0.insert(r.job_id.as_str());
+        let (jobs, bad) = per.entry(k).or_default();
+        jobs.insert(r.job_id.as_str());
+        if r.status == JobStatus::Collapsed.as_str() || r.status == JobStatus::Failed.as_str() {
+            bad.insert(r.job_id.as_str());
         }
     }
     let mut out = String::new();
-    for (k, (bad, _)) in per {
-        if !bad.is_empty() {
-            let jobs: std::collections::BTreeSet<&str> = rows
-                .iter()
-                .filter(|r| {
-                    keys.iter()
-                        .filter(|x| *x != "category")
-                        .map(|x| format!("{x} {}", r.key(x)))
-                        .collect::<Vec<_>>()
-                        == k
-                })
-                .map(|r| r.job_id.as_str())
-                .collect();
-            let _ = writeln!(
-                out,
-                "note: {}: {} of its {} runs collapsed or failed (counted in the means: `coordinator status` lists them)",
-                if k.is_empty() { "the group".to_string() } else { k.join(", ") },
-                bad.len(),
-                jobs.len()
-            );
-        }
+    for (k, (jobs, bad)) in per.iter().filter(|(_, (_, bad))| !bad.is_empty()) {
+        let _ = writeln!(
+            out,
+            "note: {}: {} of its {} runs collapsed or failed (counted in the means: `coordinator status` lists them)",
+            if k.is_empty() { "the group".to_string() } else { k.join(", ") },
+            bad.len(),
+            jobs.len()
+        );
     }
     out
 }
@@ -316,6 +305,10 @@ pub async fn always_true_f1(
         })
         .collect())
 }
+
+/// Why runs collapse, wherever collapsed runs are counted (the sweep's last lines, the
+/// report's summary).
+pub const COLLAPSE_HINT: &str = "At the paper's 10 % positive pairs a small budget stays on the always-false plateau — the task, not a defect (the authors' code does the same on the same budget); half the pairs positive (`positive_ratio = 0.5` in [fixed]) and lr 1e-3 learn at small budgets, as experiments/quick.toml does.";
 
 /// How the chance level is labelled wherever it is shown (tables, figures, the sweep's end).
 pub const ALWAYS_TRUE: &str = "always true (chance level)";
@@ -683,6 +676,39 @@ mod tests {
         assert!((s.mean - 2.5).abs() < 1e-12);
         assert!((s.sd.unwrap() - 1.2909944487358056).abs() < 1e-12);
         assert_eq!(summarize(&[0.7]).sd, None);
+    }
+
+    #[test]
+    fn groups_with_collapsed_or_failed_runs_are_noted() {
+        let row = |job: &str, arch: &str, category: &str, status: &str| FinalRow {
+            job_id: job.into(),
+            sweep: "s".into(),
+            arch: arch.into(),
+            hidden: 8,
+            layers: 1,
+            heads: 2,
+            lr: 1e-3,
+            split: "random".into(),
+            seed_slot: 0,
+            condition: 0,
+            status: status.into(),
+            test_set: "random".into(),
+            category: category.into(),
+            f1: 0.0,
+        };
+        let mut rows = Vec::new();
+        for c in ["basic", "spatial"] {
+            rows.push(row("u1", "transformer_ut", c, "collapsed"));
+            rows.push(row("u2", "transformer_ut", c, "completed"));
+            rows.push(row("u3", "transformer_ut", c, "failed"));
+            rows.push(row("l1", "lstm_flat", c, "completed"));
+        }
+        let keys: Vec<String> = ["arch", "category"].map(String::from).into();
+        assert_eq!(
+            unsuccessful_lines(&rows, &keys),
+            "note: arch transformer_ut: 2 of its 3 runs collapsed or failed (counted in the means: `coordinator status` lists them)\n"
+        );
+        assert_eq!(unsuccessful_lines(&rows[3..4], &keys), "");
     }
 
     #[test]

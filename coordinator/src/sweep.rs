@@ -561,21 +561,25 @@ pub struct Outcome {
 impl Outcome {
     /// The outcome of `sweep` as stored now.
     pub async fn of(store: &Store, sweep: &str) -> Result<Outcome> {
-        let counts = store.status_counts(Some(sweep)).await?;
+        Ok(Outcome::from_counts(
+            sweep,
+            &store.status_counts(Some(sweep)).await?,
+        ))
+    }
+
+    /// The outcome of `sweep` from its job counts per status.
+    fn from_counts(sweep: &str, counts: &[crate::store::StatusCount]) -> Outcome {
         let total: i64 = counts.iter().map(|c| c.jobs).sum();
-        let errors: i64 = counts
-            .iter()
-            .filter(|c| c.status == JobStatus::Error.as_str())
-            .map(|c| c.jobs)
-            .sum();
-        Ok(Outcome {
+        let errors = jobs_in(counts, JobStatus::Error);
+        Outcome {
             errors: if errors > 0 {
                 vec![(sweep.to_string(), errors, total)]
             } else {
                 Vec::new()
             },
-        })
+        }
     }
+
     pub fn add(&mut self, other: Outcome) {
         self.errors.extend(other.errors);
     }
@@ -729,24 +733,27 @@ async fn print_outcome(
     let status = query::status(store, Some(&grid.name)).await?;
     eprint!("{status}");
     let counts = store.status_counts(Some(&grid.name)).await?;
-    let of = |s: JobStatus| -> i64 {
-        counts
-            .iter()
-            .filter(|c| c.status == s.as_str())
-            .map(|c| c.jobs)
-            .sum()
-    };
     let (collapsed, total) = (
-        of(JobStatus::Collapsed),
+        jobs_in(&counts, JobStatus::Collapsed),
         counts.iter().map(|c| c.jobs).sum::<i64>(),
     );
     if collapsed > 0 {
         eprintln!(
-            "{collapsed} of {total} runs collapsed (they predict no positive; F1 0). Likely the budget: at the paper's 10 % positive pairs a small budget stays on the always-false plateau (the authors' code does the same); half the pairs positive (`positive_ratio = 0.5` in [fixed]) and lr 1e-3 learn at small budgets, as experiments/quick.toml does. The paper's regime is 150,000 steps × 512 per run."
+            "{collapsed} of {total} runs collapsed (they predict no positive; F1 0). {} The paper's regime is 150,000 steps × 512 per run.",
+            query::COLLAPSE_HINT
         );
     }
     after.finished(&grid.name).await;
-    Outcome::of(store, &grid.name).await
+    Ok(Outcome::from_counts(&grid.name, &counts))
+}
+
+/// How many of the counted jobs have `status`.
+fn jobs_in(counts: &[crate::store::StatusCount], status: JobStatus) -> i64 {
+    counts
+        .iter()
+        .filter(|c| c.status == status.as_str())
+        .map(|c| c.jobs)
+        .sum()
 }
 
 fn ctrl_c_flag() -> Arc<AtomicBool> {

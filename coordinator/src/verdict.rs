@@ -117,7 +117,7 @@ pub fn judge(
             None => Verdict::Significant { a_greater },
         };
     }
-    let (sd_a, sd_b) = sds(w);
+    let (sd_a, sd_b) = (w.sd_a, w.sd_b);
     let (effect, effect_is_papers) = match claim.and_then(|c| c.effect) {
         Some(e) => (e, true),
         None => (w.diff, false),
@@ -133,10 +133,6 @@ pub fn judge(
             0.8,
         ),
     })
-}
-
-fn sds(w: &Welch) -> (f64, f64) {
-    (w.sd_a, w.sd_b)
 }
 
 /// Power of the two-sided two-sample t-test at level `alpha` to detect a true difference

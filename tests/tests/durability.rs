@@ -84,18 +84,13 @@ fn assert_runs_whole(runs: &Path) {
                     .unwrap_or_else(|e| panic!("{}: not whole: {e}", p.display()));
             }
         }
-        if d.join("checkpoints").is_dir() {
-            let run = d.as_path();
-            let ck = groundlab_worker::train::checkpoint::load_newest_intact(run)
-                .unwrap_or_else(|e| panic!("{}: {e:#}", run.display()));
-            assert!(ck.is_some(), "{}: no intact checkpoint", run.display());
-            // Each of the kept ones verifies, not only the newest.
-            for c in std::fs::read_dir(d.join("checkpoints")).unwrap().flatten() {
-                let p = c.path();
+        // Every kept checkpoint verifies (state and checksums), not only the newest; read
+        // only, so that a damaged one fails here instead of being fallen back from.
+        if d.file_name().is_some_and(|n| n == "checkpoints") {
+            for c in std::fs::read_dir(&d).unwrap().flatten() {
                 if c.file_name().to_string_lossy().starts_with("step_") {
-                    let state = std::fs::read(p.join("state.json")).unwrap();
-                    serde_json::from_slice::<Value>(&state)
-                        .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+                    groundlab_worker::train::checkpoint::load(&c.path())
+                        .unwrap_or_else(|e| panic!("not whole: {e:#}"));
                 }
             }
         }
@@ -219,7 +214,7 @@ fn crashes_right_after_a_checkpoint_and_right_after_a_commit_leave_whole_files()
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let out = env
         .cmd(&args)
-        .env(groundlab_shared_fault_env(), "checkpoint-written:2")
+        .env(groundlab_shared::fault::ENV, "checkpoint-written:2")
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr).to_string();
@@ -236,6 +231,8 @@ fn crashes_right_after_a_checkpoint_and_right_after_a_commit_leave_whole_files()
     let env = Env::new("worst-commit");
     let g = env.write("g.toml", &text);
     let mut runs = 0;
+    // Job → its attempts when its result was first seen: a committed job never runs again.
+    let mut committed: BTreeMap<String, i64> = BTreeMap::new();
     loop {
         runs += 1;
         assert!(runs <= 8, "no progress after {runs} runs");
@@ -244,7 +241,7 @@ fn crashes_right_after_a_checkpoint_and_right_after_a_commit_leave_whole_files()
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let mut child = env
             .cmd(&args)
-            .env(groundlab_shared_fault_env(), "result-committed:1")
+            .env(groundlab_shared::fault::ENV, "result-committed:1")
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
             .spawn()
@@ -267,15 +264,17 @@ fn crashes_right_after_a_checkpoint_and_right_after_a_commit_leave_whole_files()
             );
         }
         let js = jobs(&env);
-        let done = js
-            .values()
-            .filter(|(s, _)| s == "completed" || s == "collapsed")
-            .count();
+        for (id, (s, attempts)) in &js {
+            if s == "completed" || s == "collapsed" {
+                let first = *committed.entry(id.clone()).or_insert(*attempts);
+                assert_eq!(first, *attempts, "{id}: committed, then run again");
+            }
+        }
+        let done = committed.len();
         if status.success() {
             assert_eq!(done, 4, "{js:?}");
             break;
         }
-        assert!(!status.success());
         // The committed results are there, whole, each once (`finals` checks).
         assert!(done >= runs.min(4), "run {runs}: {done} results: {js:?}");
         env.finals();
@@ -283,14 +282,6 @@ fn crashes_right_after_a_checkpoint_and_right_after_a_commit_leave_whole_files()
     }
     assert!(runs >= 4, "one commit per run: {runs} runs");
     assert_eq!(env.finals(), expected);
-    for (id, (_, attempts)) in jobs(&env) {
-        assert!(attempts >= 1, "{id}");
-    }
-}
-
-fn groundlab_shared_fault_env() -> &'static str {
-    // The variable's name as the binaries read it (`groundlab_shared::fault::ENV`).
-    "GROUNDLAB_CRASH_AT"
 }
 
 /// After a sweep the `.db` file alone is the database: copied without its `-wal`, it shows

@@ -501,8 +501,10 @@ impl Analysis {
         }
         if self.collapsed_runs > 0 {
             out.push(format!(
-                "{} of {} runs collapsed: they predict no positive on any test description and count as F1 0. At the paper's 10 % positive pairs a small budget stays on the always-false plateau — the task, not a defect (the authors' code does the same on the same budget); half the pairs positive (`positive_ratio = 0.5`) and lr 1e-3 learn at small budgets, as `experiments/quick.toml` does.",
-                self.collapsed_runs, self.runs
+                "{} of {} runs collapsed: they predict no positive on any test description and count as F1 0. {}",
+                self.collapsed_runs,
+                self.runs,
+                crate::query::COLLAPSE_HINT
             ));
         }
         let ours: Vec<String> = self

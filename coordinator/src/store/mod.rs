@@ -116,7 +116,8 @@ pub fn now() -> f64 {
 pub struct Store {
     pool: SqlitePool,
     pub path: PathBuf,
-    _lock: Option<File>,
+    /// The writer lock (`None`: a reader); held until the store is dropped.
+    lock: Option<File>,
     /// Description text → id in the `descriptions` table (filled as results arrive).
     descr_ids: std::sync::Mutex<std::collections::HashMap<String, i64>>,
 }
@@ -279,7 +280,7 @@ impl Store {
         Ok(Store {
             pool,
             path: path.to_path_buf(),
-            _lock: Some(lock),
+            lock: Some(lock),
             descr_ids: Default::default(),
         })
     }
@@ -310,7 +311,7 @@ impl Store {
         Ok(Store {
             pool,
             path: path.to_path_buf(),
-            _lock: None,
+            lock: None,
             descr_ids: Default::default(),
         })
     }
@@ -319,7 +320,7 @@ impl Store {
     /// writer included). A shared lock is tried and dropped at once: it succeeds only when
     /// no writer holds the exclusive one.
     pub fn writer_alive(&self) -> bool {
-        if self._lock.is_some() {
+        if self.lock.is_some() {
             return true;
         }
         let Ok(lp) = lock_path(&self.path) else {
@@ -336,7 +337,7 @@ impl Store {
     /// result; then the connections close (SQLite removes the empty WAL) and the lock is
     /// released. Every command that opened a writer calls this on every way out.
     pub async fn close(self) -> Result<(), StoreError> {
-        if self._lock.is_some() {
+        if self.lock.is_some() {
             let (busy, _, _): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
                 .fetch_one(&self.pool)
                 .await

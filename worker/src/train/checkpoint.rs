@@ -203,8 +203,9 @@ pub fn load_newest_intact(out: &Path) -> anyhow::Result<Option<Loaded>> {
     Ok(None)
 }
 
-/// One checkpoint directory, verified.
-fn load(dir: &Path) -> anyhow::Result<Loaded> {
+/// One checkpoint directory, verified (its state parses, its files match their checksums);
+/// an error names the damaged file. Reads only: nothing is removed.
+pub fn load(dir: &Path) -> anyhow::Result<Loaded> {
     let dir = dir.to_path_buf();
     let spath = dir.join(STATE_FILE);
     let text = std::fs::read(&spath)
