@@ -8,7 +8,8 @@ use groundlab_shared::run::RunResult;
 
 /// What a caller wants to see while a sweep runs.
 pub trait Monitor {
-    fn worker_started(&mut self, _worker: usize, _pid: u32) {}
+    /// `gpu`: the GPU a GPU worker runs on (`None`: a CPU worker).
+    fn worker_started(&mut self, _worker: usize, _pid: u32, _gpu: Option<u32>) {}
     fn job_started(
         &mut self,
         _worker: usize,

@@ -573,10 +573,11 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
                     r.attempts
                 ),
                 (None, true) => format!(
-                    "running {} {} on worker {} (attempt {})",
+                    "running {} {} on worker {}{} (attempt {})",
                     r.id,
                     r.arch,
                     r.worker.map(|w| w.to_string()).unwrap_or("?".into()),
+                    r.gpu.map(|g| format!(", GPU {g}")).unwrap_or_default(),
                     r.attempts
                 ),
                 (None, false) => format!(

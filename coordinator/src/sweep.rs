@@ -41,6 +41,16 @@ pub struct SweepArgs {
     /// Compute threads per worker.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// GPUs for the jobs whose spec asks for CUDA (`device = "cuda"`), numbered as
+    /// `nvidia-smi` numbers them: `--gpus 0,1`. Each GPU gets `--jobs-per-gpu` workers,
+    /// started with `CUDA_VISIBLE_DEVICES` set to it; the other jobs run on the CPU workers.
+    /// Needs a worker built with `--features cuda` (docs/gpu.md).
+    #[arg(long, value_delimiter = ',', value_name = "GPU,...")]
+    pub gpus: Vec<u32>,
+    /// Workers per GPU, taking turns at it: a second hides one run's data and evaluation
+    /// time behind another's kernels.
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    pub jobs_per_gpu: usize,
     /// List the jobs and their counts; run and store nothing.
     #[arg(long)]
     pub dry_run: bool,
@@ -82,8 +92,11 @@ pub struct SweepOptions {
     pub db: PathBuf,
     pub dry_run: bool,
     pub place: Placement,
-    /// Local worker processes.
+    /// Local CPU worker processes.
     pub workers: usize,
+    /// GPUs of local GPU workers, and workers per GPU.
+    pub gpus: Vec<u32>,
+    pub jobs_per_gpu: usize,
     /// Compute threads per worker (or per Slurm task).
     pub threads: usize,
     pub lease: Duration,
@@ -119,6 +132,18 @@ impl SweepArgs {
             at_least_one("--workers", w as u64)?;
         }
         at_least_one("--threads", self.threads as u64)?;
+        at_least_one("--jobs-per-gpu", self.jobs_per_gpu as u64)?;
+        let mut seen = std::collections::BTreeSet::new();
+        for g in &self.gpus {
+            if !seen.insert(g) {
+                anyhow::bail!("--gpus: GPU {g} is listed twice");
+            }
+        }
+        if !self.gpus.is_empty() && self.slurm.backend == Backend::Slurm {
+            anyhow::bail!(
+                "--gpus places local workers; on Slurm ask for GPUs per array task with --gpus-per-task"
+            );
+        }
         at_least_one("--crash-limit", u64::from(self.crash_limit))?;
         if self.worker_nice > 19 {
             anyhow::bail!(
@@ -147,6 +172,8 @@ impl SweepArgs {
                 data_cache: self.data_cache.clone(),
             },
             workers: self.workers.unwrap_or(cores),
+            gpus: self.gpus.clone(),
+            jobs_per_gpu: self.jobs_per_gpu,
             threads: self.threads,
             lease: Duration::from_secs_f64(self.lease),
             job_timeout: self.job_timeout.map(Duration::from_secs_f64),
@@ -168,6 +195,21 @@ fn default_worker_bin() -> Result<PathBuf> {
         );
     }
     Ok(p)
+}
+
+/// Where a sweep's jobs would run (`--dry-run`): local CPU and GPU workers, or Slurm array
+/// tasks with their GPUs.
+fn placement(grid: &Grid, a: &SweepOptions) -> String {
+    use crate::dispatch::core::{describe_placement, Place};
+    let cuda = grid.jobs.iter().filter(|j| j.spec.wants_cuda()).count();
+    let jobs = (grid.jobs.len() - cuda, cuda);
+    let lines = if a.slurm.backend == Backend::Slurm {
+        crate::slurm::describe_placement(&a.slurm, (grid.jobs.len(), cuda))
+    } else {
+        let slots = Place::slots(a.workers, &a.gpus, a.jobs_per_gpu);
+        describe_placement(&slots, jobs)
+    };
+    lines.iter().map(|l| format!("{l}\n")).collect()
 }
 
 pub fn dry_run(grid: &Grid) -> String {
@@ -288,6 +330,8 @@ struct Live {
     overall: ProgressBar,
     workers: BTreeMap<usize, ProgressBar>,
     job_of: BTreeMap<usize, String>,
+    /// The GPU of each GPU worker (`--gpus`).
+    gpu_of: BTreeMap<usize, u32>,
     term: bool,
     /// What runs a job: "worker" (local) or "task" (a Slurm array task).
     unit: &'static str,
@@ -320,6 +364,7 @@ impl Live {
             overall,
             workers: BTreeMap::new(),
             job_of: BTreeMap::new(),
+            gpu_of: BTreeMap::new(),
             term,
             unit,
             done,
@@ -345,13 +390,18 @@ impl Live {
     fn bar(&mut self, k: usize) -> &ProgressBar {
         let multi = &self.multi;
         let unit = self.unit;
+        let gpu = self
+            .gpu_of
+            .get(&k)
+            .map(|g| format!(" gpu{g}"))
+            .unwrap_or_default();
         self.workers.entry(k).or_insert_with(|| {
             let b = multi.add(ProgressBar::new(1));
             b.set_style(
                 ProgressStyle::with_template("  {prefix} {bar:20} {pos}/{len} {msg}")
                     .expect("template"),
             );
-            b.set_prefix(format!("{}{k}", &unit[..1]));
+            b.set_prefix(format!("{}{k}{gpu}", &unit[..1]));
             b
         })
     }
@@ -373,6 +423,11 @@ fn short(r: &RunResult) -> String {
 }
 
 impl Monitor for Live {
+    fn worker_started(&mut self, k: usize, _pid: u32, gpu: Option<u32>) {
+        if let Some(g) = gpu {
+            self.gpu_of.insert(k, g);
+        }
+    }
     fn job_started(
         &mut self,
         k: usize,
@@ -394,8 +449,13 @@ impl Monitor for Live {
             _ => String::new(),
         };
         if !self.term || !extra.is_empty() {
+            let gpu = self
+                .gpu_of
+                .get(&k)
+                .map(|g| format!(" (GPU {g})"))
+                .unwrap_or_default();
             self.line(format!(
-                "{} {k}: job {} {}{extra}",
+                "{} {k}{gpu}: job {} {}{extra}",
                 self.unit, job.id, job.arch
             ));
         }
@@ -507,6 +567,7 @@ pub async fn run(a: &SweepOptions, after: &mut impl AfterSweep) -> Result<()> {
     }
     if a.dry_run {
         print!("{}", dry_run(&grid));
+        print!("{}", placement(&grid, a));
         if a.db.exists() {
             if let Ok(st) = Store::open_reader(&a.db).await {
                 let mut done = 0;
@@ -668,6 +729,8 @@ pub async fn execute(
     let queue: VecDeque<QueuedJob> = store.queue(&grid.name).await?.into();
     let opts = DispatchOptions {
         workers: a.workers,
+        gpus: a.gpus.clone(),
+        jobs_per_gpu: a.jobs_per_gpu,
         worker_bin: worker_bin.to_path_buf(),
         threads: a.threads,
         lease: a.lease,
@@ -775,6 +838,8 @@ async fn execute_slurm(
     reg: crate::store::Registered,
     after: &mut impl AfterSweep,
 ) -> Result<Outcome> {
+    let cuda = grid.jobs.iter().filter(|j| j.spec.wants_cuda()).count();
+    crate::slurm::check_devices(&a.slurm.sbatch, (grid.jobs.len(), cuda))?;
     let slurm = crate::slurm::cluster::Slurm;
     let max_array = crate::slurm::array_limit(&slurm, a.slurm.max_array_size)?;
     let spec = crate::slurm::SubmitSpec {

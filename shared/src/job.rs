@@ -37,6 +37,11 @@ pub fn identify(spec: &RunSpec, slot: u32) -> JobIdentity {
     canon.seed = 0;
     canon.out_dir = PathBuf::new();
     canon.data_cache = PathBuf::new();
+    // Which GPU runs a CUDA job is placement (`--gpus`, Slurm's), not content: `cuda:1` and
+    // `cuda` are one job. The device kind stays in: CPU and CUDA runs differ in their bits.
+    if canon.wants_cuda() {
+        canon.device = "cuda".into();
+    }
     let bytes = serde_json::to_vec(&Identity {
         code_version: CODE_VERSION,
         protocol: crate::PROTOCOL_VERSION,
@@ -74,6 +79,15 @@ mod tests {
         let mut c = a.clone();
         c.lr = 2e-4;
         assert_ne!(identify(&a, 0).id, identify(&c, 0).id);
+        let (mut g0, mut g1) = (a.clone(), a.clone());
+        g0.device = "cuda".into();
+        g1.device = "cuda:1".into();
+        assert_eq!(identify(&g0, 0), identify(&g1, 0), "the GPU is placement");
+        assert_ne!(
+            identify(&a, 0).id,
+            identify(&g0, 0).id,
+            "CPU and CUDA runs differ"
+        );
         assert_eq!(identify(&a, 0).id.len(), 20);
         assert!(identify(&a, 0).seed < (1 << 63));
     }

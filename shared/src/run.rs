@@ -110,6 +110,12 @@ fn d_cache() -> PathBuf {
 }
 
 impl RunSpec {
+    /// Whether the run asks for a CUDA device: `cuda` (the first GPU the worker sees) or
+    /// `cuda:N`. A local sweep with `--gpus` sends such runs to its GPU workers.
+    pub fn wants_cuda(&self) -> bool {
+        self.device == "cuda" || self.device.starts_with("cuda:")
+    }
+
     /// Range checks; errors name the key and the value.
     pub fn validate(&self) -> Result<(), crate::spec::ConfigError> {
         use crate::spec::ConfigError;
@@ -137,6 +143,17 @@ impl RunSpec {
         }
         if self.log_every == 0 {
             return err("log_every", "0".into(), "must be ≥ 1");
+        }
+        let cuda_index = self.device.strip_prefix("cuda:");
+        if !(self.device == "cpu"
+            || self.device == "cuda"
+            || cuda_index.is_some_and(|n| n.parse::<u32>().is_ok()))
+        {
+            return err(
+                "device",
+                self.device.clone(),
+                "expected cpu, cuda or cuda:N",
+            );
         }
         if self.eval.test_size == 0 || self.eval.batch_size == 0 {
             return err(

@@ -26,8 +26,9 @@ use candle_core::{Device, Tensor};
 use groundlab_shared::spec::{Arch, ModelConfig};
 use groundlab_worker::models::params::named;
 use groundlab_worker::models::{bce_loss, Mode, Model, Net};
-use groundlab_worker::rng::{Seeded, Source};
+use groundlab_worker::rng::Seeded;
 use groundlab_worker::train::adam::Adam;
+use groundlab_worker::train::timing::synthetic;
 use std::time::Instant;
 
 fn arg(args: &[String], k: &str) -> Option<String> {
@@ -61,49 +62,6 @@ fn machine_cpu_seconds() -> f64 {
         + v.get(5).unwrap_or(&0.0)
         + v.get(6).unwrap_or(&0.0))
         / 100.0
-}
-
-fn synthetic(
-    b: usize,
-    v: usize,
-    dev: &Device,
-) -> candle_core::Result<(Tensor, Tensor, Tensor, Tensor)> {
-    let mut r = Seeded::new(1, 0);
-    let mut objs = vec![0f32; b * 30 * 3 * 39];
-    for chunk in objs.chunks_mut(39) {
-        chunk[r.index(32)] = 1.0;
-        chunk[32] = r.range(-1.2, 1.2) as f32;
-        chunk[33] = r.range(-1.2, 1.2) as f32;
-        chunk[34] = r.range(0.2, 0.3) as f32;
-        for c in &mut chunk[35..38] {
-            *c = r.uniform() as f32;
-        }
-        chunk[38] = if r.bernoulli(0.2) { 1.0 } else { -1.0 };
-    }
-    let body: Vec<f32> = (0..b * 30)
-        .flat_map(|_| {
-            [
-                r.range(-1.2, 1.2) as f32,
-                r.range(-1.2, 1.2) as f32,
-                if r.bernoulli(0.5) { 1.0 } else { -1.0 },
-            ]
-        })
-        .collect();
-    let mut descr = vec![0f32; b * 8 * v];
-    for i in 0..b {
-        for k in 0..3 + r.index(6) {
-            descr[(i * 8 + k) * v + 1 + r.index(v - 1)] = 1.0;
-        }
-    }
-    let labels: Vec<f32> = (0..b)
-        .map(|_| if r.bernoulli(0.1) { 1.0 } else { 0.0 })
-        .collect();
-    Ok((
-        Tensor::from_vec(objs, (b, 30, 3, 39), dev)?,
-        Tensor::from_vec(body, (b, 30, 1, 3), dev)?,
-        Tensor::from_vec(descr, (b, 8, v), dev)?,
-        Tensor::from_vec(labels, b, dev)?,
-    ))
 }
 
 fn main() -> anyhow::Result<()> {

@@ -2,12 +2,10 @@
 //! loading, eval-mode probabilities and loss, and every parameter's gradient — on both paths
 //! of the ops: the fused CPU kernels and candle's composite primitives (what CUDA runs).
 
-mod common;
 use candle_core::{Device, Tensor};
-use common::max_abs;
-use groundlab_shared::spec::{Arch, ModelConfig, SftVariant};
+use groundlab_shared::spec::{Arch, ModelConfig};
 use groundlab_worker::models::ops::{with_backend, Backend};
-use groundlab_worker::models::{bce_loss, Mode, Model};
+use groundlab_worker::models::{parity, Model};
 use std::collections::HashMap;
 
 const FIXTURES: [&str; 10] = [
@@ -23,33 +21,16 @@ const FIXTURES: [&str; 10] = [
     "lstm_factored",
 ];
 
-fn fixture(name: &str) -> (ModelConfig, HashMap<String, Tensor>) {
-    let path = format!(
+fn path(name: &str) -> std::path::PathBuf {
+    format!(
         "{}/../fixtures/parity/{name}.safetensors",
         env!("CARGO_MANIFEST_DIR")
-    );
-    let bytes = std::fs::read(&path).unwrap();
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    let meta = meta.metadata().clone().unwrap();
-    let get = |k: &str| {
-        meta.get(k)
-            .unwrap_or_else(|| panic!("{name}: metadata {k}"))
-            .clone()
-    };
-    let mut cfg = ModelConfig::new(
-        get("arch").parse::<Arch>().unwrap(),
-        get("hidden").parse().unwrap(),
-        get("layers").parse().unwrap(),
-        get("heads").parse().unwrap(),
-    );
-    cfg.vocab_size = get("voc_size").parse().unwrap();
-    cfg.sft_variant = if get("sft_variant") == "paper" {
-        SftVariant::Paper
-    } else {
-        SftVariant::Coded
-    };
-    let tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
-    (cfg, tensors)
+    )
+    .into()
+}
+
+fn fixture(name: &str) -> (ModelConfig, HashMap<String, Tensor>) {
+    parity::load_fixture(&path(name)).unwrap()
 }
 
 #[test]
@@ -62,48 +43,46 @@ fn every_model_matches_pytorch_on_the_composite_path_too() {
     with_backend(Backend::Composite, || matches_pytorch(Backend::Composite));
 }
 
+/// Every fixture within tolerance (`models::parity`: prob and loss 1e-5, gradients
+/// 1e-4 × max|g|, every parameter a nonzero gradient), on this path of the ops.
 fn matches_pytorch(backend: Backend) {
     for name in FIXTURES {
-        let name = &format!("{name} ({})", backend.name())[..];
-        let name_only = name.split(' ').next().unwrap();
-        let (cfg, t) = fixture(name_only);
-        let model = Model::new(&cfg, 0, &Device::Cpu).unwrap();
-        model
-            .load_tensors(&t)
-            .unwrap_or_else(|e| panic!("{name}: {e}"));
-        let prob = model
-            .forward(
-                &t["input.objs"],
-                &t["input.body"],
-                &t["input.descr"],
-                &mut Mode::Eval,
-            )
-            .unwrap();
-        let dp = max_abs(&(prob.clone() - &t["output.prob"]).unwrap());
-        assert!(dp <= 1e-5, "{name}: prob differs by {dp}");
-        let loss = bce_loss(&prob, &t["input.label"]).unwrap();
-        let dl =
-            (loss.to_scalar::<f32>().unwrap() - t["output.loss"].to_scalar::<f32>().unwrap()).abs();
-        assert!(dl <= 1e-5, "{name}: loss differs by {dl}");
-        let grads = loss.backward().unwrap();
-        let mut n = 0;
-        for (key, var) in groundlab_worker::models::params::named(&model.varmap) {
-            let want = &t[&format!("grad.{key}")];
-            let got = grads
-                .get(var.as_tensor())
-                .unwrap_or_else(|| panic!("{name}: no gradient for {key}"));
-            let scale = max_abs(want);
-            let diff = max_abs(&(got - want).unwrap());
-            assert!(
-                diff <= 1e-4 * scale,
-                "{name}: grad {key} off by {diff} (max |g| {scale})"
-            );
-            assert!(max_abs(got) > 0.0, "{name}: zero gradient for {key}");
-            n += 1;
+        let r = parity::compare(&path(name), &Device::Cpu).unwrap();
+        if let Err(e) = r.check() {
+            panic!("{} path: {e}", backend.name());
         }
-        let expected = t.keys().filter(|k| k.starts_with("grad.")).count();
-        assert_eq!(n, expected, "{name}: every fixture gradient checked");
+        assert!(
+            r.expected > 0 && r.grads.len() == r.expected,
+            "{name}: gradients checked"
+        );
     }
+}
+
+/// The check itself fails where it should: weights nudged off PyTorch's are caught in
+/// the probabilities and the gradients, by key.
+#[test]
+fn the_parity_check_catches_a_nudged_weight() {
+    let clean = parity::compare(&path("lstm_flat"), &Device::Cpu).unwrap();
+    assert!(clean.check().is_ok());
+    let (_, mut t) = fixture("lstm_flat");
+    let key = t
+        .keys()
+        .find(|k| {
+            !k.starts_with("grad.")
+                && !k.starts_with("input.")
+                && !k.starts_with("output.")
+                && k.ends_with("weight")
+        })
+        .unwrap()
+        .clone();
+    let w = t[&key].clone();
+    t.insert(key.clone(), (w + 1e-2).unwrap());
+    let (cfg, _) = fixture("lstm_flat");
+    let e = parity::compare_tensors("nudged", &cfg, &t, &Device::Cpu)
+        .unwrap()
+        .check()
+        .unwrap_err();
+    assert!(e.contains("prob differs") && e.contains("grad "), "{e}");
 }
 
 #[test]

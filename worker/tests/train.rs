@@ -485,3 +485,65 @@ fn shipped_run_specs_parse_and_validate() {
     }
     assert_eq!(n, 3);
 }
+
+/// Every step's training loss, as the observer sees it.
+#[derive(Default)]
+struct Curve(Vec<f64>);
+impl Observer for Curve {
+    fn step(&mut self, _: usize, _: usize, loss: f64) -> ControlFlow<()> {
+        self.0.push(loss);
+        ControlFlow::Continue(())
+    }
+}
+
+/// The composite path (candle's primitives: what a CUDA worker runs) trains as the fused
+/// CPU kernels do: the same initial weights, batches and dropout masks (all made on the
+/// host from the spec's seed), so 200 steps of every architecture, dropout on, give the
+/// fused path's loss curve within 1e-4 relative. Both runs are on this machine.
+#[test]
+fn the_composite_path_trains_along_the_fused_paths_loss_curve() {
+    use groundlab_worker::models::ops::{with_backend, Backend};
+    for arch in [
+        Arch::TransformerUt,
+        Arch::TransformerSft,
+        Arch::TransformerTft,
+        Arch::LstmFlat,
+        Arch::LstmFactored,
+    ] {
+        let run = |backend: Backend| {
+            let mut s = spec(&format!("paths-{arch}-{}", backend.name()), arch);
+            s.steps = 200;
+            s.eval_every = 200;
+            s.checkpoint_every = 200;
+            s.model.layers = 2;
+            s.model.dropout = 0.1;
+            // The paper's learning rate. At 1e-3 the two paths' rounding differences (their
+            // sums run in other orders; 3e-6 of the gradients) are amplified past 1e-4 in
+            // SFT after about 90 steps: measured, 6.7e-3 at step 200 (2.9e-6 at 1e-4).
+            s.lr = 1e-4;
+            let mut curve = Curve::default();
+            let r = with_backend(backend, || train(&s, false, &mut curve)).unwrap();
+            assert_eq!(r.steps_done, 200, "{arch} {}", backend.name());
+            curve.0
+        };
+        let (fused, composite) = (run(Backend::Fused), run(Backend::Composite));
+        assert_eq!(fused.len(), 200, "{arch}: a loss per step");
+        assert_eq!(fused.len(), composite.len(), "{arch}");
+        let worst = fused
+            .iter()
+            .zip(&composite)
+            .map(|(f, c)| ((f - c) / f).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            worst <= 1e-4,
+            "{arch}: the composite loss curve is {worst:.2e} off the fused one (relative)"
+        );
+        // The losses moved: the comparison is of two trainings, not of two initial states.
+        assert!(
+            (fused[0] - fused[199]).abs() > 1e-3,
+            "{arch}: {} → {}",
+            fused[0],
+            fused[199]
+        );
+    }
+}

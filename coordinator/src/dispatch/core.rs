@@ -16,10 +16,103 @@ use groundlab_shared::run::RunResult;
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
+/// Where a worker slot runs its jobs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Place {
+    /// A CPU worker. In a sweep without GPUs it takes every job (a job that names a CUDA
+    /// device then runs, or fails, on whatever device the worker has).
+    Cpu,
+    /// A worker started with `CUDA_VISIBLE_DEVICES=<gpu>`: it sees that one GPU as `cuda:0`
+    /// and takes only the jobs whose spec asks for CUDA.
+    Gpu(u32),
+}
+
+impl Place {
+    /// The slots of a sweep: `cpu` CPU workers, then `per_gpu` workers for each of `gpus`
+    /// (slot numbers in that order, GPU workers of one GPU side by side).
+    pub fn slots(cpu: usize, gpus: &[u32], per_gpu: usize) -> Vec<Place> {
+        let mut v = vec![Place::Cpu; cpu];
+        for &g in gpus {
+            v.extend(std::iter::repeat_n(Place::Gpu(g), per_gpu));
+        }
+        v
+    }
+
+    /// The GPU, for the store and the display.
+    pub fn gpu(self) -> Option<u32> {
+        match self {
+            Place::Cpu => None,
+            Place::Gpu(g) => Some(g),
+        }
+    }
+}
+
+/// The device a GPU worker's orders name: the one GPU it sees.
+pub const GPU_WORKER_DEVICE: &str = "cuda:0";
+
+/// How a local sweep places its jobs, in words (`sweep --dry-run`): which slots take the
+/// CPU jobs and which the CUDA jobs, per GPU. `jobs`: (jobs on the CPU, jobs asking for
+/// CUDA). The same rule as [`Core::new`], which fails where this says "cannot run".
+pub fn describe_placement(slots: &[Place], jobs: (usize, usize)) -> Vec<String> {
+    let (cpu_jobs, cuda_jobs) = jobs;
+    let list = |ks: &[usize]| -> String {
+        ks.iter()
+            .map(|k| k.to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let cpu: Vec<usize> = (0..slots.len())
+        .filter(|&k| slots[k] == Place::Cpu)
+        .collect();
+    let mut per_gpu: std::collections::BTreeMap<u32, Vec<usize>> = Default::default();
+    for (k, p) in slots.iter().enumerate() {
+        if let Place::Gpu(g) = p {
+            per_gpu.entry(*g).or_default().push(k);
+        }
+    }
+    let mut out = Vec::new();
+    if per_gpu.is_empty() {
+        out.push(format!(
+            "placement: {} jobs on {} CPU workers (workers {})",
+            cpu_jobs + cuda_jobs,
+            cpu.len(),
+            list(&cpu)
+        ));
+        if cuda_jobs > 0 {
+            out.push(format!(
+                "  {cuda_jobs} of them ask for CUDA: without --gpus they run on these workers, which then need a build with --features cuda and a GPU they can see"
+            ));
+        }
+        return out;
+    }
+    out.push(if cpu_jobs == 0 {
+        "placement: no CPU jobs".to_string()
+    } else if cpu.is_empty() {
+        format!("placement: {cpu_jobs} CPU jobs cannot run: no CPU workers")
+    } else {
+        format!(
+            "placement: {cpu_jobs} CPU jobs on {} CPU workers (workers {})",
+            cpu.len(),
+            list(&cpu)
+        )
+    });
+    let gpu_slots: usize = per_gpu.values().map(Vec::len).sum();
+    let gpus: Vec<String> = per_gpu
+        .iter()
+        .map(|(g, ks)| format!("GPU {g}: workers {}", list(ks)))
+        .collect();
+    out.push(format!(
+        "  {cuda_jobs} CUDA jobs on {gpu_slots} GPU workers ({}); each worker sees only its GPU, as {GPU_WORKER_DEVICE}",
+        gpus.join("; ")
+    ));
+    out
+}
+
 /// The rules the core applies.
 #[derive(Clone, Debug)]
 pub struct Rules {
-    pub workers: usize,
+    /// The worker slots and where each runs its jobs (see [`Place::slots`]).
+    pub slots: Vec<Place>,
     /// A busy worker silent for this long is presumed dead.
     pub lease: Duration,
     pub job_timeout: Option<Duration>,
@@ -40,6 +133,7 @@ pub enum Action {
     Spawn {
         worker: usize,
         generation: usize,
+        place: Place,
     },
     Send {
         worker: usize,
@@ -56,6 +150,7 @@ pub enum Action {
         worker: usize,
         job_id: String,
         attempt: u32,
+        place: Place,
     },
     /// Store a result of the job's current attempt.
     Ingest {
@@ -129,7 +224,9 @@ pub struct Counts {
 
 pub struct Core {
     rules: Rules,
-    queue: VecDeque<QueuedJob>,
+    /// The queued jobs by the kind of slot that takes them: `[CPU, GPU]`. Without GPU slots
+    /// every job is in the first.
+    queues: [VecDeque<QueuedJob>; 2],
     slots: Vec<Option<Slot>>,
     generation: usize,
     bad_starts: usize,
@@ -138,31 +235,53 @@ pub struct Core {
 }
 
 impl Core {
-    /// A core for `queue`; the actions start its workers (one per job at most).
+    /// A core for `queue`; the actions start its workers: of each kind of slot, one per
+    /// job of that kind at most.
     pub fn new(queue: VecDeque<QueuedJob>, rules: Rules, now: Instant) -> (Core, Vec<Action>) {
-        let n = rules
-            .workers
-            .min(queue.len())
-            .max(usize::from(!queue.is_empty()));
+        let gpus = rules.slots.iter().any(|p| p.gpu().is_some());
+        let mut queues = [VecDeque::new(), VecDeque::new()];
+        for j in queue {
+            queues[usize::from(gpus && j.spec.wants_cuda())].push_back(j);
+        }
         let mut core = Core {
+            slots: rules.slots.iter().map(|_| None).collect(),
             rules,
-            queue,
-            slots: Vec::new(),
+            queues,
             generation: 0,
             bad_starts: 0,
             done: false,
             counts: Counts::default(),
         };
         let mut out = Vec::new();
-        for k in 0..n {
-            core.slots.push(None);
-            core.spawn(k, now, &mut out);
+        for (class, name) in [(0, "CPU"), (1, "GPU")] {
+            let jobs = core.queues[class].len();
+            let slots: Vec<usize> = (0..core.slots.len())
+                .filter(|&k| core.class(k) == class)
+                .collect();
+            if jobs > 0 && slots.is_empty() {
+                let why = if class == 1 {
+                    format!("{jobs} jobs ask for CUDA but the sweep has no GPU workers (--gpus)")
+                } else {
+                    format!("{jobs} jobs run on the CPU but the sweep has only GPU workers")
+                };
+                tracing::error!("{name} jobs without workers");
+                out.extend(core.fail(why));
+                return (core, out);
+            }
+            for &k in slots.iter().take(jobs) {
+                core.spawn(k, now, &mut out);
+            }
         }
-        if n == 0 {
+        if core.queues.iter().all(|q| q.is_empty()) {
             core.done = true;
             out.push(Action::Shutdown);
         }
         (core, out)
+    }
+
+    /// The queue slot `k` takes its jobs from.
+    fn class(&self, k: usize) -> usize {
+        usize::from(self.rules.slots[k].gpu().is_some())
     }
 
     /// The live worker slots' indices.
@@ -178,9 +297,14 @@ impl Core {
         self.done
     }
 
-    /// The queued jobs, front first.
+    /// The queued jobs, front first (the CPU jobs, then the GPU jobs).
     pub fn queued(&self) -> impl Iterator<Item = &QueuedJob> {
-        self.queue.iter()
+        self.queues.iter().flatten()
+    }
+
+    /// Where slot `k` runs its jobs.
+    pub fn place(&self, k: usize) -> Place {
+        self.rules.slots[k]
     }
 
     fn spawn(&mut self, k: usize, now: Instant, out: &mut Vec<Action>) {
@@ -192,6 +316,7 @@ impl Core {
         out.push(Action::Spawn {
             worker: k,
             generation: self.generation,
+            place: self.rules.slots[k],
         });
         self.generation += 1;
     }
@@ -368,7 +493,8 @@ impl Core {
                     let mut j = (*job).clone();
                     j.attempts = attempt;
                     j.crashes = crashes;
-                    self.queue.push_front(j);
+                    let class = self.class(k);
+                    self.queues[class].push_front(j);
                 } else {
                     self.counts.errors += 1;
                 }
@@ -395,7 +521,7 @@ impl Core {
             }
             Phase::Idle => tracing::warn!(worker = k, %reason, "idle worker exited"),
         }
-        if !self.queue.is_empty() {
+        if !self.queues[self.class(k)].is_empty() {
             self.spawn(k, now, out);
         }
     }
@@ -460,21 +586,29 @@ impl Core {
                     });
                 }
             }
+            let place = self.rules.slots[k];
+            let class = usize::from(place.gpu().is_some());
             if matches!(slot.phase, Phase::Idle) {
-                if let Some(mut job) = self.queue.pop_front() {
+                if let Some(mut job) = self.queues[class].pop_front() {
                     let attempt = job.attempts + 1;
                     job.attempts = attempt;
                     out.push(Action::StartAttempt {
                         worker: k,
                         job_id: job.id.clone(),
                         attempt,
+                        place,
                     });
+                    let mut spec = job.spec.clone();
+                    if place.gpu().is_some() {
+                        // The worker sees only its GPU, whatever index the grid named.
+                        spec.device = GPU_WORKER_DEVICE.into();
+                    }
                     out.push(Action::Send {
                         worker: k,
                         msg: ToWorker::Job(Box::new(JobOrder {
                             job_id: job.id.clone(),
                             attempt,
-                            spec: job.spec.clone(),
+                            spec,
                         })),
                     });
                     slot.phase = Phase::Busy {
@@ -492,13 +626,25 @@ impl Core {
             .iter()
             .flatten()
             .any(|s| matches!(s.phase, Phase::Busy { .. }));
-        if self.queue.is_empty() && !busy {
+        if self.queues.iter().all(|q| q.is_empty()) && !busy {
             self.done = true;
             out.push(Action::Shutdown);
-        } else if !self.queue.is_empty() && self.slots.iter().all(|s| s.is_none()) {
-            // Every worker died and none was replaced (a failed start with work left): one
-            // more, which the bad-start count bounds.
-            self.spawn(0, now, &mut out);
+            return out;
+        }
+        for class in 0..2 {
+            if self.queues[class].is_empty() {
+                continue;
+            }
+            let of_class: Vec<usize> = (0..self.slots.len())
+                .filter(|&k| self.class(k) == class)
+                .collect();
+            if let Some(&first) = of_class.first() {
+                if of_class.iter().all(|&k| self.slots[k].is_none()) {
+                    // Every worker of this kind died and none was replaced (a failed start
+                    // with work left): one more, which the bad-start count bounds.
+                    self.spawn(first, now, &mut out);
+                }
+            }
         }
         out
     }
@@ -514,7 +660,7 @@ impl Core {
             }) = s.take()
             {
                 returned.push(job.id.clone());
-                self.queue.push_front(*job);
+                self.queues[0].push_front(*job);
             }
         }
         vec![Action::Interrupted { returned }]

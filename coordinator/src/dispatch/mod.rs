@@ -11,7 +11,7 @@
 
 pub mod core;
 
-use self::core::{Action, Core, Rules};
+use self::core::{Action, Core, Place, Rules};
 use crate::backend::MIMALLOC_PURGE;
 pub use crate::backend::{Interrupted, Monitor};
 use crate::store::{QueuedJob, Store};
@@ -25,7 +25,12 @@ use std::time::{Duration, Instant};
 
 #[derive(Clone, Debug)]
 pub struct DispatchOptions {
+    /// CPU workers.
     pub workers: usize,
+    /// GPUs to run the CUDA jobs on (`--gpus 0,1`), by index as `nvidia-smi` numbers them.
+    pub gpus: Vec<u32>,
+    /// Workers per GPU, taking turns at it (`--jobs-per-gpu`).
+    pub jobs_per_gpu: usize,
     pub worker_bin: PathBuf,
     /// Compute threads per worker.
     pub threads: usize,
@@ -164,7 +169,7 @@ pub async fn drive(
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<DispatchStats> {
     let rules = Rules {
-        workers: opts.workers,
+        slots: Place::slots(opts.workers, &opts.gpus, opts.jobs_per_gpu),
         lease: opts.lease,
         job_timeout: opts.job_timeout,
         crash_limit: opts.crash_limit,
@@ -296,10 +301,14 @@ impl Driver<'_> {
     async fn carry_out(&mut self, actions: Vec<Action>) -> Result<()> {
         for a in actions {
             match a {
-                Action::Spawn { worker, generation } => {
+                Action::Spawn {
+                    worker,
+                    generation,
+                    place,
+                } => {
                     let name = self.links.open(worker, generation)?;
-                    let child = spawn(&name, worker, self.opts)?;
-                    self.monitor.worker_started(worker, child.id());
+                    let child = spawn(&name, worker, place, self.opts)?;
+                    self.monitor.worker_started(worker, child.id(), place.gpu());
                     if self.children.len() <= worker {
                         self.children.resize_with(worker + 1, || None);
                     }
@@ -328,9 +337,12 @@ impl Driver<'_> {
                     worker,
                     job_id,
                     attempt,
+                    place,
                 } => {
                     let t0 = Instant::now();
-                    self.store.start_attempt(&job_id, attempt, worker).await?;
+                    self.store
+                        .start_attempt(&job_id, attempt, worker, place.gpu())
+                        .await?;
                     if self.cost.len() <= worker {
                         self.cost.resize(worker + 1, Duration::ZERO);
                     }
@@ -430,8 +442,9 @@ fn describe_exit(status: std::process::ExitStatus) -> String {
     }
 }
 
-/// Starts `worker serve` for slot `k` on the services named `name`.
-fn spawn(name: &str, k: usize, opts: &DispatchOptions) -> Result<Child> {
+/// Starts `worker serve` for slot `k` on the services named `name`; a GPU slot's worker
+/// sees only its GPU.
+fn spawn(name: &str, k: usize, place: Place, opts: &DispatchOptions) -> Result<Child> {
     // Through `nice`, which execs the worker (same pid): when workers fill every core, the
     // coordinator still gets one at once to store a result and hand out the next job.
     let mut cmd = if opts.nice > 0 && nice_available() {
@@ -441,6 +454,9 @@ fn spawn(name: &str, k: usize, opts: &DispatchOptions) -> Result<Child> {
     } else {
         Command::new(&opts.worker_bin)
     };
+    if let Place::Gpu(g) = place {
+        cmd.env("CUDA_VISIBLE_DEVICES", g.to_string());
+    }
     let child = cmd
         .arg("serve")
         .arg("--prefix")

@@ -77,6 +77,8 @@ pub struct SbatchOptions {
     pub time: Option<String>,
     pub mem: Option<String>,
     pub gres: Option<String>,
+    /// GPUs per array task (`--ntasks=1 --gpus-per-task=N`).
+    pub gpus_per_task: Option<usize>,
     pub cpus_per_task: usize,
     pub max_concurrent: Option<usize>,
     /// Further `sbatch` options, one argument each (`--qos=long`, `--constraint=a100`).
@@ -118,7 +120,21 @@ impl SbatchOptions {
         if self.max_concurrent == Some(0) {
             return Err("--max-concurrent 0: must be at least 1".into());
         }
+        if self.gpus_per_task == Some(0) {
+            return Err(
+                "--gpus-per-task 0: must be at least 1 (leave it out for CPU tasks)".into(),
+            );
+        }
         Ok(())
+    }
+
+    /// Whether the array tasks get GPUs (`--gpus-per-task`, or a `gpu` in `--gres`).
+    pub fn has_gpus(&self) -> bool {
+        self.gpus_per_task.is_some()
+            || self
+                .gres
+                .as_deref()
+                .is_some_and(|g| g.split(',').any(|r| r == "gpu" || r.starts_with("gpu:")))
     }
 }
 
@@ -136,6 +152,28 @@ pub fn submit_array(
     workdir: &Path,
     o: &SbatchOptions,
 ) -> Result<String, SlurmError> {
+    let args = sbatch_args(script, tasks, job_name, log_dir, workdir, o);
+    let out = run("sbatch", &args)?;
+    // `--parsable` prints `jobid` or `jobid;cluster`.
+    let id = out.trim().split(';').next().unwrap_or("").to_string();
+    if id.is_empty() || !id.bytes().all(|b| b.is_ascii_digit()) {
+        return Err(SlurmError::Unexpected {
+            command: "sbatch --parsable".into(),
+            output: out,
+        });
+    }
+    Ok(id)
+}
+
+/// The arguments of [`submit_array`]'s `sbatch`.
+fn sbatch_args(
+    script: &Path,
+    tasks: usize,
+    job_name: &str,
+    log_dir: &Path,
+    workdir: &Path,
+    o: &SbatchOptions,
+) -> Vec<String> {
     let mut args: Vec<String> = vec![
         "--parsable".into(),
         format!("--job-name={job_name}"),
@@ -148,6 +186,11 @@ pub fn submit_array(
         format!("--chdir={}", workdir.display()),
         format!("--cpus-per-task={}", o.cpus_per_task.max(1)),
     ];
+    if let Some(g) = o.gpus_per_task {
+        // --gpus-per-task counts per task: each array task is one.
+        args.push("--ntasks=1".into());
+        args.push(format!("--gpus-per-task={g}"));
+    }
     for (k, v) in o.named() {
         if let Some(v) = v {
             args.push(format!("--{k}={v}"));
@@ -155,16 +198,7 @@ pub fn submit_array(
     }
     args.extend(o.extra.iter().cloned());
     args.push(script.display().to_string());
-    let out = run("sbatch", &args)?;
-    // `--parsable` prints `jobid` or `jobid;cluster`.
-    let id = out.trim().split(';').next().unwrap_or("").to_string();
-    if id.is_empty() || !id.bytes().all(|b| b.is_ascii_digit()) {
-        return Err(SlurmError::Unexpected {
-            command: "sbatch --parsable".into(),
-            output: out,
-        });
-    }
-    Ok(id)
+    args
 }
 
 /// The batch script's form of [`crate::backend::MIMALLOC_PURGE`] (a value the user set is kept).
@@ -465,5 +499,47 @@ mod tests {
             ..Default::default()
         };
         o.validate().unwrap();
+        let o = SbatchOptions {
+            gpus_per_task: Some(0),
+            ..Default::default()
+        };
+        assert!(o.validate().unwrap_err().contains("--gpus-per-task 0"));
+    }
+
+    #[test]
+    fn gpus_per_task_ask_for_one_task_with_its_gpus() {
+        let o = SbatchOptions {
+            gpus_per_task: Some(1),
+            cpus_per_task: 4,
+            ..Default::default()
+        };
+        let p = Path::new("/x");
+        let args = sbatch_args(p, 3, "gl", p, p, &o);
+        let at = |a: &str| args.iter().position(|x| x == a);
+        assert!(
+            at("--ntasks=1").is_some() && at("--gpus-per-task=1").is_some(),
+            "{args:?}"
+        );
+        assert!(at("--cpus-per-task=4").is_some());
+        assert_eq!(args.last().unwrap(), "/x", "the script comes last");
+        let cpu = sbatch_args(p, 3, "gl", p, p, &SbatchOptions::default());
+        assert!(!cpu.iter().any(|a| a.contains("gpus")), "{cpu:?}");
+    }
+
+    #[test]
+    fn gpus_come_from_gpus_per_task_or_a_gpu_gres() {
+        let with = |gres: Option<&str>, gpt: Option<usize>| SbatchOptions {
+            gres: gres.map(Into::into),
+            gpus_per_task: gpt,
+            ..Default::default()
+        };
+        assert!(with(None, Some(1)).has_gpus());
+        assert!(with(Some("gpu:1"), None).has_gpus());
+        assert!(with(Some("gpu:a100:2"), None).has_gpus());
+        assert!(with(Some("gpu"), None).has_gpus());
+        assert!(with(Some("tmpdisk:100,gpu:1"), None).has_gpus());
+        assert!(!with(Some("tmpdisk:100"), None).has_gpus());
+        assert!(!with(Some("gpumem:1"), None).has_gpus());
+        assert!(!with(None, None).has_gpus());
     }
 }

@@ -54,10 +54,15 @@ pub struct SlurmArgs {
     /// Memory per array task (`sbatch --mem`, e.g. `16G`).
     #[arg(long, help_heading = "Slurm")]
     pub mem: Option<String>,
-    /// Generic resources per task (`sbatch --gres`, e.g. `gpu:1`); pair with a spec's
-    /// `device = "cuda"` and a worker built with `--features cuda`.
+    /// Generic resources per task (`sbatch --gres`, e.g. `gpu:1`, `gpu:a100:1`).
     #[arg(long, help_heading = "Slurm")]
     pub gres: Option<String>,
+    /// GPUs per array task (`sbatch --gpus-per-task`): for grids whose specs ask for CUDA
+    /// (`device = "cuda"`), with a worker built with `--features cuda`. A task's trials
+    /// (`--per-task`) take turns on its GPU, each as `cuda:0` (Slurm sets
+    /// `CUDA_VISIBLE_DEVICES`).
+    #[arg(long, value_name = "N", help_heading = "Slurm")]
+    pub gpus_per_task: Option<usize>,
     /// Trials per array task, run one after the other (pack short trials to spare Slurm's
     /// scheduler, which starts a few tasks per second).
     #[arg(long, default_value_t = 1, help_heading = "Slurm")]
@@ -125,6 +130,7 @@ impl SlurmArgs {
             time: self.time.clone(),
             mem: self.mem.clone(),
             gres: self.gres.clone(),
+            gpus_per_task: self.gpus_per_task,
             cpus_per_task: threads.max(1),
             max_concurrent: self.max_concurrent,
             extra: self.sbatch_args.clone(),
@@ -230,11 +236,7 @@ pub async fn submit(
         .map(|chunk| {
             chunk
                 .iter()
-                .map(|j| JobOrder {
-                    job_id: j.id.clone(),
-                    attempt: j.attempts + 1,
-                    spec: j.spec.clone(),
-                })
+                .map(|j| order(j, s.sbatch.has_gpus()))
                 .collect()
         })
         .collect();
@@ -267,6 +269,70 @@ pub async fn submit(
             Err(e)
         }
     }
+}
+
+/// A trial's order in a plan. On tasks with GPUs a CUDA trial runs on `cuda:0`: the task's
+/// own GPU, whatever index the grid named (Slurm numbers a task's GPUs from 0).
+fn order(j: &QueuedJob, gpus: bool) -> JobOrder {
+    let mut spec = j.spec.clone();
+    if gpus && spec.wants_cuda() {
+        spec.device = crate::dispatch::core::GPU_WORKER_DEVICE.into();
+    }
+    JobOrder {
+        job_id: j.id.clone(),
+        attempt: j.attempts + 1,
+        spec,
+    }
+}
+
+/// Refuses a Slurm sweep whose trials ask for CUDA on tasks that get no GPU (each would
+/// fail in its task); warns of CPU trials on tasks that hold a GPU. `jobs`: (all, CUDA).
+pub fn check_devices(o: &SbatchOptions, jobs: (usize, usize)) -> Result<()> {
+    let (all, cuda) = jobs;
+    if cuda > 0 && !o.has_gpus() {
+        bail!(
+            "{cuda} of {all} trials ask for CUDA but the array tasks get no GPU: add --gpus-per-task 1 (or --gres gpu:1)"
+        );
+    }
+    if o.has_gpus() && cuda < all {
+        tracing::warn!(
+            "{} of {all} trials run on the CPU in tasks that hold a GPU; sweep them separately to leave the GPUs to CUDA trials",
+            all - cuda
+        );
+    }
+    if let Some(n) = o.gpus_per_task.filter(|&n| n > 1) {
+        tracing::warn!(
+            "--gpus-per-task {n}: a task runs its trials one at a time on cuda:0, so {} of its GPUs stay idle",
+            n - 1
+        );
+    }
+    Ok(())
+}
+
+/// Where a Slurm sweep's trials run, in words (`sweep --dry-run`). `jobs`: (all, CUDA).
+pub fn describe_placement(o: &SlurmOptions, jobs: (usize, usize)) -> Vec<String> {
+    let (all, cuda) = jobs;
+    let tasks = all.div_ceil(o.per_task.max(1));
+    let gpus = match (o.sbatch.gpus_per_task, &o.sbatch.gres) {
+        (Some(n), _) => format!(", {n} GPU{}", if n == 1 { "" } else { "s" }),
+        (None, Some(g)) if o.sbatch.has_gpus() => format!(", --gres {g}"),
+        _ => String::new(),
+    };
+    let mut out = vec![format!(
+        "placement (Slurm): {all} trials in {tasks} array tasks of up to {} trials run in turn; each task asks for {} CPUs{gpus}",
+        o.per_task, o.sbatch.cpus_per_task
+    )];
+    if cuda > 0 {
+        out.push(if o.sbatch.has_gpus() {
+            format!(
+                "  {cuda} CUDA trials run on their task's GPU, as {} (Slurm sets CUDA_VISIBLE_DEVICES)",
+                crate::dispatch::core::GPU_WORKER_DEVICE
+            )
+        } else {
+            format!("  {cuda} trials ask for CUDA but the tasks get no GPU: the sweep refuses to submit (add --gpus-per-task 1)")
+        });
+    }
+    out
 }
 
 async fn write_and_submit(

@@ -94,6 +94,7 @@ fn sbatch() -> SbatchOptions {
         time: None,
         mem: None,
         gres: None,
+        gpus_per_task: None,
         cpus_per_task: 1,
         max_concurrent: None,
         extra: Vec::new(),
@@ -320,4 +321,77 @@ async fn a_submission_left_preparing_is_cancelled_by_name_and_its_trials_release
     let queue = t.store.queue(&t.grid.name).await.unwrap();
     assert_eq!(queue.len(), 2, "both trials back in the queue");
     assert!(queue.iter().all(|j| j.crashes == 0), "uncharged");
+}
+
+#[tokio::test]
+async fn cuda_trials_on_tasks_with_gpus_run_on_the_tasks_own_gpu() {
+    let name = "gpus";
+    let dir = Scratch::new("groundlab-slurm-unit", name);
+    let place = Placement {
+        runs_dir: dir.join("runs"),
+        data_cache: dir.join("data"),
+    };
+    let text = format!(
+        "name = \"{name}\"\n[grid]\narchs = [\"lstm_flat\"]\nlrs = [1e-3]\nseeds = 2\nconditions = [{{ hidden = 8, layers = 1 }}]\n[fixed]\nsteps = 2\ndevice = \"cuda:3\"\n"
+    );
+    let grid = Grid::parse(name, &text, &dir.join("grid.toml"), &place).unwrap();
+    let store = Store::open_writer(&dir.join("g.db")).await.unwrap();
+    store.register(&grid).await.unwrap();
+    let rec = Recorder {
+        max_array: 10,
+        ..Default::default()
+    };
+    // No GPU asked for: refused before anything is submitted, with the fix.
+    let e = check_devices(&sbatch(), (2, 2)).unwrap_err().to_string();
+    assert!(
+        e.contains("2 of 2 trials ask for CUDA") && e.contains("--gpus-per-task 1"),
+        "{e}"
+    );
+    let o = SbatchOptions {
+        gpus_per_task: Some(1),
+        ..sbatch()
+    };
+    check_devices(&o, (2, 2)).unwrap();
+    let queue = store.queue(name).await.unwrap();
+    let sub = submit(
+        &store,
+        &rec,
+        &spec(&grid, &dir.join("runs"), &o, 10),
+        &queue,
+    )
+    .await
+    .unwrap();
+    let plan: Plan =
+        serde_json::from_slice(&std::fs::read(sub.dir.join("plan.json")).unwrap()).unwrap();
+    let devices: Vec<&str> = plan
+        .shards
+        .iter()
+        .map(|s| s[0].spec.device.as_str())
+        .collect();
+    assert_eq!(
+        devices,
+        ["cuda:0", "cuda:0"],
+        "each task's one GPU, whatever the grid named"
+    );
+    // The job keeps its identity: the GPU index is placement.
+    assert_eq!(plan.shards[0][0].job_id, queue[0].id);
+    let d = describe_placement(
+        &SlurmOptions {
+            backend: Backend::Slurm,
+            sbatch: o.clone(),
+            per_task: 2,
+            max_array_size: None,
+            no_wait: false,
+            poll: Duration::from_secs(1),
+        },
+        (5, 5),
+    );
+    assert_eq!(
+        d[0],
+        "placement (Slurm): 5 trials in 3 array tasks of up to 2 trials run in turn; each task asks for 1 CPUs, 1 GPU"
+    );
+    assert!(
+        d[1].contains("5 CUDA trials run on their task's GPU, as cuda:0"),
+        "{d:?}"
+    );
 }

@@ -33,7 +33,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 /// The schema this build writes (`PRAGMA user_version`, set by the last migration).
-pub const SCHEMA_VERSION: i64 = 3;
+pub const SCHEMA_VERSION: i64 = 4;
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
@@ -492,21 +492,24 @@ impl Store {
     }
 
     /// A job goes to a worker: a new attempt.
+    /// `gpu`: the GPU of a GPU worker (shown by `status`).
     pub async fn start_attempt(
         &self,
         job: &str,
         attempt: u32,
         worker: usize,
+        gpu: Option<u32>,
     ) -> Result<(), StoreError> {
         let sql = self.sql();
         let t = now();
         // One statement: the `attempt_opens` trigger logs the attempt.
         sqlx::query(
-            "UPDATE jobs SET status = 'running', attempts = ?, worker = ?,
+            "UPDATE jobs SET status = 'running', attempts = ?, worker = ?, gpu = ?,
                started_at = COALESCE(started_at, ?) WHERE id = ?",
         )
         .bind(attempt as i64)
         .bind(worker as i64)
+        .bind(gpu.map(i64::from))
         .bind(t)
         .bind(job)
         .execute(&self.pool)

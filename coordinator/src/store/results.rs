@@ -78,6 +78,8 @@ pub struct RunningJob {
     pub id: String,
     pub arch: String,
     pub worker: Option<i64>,
+    /// The GPU of a GPU worker.
+    pub gpu: Option<i64>,
     pub attempts: i64,
     pub array_id: Option<String>,
     pub task: Option<i64>,
@@ -221,7 +223,7 @@ impl Store {
     /// A sweep's running jobs, in grid order.
     pub async fn running_jobs(&self, sweep: &str) -> Result<Vec<RunningJob>, StoreError> {
         sqlx::query_as(
-            "SELECT j.id, j.arch, j.worker, j.attempts, h.array_id, h.task FROM jobs j
+            "SELECT j.id, j.arch, j.worker, j.gpu, j.attempts, h.array_id, h.task FROM jobs j
              JOIN sweep_jobs s ON s.job_id = j.id
              LEFT JOIN slurm_held h ON h.job_id = j.id
              WHERE s.sweep = ? AND j.status = 'running' ORDER BY s.position",

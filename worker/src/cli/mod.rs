@@ -1,5 +1,6 @@
 //! The `worker` command line: tools for users and for checking the port.
 
+pub mod check;
 pub mod data;
 pub mod model;
 pub mod serve;
@@ -67,6 +68,11 @@ pub enum Command {
     /// Run one Slurm array task's share of a submission's trials (started by the batch
     /// scripts of `coordinator sweep --backend slurm`).
     RunShard(crate::cli::shard::RunShardArgs),
+    /// Device checks: parity with PyTorch and step times on a device (scripts/gpu-check.sh).
+    Check {
+        #[command(subcommand)]
+        command: crate::cli::check::CheckCommand,
+    },
     /// Generate or inspect datasets.
     Dataset {
         #[command(subcommand)]
@@ -144,6 +150,7 @@ pub fn run(cli: Cli) -> Result<()> {
             tracing::info!(episodes = n, "replayed");
         }
         Command::Dataset { command } => crate::cli::data::run(command, &mut out)?,
+        Command::Check { command } => crate::cli::check::run(command, &mut out)?,
         Command::Forward(args) => crate::cli::model::forward(args, &mut out)?,
         Command::Train(args) => crate::cli::train::run(args, &mut out)?,
         Command::Serve(args) => crate::cli::serve::run(args)?,

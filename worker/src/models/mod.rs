@@ -7,6 +7,7 @@ pub mod lstm;
 pub mod nn;
 pub mod ops;
 pub mod params;
+pub mod parity;
 pub mod transformer;
 
 use candle_core::{Device, Result, Tensor};
@@ -139,16 +140,26 @@ pub fn compute_of(dev: &Device) -> String {
         (Device::Cpu, ops::Backend::Fused) => format!("cpu {}", kernels::isa()),
         // candle's own CPU kernels, whatever our ISA dispatch would pick.
         (Device::Cpu, ops::Backend::Composite) => "cpu composite".to_string(),
+        // The GPU's model: CUDA runs are bit-identical only on one kind of GPU.
+        #[cfg(feature = "cuda")]
+        (Device::Cuda(d), _) => match d.cuda_stream().context().name() {
+            Ok(name) => format!("cuda {name}"),
+            Err(_) => "cuda".to_string(),
+        },
         (other, _) => format!("{:?}", other.location()),
     }
 }
 
-/// `cpu` or `cuda:N` (the latter needs the `cuda` feature).
+/// `cpu`, `cuda` (the first GPU this process sees: a GPU worker's own, see docs/gpu.md) or
+/// `cuda:N`; CUDA needs the `cuda` feature.
 pub fn device(spec: &str) -> anyhow::Result<Device> {
     if spec == "cpu" {
         return Ok(Device::Cpu);
     }
-    if let Some(n) = spec.strip_prefix("cuda:") {
+    if let Some(n) = spec
+        .strip_prefix("cuda:")
+        .or((spec == "cuda").then_some("0"))
+    {
         let n: usize = n
             .parse()
             .map_err(|_| anyhow::anyhow!("bad device `{spec}`: expected cuda:N"))?;

@@ -107,40 +107,20 @@ impl Mode<'_> {
     }
 }
 
-/// Inverted dropout. Fused: a mask that is a hash of (a seed drawn from the generator,
-/// element index), regenerated in backward. Composite: a mask drawn element by element from
-/// the generator.
+/// Inverted dropout with the mask of a seed drawn from the generator: element `i` is kept
+/// when a hash of (seed, i) says so (`kernels::dropout`). Fused: the mask is hashed inside
+/// the kernel and again in backward. Composite: the same mask is hashed here, on the host,
+/// and uploaded, so a CUDA run (and `GROUNDLAB_KERNELS=composite`) drops exactly the
+/// elements the fused CPU run drops: the randomness never depends on the device.
 pub fn dropout(xs: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
-    let Mode::Train(rng) = mode else {
+    let Some(mask) = mode.mask(p) else {
         return Ok(xs.clone());
     };
-    if p <= 0.0 {
-        return Ok(xs.clone());
-    }
     if fused(xs) {
-        return kernels::dropout(
-            xs,
-            Mask {
-                seed: rng.next_u64(),
-                p,
-            },
-        );
+        return kernels::dropout(xs, mask);
     }
-    let n = xs.elem_count();
-    let keep = (1.0 - p) as f32;
-    let scale = 1.0 / keep;
-    // 32-bit uniforms, two per ChaCha word.
-    let threshold = (keep as f64 * 4294967296.0) as u64;
-    let mut mask = Vec::with_capacity(n);
-    while mask.len() < n {
-        let w = rng.next_u64();
-        for u in [w & 0xFFFF_FFFF, w >> 32] {
-            if mask.len() < n {
-                mask.push(if u < threshold { scale } else { 0.0 });
-            }
-        }
-    }
-    let mask = Tensor::from_vec(mask, xs.shape(), xs.device())?.to_dtype(xs.dtype())?;
+    let values = mask.values(xs.elem_count());
+    let mask = Tensor::from_vec(values, xs.shape(), xs.device())?.to_dtype(xs.dtype())?;
     xs * mask
 }
 
@@ -160,7 +140,7 @@ pub fn linear(xs: &Tensor, weight: &Tensor, bias: Option<&Tensor>, relu: bool) -
                 None => y,
             };
             if relu {
-                y.relu()?
+                relu_torch(&y)?
             } else {
                 y
             }
@@ -194,6 +174,15 @@ pub fn linear_flagged(xs: &Tensor, weight: &Tensor, bias: &Tensor, hot: usize) -
         Some(bias),
         false,
     )
+}
+
+/// ReLU with PyTorch's derivative, 0 where the input is 0 (as the fused kernels have it).
+/// candle's `relu` passes the gradient through at 0, and exact zeros are common: a layer
+/// whose bias starts at 0 maps a padding word's zero vector to exactly 0, so the composite
+/// path's first gradients (and, through Adam, its whole run) would differ from PyTorch's.
+pub fn relu_torch(xs: &Tensor) -> Result<Tensor> {
+    let positive = xs.gt(0.0)?.to_dtype(xs.dtype())?.detach();
+    xs * positive
 }
 
 /// LayerNorm over the last axis.
@@ -502,6 +491,30 @@ mod tests {
             );
             assert_eq!(f, c, "{how:?}");
         }
+    }
+
+    #[test]
+    fn the_composite_relu_has_pytorchs_derivative_at_zero() {
+        let dev = Device::Cpu;
+        let x = candle_core::Var::new(&[-1.0f32, 0.0, 2.0], &dev).unwrap();
+        let y = relu_torch(x.as_tensor()).unwrap();
+        assert_eq!(y.to_vec1::<f32>().unwrap(), [0.0, 0.0, 2.0]);
+        let g = y.sum_all().unwrap().backward().unwrap();
+        let g = g.get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(g, [0.0, 0.0, 1.0], "0 at 0, as torch.relu");
+        // candle's own relu passes it at 0: the reason for relu_torch.
+        let g = x
+            .as_tensor()
+            .relu()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert_eq!(
+            g.get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap()[1],
+            1.0
+        );
     }
 
     #[test]

@@ -10,6 +10,7 @@ pub mod adam;
 pub mod checkpoint;
 pub mod eval;
 pub mod metrics;
+pub mod timing;
 
 use crate::data::{generate, store, Batch, Dataset, Sampler};
 use crate::grammar::Vocab;

@@ -4,6 +4,13 @@
 use super::*;
 use groundlab_shared::run::{RunResult, RunStatus};
 
+/// A job whose spec asks for `device`.
+fn on(id: &str, device: &str) -> QueuedJob {
+    let mut j = job(id);
+    j.spec.device = device.into();
+    j
+}
+
 fn job(id: &str) -> QueuedJob {
     QueuedJob {
         id: id.into(),
@@ -16,7 +23,7 @@ fn job(id: &str) -> QueuedJob {
 
 fn rules(workers: usize) -> Rules {
     Rules {
-        workers,
+        slots: Place::slots(workers, &[], 1),
         lease: Duration::from_secs(30),
         job_timeout: None,
         crash_limit: 3,
@@ -105,7 +112,7 @@ fn dispatch_gives_each_idle_worker_the_next_job_and_records_the_attempt() {
     let (_, _, a) = running(&["a", "b", "c"], 2, rules(2));
     assert_eq!(orders(&a), [(0, "a".into(), 1), (1, "b".into(), 1)]);
     assert!(
-        matches!(&a[0], Action::StartAttempt { worker: 0, job_id, attempt: 1 } if job_id == "a")
+        matches!(&a[0], Action::StartAttempt { worker: 0, job_id, attempt: 1, place: Place::Cpu } if job_id == "a")
     );
 }
 
@@ -386,4 +393,185 @@ fn dispatch_an_empty_queue_starts_no_worker() {
     let (core, a) = Core::new(VecDeque::new(), rules(4), Instant::now());
     assert!(matches!(a[..], [Action::Shutdown]));
     assert!(core.is_done());
+}
+
+/// The orders among `actions` with the device each names: (worker, job id, device).
+fn devices(actions: &[Action]) -> Vec<(usize, String, String)> {
+    actions
+        .iter()
+        .filter_map(|a| match a {
+            Action::Send {
+                worker,
+                msg: ToWorker::Job(o),
+            } => Some((*worker, o.job_id.clone(), o.spec.device.clone())),
+            _ => None,
+        })
+        .collect()
+}
+
+fn welcome_all(core: &mut Core, workers: &[usize], t: Instant) {
+    for &k in workers {
+        core.on_message(k, hello(), t);
+    }
+}
+
+#[test]
+fn placement_numbers_cpu_slots_first_then_each_gpus_workers_side_by_side() {
+    use Place::*;
+    assert_eq!(
+        Place::slots(2, &[0, 3], 2),
+        [Cpu, Cpu, Gpu(0), Gpu(0), Gpu(3), Gpu(3)]
+    );
+    assert_eq!(Place::slots(1, &[], 4), [Cpu]);
+}
+
+#[test]
+fn placement_sends_cuda_jobs_to_gpu_workers_as_cuda_0_and_the_rest_to_cpu_workers() {
+    let mut r = rules(1);
+    r.slots = Place::slots(1, &[0, 1], 1);
+    let t0 = Instant::now();
+    let queue = [
+        on("g1", "cuda"),
+        job("c1"),
+        on("g2", "cuda:1"),
+        on("g3", "cuda:0"),
+        job("c2"),
+    ];
+    let (mut core, start) = Core::new(queue.into_iter().collect(), r, t0);
+    // One worker per slot: the CPU one and one per GPU, each GPU worker told its GPU.
+    let spawned: Vec<(usize, Place)> = start
+        .iter()
+        .filter_map(|a| match a {
+            Action::Spawn { worker, place, .. } => Some((*worker, *place)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        spawned,
+        [(0, Place::Cpu), (1, Place::Gpu(0)), (2, Place::Gpu(1))]
+    );
+    welcome_all(&mut core, &[0, 1, 2], t0);
+    let a = core.tick(t0);
+    // Whatever GPU index the grid named, a GPU worker sees only its own GPU: cuda:0.
+    assert_eq!(
+        devices(&a),
+        [
+            (0, "c1".into(), "cpu".into()),
+            (1, "g1".into(), "cuda:0".into()),
+            (2, "g2".into(), "cuda:0".into()),
+        ]
+    );
+    let gpus: Vec<(usize, Option<u32>)> = a
+        .iter()
+        .filter_map(|a| match a {
+            Action::StartAttempt { worker, place, .. } => Some((*worker, place.gpu())),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        gpus,
+        [(0, None), (1, Some(0)), (2, Some(1))],
+        "the store learns the GPU"
+    );
+    // GPU 1's worker finishes first: it takes the next CUDA job, never the CPU one.
+    core.on_message(2, finished("g2", 1), t0);
+    let a = core.tick(t0);
+    assert_eq!(devices(&a), [(2, "g3".into(), "cuda:0".into())]);
+    core.on_message(0, finished("c1", 1), t0);
+    assert_eq!(devices(&core.tick(t0)), [(0, "c2".into(), "cpu".into())]);
+    for (k, id) in [(0, "c2"), (1, "g1"), (2, "g3")] {
+        core.on_message(k, finished(id, 1), t0);
+    }
+    assert!(matches!(core.tick(t0)[..], [Action::Shutdown]));
+}
+
+#[test]
+fn placement_starts_only_the_workers_each_kind_of_job_needs() {
+    let mut r = rules(4);
+    r.slots = Place::slots(4, &[0], 2);
+    // One CPU job, no CUDA job: one CPU worker, no GPU worker.
+    let (_, start) = Core::new([job("c")].into_iter().collect(), r.clone(), Instant::now());
+    assert_eq!(spawns(&start), [0]);
+    // Three CUDA jobs: both of GPU 0's workers, no CPU worker.
+    let q = [on("a", "cuda"), on("b", "cuda"), on("c", "cuda")];
+    let (_, start) = Core::new(q.into_iter().collect(), r, Instant::now());
+    assert_eq!(spawns(&start), [4, 5]);
+}
+
+#[test]
+fn placement_without_gpus_sends_every_job_to_the_cpu_workers() {
+    // No --gpus: a CUDA job goes to any worker unchanged (it runs there if that worker has
+    // a CUDA build and a GPU, and ends in `error` otherwise).
+    let t0 = Instant::now();
+    let (mut core, _) = Core::new(
+        [on("g", "cuda:1"), job("c")].into_iter().collect(),
+        rules(2),
+        t0,
+    );
+    welcome_all(&mut core, &[0, 1], t0);
+    assert_eq!(
+        devices(&core.tick(t0)),
+        [
+            (0, "g".into(), "cuda:1".into()),
+            (1, "c".into(), "cpu".into())
+        ]
+    );
+}
+
+#[test]
+fn placement_a_crashed_gpu_job_goes_back_to_the_gpu_queue_and_a_gpu_worker_replaces_the_dead_one() {
+    let mut r = rules(1);
+    r.slots = Place::slots(1, &[7], 1);
+    let t0 = Instant::now();
+    let (mut core, _) = Core::new([on("g", "cuda"), job("c")].into_iter().collect(), r, t0);
+    welcome_all(&mut core, &[0, 1], t0);
+    core.tick(t0);
+    let a = core.on_exit(1, "worker killed by signal 9", t0);
+    assert!(
+        a.iter().any(|a| matches!(
+            a,
+            Action::Spawn {
+                worker: 1,
+                place: Place::Gpu(7),
+                ..
+            }
+        )),
+        "{a:?}"
+    );
+    // The CPU worker, idle after its job, never takes the CUDA job.
+    core.on_message(0, finished("c", 1), t0);
+    assert!(devices(&core.tick(t0)).is_empty());
+    core.on_message(1, hello(), t0);
+    assert_eq!(devices(&core.tick(t0)), [(1, "g".into(), "cuda:0".into())]);
+}
+
+#[test]
+fn placement_refuses_cuda_jobs_when_every_slot_is_a_gpu_slot_but_cpu_jobs_wait() {
+    let mut r = rules(1);
+    r.slots = vec![Place::Gpu(0)];
+    let (core, a) = Core::new([job("c")].into_iter().collect(), r, Instant::now());
+    assert!(core.is_done());
+    assert!(
+        matches!(&a[..], [Action::Fail(m)] if m.contains("1 jobs run on the CPU but the sweep has only GPU workers")),
+        "{a:?}"
+    );
+}
+
+#[test]
+fn placement_is_described_as_the_core_applies_it() {
+    let d = describe_placement(&Place::slots(2, &[0, 1], 2), (3, 8));
+    assert_eq!(
+        d[0],
+        "placement: 3 CPU jobs on 2 CPU workers (workers 0, 1)"
+    );
+    assert_eq!(
+        d[1],
+        "  8 CUDA jobs on 4 GPU workers (GPU 0: workers 2, 3; GPU 1: workers 4, 5); each worker sees only its GPU, as cuda:0"
+    );
+    let none = describe_placement(&Place::slots(2, &[], 1), (3, 2));
+    assert_eq!(none[0], "placement: 5 jobs on 2 CPU workers (workers 0, 1)");
+    assert!(
+        none[1].contains("2 of them ask for CUDA: without --gpus"),
+        "{none:?}"
+    );
 }

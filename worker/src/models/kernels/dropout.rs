@@ -54,7 +54,8 @@ impl Mask {
             0.0
         }
     }
-    /// The scaled mask over `n` elements, for tests.
+    /// The scaled mask over elements `0..n`: what the composite path multiplies by, made on
+    /// the host whatever the device.
     pub fn values(&self, n: usize) -> Vec<f32> {
         let (thr, s) = (self.threshold(), self.scale());
         (0..n as u64).map(|i| self.at(i, thr, s)).collect()

@@ -1,0 +1,109 @@
+//! Timing a training step on any device: the batch the benchmarks use (random, with the
+//! real shapes and value ranges, T = 30, N = 3, S = 8; made on the host from a fixed seed),
+//! and the median step time of forward (train mode) + BCE + backward + Adam, each step
+//! ended by a device synchronisation. `cargo bench --bench train_step` (CPU, with phase
+//! and GEMM accounting) and `worker check step-time` (any device: scripts/gpu-check.sh)
+//! time the same step on the same batch as the PyTorch twin's `torch_train_step.py`.
+
+use crate::models::params::named;
+use crate::models::{bce_loss, Mode, Model};
+use crate::rng::{Seeded, Source};
+use crate::train::adam::Adam;
+use candle_core::{Device, Tensor};
+use groundlab_shared::spec::ModelConfig;
+use std::time::Instant;
+
+/// A batch of `b` random pairs (`objs`, `body`, `descr`, labels with 10 % positives) for a
+/// vocabulary of `v` words, on `dev`.
+pub fn synthetic(
+    b: usize,
+    v: usize,
+    dev: &Device,
+) -> candle_core::Result<(Tensor, Tensor, Tensor, Tensor)> {
+    let mut r = Seeded::new(1, 0);
+    let mut objs = vec![0f32; b * 30 * 3 * 39];
+    for chunk in objs.chunks_mut(39) {
+        chunk[r.index(32)] = 1.0;
+        chunk[32] = r.range(-1.2, 1.2) as f32;
+        chunk[33] = r.range(-1.2, 1.2) as f32;
+        chunk[34] = r.range(0.2, 0.3) as f32;
+        for c in &mut chunk[35..38] {
+            *c = r.uniform() as f32;
+        }
+        chunk[38] = if r.bernoulli(0.2) { 1.0 } else { -1.0 };
+    }
+    let body: Vec<f32> = (0..b * 30)
+        .flat_map(|_| {
+            [
+                r.range(-1.2, 1.2) as f32,
+                r.range(-1.2, 1.2) as f32,
+                if r.bernoulli(0.5) { 1.0 } else { -1.0 },
+            ]
+        })
+        .collect();
+    let mut descr = vec![0f32; b * 8 * v];
+    for i in 0..b {
+        for k in 0..3 + r.index(6) {
+            descr[(i * 8 + k) * v + 1 + r.index(v - 1)] = 1.0;
+        }
+    }
+    let labels: Vec<f32> = (0..b)
+        .map(|_| if r.bernoulli(0.1) { 1.0 } else { 0.0 })
+        .collect();
+    Ok((
+        Tensor::from_vec(objs, (b, 30, 3, 39), dev)?,
+        Tensor::from_vec(body, (b, 30, 1, 3), dev)?,
+        Tensor::from_vec(descr, (b, 8, v), dev)?,
+        Tensor::from_vec(labels, b, dev)?,
+    ))
+}
+
+/// Step times of a training run of `cfg` at batch `batch` on `dev`, in milliseconds,
+/// sorted; `warmup` untimed steps first.
+#[derive(Clone, Debug)]
+pub struct StepTimes {
+    pub sorted_ms: Vec<f64>,
+    pub params: usize,
+}
+
+impl StepTimes {
+    pub fn median(&self) -> f64 {
+        self.sorted_ms[self.sorted_ms.len() / 2]
+    }
+}
+
+/// Times `steps` training steps (after `warmup`) of a fresh `cfg` model on `dev`.
+pub fn train_steps(
+    cfg: &ModelConfig,
+    batch: usize,
+    steps: usize,
+    warmup: usize,
+    dev: &Device,
+) -> anyhow::Result<StepTimes> {
+    anyhow::ensure!(steps > 0, "time at least one step");
+    let model = Model::new(cfg, 0, dev)?;
+    let (objs, body, descr, y) = synthetic(batch, cfg.vocab_size, dev)?;
+    let mut opt = Adam::new(named(&model.varmap), 1e-4)?;
+    let mut rng = Seeded::new(7, 0);
+    let mut step = || -> candle_core::Result<()> {
+        let p = model.forward(&objs, &body, &descr, &mut Mode::Train(&mut rng))?;
+        let loss = bce_loss(&p, &y)?;
+        let grads = loss.backward()?;
+        opt.step(&grads)?;
+        dev.synchronize()
+    };
+    for _ in 0..warmup {
+        step()?;
+    }
+    let mut sorted_ms = Vec::with_capacity(steps);
+    for _ in 0..steps {
+        let t = Instant::now();
+        step()?;
+        sorted_ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    sorted_ms.sort_by(f64::total_cmp);
+    Ok(StepTimes {
+        sorted_ms,
+        params: model.parameter_count(),
+    })
+}
