@@ -116,8 +116,18 @@ paths = [p["manifest_path"] for p in meta["packages"] if p["name"] == "cudarc"]
 paths.sort(key=lambda p: [int(x) for x in os.path.basename(os.path.dirname(p)).split("-")[-1].split(".")])
 print(os.path.join(os.path.dirname(paths[-1]), "src", "driver", "sys", "mod.rs"))')
 [[ -f $bindings ]] || { echo "cuda-toolchain.sh: cudarc's driver bindings not found (run cargo fetch)" >&2; exit 1; }
+# The error-text functions answer, so that an error reads "no CUDA driver" wherever the
+# binary meets the stub instead of the driver.
 grep -oE 'pub unsafe fn cu[A-Za-z0-9_]+' "$bindings" | awk '{print $4}' | sort -u |
+  grep -vxE 'cuGetErrorString|cuGetErrorName' |
   awk '{print "int " $1 "(void) { return 100; }"}' > "$work/libcuda_stub.c"
+cat >> "$work/libcuda_stub.c" <<'EOF'
+int cuGetErrorName(int e, const char **s) { *s = "CUDA_ERROR_NO_DEVICE"; return 0; }
+int cuGetErrorString(int e, const char **s) {
+  *s = "no CUDA driver: this is groundlab's link stub (scripts/cuda-toolchain.sh); the binary needs NVIDIA's libcuda.so.1";
+  return 0;
+}
+EOF
 cc -shared -fPIC -O0 -Wl,-soname,libcuda.so.1 -o "$prefix/lib/stubs/libcuda.so" "$work/libcuda_stub.c"
 ln -sf libcuda.so "$prefix/lib/stubs/libcuda.so.1"
 echo "libcuda link stub: $(wc -l < "$work/libcuda_stub.c") driver functions (CUDA_ERROR_NO_DEVICE)"

@@ -304,8 +304,8 @@ impl Store {
 fn export_sql(table: Table) -> (&'static [&'static str], &'static str) {
     match table {
         Table::Jobs => (
-            &["sweep", "job_id", "arch", "hidden", "layers", "heads", "lr", "split", "seed_slot", "seed", "status", "attempts", "crashes", "reason", "steps_done", "parameters", "train_seconds", "eval_seconds", "compute"],
-            "SELECT s.sweep, j.id, j.arch, j.hidden, j.layers, j.heads, j.lr, j.split, j.seed_slot, j.seed, j.status, j.attempts, j.crashes, j.reason, j.steps_done, j.parameters, j.train_seconds, j.eval_seconds, j.compute
+            &["sweep", "job_id", "arch", "hidden", "layers", "heads", "lr", "split", "seed_slot", "seed", "status", "attempts", "crashes", "reason", "steps_done", "parameters", "train_seconds", "eval_seconds", "compute", "gpu"],
+            "SELECT s.sweep, j.id, j.arch, j.hidden, j.layers, j.heads, j.lr, j.split, j.seed_slot, j.seed, j.status, j.attempts, j.crashes, j.reason, j.steps_done, j.parameters, j.train_seconds, j.eval_seconds, j.compute, j.gpu
              FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position",
         ),
         Table::Groups => (

@@ -164,8 +164,12 @@ pub fn device(spec: &str) -> anyhow::Result<Device> {
             .parse()
             .map_err(|_| anyhow::anyhow!("bad device `{spec}`: expected cuda:N"))?;
         if !cfg!(feature = "cuda") {
+            // A GPU worker of `sweep --gpus` was given its GPU: say which, for the record.
+            let visible = std::env::var("CUDA_VISIBLE_DEVICES")
+                .map(|v| format!("; CUDA_VISIBLE_DEVICES={v}"))
+                .unwrap_or_default();
             anyhow::bail!(
-                "device `{spec}` needs a build with `--features cuda` (this one is CPU-only)"
+                "device `{spec}` needs a build with `--features cuda` (this one is CPU-only{visible})"
             );
         }
         return Ok(Device::new_cuda(n)?);
