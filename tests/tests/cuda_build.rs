@@ -102,14 +102,23 @@ fn cuda_12(prefix: &Path) {
 
     // What it links: CUDA 12's libraries and the driver by its soname, nothing unversioned
     // (which only a toolkit's -dev files provide).
-    let d = Command::new("readelf").arg("-d").arg(&worker).output().unwrap();
+    let d = Command::new("readelf")
+        .arg("-d")
+        .arg(&worker)
+        .output()
+        .unwrap();
     let d = String::from_utf8_lossy(&d.stdout);
     let needed: Vec<&str> = d
         .lines()
         .filter(|l| l.contains("(NEEDED)"))
         .filter_map(|l| l.split('[').nth(1)?.split(']').next())
         .collect();
-    for lib in ["libcuda.so.1", "libcublas.so.12", "libcurand.so.10", "libcudart.so.12"] {
+    for lib in [
+        "libcuda.so.1",
+        "libcublas.so.12",
+        "libcurand.so.10",
+        "libcudart.so.12",
+    ] {
         assert!(needed.contains(&lib), "{lib} not in {needed:?}");
     }
     assert!(
@@ -132,10 +141,7 @@ fn cuda_12(prefix: &Path) {
 
     // It runs here, on the toolchain's libraries and the driver stub: its CPU path (the
     // composite ops, what the GPU runs) matches PyTorch on every fixture, ...
-    let libs = format!(
-        "{0}/lib:{0}/lib/stubs",
-        prefix.display()
-    );
+    let libs = format!("{0}/lib:{0}/lib/stubs", prefix.display());
     let fixtures = repo_root().join("fixtures").join("parity");
     let run = |device: &str, kernels: &str| {
         Command::new(&stripped)

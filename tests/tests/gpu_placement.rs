@@ -41,7 +41,10 @@ fn dry_run_shows_where_cpu_and_cuda_jobs_go() {
         .output()
         .unwrap();
     let text = ok(&out);
-    assert!(text.contains("3 of them ask for CUDA: without --gpus"), "{text}");
+    assert!(
+        text.contains("3 of them ask for CUDA: without --gpus"),
+        "{text}"
+    );
     // On Slurm: the tasks' GPUs, or the refusal to come.
     let out = env
         .cmd(&[
@@ -80,7 +83,9 @@ fn gpu_workers_get_the_cuda_jobs_with_their_gpu_and_a_bad_gpu_flag_is_refused() 
     for j in &jobs {
         assert_eq!(j["status"], "error", "{j}");
         // ... on a GPU worker: the store has its GPU, and the worker saw only that GPU.
-        let gpu = j["gpu"].as_i64().unwrap_or_else(|| panic!("no GPU recorded: {j}"));
+        let gpu = j["gpu"]
+            .as_i64()
+            .unwrap_or_else(|| panic!("no GPU recorded: {j}"));
         assert!(gpu == 3 || gpu == 5, "{j}");
         let reason = j["reason"].as_str().unwrap();
         assert!(
@@ -108,8 +113,14 @@ fn gpu_workers_get_the_cuda_jobs_with_their_gpu_and_a_bad_gpu_flag_is_refused() 
     }
     for (flags, says) in [
         (&["--gpus", "1,1"][..], "GPU 1 is listed twice"),
-        (&["--gpus", "0", "--jobs-per-gpu", "0"][..], "--jobs-per-gpu 0"),
-        (&["--gpus", "0", "--backend", "slurm"][..], "--gpus-per-task"),
+        (
+            &["--gpus", "0", "--jobs-per-gpu", "0"][..],
+            "--jobs-per-gpu 0",
+        ),
+        (
+            &["--gpus", "0", "--backend", "slurm"][..],
+            "--gpus-per-task",
+        ),
         (&["--gpus", "x"][..], "invalid value 'x'"),
     ] {
         let mut a = vec!["sweep", g.to_str().unwrap()];
