@@ -108,7 +108,7 @@ done)
 
 # libcuda: a stub from the driver functions cudarc binds (its generated bindings), found
 # through cargo so that it follows the locked cudarc version.
-bindings=$(cd "$here" && cargo metadata --format-version 1 --locked --features groundlab-worker/cuda 2>/dev/null | python3 -c '
+bindings=$(cd "$here" && cargo metadata --format-version 1 --locked --features groundlab-worker/cuda | python3 -c '
 import json, sys, os
 meta = json.load(sys.stdin)
 paths = [p["manifest_path"] for p in meta["packages"] if p["name"] == "cudarc"]

@@ -244,12 +244,17 @@ fn models_lists_parameter_counts() {
 /// work stealing could reorder a parallel sum) gives byte-identical training curves and
 /// metrics (bit-identity per CPU kind: all runs are on this machine, compared with each
 /// other, never with a recorded number). Sizes are chosen so that the parallel paths run: GEMMs above the threshold for
-/// threaded products and gradient column sums over many row blocks.
+/// threaded products and gradient column sums over many row blocks. On both paths of the
+/// ops: the fused kernels and the composite primitives a CUDA worker runs.
 #[test]
 fn training_gives_the_same_numbers_whatever_the_thread_count() {
     let root = scratch("threads");
-    for (arch, hidden, layers) in [("transformer_ut", 64, 2), ("lstm_flat", 64, 2)] {
-        let spec = root.join(format!("{arch}.toml"));
+    let cases = [("transformer_ut", 64, 2), ("lstm_flat", 64, 2)];
+    for ((arch, hidden, layers), kernels) in cases
+        .into_iter()
+        .flat_map(|c| ["fused", "composite"].map(|k| (c, k)))
+    {
+        let spec = root.join(format!("{arch}-{kernels}.toml"));
         std::fs::write(
             &spec,
             format!(
@@ -264,13 +269,14 @@ fn training_gives_the_same_numbers_whatever_the_thread_count() {
         .unwrap();
         let mut outputs = Vec::new();
         for (k, threads) in ["1", "2", "2"].into_iter().enumerate() {
-            let out = root.join(format!("{arch}-{k}"));
+            let out = root.join(format!("{arch}-{kernels}-{k}"));
             let r = Command::new(bin("worker"))
                 .args(["train", "--config"])
                 .arg(&spec)
                 .arg("--set")
                 .arg(format!("out_dir={}", out.display()))
                 .env("RAYON_NUM_THREADS", threads)
+                .env("GROUNDLAB_KERNELS", kernels)
                 .output()
                 .unwrap();
             assert!(
@@ -293,12 +299,12 @@ fn training_gives_the_same_numbers_whatever_the_thread_count() {
         for o in &outputs[1..] {
             assert_eq!(
                 o.1, outputs[0].1,
-                "{arch}: training curve, {} threads vs {}",
+                "{arch} ({kernels}): training curve, {} threads vs {}",
                 o.0, outputs[0].0
             );
             assert!(
                 o.2 == outputs[0].2,
-                "{arch}: evaluation metrics differ, {} threads vs {}",
+                "{arch} ({kernels}): evaluation metrics differ, {} threads vs {}",
                 o.0,
                 outputs[0].0
             );

@@ -63,17 +63,25 @@ fn finished(id: &str, attempt: u32) -> ToCoordinator {
     }
 }
 
-/// The job orders among `actions`: (worker, job id, attempt) each.
-fn orders(actions: &[Action]) -> Vec<(usize, String, u32)> {
+/// The job orders among `actions`, with the worker each goes to.
+fn sent(actions: &[Action]) -> Vec<(usize, &JobOrder)> {
     actions
         .iter()
         .filter_map(|a| match a {
             Action::Send {
                 worker,
                 msg: ToWorker::Job(o),
-            } => Some((*worker, o.job_id.clone(), o.attempt)),
+            } => Some((*worker, &**o)),
             _ => None,
         })
+        .collect()
+}
+
+/// The job orders among `actions`: (worker, job id, attempt) each.
+fn orders(actions: &[Action]) -> Vec<(usize, String, u32)> {
+    sent(actions)
+        .into_iter()
+        .map(|(w, o)| (w, o.job_id.clone(), o.attempt))
         .collect()
 }
 
@@ -397,15 +405,9 @@ fn dispatch_an_empty_queue_starts_no_worker() {
 
 /// The orders among `actions` with the device each names: (worker, job id, device).
 fn devices(actions: &[Action]) -> Vec<(usize, String, String)> {
-    actions
-        .iter()
-        .filter_map(|a| match a {
-            Action::Send {
-                worker,
-                msg: ToWorker::Job(o),
-            } => Some((*worker, o.job_id.clone(), o.spec.device.clone())),
-            _ => None,
-        })
+    sent(actions)
+        .into_iter()
+        .map(|(w, o)| (w, o.job_id.clone(), o.spec.device.clone()))
         .collect()
 }
 
@@ -546,7 +548,7 @@ fn placement_a_crashed_gpu_job_goes_back_to_the_gpu_queue_and_a_gpu_worker_repla
 }
 
 #[test]
-fn placement_refuses_cuda_jobs_when_every_slot_is_a_gpu_slot_but_cpu_jobs_wait() {
+fn placement_fails_at_once_when_cpu_jobs_have_no_cpu_worker() {
     let mut r = rules(1);
     r.slots = vec![Place::Gpu(0)];
     let (core, a) = Core::new([job("c")].into_iter().collect(), r, Instant::now());
