@@ -250,6 +250,11 @@ fn line_of_key(text: &str, path: &str) -> Option<usize> {
 }
 
 impl Grid {
+    /// How many of its jobs ask for a CUDA device (`RunSpec::wants_cuda`).
+    pub fn cuda_jobs(&self) -> usize {
+        self.jobs.iter().filter(|j| j.spec.wants_cuda()).count()
+    }
+
     /// Reads, validates and expands a grid file.
     pub fn load(path: &Path, place: &Placement) -> Result<Grid, GridError> {
         Grid::load_adjusted(path, place, &Adjust::default())

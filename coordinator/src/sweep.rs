@@ -201,7 +201,7 @@ fn default_worker_bin() -> Result<PathBuf> {
 /// tasks with their GPUs.
 fn placement(grid: &Grid, a: &SweepOptions) -> String {
     use crate::dispatch::core::{describe_placement, Place};
-    let cuda = grid.jobs.iter().filter(|j| j.spec.wants_cuda()).count();
+    let cuda = grid.cuda_jobs();
     let jobs = (grid.jobs.len() - cuda, cuda);
     let lines = if a.slurm.backend == Backend::Slurm {
         crate::slurm::describe_placement(&a.slurm, (grid.jobs.len(), cuda))
@@ -709,6 +709,10 @@ pub async fn execute(
     worker_bin: &std::path::Path,
     after: &mut impl AfterSweep,
 ) -> Result<Outcome> {
+    if a.slurm.backend == Backend::Slurm {
+        // Before the sweep is recorded: a refused grid leaves nothing behind.
+        crate::slurm::check_devices(&a.slurm.sbatch, (grid.jobs.len(), grid.cuda_jobs()))?;
+    }
     let reg = store.register(grid).await?;
     eprintln!(
         "sweep {}: {} jobs ({} new, {} with results, {} to run{})",
@@ -838,8 +842,6 @@ async fn execute_slurm(
     reg: crate::store::Registered,
     after: &mut impl AfterSweep,
 ) -> Result<Outcome> {
-    let cuda = grid.jobs.iter().filter(|j| j.spec.wants_cuda()).count();
-    crate::slurm::check_devices(&a.slurm.sbatch, (grid.jobs.len(), cuda))?;
     let slurm = crate::slurm::cluster::Slurm;
     let max_array = crate::slurm::array_limit(&slurm, a.slurm.max_array_size)?;
     let spec = crate::slurm::SubmitSpec {

@@ -130,9 +130,19 @@ fn gpu_workers_get_the_cuda_jobs_with_their_gpu_and_a_bad_gpu_flag_is_refused() 
         assert_ne!(out.status.code(), Some(0), "{flags:?}");
         assert!(e.contains(says), "{flags:?}: {e}");
     }
-    // A Slurm sweep of CUDA trials on tasks without GPUs is refused before any submission.
+    // A Slurm sweep of CUDA trials on tasks without GPUs is refused before any submission,
+    // and before the sweep is recorded. (A Slurm sweep needs `sbatch` to start at all.)
+    let has_sbatch = std::process::Command::new("sbatch")
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !has_sbatch {
+        eprintln!("SKIPPED the Slurm refusal: no sbatch on PATH (start one with scripts/local-slurm.sh start; .ci/run does)");
+        return;
+    }
+    let gs = env.write("gs.toml", &cuda_grid("gpuslurm", 2));
     let out = env
-        .cmd(&["sweep", g.to_str().unwrap(), "--backend", "slurm"])
+        .cmd(&["sweep", gs.to_str().unwrap(), "--backend", "slurm"])
         .output()
         .unwrap();
     let e = String::from_utf8_lossy(&out.stderr);
@@ -140,5 +150,10 @@ fn gpu_workers_get_the_cuda_jobs_with_their_gpu_and_a_bad_gpu_flag_is_refused() 
     assert!(
         e.contains("2 of 2 trials ask for CUDA but the array tasks get no GPU"),
         "{e}"
+    );
+    let sweeps = env.export("sweeps");
+    assert!(
+        sweeps.iter().all(|s| s["sweep"] != "gpuslurm"),
+        "a refused sweep is not recorded: {sweeps:?}"
     );
 }

@@ -253,18 +253,15 @@ impl Core {
             counts: Counts::default(),
         };
         let mut out = Vec::new();
-        for (class, name) in [(0, "CPU"), (1, "GPU")] {
+        for class in 0..2 {
             let jobs = core.queues[class].len();
             let slots: Vec<usize> = (0..core.slots.len())
                 .filter(|&k| core.class(k) == class)
                 .collect();
+            // Only CPU jobs can lack workers: without GPU slots every job is in the first
+            // queue.
             if jobs > 0 && slots.is_empty() {
-                let why = if class == 1 {
-                    format!("{jobs} jobs ask for CUDA but the sweep has no GPU workers (--gpus)")
-                } else {
-                    format!("{jobs} jobs run on the CPU but the sweep has only GPU workers")
-                };
-                tracing::error!("{name} jobs without workers");
+                let why = format!("{jobs} jobs run on the CPU but the sweep has only GPU workers");
                 out.extend(core.fail(why));
                 return (core, out);
             }
