@@ -51,10 +51,8 @@ fn matches_pytorch(backend: Backend) {
         if let Err(e) = r.check() {
             panic!("{} path: {e}", backend.name());
         }
-        assert!(
-            r.expected > 0 && r.grads.len() == r.expected,
-            "{name}: gradients checked"
-        );
+        // `check` counts the gradients; a fixture without any would pass it vacuously.
+        assert!(r.expected > 0, "{name}: the fixture holds gradients");
     }
 }
 
@@ -64,7 +62,7 @@ fn matches_pytorch(backend: Backend) {
 fn the_parity_check_catches_a_nudged_weight() {
     let clean = parity::compare(&path("lstm_flat"), &Device::Cpu).unwrap();
     assert!(clean.check().is_ok());
-    let (_, mut t) = fixture("lstm_flat");
+    let (cfg, mut t) = fixture("lstm_flat");
     let key = t
         .keys()
         .find(|k| {
@@ -77,7 +75,6 @@ fn the_parity_check_catches_a_nudged_weight() {
         .clone();
     let w = t[&key].clone();
     t.insert(key.clone(), (w + 1e-2).unwrap());
-    let (cfg, _) = fixture("lstm_flat");
     let e = parity::compare_tensors("nudged", &cfg, &t, &Device::Cpu)
         .unwrap()
         .check()

@@ -12,7 +12,7 @@
 use crate::store::{after_lost_attempt, JobStatus, QueuedJob};
 use groundlab_shared::job::CODE_VERSION;
 use groundlab_shared::protocol::{JobOrder, ToCoordinator, ToWorker};
-use groundlab_shared::run::RunResult;
+use groundlab_shared::run::{RunResult, RunSpec};
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
@@ -49,6 +49,15 @@ impl Place {
 
 /// The device a GPU worker's orders name: the one GPU it sees.
 pub const GPU_WORKER_DEVICE: &str = "cuda:0";
+
+/// The spec as a worker that sees one GPU (a `--gpus` worker, a Slurm task with its GPU)
+/// runs it: a CUDA job on [`GPU_WORKER_DEVICE`], whatever index the grid named.
+pub fn on_own_gpu(mut spec: RunSpec) -> RunSpec {
+    if spec.wants_cuda() {
+        spec.device = GPU_WORKER_DEVICE.into();
+    }
+    spec
+}
 
 /// How a local sweep places its jobs, in words (`sweep --dry-run`): which slots take the
 /// CPU jobs and which the CUDA jobs, per GPU. `jobs`: (jobs on the CPU, jobs asking for
@@ -595,11 +604,10 @@ impl Core {
                         attempt,
                         place,
                     });
-                    let mut spec = job.spec.clone();
-                    if place.gpu().is_some() {
-                        // The worker sees only its GPU, whatever index the grid named.
-                        spec.device = GPU_WORKER_DEVICE.into();
-                    }
+                    let spec = match place {
+                        Place::Gpu(_) => on_own_gpu(job.spec.clone()),
+                        Place::Cpu => job.spec.clone(),
+                    };
                     out.push(Action::Send {
                         worker: k,
                         msg: ToWorker::Job(Box::new(JobOrder {

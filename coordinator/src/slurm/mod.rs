@@ -274,14 +274,15 @@ pub async fn submit(
 /// A trial's order in a plan. On tasks with GPUs a CUDA trial runs on `cuda:0`: the task's
 /// own GPU, whatever index the grid named (Slurm numbers a task's GPUs from 0).
 fn order(j: &QueuedJob, gpus: bool) -> JobOrder {
-    let mut spec = j.spec.clone();
-    if gpus && spec.wants_cuda() {
-        spec.device = crate::dispatch::core::GPU_WORKER_DEVICE.into();
-    }
+    let spec = j.spec.clone();
     JobOrder {
         job_id: j.id.clone(),
         attempt: j.attempts + 1,
-        spec,
+        spec: if gpus {
+            crate::dispatch::core::on_own_gpu(spec)
+        } else {
+            spec
+        },
     }
 }
 
