@@ -311,3 +311,52 @@ fn training_gives_the_same_numbers_whatever_the_thread_count() {
         }
     }
 }
+
+/// `worker check`, the device checks scripts/gpu-check.sh runs on a GPU, here on the CPU:
+/// every parity fixture passes, a folder without fixtures is an error, and a step time is
+/// measured.
+#[test]
+fn check_runs_the_parity_fixtures_and_times_a_step() {
+    let dir = fixture("parity");
+    let out = worker(&["check", "parity", "--fixtures", dir.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 10, "{text}");
+    assert!(lines.iter().all(|l| l["ok"] == true), "{text}");
+    let empty = scratch("check-empty");
+    let out = worker(&["check", "parity", "--fixtures", empty.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no .safetensors fixtures"));
+    let out = worker(&[
+        "check",
+        "step-time",
+        "--arch",
+        "lstm_flat",
+        "--hidden",
+        "8",
+        "--layers",
+        "1",
+        "--batch",
+        "4",
+        "--steps",
+        "3",
+        "--warmup",
+        "1",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(r["median_ms"].as_f64().unwrap() > 0.0, "{r}");
+    assert_eq!(r["batch"], 4);
+}

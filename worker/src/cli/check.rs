@@ -57,6 +57,7 @@ pub fn run(cmd: CheckCommand, out: &mut impl Write) -> Result<()> {
                 "{}: no .safetensors fixtures",
                 a.fixtures.display()
             );
+            let compute = crate::models::compute_of(&dev);
             let mut failed = Vec::new();
             for f in &files {
                 let r = parity::compare(f, &dev)?;
@@ -66,7 +67,7 @@ pub fn run(cmd: CheckCommand, out: &mut impl Write) -> Result<()> {
                     "{}",
                     serde_json::json!({
                         "fixture": r.name, "device": a.device,
-                        "compute": crate::models::compute_of(&dev),
+                        "compute": compute,
                         "prob_diff": r.prob_diff, "loss_diff": r.loss_diff,
                         "worst_grad_relative": r.worst_grad(), "gradients": r.grads.len(),
                         "ok": verdict.is_ok(), "problems": verdict.as_ref().err(),
