@@ -29,6 +29,10 @@ pub trait Monitor {
         _new_status: Option<JobStatus>,
     ) {
     }
+    /// A pruned sweep's job stopped at the rung at step `rung`, scoring `metric` there.
+    fn job_stopped(&mut self, _worker: usize, _job: &QueuedJob, _rung: usize, _metric: f64) {}
+    /// The pruner promoted (`promoted`) or left stopped configurations.
+    fn decided(&mut self, _decisions: &[crate::prune::Decision]) {}
     fn tick(&mut self) {}
 }
 

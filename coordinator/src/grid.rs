@@ -6,6 +6,7 @@
 //! condition × split, docs/spec/EXPERIMENTS.md §7.1), per-architecture overrides applied last (§7.2),
 //! each job identified by [`groundlab_shared::job::identify`].
 
+use crate::prune::{Method, Metric, PruneConfig, PrunedJob, Within};
 use groundlab_shared::job::identify;
 use groundlab_shared::run::RunSpec;
 use groundlab_shared::spec::{Arch, SplitSpec, SystematicPreset};
@@ -41,7 +42,29 @@ struct GridDef {
     /// Raises the limit on the number of jobs ([`MAX_JOBS`]).
     #[serde(default)]
     max_jobs: Option<Spanned<u64>>,
+    /// Early stopping at rungs ([`crate::prune`]).
+    #[serde(default)]
+    prune: Option<PruneDef>,
 }
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PruneDef {
+    method: Spanned<String>,
+    rungs: Spanned<Vec<Spanned<i64>>>,
+    #[serde(default)]
+    keep: Option<Spanned<f64>>,
+    #[serde(default)]
+    metric: Option<Spanned<String>>,
+    #[serde(default)]
+    test_size: Option<Spanned<i64>>,
+    #[serde(default)]
+    within: Option<Spanned<Vec<Spanned<String>>>>,
+}
+
+/// The rung evaluation's M unless `[prune] test_size` says otherwise (each job's own
+/// `eval.test_size` caps it).
+pub const RUNG_TEST_SIZE: usize = 1000;
 
 /// The most jobs a grid may expand to unless it says `max_jobs = N`: a grid is counted
 /// before it is expanded, so a typo (`seeds = 1000000000`) is refused at once instead of
@@ -128,6 +151,8 @@ pub struct Grid {
     pub jobs: Vec<Job>,
     /// Expansion points that gave an already listed job (counted, not run twice).
     pub duplicates: usize,
+    /// The `[prune]` table, validated.
+    pub prune: Option<PruneConfig>,
 }
 
 /// Where the grid places files.
@@ -446,6 +471,12 @@ impl Grid {
             ));
         }
 
+        let prune = def
+            .prune
+            .as_ref()
+            .map(|p| prune_config(p, &|span, key: &str, m| err(at(span), key, m)))
+            .transpose()?;
+
         // The size, counted before anything is expanded.
         let sizes = [
             ("grid.lrs", g.lrs.get_ref().len() as u64),
@@ -579,6 +610,19 @@ impl Grid {
                 }
             }
         }
+        if let (Some(p), Some(pd)) = (&prune, &def.prune) {
+            let last = *p.rungs.last().expect("validated: one rung at least");
+            if let Some(j) = jobs.iter().find(|j| j.spec.steps <= last) {
+                return Err(err(
+                    at(pd.rungs.span()),
+                    "prune.rungs",
+                    format!(
+                        "{last}: every rung must come before a job's last step, and {} trains {} steps",
+                        j.spec.model.arch, j.spec.steps
+                    ),
+                ));
+            }
+        }
         Ok(Grid {
             name: name.clone(),
             description: def.description,
@@ -586,8 +630,167 @@ impl Grid {
             text: text.to_string(),
             jobs,
             duplicates,
+            prune,
         })
     }
+
+    /// The jobs as the pruner groups them: the seeds of a configuration share its key (the
+    /// spec without its seed and run directory), configurations that share the `within`
+    /// keys a group.
+    pub fn pruned_jobs(&self) -> Vec<PrunedJob> {
+        let within = self
+            .prune
+            .as_ref()
+            .map(|p| p.within.clone())
+            .unwrap_or_default();
+        self.jobs
+            .iter()
+            .map(|j| {
+                let mut key = j.spec.clone();
+                key.seed = 0;
+                key.out_dir = PathBuf::new();
+                let m = &j.spec.model;
+                let group: Vec<String> = within
+                    .iter()
+                    .map(|w| match w {
+                        Within::Arch => m.arch.name().to_string(),
+                        Within::Split => j.split.clone(),
+                    })
+                    .collect();
+                PrunedJob {
+                    id: j.id.clone(),
+                    config_key: serde_json::to_string(&key).expect("a spec serializes"),
+                    config_label: config_label(j),
+                    group_key: group.join(" "),
+                }
+            })
+            .collect()
+    }
+}
+
+/// A configuration as people read it: `transformer_ut h64 L1 k4 lr1e-3 random` (the
+/// pruner numbers labels that two configurations would share).
+pub fn config_label(j: &Job) -> String {
+    let m = &j.spec.model;
+    format!(
+        "{} h{} L{} k{} lr{:e} {}",
+        m.arch.name(),
+        m.hidden,
+        m.layers,
+        m.heads,
+        j.spec.lr,
+        j.split
+    )
+}
+
+/// A `[prune]` table checked: `err(span, key, message)` makes the error.
+fn prune_config(
+    p: &PruneDef,
+    err: &dyn Fn(std::ops::Range<usize>, &str, String) -> GridError,
+) -> Result<PruneConfig, GridError> {
+    let method = match p.method.get_ref().as_str() {
+        "asha" => Method::Asha,
+        "median" => Method::Median,
+        m => {
+            return Err(err(
+                p.method.span(),
+                "prune.method",
+                format!("`{m}`: expected asha or median"),
+            ))
+        }
+    };
+    let rungs = p.rungs.get_ref();
+    if rungs.is_empty() {
+        return Err(err(
+            p.rungs.span(),
+            "prune.rungs",
+            "must list at least one step".into(),
+        ));
+    }
+    let mut steps = Vec::new();
+    for (i, r) in rungs.iter().enumerate() {
+        let v = *r.get_ref();
+        if v < 1 || steps.last().is_some_and(|&l| v as usize <= l) {
+            return Err(err(
+                r.span(),
+                &format!("prune.rungs[{i}]"),
+                format!("{v}: rungs are steps ≥ 1 in increasing order"),
+            ));
+        }
+        steps.push(v as usize);
+    }
+    let keep = match (&p.keep, method) {
+        (Some(k), Method::Median) => {
+            return Err(err(
+                k.span(),
+                "prune.keep",
+                "the median rule keeps what reaches the median; keep is ASHA's".into(),
+            ))
+        }
+        (Some(k), Method::Asha) => {
+            let v = *k.get_ref();
+            if !(v > 0.0 && v < 1.0) {
+                return Err(err(
+                    k.span(),
+                    "prune.keep",
+                    format!("{v}: the fraction promoted at each rung, in (0, 1)"),
+                ));
+            }
+            v
+        }
+        (None, _) => 1.0 / 3.0,
+    };
+    let metric = match &p.metric {
+        Some(m) => Metric::parse(m.get_ref()).map_err(|e| err(m.span(), "prune.metric", e))?,
+        None => Metric::MeanCategoryF1,
+    };
+    let test_size = match &p.test_size {
+        Some(t) if *t.get_ref() < 1 => {
+            return Err(err(
+                t.span(),
+                "prune.test_size",
+                format!("{}: must be ≥ 1", t.get_ref()),
+            ))
+        }
+        Some(t) => *t.get_ref() as usize,
+        None => RUNG_TEST_SIZE,
+    };
+    let within = match &p.within {
+        None => vec![Within::Arch, Within::Split],
+        Some(w) => {
+            let mut v = Vec::new();
+            for (i, k) in w.get_ref().iter().enumerate() {
+                let x = match k.get_ref().as_str() {
+                    "arch" => Within::Arch,
+                    "split" => Within::Split,
+                    o => {
+                        return Err(err(
+                            k.span(),
+                            &format!("prune.within[{i}]"),
+                            format!("`{o}`: expected arch or split"),
+                        ))
+                    }
+                };
+                if v.contains(&x) {
+                    return Err(err(
+                        k.span(),
+                        &format!("prune.within[{i}]"),
+                        format!("`{}` listed twice", k.get_ref()),
+                    ));
+                }
+                v.push(x);
+            }
+            v
+        }
+    };
+    Ok(PruneConfig {
+        method,
+        rungs: steps,
+        keep,
+        metric,
+        test_size,
+        within,
+    })
 }
 
 #[cfg(test)]
@@ -774,6 +977,56 @@ test_size = 20
         let lowered = format!("max_jobs = 15\n{}", GOOD);
         let e = parse(&lowered).unwrap_err().to_string();
         assert!(e.contains("over the limit of 15 it sets"), "{e}");
+    }
+
+    #[test]
+    fn a_prune_table_is_checked_and_groups_seeds_into_configurations() {
+        let pruned = format!("{GOOD}\n[prune]\nmethod = \"asha\"\nrungs = [3, 6]\nkeep = 0.5\n");
+        let pruned = pruned.replace("steps = 10", "steps = 10");
+        let g = parse(&pruned).unwrap();
+        let p = g.prune.as_ref().unwrap();
+        assert_eq!(
+            (p.method, p.rungs.clone(), p.keep, p.test_size),
+            (Method::Asha, vec![3, 6], 0.5, RUNG_TEST_SIZE)
+        );
+        assert_eq!(p.within, vec![Within::Arch, Within::Split]);
+        assert_eq!(p.metric, Metric::MeanCategoryF1);
+        let jobs = g.pruned_jobs();
+        // 12 jobs: 6 configurations of 2 seeds each, in 2 groups (one per architecture).
+        let configs: HashSet<&str> = jobs.iter().map(|j| j.config_key.as_str()).collect();
+        let groups: HashSet<&str> = jobs.iter().map(|j| j.group_key.as_str()).collect();
+        assert_eq!((jobs.len(), configs.len(), groups.len()), (12, 6, 2));
+        assert_eq!(jobs[0].config_label, "lstm_flat h16 L1 k2 lr1e-4 random");
+        let seeds: Vec<&PrunedJob> = jobs
+            .iter()
+            .filter(|j| j.config_key == jobs[0].config_key)
+            .collect();
+        assert_eq!(seeds.len(), 2);
+        assert_ne!(seeds[0].id, seeds[1].id);
+
+        let with = |extra: &str| format!("{GOOD}\n[prune]\n{extra}\n");
+        let cases = [
+            ("method = \"hyperband\"\nrungs = [3]", "g.toml:20: key `prune.method`: `hyperband`: expected asha or median"),
+            ("method = \"asha\"\nrungs = []", "key `prune.rungs`: must list at least one step"),
+            ("method = \"asha\"\nrungs = [5, 5]", "key `prune.rungs[1]`: 5: rungs are steps ≥ 1 in increasing order"),
+            ("method = \"asha\"\nrungs = [0]", "key `prune.rungs[0]`: 0"),
+            ("method = \"asha\"\nrungs = [10]", "key `prune.rungs`: 10: every rung must come before a job's last step, and lstm_flat trains 10 steps"),
+            ("method = \"asha\"\nrungs = [3]\nkeep = 1.5", "key `prune.keep`: 1.5: the fraction promoted at each rung, in (0, 1)"),
+            ("method = \"median\"\nrungs = [3]\nkeep = 0.5", "key `prune.keep`: the median rule keeps what reaches the median"),
+            ("method = \"asha\"\nrungs = [3]\nmetric = \"f1:colour\"", "key `prune.metric`: `f1:colour`: unknown category `colour`"),
+            ("method = \"asha\"\nrungs = [3]\nmetric = \"accuracy\"", "expected mean_category_f1, loss or f1:<category>"),
+            ("method = \"asha\"\nrungs = [3]\nwithin = [\"lr\"]", "key `prune.within[0]`: `lr`: expected arch or split"),
+            ("method = \"asha\"\nrungs = [3]\ntest_size = 0", "key `prune.test_size`: 0: must be ≥ 1"),
+            ("method = \"asha\"\nrungs = [3]\neta = 3", "unknown field `eta`"),
+        ];
+        for (extra, want) in cases {
+            let e = parse(&with(extra)).unwrap_err().to_string();
+            assert!(e.contains(want), "want `{want}` in: {e}");
+        }
+        let m = parse(&with("method = \"median\"\nrungs = [3]\nmetric = \"f1:basic\"\nwithin = [\"arch\"]\ntest_size = 40")).unwrap();
+        let p = m.prune.unwrap();
+        assert_eq!((p.method, p.metric, p.within, p.test_size), (Method::Median, Metric::F1("basic".into()), vec![Within::Arch], 40));
+        assert!(parse(GOOD).unwrap().prune.is_none());
     }
 
     #[test]

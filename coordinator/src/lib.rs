@@ -16,6 +16,7 @@ pub mod compare;
 pub mod dispatch;
 pub mod grid;
 pub mod pipeline;
+pub mod prune;
 pub mod query;
 pub mod report;
 pub mod slurm;

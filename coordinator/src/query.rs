@@ -540,6 +540,7 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
             JobStatus::Failed,
             JobStatus::Running,
             JobStatus::Pending,
+            JobStatus::Pruned,
             JobStatus::Error,
         ]
         .iter()
@@ -597,6 +598,53 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
                 r.reason.unwrap_or_default()
             );
         }
+        out.push_str(&pruning_status(store, name).await?);
+    }
+    Ok(out)
+}
+
+/// A pruned sweep's decisions for `status`: per rung, how many configurations were
+/// compared and promoted; each configuration stopped, with its score and rank; the jobs
+/// waiting at a rung.
+async fn pruning_status(store: &Store, sweep: &str) -> Result<String, StoreError> {
+    let decisions = store.decisions(sweep).await?;
+    let pruned = store.pruned_jobs(sweep).await?;
+    let mut out = String::new();
+    if decisions.is_empty() && pruned.is_empty() {
+        return Ok(out);
+    }
+    if let Some(d) = decisions.first() {
+        let _ = writeln!(out, "  pruning ({}, metric {}):", d.method, d.metric);
+    }
+    let mut rungs: BTreeMap<i64, (usize, usize)> = BTreeMap::new();
+    for d in &decisions {
+        let e = rungs.entry(d.rung).or_default();
+        e.0 += 1;
+        e.1 += usize::from(d.decision == "promoted");
+    }
+    for (rung, (n, promoted)) in &rungs {
+        let _ = writeln!(
+            out,
+            "    rung at step {rung}: {promoted} of {n} configurations decided there promoted"
+        );
+    }
+    for d in decisions.iter().filter(|d| d.decision == "pruned") {
+        let _ = writeln!(
+            out,
+            "    stopped at step {}: {} (score {:.4}, rank {} of {})",
+            d.rung, d.config, d.score, d.rank, d.cohort
+        );
+    }
+    for j in &pruned {
+        let _ = writeln!(
+            out,
+            "    pruned {} {} at step {} ({})",
+            j.id,
+            j.arch,
+            j.rung.map_or("?".into(), |r| r.to_string()),
+            j.rung_metric
+                .map_or("no metric".into(), |m| format!("metric {m:.4}")),
+        );
     }
     Ok(out)
 }
@@ -615,6 +663,12 @@ pub enum ExportWhat {
     Curves,
     /// One row per Slurm array: its submission, tasks and state.
     Slurm,
+    /// A pruned sweep's rung reports: each job's training loss and rung-evaluation F1 at
+    /// each rung it reached.
+    Rungs,
+    /// A pruned sweep's decisions: per configuration and rung, its score, rank, the cohort
+    /// and the quota, promoted or pruned.
+    Decisions,
 }
 
 /// Exports one table (joined to the sweep's jobs) as CSV or JSON records.
@@ -631,6 +685,8 @@ pub async fn export(
         ExportWhat::Descriptions => Table::Descriptions,
         ExportWhat::Curves => Table::Curves,
         ExportWhat::Slurm => Table::Slurm,
+        ExportWhat::Rungs => Table::Rungs,
+        ExportWhat::Decisions => Table::Decisions,
     };
     let (cols, rows) = store.table(sweep, table).await?;
     let mut out = String::new();

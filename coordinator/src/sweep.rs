@@ -491,6 +491,30 @@ impl Monitor for Live {
             b.set_message("idle");
         }
     }
+    fn job_stopped(&mut self, k: usize, job: &QueuedJob, rung: usize, metric: f64) {
+        self.rates.finished(k);
+        self.done += 1;
+        self.overall.set_position(self.done as u64);
+        self.line(format!(
+            "[{}/{}] {} {} stopped at the rung at step {rung} (metric {metric:.4}); waits for a promotion",
+            self.done, self.total, job.id, job.arch
+        ));
+        self.job_of.remove(&k);
+        if let Some(b) = self.workers.get(&k) {
+            b.set_message("idle");
+        }
+    }
+    fn decided(&mut self, decisions: &[crate::prune::Decision]) {
+        for d in decisions.iter().filter(|d| d.promoted) {
+            // Its jobs run again: they are not done.
+            self.done = self.done.saturating_sub(d.jobs.len());
+            self.overall.set_position(self.done as u64);
+            self.line(format!(
+                "promoted {} past the rung at step {} (rank {} of {}, score {:.4})",
+                d.config, d.rung, d.rank, d.cohort, d.score
+            ));
+        }
+    }
     fn job_lost(&mut self, k: usize, job: &QueuedJob, reason: &str, status: Option<JobStatus>) {
         self.rates.finished(k);
         self.job_of.remove(&k);
@@ -701,6 +725,59 @@ pub async fn open_for_sweep(a: &SweepOptions) -> Result<(Store, PathBuf)> {
     Ok((store, worker_bin))
 }
 
+/// A pruned grid's state as stored: the pruner with every rung report and promotion of
+/// the sweep so far, and the jobs stopped at a rung. A job that has its result without
+/// having passed the rungs (a failed run; one trained by a sweep that did not prune)
+/// cannot be compared there and leaves the comparisons.
+pub async fn pruning_of(store: &Store, grid: &Grid) -> Result<Option<dispatch::Pruning>> {
+    use crate::prune::{Next, Pruner};
+    let Some(cfg) = &grid.prune else {
+        return Ok(None);
+    };
+    let mut pruner = Pruner::new(cfg.clone(), &grid.pruned_jobs());
+    for (job, rung, report) in store.rung_reports(&grid.name).await? {
+        pruner.record(&job, rung, cfg.metric.of(&report));
+    }
+    for d in store.decisions(&grid.name).await? {
+        if d.decision == "promoted" {
+            pruner.restore_promotion(&d.config, d.rung as usize);
+        }
+    }
+    for (id, status) in store.job_statuses(&grid.name).await? {
+        if status.has_result() && pruner.next(&id) != Next::End {
+            pruner.job_out(&id);
+        }
+    }
+    Ok(Some(dispatch::Pruning {
+        pruner,
+        parked: store.parked(&grid.name).await?,
+    }))
+}
+
+/// [`pruning_of`] a sweep's grid as stored with it (for `sync`, which has no grid file):
+/// `None` for a sweep that does not prune, or whose stored grid no longer parses.
+async fn stored_pruning(store: &Store, sweep: &str) -> Result<Option<dispatch::Pruning>> {
+    let Some((path, text)) = store.sweep_grid(sweep).await? else {
+        return Ok(None);
+    };
+    // Where files go does not change a job's id, nor what the pruner compares.
+    let place = crate::grid::Placement {
+        runs_dir: PathBuf::new(),
+        data_cache: PathBuf::new(),
+    };
+    let adjust = crate::grid::Adjust {
+        name: Some(sweep.to_string()),
+        ..Default::default()
+    };
+    match Grid::parse_adjusted(&path, &text, Path::new(&path), &place, &adjust) {
+        Ok(grid) => pruning_of(store, &grid).await,
+        Err(e) => {
+            tracing::warn!(sweep, "the stored grid does not parse ({e}); its rung reports are stored undecided");
+            Ok(None)
+        }
+    }
+}
+
 /// Records one grid as a sweep, runs what it lacks, prints its results table.
 pub async fn execute(
     a: &SweepOptions,
@@ -715,7 +792,7 @@ pub async fn execute(
     }
     let reg = store.register(grid).await?;
     eprintln!(
-        "sweep {}: {} jobs ({} new, {} with results, {} to run{})",
+        "sweep {}: {} jobs ({} new, {} with results, {} to run{}{})",
         grid.name,
         reg.total,
         reg.new,
@@ -725,12 +802,21 @@ pub async fn execute(
             format!(", {} retried after errors", reg.retried)
         } else {
             String::new()
+        },
+        if reg.pruned > 0 {
+            format!(", {} stopped at a rung (they go on if promoted)", reg.pruned)
+        } else {
+            String::new()
         }
     );
     if a.slurm.backend == Backend::Slurm {
         return execute_slurm(a, store, grid, worker_bin, reg, after).await;
     }
-    let queue: VecDeque<QueuedJob> = store.queue(&grid.name).await?.into();
+    let queue: VecDeque<QueuedJob> = store.queue(&grid.name, grid.prune.is_none()).await?.into();
+    let pruning = pruning_of(store, grid).await?.map(|pruning| dispatch::SweepPruning {
+        sweep: grid.name.clone(),
+        pruning,
+    });
     let opts = DispatchOptions {
         workers: a.workers,
         gpus: a.gpus.clone(),
@@ -744,9 +830,11 @@ pub async fn execute(
     };
     let stop = ctrl_c_flag();
     let t0 = Instant::now();
-    let mut live = Live::new(reg.total, reg.done, "worker");
+    // Jobs stopped at a rung count as done until a promotion sends them on.
+    let parked = pruning.as_ref().map_or(0, |p| p.pruning.parked.len());
+    let mut live = Live::new(reg.total, reg.done + parked, "worker");
     let prefix = format!("groundlab/{}/{}", grid.name, std::process::id());
-    let stats = dispatch::run(store, &prefix, queue, &opts, &mut live, &stop).await;
+    let stats = dispatch::run(store, &prefix, queue, &opts, &mut live, &stop, pruning).await;
     live.multi.clear().ok();
     let stats = match stats {
         Ok(s) => s,
@@ -855,7 +943,9 @@ async fn execute_slurm(
     };
     let stop = ctrl_c_flag();
     let t0 = Instant::now();
-    let mut live = Live::new(reg.total, reg.done, "task");
+    let pruning = pruning_of(store, grid).await?;
+    let parked = pruning.as_ref().map_or(0, |p| p.parked.len());
+    let mut live = Live::new(reg.total, reg.done + parked, "task");
     let stats = crate::slurm::run(
         store,
         &slurm,
@@ -865,6 +955,7 @@ async fn execute_slurm(
         a.crash_limit,
         &mut live,
         &stop,
+        pruning.map(|p| p.pruner),
     )
     .await;
     live.multi.clear().ok();
@@ -973,6 +1064,12 @@ async fn sync_with(
     let total = store.held_trials(sweep).await?;
     let stop = ctrl_c_flag();
     let mut live = Live::new(total as usize, 0, "task");
+    let mut pruners = std::collections::HashMap::new();
+    for name in &synced {
+        if let Some(p) = stored_pruning(store, name).await? {
+            pruners.insert(name.clone(), p.pruner);
+        }
+    }
     let r = crate::slurm::sync(
         store,
         &crate::slurm::cluster::Slurm,
@@ -980,6 +1077,7 @@ async fn sync_with(
         how,
         &mut live,
         &stop,
+        pruners,
     )
     .await;
     live.multi.clear().ok();

@@ -13,4 +13,4 @@ pub mod shard;
 pub mod spec;
 
 /// Bumped whenever a serialized type shared by the two binaries changes.
-pub const PROTOCOL_VERSION: u32 = 4;
+pub const PROTOCOL_VERSION: u32 = 5;

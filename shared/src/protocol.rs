@@ -5,7 +5,7 @@
 //! carries the job id and the attempt number, so that the coordinator can ignore reports
 //! of an attempt it has already given up on.
 
-use crate::run::{RunResult, RunSpec};
+use crate::run::{RunResult, RunSpec, RungReport, StopAt};
 use serde::{Deserialize, Serialize};
 
 /// Coordinator → worker.
@@ -33,6 +33,10 @@ pub struct JobOrder {
     pub job_id: String,
     pub attempt: u32,
     pub spec: RunSpec,
+    /// A pruned sweep's rung: the run stops there and reports [`ToCoordinator::Rung`]
+    /// instead of training to its last step.
+    #[serde(default)]
+    pub stop_at: Option<StopAt>,
 }
 
 /// Worker → coordinator.
@@ -64,6 +68,13 @@ pub enum ToCoordinator {
         job_id: String,
         attempt: u32,
         result: Box<RunResult>,
+    },
+    /// The run stopped at the rung its order named ([`JobOrder::stop_at`]), checkpointed
+    /// there; the coordinator decides whether it goes on.
+    Rung {
+        job_id: String,
+        attempt: u32,
+        report: RungReport,
     },
     /// The run could not produce a result (bad data, I/O, cancelled); `reason` says why.
     Error {

@@ -246,3 +246,41 @@ impl RunResult {
         self.evals.last()
     }
 }
+
+/// Where a run of a pruned sweep stops before its last step: at `step` (a rung), after a
+/// checkpoint and a cheaper evaluation of the held-out test sets with M = `test_size`
+/// pairs per description. The run continues from that checkpoint if the sweep promotes it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StopAt {
+    pub step: usize,
+    pub test_size: usize,
+}
+
+/// What a run reports at a rung: the training loss and the rung evaluation's F1.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RungReport {
+    /// The rung's step, as the order named it ([`StopAt::step`]).
+    pub rung: usize,
+    /// The step the run stopped at: the rung's, unless a checkpoint had it past the rung
+    /// already (the rungs of a grid changed between two of its runs).
+    pub step: usize,
+    /// The mean training loss over the steps since the last `log_every` window closed, or
+    /// of that window when the rung is on its edge.
+    pub loss: f64,
+    /// Macro F1 per group on the held-out test sets (per category on the random split,
+    /// per set on the systematic one), NaN counted as 0 as in the report.
+    pub by_group: BTreeMap<String, f64>,
+    /// The mean of `by_group`.
+    pub mean_f1: f64,
+    /// The rung evaluation's M.
+    pub test_size: usize,
+    pub seconds: f64,
+}
+
+/// How a worker's run of a job ended: its result, or a stop at a rung.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunOutcome {
+    Finished(Box<RunResult>),
+    Rung(RungReport),
+}

@@ -8,7 +8,7 @@
 //! Slurm runs twice writes the same file twice and the coordinator stores it once.
 
 use crate::protocol::JobOrder;
-use crate::run::RunResult;
+use crate::run::{RunResult, RungReport};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -30,6 +30,8 @@ pub struct Plan {
 #[serde(rename_all = "snake_case")]
 pub enum Outcome {
     Finished(Box<RunResult>),
+    /// The trial stopped at its rung (a pruned sweep), checkpointed there.
+    Rung(RungReport),
     /// The run could not be carried out (bad spec, unreadable checkpoint, …).
     Error {
         reason: String,

@@ -131,6 +131,61 @@ fn resume_reaches_the_same_result() {
     }
 }
 
+/// A pruned sweep's run stops at its rungs (checkpointed there, with a rung evaluation of
+/// its own M) and, promoted past them, ends with the numbers of a run that never stopped:
+/// the rung evaluation draws nothing from the training's generators. Relies on
+/// bit-identity per CPU kind, as `same_spec_same_metrics` does.
+#[test]
+fn a_run_stopped_at_its_rungs_and_resumed_ends_as_one_that_never_stopped() {
+    use groundlab_shared::run::{RunOutcome, RungReport, StopAt as Rung};
+    use groundlab_worker::train::train_to;
+    let full = train(&spec("rung-full", Arch::TransformerUt), false, &mut Quiet).unwrap();
+    let s = spec("rung-stopped", Arch::TransformerUt);
+    // Rungs at 5 (mid-window, off the checkpoint grid) and 9.
+    let mut at = Vec::new();
+    for (step, m) in [(5, 4), (9, 6)] {
+        let stop = Some(Rung { step, test_size: m });
+        match train_to(&s, true, stop, &mut Quiet).unwrap() {
+            RunOutcome::Rung(r) => {
+                assert_eq!((r.rung, r.step, r.test_size), (step, step, m));
+                assert!(r.loss.is_finite() && r.loss > 0.0, "{r:?}");
+                assert!(!r.by_group.is_empty() && (0.0..=1.0).contains(&r.mean_f1), "{r:?}");
+                let mean = r.by_group.values().sum::<f64>() / r.by_group.len() as f64;
+                assert!((r.mean_f1 - mean).abs() < 1e-12);
+                at.push(r);
+            }
+            RunOutcome::Finished(r) => panic!("stopped at {step}, got a result: {r:?}"),
+        }
+        assert_eq!(
+            groundlab_worker::train::checkpoint::latest_step(&s.out_dir),
+            Some(step),
+            "checkpointed at the rung"
+        );
+        assert!(s
+            .out_dir
+            .join(format!("rungs/rung_{step:010}.json"))
+            .exists());
+    }
+    // Asked to stop where it already is: it reports there again, training nothing.
+    match train_to(&s, true, Some(Rung { step: 9, test_size: 6 }), &mut Quiet).unwrap() {
+        RunOutcome::Rung(r) => assert_eq!(
+            RungReport { seconds: 0.0, ..r },
+            RungReport {
+                seconds: 0.0,
+                ..at[1].clone()
+            }
+        ),
+        other => panic!("{other:?}"),
+    }
+    // A rung at or past the last step is none.
+    let end = train_to(&s, true, Some(Rung { step: 12, test_size: 6 }), &mut Quiet).unwrap();
+    let RunOutcome::Finished(resumed) = end else {
+        panic!("{end:?}")
+    };
+    assert_eq!(finals(&full), finals(&resumed));
+    assert_eq!(resumed.steps_done, 12);
+}
+
 #[test]
 fn outputs_have_the_reference_columns_and_loadable_weights() {
     let mut s = spec("outputs", Arch::TransformerTftWa);

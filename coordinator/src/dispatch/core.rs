@@ -9,11 +9,12 @@
 //! each is tested without processes or sleeps; the end-to-end tests in `tests/` still run
 //! the real binaries over iceoryx2.
 
+use crate::prune::{Decision, Pruner};
 use crate::store::{after_lost_attempt, JobStatus, QueuedJob};
 use groundlab_shared::job::CODE_VERSION;
 use groundlab_shared::protocol::{JobOrder, ToCoordinator, ToWorker};
-use groundlab_shared::run::{RunResult, RunSpec};
-use std::collections::VecDeque;
+use groundlab_shared::run::{RunResult, RunSpec, RunStatus, RungReport, StopAt};
+use std::collections::{HashMap, VecDeque};
 use std::time::{Duration, Instant};
 
 /// Where a worker slot runs its jobs.
@@ -180,6 +181,19 @@ pub enum Action {
         status: JobStatus,
         stored: String,
     },
+    /// Store that the job stopped at the rung at step `rung` (a pruned sweep): its report
+    /// and `metric`, the value the pruner ranks; the job is `pruned` until promoted.
+    Rung {
+        worker: usize,
+        job: Box<QueuedJob>,
+        attempt: u32,
+        rung: usize,
+        report: Box<RungReport>,
+        metric: f64,
+    },
+    /// Store the pruner's decisions: promotions (the promoted jobs are queued again), or,
+    /// at the end of the sweep, the configurations it leaves stopped at a rung.
+    Decisions(Vec<Decision>),
     /// For the display: the worker began the job (and from which checkpoint step).
     JobStarted {
         worker: usize,
@@ -213,6 +227,8 @@ enum Phase {
         attempt: u32,
         since: Instant,
         cancelled: bool,
+        /// The rung the order named.
+        stop: Option<StopAt>,
     },
 }
 
@@ -241,12 +257,52 @@ pub struct Core {
     bad_starts: usize,
     done: bool,
     pub counts: Counts,
+    /// A pruned sweep's rule, and its jobs stopped at a rung (queued again when promoted).
+    pruner: Option<Pruner>,
+    parked: HashMap<String, QueuedJob>,
+}
+
+/// A pruned sweep, for [`Core::new_pruned`]: the pruner (its reports and promotions so far
+/// restored) and the sweep's jobs stopped at a rung.
+pub struct Pruning {
+    pub pruner: Pruner,
+    pub parked: Vec<QueuedJob>,
 }
 
 impl Core {
     /// A core for `queue`; the actions start its workers: of each kind of slot, one per
     /// job of that kind at most.
     pub fn new(queue: VecDeque<QueuedJob>, rules: Rules, now: Instant) -> (Core, Vec<Action>) {
+        Core::new_pruned(queue, rules, now, None)
+    }
+
+    /// [`Core::new`] for a sweep that may prune: each order names the job's next rung, a
+    /// job that reports there waits for the pruner's promotion. The promotions the restored
+    /// state allows already are made first (a later run of a grid promotes what an earlier
+    /// one stopped).
+    pub fn new_pruned(
+        mut queue: VecDeque<QueuedJob>,
+        rules: Rules,
+        now: Instant,
+        pruning: Option<Pruning>,
+    ) -> (Core, Vec<Action>) {
+        let mut first = Vec::new();
+        let mut parked = HashMap::new();
+        let pruner = pruning.map(|mut p| {
+            parked = p.parked.into_iter().map(|j| (j.id.clone(), j)).collect();
+            let decisions = p.pruner.decide();
+            for d in decisions.iter().filter(|d| d.promoted) {
+                for id in &d.jobs {
+                    if let Some(j) = parked.remove(id) {
+                        queue.push_front(j);
+                    }
+                }
+            }
+            if !decisions.is_empty() {
+                first.push(Action::Decisions(decisions));
+            }
+            p.pruner
+        });
         let gpus = rules.slots.iter().any(|p| p.gpu().is_some());
         let mut queues = [VecDeque::new(), VecDeque::new()];
         for j in queue {
@@ -260,8 +316,10 @@ impl Core {
             bad_starts: 0,
             done: false,
             counts: Counts::default(),
+            pruner,
+            parked,
         };
-        let mut out = Vec::new();
+        let mut out = first;
         for class in 0..2 {
             let jobs = core.queues[class].len();
             let slots: Vec<usize> = (0..core.slots.len())
@@ -279,10 +337,82 @@ impl Core {
             }
         }
         if core.queues.iter().all(|q| q.is_empty()) {
-            core.done = true;
-            out.push(Action::Shutdown);
+            core.finish(&mut out);
         }
         (core, out)
+    }
+
+    /// The sweep is over: a pruned sweep stores what it leaves stopped, then every worker
+    /// is asked to exit.
+    fn finish(&mut self, out: &mut Vec<Action>) {
+        self.done = true;
+        if let Some(p) = &self.pruner {
+            let stopped = p.stopped();
+            if !stopped.is_empty() {
+                out.push(Action::Decisions(stopped));
+            }
+        }
+        out.push(Action::Shutdown);
+    }
+
+    /// The jobs stopped at a rung, waiting for a promotion.
+    pub fn parked(&self) -> impl Iterator<Item = &QueuedJob> {
+        self.parked.values()
+    }
+
+    /// Where a job's order stops: its next rung, if the sweep prunes.
+    fn stop_for(&self, job: &QueuedJob) -> Option<StopAt> {
+        self.pruner.as_ref()?.stop_for(&job.id, &job.spec)
+    }
+
+    /// The pruner's promotions now: the promoted jobs that wait at a rung go to the front
+    /// of their queue (ASHA prefers a promotion to a new configuration), and workers start
+    /// in empty slots for them.
+    fn promote(&mut self, now: Instant, out: &mut Vec<Action>) {
+        let Some(p) = self.pruner.as_mut() else {
+            return;
+        };
+        let decisions = p.decide();
+        if decisions.is_empty() {
+            return;
+        }
+        let gpus = self.rules.slots.iter().any(|p| p.gpu().is_some());
+        for d in decisions.iter().filter(|d| d.promoted) {
+            for id in d.jobs.iter().rev() {
+                if let Some(j) = self.parked.remove(id) {
+                    let class = usize::from(gpus && j.spec.wants_cuda());
+                    self.queues[class].push_front(j);
+                }
+            }
+        }
+        out.push(Action::Decisions(decisions));
+        for class in 0..2 {
+            let waiting = self.queues[class].len();
+            let ready = (0..self.slots.len())
+                .filter(|&k| self.class(k) == class)
+                .filter(|&k| {
+                    matches!(
+                        self.slots[k].as_ref().map(|s| &s.phase),
+                        Some(Phase::Idle | Phase::Handshake)
+                    )
+                })
+                .count();
+            let empty: Vec<usize> = (0..self.slots.len())
+                .filter(|&k| self.class(k) == class && self.slots[k].is_none())
+                .collect();
+            for &k in empty.iter().take(waiting.saturating_sub(ready)) {
+                self.spawn(k, now, out);
+            }
+        }
+    }
+
+    /// A job of a pruned sweep ended before its rungs were behind it: its configuration
+    /// leaves the comparisons (which may complete a cohort and promote).
+    fn drop_out(&mut self, job: &str, now: Instant, out: &mut Vec<Action>) {
+        if let Some(p) = self.pruner.as_mut() {
+            p.job_out(job);
+            self.promote(now, out);
+        }
     }
 
     /// The queue slot `k` takes its jobs from.
@@ -408,13 +538,53 @@ impl Core {
                 }
                 if let Phase::Busy { job, .. } = std::mem::replace(&mut slot.phase, Phase::Idle) {
                     self.counts.finished += 1;
+                    let early = result.status == RunStatus::Failed;
+                    let id = job.id.clone();
                     out.push(Action::Ingest {
                         worker: k,
                         job,
                         attempt,
                         result,
                     });
+                    if early {
+                        self.drop_out(&id, now, &mut out);
+                    }
                 }
+            }
+            ToCoordinator::Rung {
+                job_id,
+                attempt,
+                report,
+            } => {
+                if !current(slot, &job_id, attempt) {
+                    tracing::warn!(worker = k, job = %job_id, attempt, "ignoring a rung report of an attempt that is not current");
+                    return out;
+                }
+                let Phase::Busy { job, stop, .. } = std::mem::replace(&mut slot.phase, Phase::Idle)
+                else {
+                    return out;
+                };
+                let (Some(stop), Some(p)) = (stop, self.pruner.as_mut()) else {
+                    // A rung report for an order that named no rung: a worker of another
+                    // build. The job runs again, to its end.
+                    tracing::warn!(worker = k, job = %job_id, "a rung report for an order without a rung");
+                    let class = self.class(k);
+                    self.queues[class].push_front(*job);
+                    return out;
+                };
+                let metric = p.config().metric.of(&report);
+                p.record(&job.id, stop.step, metric);
+                self.counts.finished += 1;
+                self.parked.insert(job.id.clone(), (*job).clone());
+                out.push(Action::Rung {
+                    worker: k,
+                    job,
+                    attempt,
+                    rung: stop.step,
+                    report: Box::new(report),
+                    metric,
+                });
+                self.promote(now, &mut out);
             }
             ToCoordinator::Error {
                 job_id,
@@ -434,6 +604,7 @@ impl Core {
                     let (status, _, stored) =
                         after_lost_attempt(job.crashes, false, self.rules.crash_limit, &reason);
                     self.counts.errors += 1;
+                    let id = job.id.clone();
                     out.push(Action::EndAttempt {
                         worker: k,
                         job,
@@ -443,6 +614,7 @@ impl Core {
                         status,
                         stored,
                     });
+                    self.drop_out(&id, now, &mut out);
                 }
             }
         }
@@ -504,6 +676,7 @@ impl Core {
                 } else {
                     self.counts.errors += 1;
                 }
+                let gone = (status != JobStatus::Pending).then(|| job.id.clone());
                 out.push(Action::EndAttempt {
                     worker: k,
                     job,
@@ -513,6 +686,9 @@ impl Core {
                     status,
                     stored,
                 });
+                if let Some(id) = gone {
+                    self.drop_out(&id, now, out);
+                }
             }
             Phase::Handshake => {
                 self.bad_starts += 1;
@@ -578,6 +754,7 @@ impl Core {
                     attempt,
                     since,
                     cancelled,
+                    ..
                 },
             ) = (self.rules.job_timeout, &mut slot.phase)
             {
@@ -596,6 +773,8 @@ impl Core {
             let class = usize::from(place.gpu().is_some());
             if matches!(slot.phase, Phase::Idle) {
                 if let Some(mut job) = self.queues[class].pop_front() {
+                    let stop = self.stop_for(&job);
+                    let slot = self.slots[k].as_mut().expect("checked above");
                     let attempt = job.attempts + 1;
                     job.attempts = attempt;
                     out.push(Action::StartAttempt {
@@ -614,6 +793,7 @@ impl Core {
                             job_id: job.id.clone(),
                             attempt,
                             spec,
+                            stop_at: stop,
                         })),
                     });
                     slot.phase = Phase::Busy {
@@ -621,6 +801,7 @@ impl Core {
                         attempt,
                         since: now,
                         cancelled: false,
+                        stop,
                     };
                     slot.last_seen = now;
                 }
@@ -632,8 +813,7 @@ impl Core {
             .flatten()
             .any(|s| matches!(s.phase, Phase::Busy { .. }));
         if self.queues.iter().all(|q| q.is_empty()) && !busy {
-            self.done = true;
-            out.push(Action::Shutdown);
+            self.finish(&mut out);
             return out;
         }
         for class in 0..2 {

@@ -11,6 +11,7 @@
 
 pub mod core;
 
+pub use self::core::Pruning;
 use self::core::{Action, Core, Place, Rules};
 use crate::backend::MIMALLOC_PURGE;
 pub use crate::backend::{Interrupted, Monitor};
@@ -153,9 +154,16 @@ pub async fn run(
     opts: &DispatchOptions,
     monitor: &mut dyn Monitor,
     stop: &std::sync::atomic::AtomicBool,
+    pruning: Option<SweepPruning>,
 ) -> Result<DispatchStats> {
     let mut links = IpcLinks::new(prefix)?;
-    drive(store, &mut links, queue, opts, monitor, stop).await
+    drive(store, &mut links, queue, opts, monitor, stop, pruning).await
+}
+
+/// A pruned sweep's state for the dispatcher, and the sweep its decisions are stored under.
+pub struct SweepPruning {
+    pub sweep: String,
+    pub pruning: Pruning,
 }
 
 /// The driver: feeds the [`Core`] what the children and their links do, with the time, and
@@ -167,6 +175,7 @@ pub async fn drive(
     opts: &DispatchOptions,
     monitor: &mut dyn Monitor,
     stop: &std::sync::atomic::AtomicBool,
+    pruning: Option<SweepPruning>,
 ) -> Result<DispatchStats> {
     let rules = Rules {
         slots: Place::slots(opts.workers, &opts.gpus, opts.jobs_per_gpu),
@@ -177,8 +186,18 @@ pub async fn drive(
         max_bad_starts: MAX_BAD_STARTS,
         worker_bin: opts.worker_bin.display().to_string(),
     };
-    let (mut core, actions) = Core::new(queue, rules, Instant::now());
+    let decided_under = pruning.as_ref().map(|p| {
+        let c = p.pruning.pruner.config();
+        (p.sweep.clone(), c.method.name(), c.metric.name())
+    });
+    let (mut core, actions) = Core::new_pruned(
+        queue,
+        rules,
+        Instant::now(),
+        pruning.map(|p| p.pruning),
+    );
     let mut d = Driver {
+        decided_under,
         store,
         links,
         opts,
@@ -268,6 +287,8 @@ enum End {
 }
 
 struct Driver<'a> {
+    /// A pruned sweep's name, method and metric, stored with each decision.
+    decided_under: Option<(String, &'static str, String)>,
     store: &'a Store,
     links: &'a mut dyn Transport,
     opts: &'a DispatchOptions,
@@ -386,6 +407,29 @@ impl Driver<'_> {
                         tracing::warn!(worker, job = %job.id, %reason, "job error");
                     }
                     self.monitor.job_lost(worker, &job, &reason, stored);
+                }
+                Action::Rung {
+                    worker,
+                    job,
+                    attempt,
+                    rung,
+                    report,
+                    metric,
+                } => {
+                    self.store
+                        .record_rung(&job.id, attempt, rung, &report, metric)
+                        .await?;
+                    self.monitor.job_stopped(worker, &job, rung, metric);
+                }
+                Action::Decisions(decisions) => {
+                    let (sweep, method, metric) = self
+                        .decided_under
+                        .as_ref()
+                        .expect("only a pruned sweep decides");
+                    self.store
+                        .record_decisions(sweep, method, metric, &decisions)
+                        .await?;
+                    self.monitor.decided(&decisions);
                 }
                 Action::JobStarted {
                     worker,

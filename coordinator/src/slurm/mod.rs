@@ -16,6 +16,7 @@
 pub mod cluster;
 
 use crate::backend::{Interrupted, Monitor};
+use crate::prune::Pruner;
 use crate::store::{now, JobStatus, QueuedJob, Store};
 use anyhow::{bail, Context, Result};
 use cluster::{Cluster, SbatchOptions};
@@ -213,12 +214,14 @@ pub struct SubmitSpec<'a> {
     pub sbatch: &'a SbatchOptions,
 }
 
-/// Records, writes and submits one submission of `jobs`; returns it (active).
+/// Records, writes and submits one submission of `jobs`; returns it (active). With a
+/// pruner, each trial's order names its next rung.
 pub async fn submit(
     store: &Store,
     slurm: &dyn Cluster,
     s: &SubmitSpec<'_>,
     jobs: &[QueuedJob],
+    pruner: Option<&Pruner>,
 ) -> Result<Submission> {
     let runs_dir = absolute(s.runs_dir)?;
     let workdir = std::env::current_dir().context("cannot read the working directory")?;
@@ -236,7 +239,7 @@ pub async fn submit(
         .map(|chunk| {
             chunk
                 .iter()
-                .map(|j| order(j, s.sbatch.has_gpus()))
+                .map(|j| order(j, s.sbatch.has_gpus(), pruner))
                 .collect()
         })
         .collect();
@@ -273,11 +276,12 @@ pub async fn submit(
 
 /// A trial's order in a plan. On tasks with GPUs a CUDA trial runs on `cuda:0`: the task's
 /// own GPU, whatever index the grid named (Slurm numbers a task's GPUs from 0).
-fn order(j: &QueuedJob, gpus: bool) -> JobOrder {
+fn order(j: &QueuedJob, gpus: bool, pruner: Option<&Pruner>) -> JobOrder {
     let spec = j.spec.clone();
     JobOrder {
         job_id: j.id.clone(),
         attempt: j.attempts + 1,
+        stop_at: pruner.and_then(|p| p.stop_for(&j.id, &spec)),
         spec: if gpus {
             crate::dispatch::core::on_own_gpu(spec)
         } else {
@@ -409,6 +413,8 @@ async fn write_and_submit(
 #[derive(Clone, Debug, Default)]
 pub struct Synced {
     pub ingested: usize,
+    /// Rung reports of a pruned sweep stored.
+    pub rungs: usize,
     pub errors: usize,
     pub lost: usize,
     pub live_tasks: usize,
@@ -418,6 +424,9 @@ pub struct Synced {
 /// What a sync remembers between polls (for the display only).
 #[derive(Default)]
 pub struct Follow {
+    /// The pruner of each followed sweep that prunes, by sweep name: rung reports feed it,
+    /// and its decisions are stored as they come.
+    pub pruners: HashMap<String, Pruner>,
     shown: HashMap<(i64, usize), (String, u32)>,
     warned_held: BTreeSet<String>,
     pub ingest_time: Duration,
@@ -511,6 +520,33 @@ pub async fn sync_once(
                         out.ingested += 1;
                         follow.ingest_time += t0.elapsed();
                         monitor.job_finished(h.shard, &h.job, &r);
+                        if r.status == groundlab_shared::run::RunStatus::Failed {
+                            drop_out(store, follow, &sub.sweep, &h.job.id, monitor).await?;
+                        }
+                    }
+                    continue;
+                }
+                Ok(TrialReport {
+                    outcome: Outcome::Rung(r),
+                    ..
+                }) => {
+                    let pruner = follow.pruners.get_mut(&sub.sweep);
+                    // Without the sweep's pruner (a grid that no longer prunes) the report
+                    // is kept, ranked by the default metric.
+                    let metric = pruner
+                        .as_ref()
+                        .map_or(r.mean_f1, |p| p.config().metric.of(&r));
+                    if store
+                        .record_rung(&h.job.id, h.attempt(), r.rung, &r, metric)
+                        .await?
+                    {
+                        out.rungs += 1;
+                        follow.ingest_time += t0.elapsed();
+                        monitor.job_stopped(h.shard, &h.job, r.rung, metric);
+                        if let Some(p) = pruner {
+                            p.record(&h.job.id, r.rung, metric);
+                            decide(store, &sub.sweep, p, monitor).await?;
+                        }
                     }
                     continue;
                 }
@@ -530,6 +566,9 @@ pub async fn sync_once(
                 out.errors += 1;
             }
             monitor.job_lost(h.shard, &h.job, &reason, st);
+            if st == Some(JobStatus::Error) {
+                drop_out(store, follow, &sub.sweep, &h.job.id, monitor).await?;
+            }
         }
         show_progress(store, sub, monitor, follow).await?;
         if live.is_empty() {
@@ -581,6 +620,9 @@ pub async fn sync_once(
                 out.lost += 1;
                 follow.shown.remove(&(sub.id, h.shard));
                 monitor.job_lost(h.shard, &h.job, &reason, st);
+                if st == Some(JobStatus::Error) {
+                    drop_out(store, follow, &sub.sweep, &h.job.id, monitor).await?;
+                }
             }
             set_state(store, sub.id, "ended").await?;
             sub.state = "ended".into();
@@ -589,6 +631,40 @@ pub async fn sync_once(
     }
     subs.retain(|s| s.state != "ended");
     Ok(out)
+}
+
+/// The pruner's promotions now, stored (the promoted trials are `pending` again, and the
+/// sweep's next submission carries them to their next rung).
+async fn decide(
+    store: &Store,
+    sweep: &str,
+    p: &mut Pruner,
+    monitor: &mut dyn Monitor,
+) -> Result<()> {
+    let d = p.decide();
+    if !d.is_empty() {
+        let c = p.config();
+        store
+            .record_decisions(sweep, c.method.name(), &c.metric.name(), &d)
+            .await?;
+        monitor.decided(&d);
+    }
+    Ok(())
+}
+
+/// A trial of a pruned sweep ended before its rungs were behind it.
+async fn drop_out(
+    store: &Store,
+    follow: &mut Follow,
+    sweep: &str,
+    job: &str,
+    monitor: &mut dyn Monitor,
+) -> Result<()> {
+    if let Some(p) = follow.pruners.get_mut(sweep) {
+        p.job_out(job);
+        decide(store, sweep, p, monitor).await?;
+    }
+    Ok(())
 }
 
 /// Reads the running tasks' progress files into the display.
@@ -662,9 +738,17 @@ pub async fn run(
     crash_limit: u32,
     monitor: &mut dyn Monitor,
     stop: &AtomicBool,
+    pruner: Option<Pruner>,
 ) -> Result<SlurmStats> {
     let mut stats = SlurmStats::default();
     let mut follow = Follow::default();
+    let prunes = pruner.is_some();
+    if let Some(mut p) = pruner {
+        // What the stored reports allow already (a later run of a grid promotes what an
+        // earlier one stopped).
+        decide(store, sweep, &mut p, monitor).await?;
+        follow.pruners.insert(sweep.to_string(), p);
+    }
     let mut subs = submissions(store, Some(sweep), true).await?;
     if !subs.is_empty() {
         eprintln!(
@@ -681,11 +765,21 @@ pub async fn run(
         let s = sync_once(store, slurm, &mut subs, crash_limit, monitor, &mut follow).await?;
         add(&mut stats.synced, &s);
         if subs.is_empty() {
-            let queue = store.queue(sweep).await?;
+            let queue = store.queue(sweep, !prunes).await?;
             if queue.is_empty() {
+                if let Some(p) = follow.pruners.get(sweep) {
+                    let stopped = p.stopped();
+                    if !stopped.is_empty() {
+                        let c = p.config();
+                        store
+                            .record_decisions(sweep, c.method.name(), &c.metric.name(), &stopped)
+                            .await?;
+                        monitor.decided(&stopped);
+                    }
+                }
                 break;
             }
-            let sub = submit(store, slurm, spec, &queue).await?;
+            let sub = submit(store, slurm, spec, &queue, follow.pruners.get(sweep)).await?;
             stats.submissions += 1;
             stats.submitted_trials += queue.len();
             eprintln!(
@@ -713,6 +807,7 @@ pub async fn run(
 
 fn add(a: &mut Synced, b: &Synced) {
     a.ingested += b.ingested;
+    a.rungs += b.rungs;
     a.errors += b.errors;
     a.lost += b.lost;
     a.live_tasks = b.live_tasks;
@@ -739,6 +834,7 @@ pub async fn sync(
     how: Following,
     monitor: &mut dyn Monitor,
     stop: &AtomicBool,
+    pruners: HashMap<String, Pruner>,
 ) -> Result<Synced> {
     let Following {
         wait,
@@ -746,7 +842,10 @@ pub async fn sync(
         crash_limit,
     } = how;
     let mut total = Synced::default();
-    let mut follow = Follow::default();
+    let mut follow = Follow {
+        pruners,
+        ..Follow::default()
+    };
     loop {
         let s = sync_once(store, slurm, &mut subs, crash_limit, monitor, &mut follow).await?;
         add(&mut total, &s);

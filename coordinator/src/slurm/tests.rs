@@ -188,13 +188,14 @@ async fn submitted(name: &str, seeds: usize, max_array: usize) -> Submitted {
 /// Submits what the sweep's queue holds, as the backend's next round does.
 async fn submit_queue(store: &Store, grid: &Grid, dir: &Scratch, rec: &Recorder) -> Submission {
     let limit = array_limit(rec, None).unwrap();
-    let queue = store.queue(&grid.name).await.unwrap();
+    let queue = store.queue(&grid.name, true).await.unwrap();
     let o = sbatch();
     submit(
         store,
         rec,
         &spec(grid, &dir.join("runs"), &o, limit),
         &queue,
+        None,
     )
     .await
     .unwrap()
@@ -259,7 +260,7 @@ async fn a_lost_task_costs_its_trial_one_crash_and_the_trial_is_submitted_again(
         .await
         .unwrap();
     assert!(status.contains("1 completed, 1 pending"), "{status}");
-    let queue = t.store.queue(&t.grid.name).await.unwrap();
+    let queue = t.store.queue(&t.grid.name, true).await.unwrap();
     assert_eq!((queue.len(), queue[0].crashes), (1, 1));
     // The next round submits b alone, as attempt 2 (it resumes from its checkpoint).
     let sub2 = submit_queue(&t.store, &t.grid, &t.dir, &t.rec).await;
@@ -318,7 +319,7 @@ async fn a_submission_left_preparing_is_cancelled_by_name_and_its_trials_release
         std::slice::from_ref(&t.sub.job_name)
     );
     assert_eq!((s.lost, s.ended_submissions), (0, 1));
-    let queue = t.store.queue(&t.grid.name).await.unwrap();
+    let queue = t.store.queue(&t.grid.name, true).await.unwrap();
     assert_eq!(queue.len(), 2, "both trials back in the queue");
     assert!(queue.iter().all(|j| j.crashes == 0), "uncharged");
 }
@@ -352,12 +353,13 @@ async fn cuda_trials_on_tasks_with_gpus_run_on_the_tasks_own_gpu() {
         ..sbatch()
     };
     check_devices(&o, (2, 2)).unwrap();
-    let queue = store.queue(name).await.unwrap();
+    let queue = store.queue(name, true).await.unwrap();
     let sub = submit(
         &store,
         &rec,
         &spec(&grid, &dir.join("runs"), &o, 10),
         &queue,
+        None,
     )
     .await
     .unwrap();

@@ -10,6 +10,7 @@
 //! is the whole database, to copy, attach or commit. Only a coordinator killed outright
 //! leaves results in `<db>-wal`, which the next open folds back in.
 
+mod prune;
 mod results;
 mod selections;
 mod slurm;
@@ -19,6 +20,7 @@ pub use results::{
     CurvePoint, DescriptionCount, EvalPoint, FinalRow, OpenSubmission, RunningJob, StatusCount,
     Table, UnsuccessfulJob,
 };
+pub use prune::{DecisionRow, PrunedRow};
 pub use selections::{ConfiguredResult, SelectionRow};
 pub use slurm::{Held, Submission};
 pub use status::{after_lost_attempt, JobStatus};
@@ -33,7 +35,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 /// The schema this build writes (`PRAGMA user_version`, set by the last migration).
-pub const SCHEMA_VERSION: i64 = 4;
+pub const SCHEMA_VERSION: i64 = 5;
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
@@ -141,6 +143,9 @@ pub struct Registered {
     pub to_run: usize,
     /// Jobs that ended in `error` last time and are retried.
     pub retried: usize,
+    /// Jobs an earlier run of a pruned grid stopped at a rung, which this one prunes too:
+    /// they run again only if promoted (not in `to_run`).
+    pub pruned: usize,
 }
 
 /// The lock file of the database at `db`: beside its canonical path, so that every spelling
@@ -402,6 +407,7 @@ impl Store {
                     reg.to_run += 1;
                 }
                 Some(s) if s.has_result() => reg.done += 1,
+                Some(JobStatus::Pruned) if grid.prune.is_some() => reg.pruned += 1,
                 Some(JobStatus::Error) => {
                     sqlx::query(
                         "UPDATE jobs SET status = 'pending', crashes = 0, reason = NULL WHERE id = ?",
@@ -458,16 +464,20 @@ impl Store {
         Ok(n)
     }
 
-    /// The sweep's jobs still to run, in grid order (not those out on Slurm).
-    pub async fn queue(&self, sweep: &str) -> Result<Vec<QueuedJob>, StoreError> {
+    /// The sweep's jobs still to run, in grid order (not those out on Slurm). `with_pruned`:
+    /// with the jobs an earlier pruned sweep stopped at a rung (a sweep that does not prune
+    /// trains them to their end).
+    pub async fn queue(&self, sweep: &str, with_pruned: bool) -> Result<Vec<QueuedJob>, StoreError> {
         let rows = sqlx::query(
             "SELECT j.id, j.spec, j.attempts, j.crashes, j.arch FROM jobs j
              JOIN sweep_jobs s ON s.job_id = j.id
-             WHERE s.sweep = ? AND j.status IN ('pending', 'running')
+             WHERE s.sweep = ? AND (j.status IN ('pending', 'running')
+                                    OR (?2 AND j.status = 'pruned'))
                AND j.id NOT IN (SELECT job_id FROM slurm_held)
              ORDER BY s.position",
         )
         .bind(sweep)
+        .bind(with_pruned)
         .fetch_all(&self.pool)
         .await
         .map_err(self.sql())?;
@@ -818,6 +828,77 @@ mod tests {
         assert_eq!(v, SCHEMA_VERSION);
         drop(w);
         Store::open_reader(&p).await.expect("upgraded");
+    }
+
+    #[tokio::test]
+    async fn a_schema_4_database_with_jobs_is_upgraded_in_place_to_allow_pruned_jobs() {
+        let (p, _dir) = temp_db("upgrade-4");
+        // A database as groundlab with schema 4 left it, holding a sweep, a job and an
+        // attempt.
+        let four = p.with_file_name("migrations-4");
+        std::fs::create_dir_all(&four).unwrap();
+        for m in ["0001_init.sql", "0002_slurm.sql", "0003_compute.sql", "0004_gpu.sql"] {
+            std::fs::copy(
+                Path::new(env!("CARGO_MANIFEST_DIR")).join("migrations").join(m),
+                four.join(m),
+            )
+            .unwrap();
+        }
+        let old = sqlx::migrate::Migrator::new(four.as_path()).await.unwrap();
+        let opts = SqliteConnectOptions::new()
+            .filename(&p)
+            .create_if_missing(true)
+            .foreign_keys(true);
+        let pool = SqlitePool::connect_with(opts).await.unwrap();
+        old.run(&pool).await.unwrap();
+        for q in [
+            "INSERT INTO sweeps VALUES ('s', 'g.toml', '', '', 0, 0)",
+            "INSERT INTO jobs (id, spec, arch, hidden, layers, heads, lr, split, seed_slot, seed, created_at, status, attempts, compute, gpu)
+             VALUES ('j', '{}', 'lstm_flat', 8, 1, 1, 0.001, 'random', 0, 1, 0, 'completed', 1, 'cpu avx2+fma', 3)",
+            "INSERT INTO sweep_jobs VALUES ('s', 'j', 0, 0)",
+            "INSERT INTO attempts VALUES ('j', 1, 0, 0, 1, 'completed', NULL)",
+        ] {
+            sqlx::query(q).execute(&pool).await.unwrap();
+        }
+        pool.close().await;
+        let w = Store::open_writer(&p).await.unwrap();
+        let v: i64 = sqlx::query_scalar("PRAGMA user_version")
+            .fetch_one(&w.pool)
+            .await
+            .unwrap();
+        assert_eq!(v, SCHEMA_VERSION);
+        // Every connection of the pool sees the new definition: the row as it was, the
+        // new columns, and a status the old CHECK refused.
+        for _ in 0..4 {
+            let row: (String, String, i64, Option<i64>) =
+                sqlx::query_as("SELECT status, compute, gpu, rung FROM jobs WHERE id = 'j'")
+                    .fetch_one(&w.pool)
+                    .await
+                    .unwrap();
+            assert_eq!(row, ("completed".into(), "cpu avx2+fma".into(), 3, None));
+        }
+        sqlx::query("UPDATE jobs SET status = 'pruned', rung = 5, rung_metric = 0.5 WHERE id = 'j'")
+            .execute(&w.pool)
+            .await
+            .unwrap();
+        let e = sqlx::query("UPDATE jobs SET status = 'paused' WHERE id = 'j'")
+            .execute(&w.pool)
+            .await
+            .unwrap_err();
+        assert!(e.to_string().contains("CHECK constraint failed"), "{e}");
+        let ok: String = sqlx::query_scalar("PRAGMA integrity_check")
+            .fetch_one(&w.pool)
+            .await
+            .unwrap();
+        assert_eq!(ok, "ok");
+        let fk: Vec<(String,)> = sqlx::query_as("SELECT \"table\" FROM pragma_foreign_key_check")
+            .fetch_all(&w.pool)
+            .await
+            .unwrap();
+        assert!(fk.is_empty());
+        drop(w);
+        let r = Store::open_reader(&p).await.expect("upgraded");
+        assert_eq!(r.job_statuses("s").await.unwrap(), [("j".into(), JobStatus::Pruned)]);
     }
 
     #[tokio::test]

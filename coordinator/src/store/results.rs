@@ -103,6 +103,8 @@ pub enum Table {
     Descriptions,
     Curves,
     Slurm,
+    Rungs,
+    Decisions,
 }
 
 impl Store {
@@ -304,8 +306,8 @@ impl Store {
 fn export_sql(table: Table) -> (&'static [&'static str], &'static str) {
     match table {
         Table::Jobs => (
-            &["sweep", "job_id", "arch", "hidden", "layers", "heads", "lr", "split", "seed_slot", "seed", "status", "attempts", "crashes", "reason", "steps_done", "parameters", "train_seconds", "eval_seconds", "compute", "gpu"],
-            "SELECT s.sweep, j.id, j.arch, j.hidden, j.layers, j.heads, j.lr, j.split, j.seed_slot, j.seed, j.status, j.attempts, j.crashes, j.reason, j.steps_done, j.parameters, j.train_seconds, j.eval_seconds, j.compute, j.gpu
+            &["sweep", "job_id", "arch", "hidden", "layers", "heads", "lr", "split", "seed_slot", "seed", "status", "attempts", "crashes", "reason", "steps_done", "parameters", "train_seconds", "eval_seconds", "compute", "gpu", "rung", "rung_metric"],
+            "SELECT s.sweep, j.id, j.arch, j.hidden, j.layers, j.heads, j.lr, j.split, j.seed_slot, j.seed, j.status, j.attempts, j.crashes, j.reason, j.steps_done, j.parameters, j.train_seconds, j.eval_seconds, j.compute, j.gpu, j.rung, j.rung_metric
              FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position",
         ),
         Table::Groups => (
@@ -325,6 +327,17 @@ fn export_sql(table: Table) -> (&'static [&'static str], &'static str) {
             "SELECT s.sweep, j.id, j.arch, j.seed_slot, c.step, c.loss, c.accuracy, c.precision, c.recall, c.f1
              FROM curves c JOIN jobs j ON j.id = c.job_id JOIN sweep_jobs s ON s.job_id = j.id
              WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position, c.step",
+        ),
+        Table::Rungs => (
+            &["sweep", "job_id", "arch", "hidden", "layers", "heads", "lr", "seed_slot", "rung", "step", "loss", "mean_f1", "by_group", "test_size", "seconds"],
+            "SELECT s.sweep, j.id, j.arch, j.hidden, j.layers, j.heads, j.lr, j.seed_slot, r.rung, r.step, r.loss, r.mean_f1, r.by_group, r.test_size, r.seconds
+             FROM rung_results r JOIN jobs j ON j.id = r.job_id JOIN sweep_jobs s ON s.job_id = j.id
+             WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position, r.rung",
+        ),
+        Table::Decisions => (
+            &["sweep", "config", "rung", "method", "metric", "score", "rank", "cohort", "quota", "decision", "jobs", "at"],
+            "SELECT sweep, config, rung, method, metric, score, rank, cohort, quota, decision, jobs, at
+             FROM prune_decisions WHERE (?1 IS NULL OR sweep = ?1) ORDER BY sweep, rung, rank",
         ),
         Table::Sweeps => (
             &["sweep", "grid_path", "grid_text", "description", "created_at", "updated_at"],

@@ -17,16 +17,21 @@ pub enum JobStatus {
     /// Ended without a result: the run reported an error, or crashed its workers up to the
     /// crash limit. A later sweep of the same grid retries it.
     Error,
+    /// Stopped at a rung by a pruned sweep (`jobs.rung`, `jobs.rung_metric`): no result,
+    /// its checkpoint kept; a later promotion, or a run of the grid without `[prune]`,
+    /// resumes it.
+    Pruned,
 }
 
 impl JobStatus {
-    pub const ALL: [JobStatus; 6] = [
+    pub const ALL: [JobStatus; 7] = [
         JobStatus::Pending,
         JobStatus::Running,
         JobStatus::Completed,
         JobStatus::Failed,
         JobStatus::Collapsed,
         JobStatus::Error,
+        JobStatus::Pruned,
     ];
 
     pub fn as_str(self) -> &'static str {
@@ -37,6 +42,7 @@ impl JobStatus {
             JobStatus::Failed => "failed",
             JobStatus::Collapsed => "collapsed",
             JobStatus::Error => "error",
+            JobStatus::Pruned => "pruned",
         }
     }
 

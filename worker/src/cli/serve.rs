@@ -7,13 +7,13 @@
 //! Training runs on a second thread. A job whose run directory already holds a checkpoint
 //! resumes from it, so a re-queued job continues instead of starting over.
 
-use crate::train::{train, Observer};
+use crate::train::{train_to, Observer};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use groundlab_shared::ipc::{self, Link, Side};
 use groundlab_shared::job::CODE_VERSION;
 use groundlab_shared::protocol::{JobOrder, ToCoordinator, ToWorker};
-use groundlab_shared::run::RunResult;
+use groundlab_shared::run::RunOutcome;
 use std::ops::ControlFlow;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
@@ -40,7 +40,7 @@ struct Running {
     attempt: u32,
     cancel: Arc<AtomicBool>,
     progress: mpsc::Receiver<(usize, usize, f64)>,
-    handle: JoinHandle<Result<RunResult>>,
+    handle: JoinHandle<Result<RunOutcome>>,
 }
 
 struct ChannelObserver {
@@ -63,7 +63,7 @@ fn start(order: JobOrder) -> Running {
     let cancel = Arc::new(AtomicBool::new(false));
     let (tx, progress) = mpsc::channel();
     let obs_cancel = cancel.clone();
-    let spec = order.spec;
+    let (spec, stop) = (order.spec, order.stop_at);
     let handle = std::thread::spawn(move || {
         let mut obs = ChannelObserver {
             tx,
@@ -71,7 +71,7 @@ fn start(order: JobOrder) -> Running {
         };
         // Resume: continues from the run directory's last checkpoint if it has one, and
         // starts afresh otherwise.
-        train(&spec, true, &mut obs)
+        train_to(&spec, true, stop, &mut obs)
     });
     Running {
         job_id: order.job_id,
@@ -193,10 +193,15 @@ pub fn run(a: ServeArgs) -> Result<()> {
             let r = running.take().expect("checked");
             pending_progress = None;
             let msg = match r.handle.join() {
-                Ok(Ok(result)) => ToCoordinator::Finished {
+                Ok(Ok(RunOutcome::Finished(result))) => ToCoordinator::Finished {
                     job_id: r.job_id,
                     attempt: r.attempt,
-                    result: Box::new(result),
+                    result,
+                },
+                Ok(Ok(RunOutcome::Rung(report))) => ToCoordinator::Rung {
+                    job_id: r.job_id,
+                    attempt: r.attempt,
+                    report,
                 },
                 Ok(Err(e)) => ToCoordinator::Error {
                     job_id: r.job_id,

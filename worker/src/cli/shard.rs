@@ -7,11 +7,12 @@
 //! the trials whose result file exists and resumes the others from their checkpoints, which
 //! live in each run's directory on the shared filesystem.
 
-use crate::train::{train, Observer};
+use crate::train::{train_to, Observer};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use groundlab_shared::job::CODE_VERSION;
 use groundlab_shared::protocol::JobOrder;
+use groundlab_shared::run::RunOutcome;
 use groundlab_shared::shard::{self, Outcome, Plan, TaskProgress, TrialReport};
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
@@ -108,10 +109,11 @@ fn run_trial(order: &JobOrder, shard: usize, results: &Path) -> (Outcome, Option
     progress.write(resumed_from.unwrap_or(0), order.spec.steps, f64::NAN);
     // A panic in one trial is that trial's error, not the end of the task's other trials.
     let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        train(&order.spec, true, &mut progress)
+        train_to(&order.spec, true, order.stop_at, &mut progress)
     }));
     let outcome = match run {
-        Ok(Ok(r)) => Outcome::Finished(Box::new(r)),
+        Ok(Ok(RunOutcome::Finished(r))) => Outcome::Finished(r),
+        Ok(Ok(RunOutcome::Rung(report))) => Outcome::Rung(report),
         Ok(Err(e)) => Outcome::Error {
             reason: format!("{e:#}"),
         },

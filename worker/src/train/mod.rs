@@ -20,7 +20,10 @@ use crate::rng::{mix_seed, Seeded};
 use anyhow::{bail, Context, Result};
 use candle_core::Tensor;
 use checkpoint::{TrainState, Window};
-use groundlab_shared::run::{CurveRow, EvalRecord, RunResult, RunSpec, RunStatus, TestSetResult};
+use groundlab_shared::run::{
+    CurveRow, EvalRecord, RunOutcome, RunResult, RunSpec, RunStatus, RungReport, StopAt,
+    TestSetResult,
+};
 use groundlab_shared::spec::{DescrCategory, TestSet};
 use metrics::Counts;
 use std::collections::HashMap;
@@ -91,6 +94,25 @@ fn window_row(step: usize, w: &Window) -> CurveRow {
 
 /// Runs (or, with `resume`, continues) one training run.
 pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<RunResult> {
+    match train_to(spec, resume, None, obs)? {
+        RunOutcome::Finished(r) => Ok(*r),
+        RunOutcome::Rung(_) => unreachable!("a run without a rung trains to its end"),
+    }
+}
+
+/// [`train`], stopping at a pruned sweep's rung: at `stop.step` the run checkpoints, runs
+/// the rung evaluation (the held-out test sets at M = `stop.test_size`, without the
+/// hard-negative and new-observation sets) and reports it. The rung evaluation draws no
+/// random numbers and leaves the training state alone, so a run promoted past its rungs
+/// ends with the numbers of a run that never stopped. A rung at or past the last step is
+/// no rung: the run trains to its end.
+pub fn train_to(
+    spec: &RunSpec,
+    resume: bool,
+    stop: Option<StopAt>,
+    obs: &mut dyn Observer,
+) -> Result<RunOutcome> {
+    let stop = stop.filter(|s| s.step < spec.steps);
     spec.validate()?;
     let out = &spec.out_dir;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
@@ -181,7 +203,7 @@ pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<Run
     let mut batch = Batch::default();
     let mut failure: Option<String> = None;
     let mut t_train = Instant::now();
-    while st.step < spec.steps {
+    while st.step < spec.steps && stop.is_none_or(|s| st.step < s.step) {
         sampler.next_batch(spec.batch_size, &mut batch);
         let b = batch.size;
         let objs = Tensor::from_slice(&batch.objs, (b, t, 3, 39), &dev)?;
@@ -236,7 +258,10 @@ pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<Run
             obs.evaluated(st.step, secs);
             t_train = Instant::now();
         }
-        if eval_now || (spec.checkpoint_every > 0 && st.step.is_multiple_of(spec.checkpoint_every))
+        let at_rung = stop.is_some_and(|s| st.step == s.step);
+        if eval_now
+            || at_rung
+            || (spec.checkpoint_every > 0 && st.step.is_multiple_of(spec.checkpoint_every))
         {
             st.train_seconds += t_train.elapsed().as_secs_f64();
             t_train = Instant::now();
@@ -249,6 +274,19 @@ pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<Run
     }
     st.train_seconds += t_train.elapsed().as_secs_f64();
     write_curve(out, &st.curve)?;
+    if let (Some(s), None) = (stop, &failure) {
+        if st.step < spec.steps {
+            let report = rung_evaluation(&evaluator, &model, spec, &st, s)?;
+            let dir = out.join("rungs");
+            std::fs::create_dir_all(&dir)?;
+            checkpoint::write_atomic(
+                &dir.join(format!("rung_{:010}.json", report.step)),
+                &serde_json::to_vec_pretty(&report)?,
+            )?;
+            obs.evaluated(report.step, report.seconds);
+            return Ok(RunOutcome::Rung(report));
+        }
+    }
     let status = match &failure {
         Some(_) => RunStatus::Failed,
         None if collapsed(st.evals.last()) => RunStatus::Collapsed,
@@ -272,7 +310,53 @@ pub fn train(spec: &RunSpec, resume: bool, obs: &mut dyn Observer) -> Result<Run
         &out.join("result.json"),
         &serde_json::to_vec_pretty(&result)?,
     )?;
-    Ok(result)
+    Ok(RunOutcome::Finished(Box::new(result)))
+}
+
+/// The rung evaluation of a run stopped at `stop` (see [`train_to`]).
+fn rung_evaluation(
+    full: &eval::Evaluator,
+    model: &Model,
+    spec: &RunSpec,
+    st: &TrainState,
+    stop: StopAt,
+) -> Result<RungReport> {
+    let cheap = groundlab_shared::run::EvalSpec {
+        test_size: stop.test_size,
+        obs_test: false,
+        hard_negatives: false,
+        ..spec.eval.clone()
+    };
+    let evaluator = eval::Evaluator {
+        spec: &cheap,
+        ..*full
+    };
+    let t0 = Instant::now();
+    let sets = evaluator.evaluate(model, &spec.data.split)?;
+    let mut by_group = std::collections::BTreeMap::new();
+    for s in sets.iter().filter(|s| s.name.parse::<TestSet>().is_ok_and(|t| t.is_held_out())) {
+        by_group.extend(s.by_group.iter().map(|(g, f)| (g.clone(), *f)));
+    }
+    let mean_f1 = if by_group.is_empty() {
+        0.0
+    } else {
+        by_group.values().sum::<f64>() / by_group.len() as f64
+    };
+    // The last complete window, or the steps since it when the rung is not on its edge.
+    let loss = if st.window.n > 0 {
+        st.window.loss / st.window.n as f64
+    } else {
+        st.curve.last().map_or(f64::NAN, |r| r.loss)
+    };
+    Ok(RungReport {
+        rung: stop.step,
+        step: st.step,
+        loss,
+        by_group,
+        mean_f1,
+        test_size: stop.test_size,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
 }
 
 /// No positive predicted on any description of the held-out test sets.

@@ -577,3 +577,177 @@ fn placement_is_described_as_the_core_applies_it() {
         "{none:?}"
     );
 }
+
+mod pruning {
+    use super::*;
+    use crate::prune::{Method, Metric, PruneConfig, PrunedJob, Pruner, Within};
+    use groundlab_shared::run::RungReport;
+
+    /// ASHA at one rung (step 5), keep a third, over one-seed configurations `ids`.
+    fn pruner(ids: &[&str]) -> Pruner {
+        let cfg = PruneConfig {
+            method: Method::Asha,
+            rungs: vec![5],
+            keep: 1.0 / 3.0,
+            metric: Metric::MeanCategoryF1,
+            test_size: 100,
+            within: vec![Within::Arch],
+        };
+        let jobs: Vec<PrunedJob> = ids
+            .iter()
+            .map(|i| PrunedJob {
+                id: i.to_string(),
+                config_key: i.to_string(),
+                config_label: format!("config {i}"),
+                group_key: "lstm_flat".into(),
+            })
+            .collect();
+        Pruner::new(cfg, &jobs)
+    }
+
+    fn rung(id: &str, attempt: u32, f1: f64) -> ToCoordinator {
+        ToCoordinator::Rung {
+            job_id: id.into(),
+            attempt,
+            report: RungReport {
+                rung: 5,
+                step: 5,
+                loss: 0.5,
+                by_group: Default::default(),
+                mean_f1: f1,
+                test_size: 100,
+                seconds: 0.0,
+            },
+        }
+    }
+
+    /// (worker, job, attempt, the step the order stops at).
+    fn stops(actions: &[Action]) -> Vec<(usize, String, u32, Option<usize>)> {
+        sent(actions)
+            .into_iter()
+            .map(|(w, o)| (w, o.job_id.clone(), o.attempt, o.stop_at.map(|s| s.step)))
+            .collect()
+    }
+
+    fn decisions(actions: &[Action]) -> Vec<(String, bool, usize)> {
+        actions
+            .iter()
+            .filter_map(|a| match a {
+                Action::Decisions(d) => Some(d),
+                _ => None,
+            })
+            .flatten()
+            .map(|d| (d.config.clone(), d.promoted, d.rank))
+            .collect()
+    }
+
+    fn start(
+        queue: &[&str],
+        parked: &[&str],
+        p: Pruner,
+        workers: usize,
+    ) -> (Core, Instant, Vec<Action>) {
+        let t0 = Instant::now();
+        let pruning = Pruning {
+            pruner: p,
+            parked: parked.iter().map(|i| job(i)).collect(),
+        };
+        let (core, a) = Core::new_pruned(
+            queue.iter().map(|i| job(i)).collect(),
+            rules(workers),
+            t0,
+            Some(pruning),
+        );
+        (core, t0, a)
+    }
+
+    #[test]
+    fn orders_stop_at_the_rung_and_asha_promotes_as_reports_arrive() {
+        let (mut core, t0, a) = start(&["a", "b", "c"], &[], pruner(&["a", "b", "c"]), 2);
+        assert_eq!(spawns(&a), [0, 1]);
+        for k in 0..2 {
+            core.on_message(k, hello(), t0);
+        }
+        let a = core.tick(t0);
+        assert_eq!(
+            stops(&a),
+            [(0, "a".into(), 1, Some(5)), (1, "b".into(), 1, Some(5))]
+        );
+        // The rung evaluation's M is the grid's (100), under the job's own 8000.
+        assert_eq!(sent(&a)[0].1.stop_at.unwrap().test_size, 100);
+        // a reports 0.2 at the rung: stored, nothing decided (⌊1/3⌋ = 0); its worker
+        // takes c.
+        let r = core.on_message(0, rung("a", 1, 0.2), t0);
+        assert!(
+            matches!(&r[..], [Action::Rung { rung: 5, metric, job, .. }] if *metric == 0.2 && job.id == "a"),
+            "{r:?}"
+        );
+        assert_eq!(stops(&core.tick(t0)), [(0, "c".into(), 1, Some(5))]);
+        assert!(decisions(&core.on_message(1, rung("b", 1, 0.6), t0)).is_empty());
+        assert!(core.tick(t0).is_empty(), "nothing to run: b waits");
+        // c completes the cohort: b is the top third, promoted, and goes to the idle
+        // worker first, to its end (no rung left), as attempt 2.
+        let r = core.on_message(0, rung("c", 1, 0.4), t0);
+        assert_eq!(decisions(&r), [("config b".into(), true, 1)]);
+        assert_eq!(stops(&core.tick(t0)), [(0, "b".into(), 2, None)]);
+        let mut parked: Vec<&str> = core.parked().map(|j| j.id.as_str()).collect();
+        parked.sort();
+        assert_eq!(parked, ["a", "c"]);
+        // b ends: the sweep stores the two left stopped, with their ranks, and ends.
+        let r = core.on_message(0, finished("b", 2), t0);
+        assert!(matches!(&r[..], [Action::Ingest { .. }]));
+        let end = core.tick(t0);
+        assert_eq!(
+            decisions(&end),
+            [("config c".into(), false, 2), ("config a".into(), false, 3)]
+        );
+        assert!(matches!(end.last(), Some(Action::Shutdown)));
+    }
+
+    #[test]
+    fn a_restart_promotes_what_the_stored_reports_allow_and_starts_a_worker_for_it() {
+        let mut p = pruner(&["a", "b"]);
+        p.record("a", 5, 0.3);
+        p.record("b", 5, 0.7);
+        // Both stopped at the rung; nothing queued. The cohort is complete: b goes on.
+        let (mut core, t0, a) = start(&[], &["a", "b"], p, 2);
+        assert_eq!(decisions(&a), [("config b".into(), true, 1)]);
+        assert_eq!(spawns(&a), [0], "one worker for the one promoted job");
+        core.on_message(0, hello(), t0);
+        assert_eq!(stops(&core.tick(t0)), [(0, "b".into(), 1, None)]);
+    }
+
+    #[test]
+    fn a_run_that_fails_before_the_rung_leaves_the_others_to_be_compared() {
+        let (mut core, t0, _) = start(&["a", "b"], &[], pruner(&["a", "b"]), 2);
+        for k in 0..2 {
+            core.on_message(k, hello(), t0);
+        }
+        core.tick(t0);
+        assert!(decisions(&core.on_message(0, rung("a", 1, 0.1), t0)).is_empty());
+        let failed = ToCoordinator::Finished {
+            job_id: "b".into(),
+            attempt: 1,
+            result: Box::new(RunResult {
+                status: RunStatus::Failed,
+                reason: Some("non-finite loss".into()),
+                ..*result()
+            }),
+        };
+        let r = core.on_message(1, failed, t0);
+        assert!(matches!(&r[0], Action::Ingest { .. }));
+        assert_eq!(decisions(&r), [("config a".into(), true, 1)]);
+        assert_eq!(stops(&core.tick(t0)), [(0, "a".into(), 2, None)]);
+    }
+
+    #[test]
+    fn a_stale_rung_report_is_ignored() {
+        let (mut core, t0, _) = start(&["a"], &[], pruner(&["a"]), 1);
+        core.on_message(0, hello(), t0);
+        core.tick(t0);
+        assert!(core.on_message(0, rung("a", 0, 0.5), t0).is_empty());
+        let r = core.on_message(0, rung("a", 1, 0.5), t0);
+        // A cohort of one, complete: promoted at once.
+        assert_eq!(decisions(&r), [("config a".into(), true, 1)]);
+    }
+}
