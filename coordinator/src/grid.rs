@@ -982,7 +982,6 @@ test_size = 20
     #[test]
     fn a_prune_table_is_checked_and_groups_seeds_into_configurations() {
         let pruned = format!("{GOOD}\n[prune]\nmethod = \"asha\"\nrungs = [3, 6]\nkeep = 0.5\n");
-        let pruned = pruned.replace("steps = 10", "steps = 10");
         let g = parse(&pruned).unwrap();
         let p = g.prune.as_ref().unwrap();
         assert_eq!(
@@ -1025,7 +1024,15 @@ test_size = 20
         }
         let m = parse(&with("method = \"median\"\nrungs = [3]\nmetric = \"f1:basic\"\nwithin = [\"arch\"]\ntest_size = 40")).unwrap();
         let p = m.prune.unwrap();
-        assert_eq!((p.method, p.metric, p.within, p.test_size), (Method::Median, Metric::F1("basic".into()), vec![Within::Arch], 40));
+        assert_eq!(
+            (p.method, p.metric, p.within, p.test_size),
+            (
+                Method::Median,
+                Metric::F1("basic".into()),
+                vec![Within::Arch],
+                40
+            )
+        );
         assert!(parse(GOOD).unwrap().prune.is_none());
     }
 

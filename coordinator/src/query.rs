@@ -628,14 +628,32 @@ async fn pruning_status(store: &Store, sweep: &str) -> Result<String, StoreError
             "    rung at step {rung}: {promoted} of {n} configurations decided there promoted"
         );
     }
+    // A stopped configuration that scored what a promoted one did lost a tie, which the
+    // rule breaks by grid order: said, since such a ranking decides nothing.
+    let mut worst_promoted: BTreeMap<i64, f64> = BTreeMap::new();
+    for d in decisions.iter().filter(|d| d.decision == "promoted") {
+        let w = worst_promoted.entry(d.rung).or_insert(f64::INFINITY);
+        *w = w.min(d.score);
+    }
     for d in decisions.iter().filter(|d| d.decision == "pruned") {
+        let tied = worst_promoted.get(&d.rung).is_some_and(|w| *w == d.score);
         let _ = writeln!(
             out,
-            "    stopped at step {}: {} (score {:.4}, rank {} of {})",
-            d.rung, d.config, d.score, d.rank, d.cohort
+            "    stopped at step {}: {} (score {:.4}, rank {} of {}{})",
+            d.rung,
+            d.config,
+            d.score,
+            d.rank,
+            d.cohort,
+            if tied {
+                "; tied with a promoted configuration, ranked by grid order"
+            } else {
+                ""
+            }
         );
     }
-    for j in &pruned {
+    const LISTED: usize = 20;
+    for j in pruned.iter().take(LISTED) {
         let _ = writeln!(
             out,
             "    pruned {} {} at step {} ({})",
@@ -644,6 +662,13 @@ async fn pruning_status(store: &Store, sweep: &str) -> Result<String, StoreError
             j.rung.map_or("?".into(), |r| r.to_string()),
             j.rung_metric
                 .map_or("no metric".into(), |m| format!("metric {m:.4}")),
+        );
+    }
+    if pruned.len() > LISTED {
+        let _ = writeln!(
+            out,
+            "    … and {} more pruned jobs (`coordinator export --what jobs` lists them all)",
+            pruned.len() - LISTED
         );
     }
     Ok(out)

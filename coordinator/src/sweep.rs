@@ -772,7 +772,10 @@ async fn stored_pruning(store: &Store, sweep: &str) -> Result<Option<dispatch::P
     match Grid::parse_adjusted(&path, &text, Path::new(&path), &place, &adjust) {
         Ok(grid) => pruning_of(store, &grid).await,
         Err(e) => {
-            tracing::warn!(sweep, "the stored grid does not parse ({e}); its rung reports are stored undecided");
+            tracing::warn!(
+                sweep,
+                "the stored grid does not parse ({e}); its rung reports are stored undecided"
+            );
             Ok(None)
         }
     }
@@ -804,7 +807,10 @@ pub async fn execute(
             String::new()
         },
         if reg.pruned > 0 {
-            format!(", {} stopped at a rung (they go on if promoted)", reg.pruned)
+            format!(
+                ", {} stopped at a rung (they go on if promoted)",
+                reg.pruned
+            )
         } else {
             String::new()
         }
@@ -813,10 +819,12 @@ pub async fn execute(
         return execute_slurm(a, store, grid, worker_bin, reg, after).await;
     }
     let queue: VecDeque<QueuedJob> = store.queue(&grid.name, grid.prune.is_none()).await?.into();
-    let pruning = pruning_of(store, grid).await?.map(|pruning| dispatch::SweepPruning {
-        sweep: grid.name.clone(),
-        pruning,
-    });
+    let pruning = pruning_of(store, grid)
+        .await?
+        .map(|pruning| dispatch::SweepPruning {
+            sweep: grid.name.clone(),
+            pruning,
+        });
     let opts = DispatchOptions {
         workers: a.workers,
         gpus: a.gpus.clone(),
@@ -847,13 +855,18 @@ pub async fn execute(
     let secs = t0.elapsed().as_secs_f64();
     let (mean, median, p90) = stats.overhead_ms();
     eprintln!(
-        "sweep {}: {} jobs finished, {} errors, {} worker crashes in {:.1} s (coordinator: {:.2} ms dispatch + {:.2} ms ingest per job; overhead per job mean {mean:.2} ms, median {median:.2} ms, p90 {p90:.2} ms)",
+        "sweep {}: {} jobs finished{}, {} errors, {} worker crashes in {:.1} s (coordinator: {:.2} ms dispatch + {:.2} ms ingest per job; overhead per job mean {mean:.2} ms, median {median:.2} ms, p90 {p90:.2} ms)",
         grid.name,
         stats.finished,
+        if stats.rungs > 0 {
+            format!(", {} stops at a rung", stats.rungs)
+        } else {
+            String::new()
+        },
         stats.errors,
         stats.crashes,
         secs,
-        per_job_ms(stats.dispatch_time, stats.finished + stats.errors),
+        per_job_ms(stats.dispatch_time, stats.finished + stats.rungs + stats.errors),
         per_job_ms(stats.ingest_time, stats.finished),
     );
     print_outcome(a, store, grid, after).await

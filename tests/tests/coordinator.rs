@@ -685,3 +685,129 @@ fn settings_over_the_grid_run_and_are_recorded() {
         "{text}"
     );
 }
+
+/// ASHA end to end over real workers: three configurations of two seeds stop at the rung,
+/// the best (by the mean of its seeds' rung F1) is promoted and trains on from its rung
+/// checkpoint; the others end `pruned` with their rung and metric, shown by `status` and
+/// exported with the decisions. A run of the grid without `[prune]` trains them on.
+#[test]
+fn a_pruned_sweep_stops_configurations_at_their_rung_and_trains_the_best_to_the_end() {
+    let env = Env::new("pruned-sweep");
+    let base = grid("pruned", &["lstm_flat"], 2, 60)
+        .replace("lrs = [1e-3]", "lrs = [1e-2, 1e-3, 1e-5]")
+        .replace("checkpoint_every = 20", "checkpoint_every = 50");
+    let pruned =
+        format!("{base}\n[prune]\nmethod = \"asha\"\nrungs = [20]\nkeep = 0.33\ntest_size = 5\n");
+    let g = env.write("pruned.toml", &pruned);
+    let out = env.sweep(&g, 2);
+    let table = ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("stopped at the rung at step 20"), "{err}");
+    assert!(err.contains("promoted lstm_flat h8 L1 k2 lr"), "{err}");
+    let jobs = env.export("jobs");
+    assert_eq!(jobs.len(), 6);
+    let by_lr = |status: &str| -> Vec<f64> {
+        let mut v: Vec<f64> = jobs
+            .iter()
+            .filter(|j| j["status"] == status)
+            .map(|j| j["lr"].as_f64().unwrap())
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let done: Vec<&Value> = jobs
+        .iter()
+        .filter(|j| ["completed", "collapsed"].contains(&j["status"].as_str().unwrap()))
+        .collect();
+    // One configuration (both its seeds) went on: the top third of three.
+    assert_eq!(done.len(), 2, "{jobs:?}");
+    assert_eq!(done[0]["lr"], done[1]["lr"]);
+    for j in &done {
+        // Stopped at the rung (attempt 1), promoted, resumed to the end (attempt 2).
+        assert_eq!(
+            (j["attempts"].as_i64(), j["steps_done"].as_i64()),
+            (Some(2), Some(60)),
+            "{j}"
+        );
+        assert_eq!(j["rung"], 20);
+    }
+    let pruned_lrs = by_lr("pruned");
+    assert_eq!(pruned_lrs.len(), 4, "{jobs:?}");
+    for j in jobs.iter().filter(|j| j["status"] == "pruned") {
+        assert_eq!(
+            (
+                j["attempts"].as_i64(),
+                j["steps_done"].as_i64(),
+                j["rung"].as_i64()
+            ),
+            (Some(1), Some(20), Some(20)),
+            "{j}"
+        );
+        assert!(j["rung_metric"].as_f64().is_some(), "{j}");
+    }
+    // Every job reported at the rung; the decisions rank the configurations by the mean
+    // of their seeds' metrics, and the promoted one ranks first.
+    let rungs = env.export("rungs");
+    assert_eq!(rungs.len(), 6);
+    let decisions = env.export("decisions");
+    assert_eq!(decisions.len(), 3, "{decisions:?}");
+    for d in &decisions {
+        let ids: Vec<String> = serde_json::from_str(d["jobs"].as_str().unwrap()).unwrap();
+        assert_eq!(ids.len(), 2);
+        let mean = ids
+            .iter()
+            .map(|id| {
+                rungs.iter().find(|r| r["job_id"] == id.as_str()).unwrap()["mean_f1"]
+                    .as_f64()
+                    .unwrap()
+            })
+            .sum::<f64>()
+            / 2.0;
+        assert!((d["score"].as_f64().unwrap() - mean).abs() < 1e-12, "{d}");
+        assert_eq!(
+            (d["cohort"].as_i64(), d["quota"].as_i64()),
+            (Some(3), Some(1))
+        );
+        let promoted = d["decision"] == "promoted";
+        assert_eq!(promoted, d["rank"] == 1, "{d}");
+        assert_eq!(
+            promoted,
+            ids.iter()
+                .any(|id| done.iter().any(|j| j["job_id"] == id.as_str())),
+            "{d}"
+        );
+    }
+    // Only completed configurations are results.
+    assert!(table.contains("lstm_flat"), "{table}");
+    let status = ok(&env.cmd(&["status"]).output().unwrap());
+    assert!(status.contains("4 pruned"), "{status}");
+    assert!(
+        status.contains("pruning (asha, metric mean_category_f1)"),
+        "{status}"
+    );
+    assert!(
+        status.contains("rung at step 20: 1 of 3 configurations decided there promoted"),
+        "{status}"
+    );
+    assert!(
+        status.contains("stopped at step 20: lstm_flat h8 L1 k2 lr"),
+        "{status}"
+    );
+    // Run again: nothing to do, and it says why.
+    let again = env.sweep(&g, 2);
+    ok(&again);
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(err.contains("0 to run, 4 stopped at a rung"), "{err}");
+    // The grid without [prune]: the stopped jobs resume from their rung checkpoints.
+    let g2 = env.write("unpruned.toml", &base);
+    let out = env.sweep(&g2, 2);
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("resuming from step 20"), "{err}");
+    let jobs = env.export("jobs");
+    assert!(
+        jobs.iter()
+            .all(|j| j["steps_done"] == 60 && j["status"] != "pruned"),
+        "{jobs:?}"
+    );
+}

@@ -439,3 +439,57 @@ fn ctrl_c_leaves_the_tasks_running_and_sync_wait_collects_them() {
     let md = std::fs::read_to_string(&report).unwrap();
     assert!(md.contains("lstm_flat"), "{md}");
 }
+
+/// A pruned grid on Slurm: trials stop at the rung and say so in their result files, the
+/// coordinator decides as the files arrive, and submits the promoted configuration again,
+/// resuming from its rung checkpoint; the decisions match a local sweep of the same grid
+/// (the rung reports are the same numbers on one machine).
+#[test]
+fn a_pruned_sweep_on_slurm_promotes_through_the_result_files() {
+    if !cluster("a_pruned_sweep_on_slurm_promotes_through_the_result_files") {
+        return;
+    }
+    let base = grid("slurmpruned", &["lstm_flat"], 2, 40)
+        .replace("lrs = [1e-3]", "lrs = [1e-2, 1e-3, 1e-5]")
+        .replace("checkpoint_every = 20", "checkpoint_every = 30");
+    let g = format!("{base}\n[prune]\nmethod = \"asha\"\nrungs = [10]\ntest_size = 5\n");
+    let reference = local_reference("slurm-pruned-ref", &g);
+    let env = Env::new("slurm-pruned");
+    let p = env.write("grid.toml", &g);
+    let out = run(&env, &slurm_args(&env, &p, &["--per-task", "2"]));
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    // The first submission carries all six trials to the rung; the second, the two seeds
+    // of the promoted configuration to the end.
+    let submitted: Vec<&str> = err.lines().filter(|l| l.starts_with("submitted")).collect();
+    assert_eq!(submitted.len(), 2, "{err}");
+    assert!(submitted[0].starts_with("submitted 6 trials"), "{err}");
+    assert!(submitted[1].starts_with("submitted 2 trials"), "{err}");
+    let jobs = env.export("jobs");
+    let status = |id: &str, js: &[serde_json::Value]| {
+        js.iter().find(|j| j["job_id"] == id).unwrap()["status"]
+            .as_str()
+            .unwrap()
+            .to_string()
+    };
+    let local = reference.export("jobs");
+    for j in &jobs {
+        let id = j["job_id"].as_str().unwrap();
+        assert_eq!(status(id, &jobs), status(id, &local), "{j}");
+    }
+    assert_eq!(jobs.iter().filter(|j| j["status"] == "pruned").count(), 4);
+    let decided = |e: &Env| -> Vec<(String, String, i64)> {
+        e.export("decisions")
+            .iter()
+            .map(|d| {
+                (
+                    d["config"].as_str().unwrap().to_string(),
+                    d["decision"].as_str().unwrap().to_string(),
+                    d["rank"].as_i64().unwrap(),
+                )
+            })
+            .collect()
+    };
+    assert_eq!(decided(&env), decided(&reference));
+    assert_eq!(env.finals(), reference.finals());
+}

@@ -149,7 +149,10 @@ fn a_run_stopped_at_its_rungs_and_resumed_ends_as_one_that_never_stopped() {
             RunOutcome::Rung(r) => {
                 assert_eq!((r.rung, r.step, r.test_size), (step, step, m));
                 assert!(r.loss.is_finite() && r.loss > 0.0, "{r:?}");
-                assert!(!r.by_group.is_empty() && (0.0..=1.0).contains(&r.mean_f1), "{r:?}");
+                assert!(
+                    !r.by_group.is_empty() && (0.0..=1.0).contains(&r.mean_f1),
+                    "{r:?}"
+                );
                 let mean = r.by_group.values().sum::<f64>() / r.by_group.len() as f64;
                 assert!((r.mean_f1 - mean).abs() < 1e-12);
                 at.push(r);
@@ -167,7 +170,17 @@ fn a_run_stopped_at_its_rungs_and_resumed_ends_as_one_that_never_stopped() {
             .exists());
     }
     // Asked to stop where it already is: it reports there again, training nothing.
-    match train_to(&s, true, Some(Rung { step: 9, test_size: 6 }), &mut Quiet).unwrap() {
+    match train_to(
+        &s,
+        true,
+        Some(Rung {
+            step: 9,
+            test_size: 6,
+        }),
+        &mut Quiet,
+    )
+    .unwrap()
+    {
         RunOutcome::Rung(r) => assert_eq!(
             RungReport { seconds: 0.0, ..r },
             RungReport {
@@ -178,7 +191,16 @@ fn a_run_stopped_at_its_rungs_and_resumed_ends_as_one_that_never_stopped() {
         other => panic!("{other:?}"),
     }
     // A rung at or past the last step is none.
-    let end = train_to(&s, true, Some(Rung { step: 12, test_size: 6 }), &mut Quiet).unwrap();
+    let end = train_to(
+        &s,
+        true,
+        Some(Rung {
+            step: 12,
+            test_size: 6,
+        }),
+        &mut Quiet,
+    )
+    .unwrap();
     let RunOutcome::Finished(resumed) = end else {
         panic!("{end:?}")
     };

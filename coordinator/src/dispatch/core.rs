@@ -243,6 +243,8 @@ struct Slot {
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct Counts {
     pub finished: usize,
+    /// Runs that stopped at a rung (a pruned sweep).
+    pub rungs: usize,
     pub errors: usize,
     pub crashes: usize,
 }
@@ -574,7 +576,7 @@ impl Core {
                 };
                 let metric = p.config().metric.of(&report);
                 p.record(&job.id, stop.step, metric);
-                self.counts.finished += 1;
+                self.counts.rungs += 1;
                 self.parked.insert(job.id.clone(), (*job).clone());
                 out.push(Action::Rung {
                     worker: k,

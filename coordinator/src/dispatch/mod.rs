@@ -47,6 +47,8 @@ pub struct DispatchOptions {
 #[derive(Clone, Debug, Default)]
 pub struct DispatchStats {
     pub finished: usize,
+    /// Runs that stopped at a rung (a pruned sweep).
+    pub rungs: usize,
     pub errors: usize,
     pub crashes: usize,
     /// Time spent encoding and sending jobs.
@@ -190,12 +192,8 @@ pub async fn drive(
         let c = p.pruning.pruner.config();
         (p.sweep.clone(), c.method.name(), c.metric.name())
     });
-    let (mut core, actions) = Core::new_pruned(
-        queue,
-        rules,
-        Instant::now(),
-        pruning.map(|p| p.pruning),
-    );
+    let (mut core, actions) =
+        Core::new_pruned(queue, rules, Instant::now(), pruning.map(|p| p.pruning));
     let mut d = Driver {
         decided_under,
         store,
@@ -266,6 +264,7 @@ pub async fn drive(
             let c = &core.counts;
             Ok(DispatchStats {
                 finished: c.finished,
+                rungs: c.rungs,
                 errors: c.errors,
                 crashes: c.crashes,
                 ..d.stats.clone()

@@ -16,11 +16,11 @@ mod selections;
 mod slurm;
 mod status;
 
+pub use prune::{DecisionRow, PrunedRow};
 pub use results::{
     CurvePoint, DescriptionCount, EvalPoint, FinalRow, OpenSubmission, RunningJob, StatusCount,
     Table, UnsuccessfulJob,
 };
-pub use prune::{DecisionRow, PrunedRow};
 pub use selections::{ConfiguredResult, SelectionRow};
 pub use slurm::{Held, Submission};
 pub use status::{after_lost_attempt, JobStatus};
@@ -467,7 +467,11 @@ impl Store {
     /// The sweep's jobs still to run, in grid order (not those out on Slurm). `with_pruned`:
     /// with the jobs an earlier pruned sweep stopped at a rung (a sweep that does not prune
     /// trains them to their end).
-    pub async fn queue(&self, sweep: &str, with_pruned: bool) -> Result<Vec<QueuedJob>, StoreError> {
+    pub async fn queue(
+        &self,
+        sweep: &str,
+        with_pruned: bool,
+    ) -> Result<Vec<QueuedJob>, StoreError> {
         let rows = sqlx::query(
             "SELECT j.id, j.spec, j.attempts, j.crashes, j.arch FROM jobs j
              JOIN sweep_jobs s ON s.job_id = j.id
@@ -837,9 +841,16 @@ mod tests {
         // attempt.
         let four = p.with_file_name("migrations-4");
         std::fs::create_dir_all(&four).unwrap();
-        for m in ["0001_init.sql", "0002_slurm.sql", "0003_compute.sql", "0004_gpu.sql"] {
+        for m in [
+            "0001_init.sql",
+            "0002_slurm.sql",
+            "0003_compute.sql",
+            "0004_gpu.sql",
+        ] {
             std::fs::copy(
-                Path::new(env!("CARGO_MANIFEST_DIR")).join("migrations").join(m),
+                Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("migrations")
+                    .join(m),
                 four.join(m),
             )
             .unwrap();
@@ -877,10 +888,12 @@ mod tests {
                     .unwrap();
             assert_eq!(row, ("completed".into(), "cpu avx2+fma".into(), 3, None));
         }
-        sqlx::query("UPDATE jobs SET status = 'pruned', rung = 5, rung_metric = 0.5 WHERE id = 'j'")
-            .execute(&w.pool)
-            .await
-            .unwrap();
+        sqlx::query(
+            "UPDATE jobs SET status = 'pruned', rung = 5, rung_metric = 0.5 WHERE id = 'j'",
+        )
+        .execute(&w.pool)
+        .await
+        .unwrap();
         let e = sqlx::query("UPDATE jobs SET status = 'paused' WHERE id = 'j'")
             .execute(&w.pool)
             .await
@@ -898,7 +911,10 @@ mod tests {
         assert!(fk.is_empty());
         drop(w);
         let r = Store::open_reader(&p).await.expect("upgraded");
-        assert_eq!(r.job_statuses("s").await.unwrap(), [("j".into(), JobStatus::Pruned)]);
+        assert_eq!(
+            r.job_statuses("s").await.unwrap(),
+            [("j".into(), JobStatus::Pruned)]
+        );
     }
 
     #[tokio::test]

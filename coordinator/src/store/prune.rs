@@ -130,11 +130,13 @@ impl Store {
             .map_err(&sql)?;
             if d.promoted {
                 for id in &d.jobs {
-                    sqlx::query("UPDATE jobs SET status = 'pending' WHERE id = ? AND status = 'pruned'")
-                        .bind(id)
-                        .execute(&mut *tx)
-                        .await
-                        .map_err(&sql)?;
+                    sqlx::query(
+                        "UPDATE jobs SET status = 'pending' WHERE id = ? AND status = 'pruned'",
+                    )
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await
+                    .map_err(&sql)?;
                 }
             }
         }
@@ -159,13 +161,12 @@ impl Store {
         rows.iter()
             .map(|r| {
                 let id: String = r.get(0);
-                let by_group = serde_json::from_str(r.get::<&str, _>(5)).map_err(|e| {
-                    StoreError::Corrupt {
+                let by_group =
+                    serde_json::from_str(r.get::<&str, _>(5)).map_err(|e| StoreError::Corrupt {
                         path: self.path.display().to_string(),
                         job: id.clone(),
                         detail: format!("rung_results.by_group: {e}"),
-                    }
-                })?;
+                    })?;
                 Ok((
                     id,
                     r.get::<i64, _>(1) as usize,

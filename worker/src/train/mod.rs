@@ -334,7 +334,10 @@ fn rung_evaluation(
     let t0 = Instant::now();
     let sets = evaluator.evaluate(model, &spec.data.split)?;
     let mut by_group = std::collections::BTreeMap::new();
-    for s in sets.iter().filter(|s| s.name.parse::<TestSet>().is_ok_and(|t| t.is_held_out())) {
+    for s in sets
+        .iter()
+        .filter(|s| s.name.parse::<TestSet>().is_ok_and(|t| t.is_held_out()))
+    {
         by_group.extend(s.by_group.iter().map(|(g, f)| (g.clone(), *f)));
     }
     let mean_f1 = if by_group.is_empty() {
