@@ -777,8 +777,15 @@ fn a_pruned_sweep_stops_configurations_at_their_rung_and_trains_the_best_to_the_
             "{d}"
         );
     }
-    // Only completed configurations are results.
+    // Only completed configurations are results; the report says what was decided.
     assert!(table.contains("lstm_flat"), "{table}");
+    let md = std::fs::read_to_string(env.dir.join("reports/pruned/report.md")).unwrap();
+    assert!(md.contains("Pruning"), "{md}");
+    assert!(
+        md.contains("Of 3 configurations compared, 2 stopped at a rung and 1 went on")
+            && md.contains("The jobs trained 200 of the 360 steps their specs ask for (56 %)"),
+        "{md}"
+    );
     let status = ok(&env.cmd(&["status"]).output().unwrap());
     assert!(status.contains("4 pruned"), "{status}");
     assert!(

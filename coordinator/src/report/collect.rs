@@ -29,6 +29,10 @@ pub struct ReportData {
     pub evals: Vec<crate::store::EvalPoint>,
     /// (steps, batch size, jobs) of the runs.
     pub budgets: Vec<(i64, i64, i64)>,
+    /// A pruned sweep's decisions.
+    pub decisions: Vec<crate::store::DecisionRow>,
+    /// (steps trained, steps the specs ask for) over the jobs.
+    pub steps: (i64, i64),
 }
 
 /// Reads the chosen sweep (or all) of the database at `db`; an error where it has no
@@ -53,6 +57,8 @@ pub async fn collect(db: &Path, chosen: &query::Chosen) -> Result<ReportData> {
         curves: st.curve_points(sweep).await?,
         evals: st.eval_points(sweep).await?,
         budgets: st.budgets(sweep).await?,
+        decisions: st.decisions_of(sweep).await?,
+        steps: st.steps_trained(sweep).await?,
         rows,
     })
 }

@@ -106,6 +106,60 @@ fn results_table(
     t
 }
 
+/// A pruned sweep's decisions: what was compared where, what went on, and what it saved.
+fn pruning_blocks(d: &ReportData) -> Vec<Block> {
+    let mut out = Vec::new();
+    let first = &d.decisions[0];
+    let configs: std::collections::BTreeSet<(&str, &str)> = d
+        .decisions
+        .iter()
+        .map(|x| (x.sweep.as_str(), x.config.as_str()))
+        .collect();
+    let stopped: std::collections::BTreeSet<(&str, &str)> = d
+        .decisions
+        .iter()
+        .filter(|x| x.decision == "pruned")
+        .map(|x| (x.sweep.as_str(), x.config.as_str()))
+        .collect();
+    let (trained, asked) = d.steps;
+    let share = if asked > 0 {
+        format!(
+            " The jobs trained {trained} of the {asked} steps their specs ask for ({:.0} %).",
+            100.0 * trained as f64 / asked as f64
+        )
+    } else {
+        String::new()
+    };
+    out.push(Block::Para(format!(
+        "Runs were compared at rungs by {} on {} (each configuration's score is the mean over its seeds; configurations are compared only with those of the same group). Of {} configurations compared, {} stopped at a rung and {} went on.{share} A stopped configuration has no result: the tables and tests of this report hold only runs trained to their end, so its architecture's numbers are those of the configurations the rule kept.",
+        first.method,
+        first.metric,
+        configs.len(),
+        stopped.len(),
+        configs.len() - stopped.len(),
+    )));
+    let mut t = Table::new(
+        ["rung (step)", "configuration", "score", "rank", "compared when decided", "decision"]
+            .map(String::from)
+            .into(),
+    );
+    for x in &d.decisions {
+        t.rows.push((
+            None,
+            vec![
+                x.rung.to_string(),
+                x.config.clone(),
+                format!("{:.4}", x.score),
+                x.rank.to_string(),
+                x.cohort.to_string(),
+                x.decision.clone(),
+            ],
+        ));
+    }
+    out.push(Block::Table(t));
+    out
+}
+
 /// Lays the report out. Figures are drawn here (their SVG text is part of the document).
 pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
     let mut blocks = Vec::new();
@@ -161,6 +215,11 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
             ));
         }
         blocks.push(Block::Table(t));
+    }
+
+    if !d.decisions.is_empty() {
+        blocks.push(Block::Heading("Pruning".into()));
+        blocks.extend(pruning_blocks(d));
     }
 
     // Figures and tables per test set; systematic sets share one figure.

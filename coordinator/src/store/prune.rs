@@ -18,6 +18,7 @@ pub struct PrunedRow {
 /// One stored decision.
 #[derive(sqlx::FromRow, Clone, Debug)]
 pub struct DecisionRow {
+    pub sweep: String,
     pub config: String,
     pub rung: i64,
     pub method: String,
@@ -184,11 +185,19 @@ impl Store {
             .collect()
     }
 
-    /// The sweep's stored decisions, by rung and rank.
+    /// The sweep's stored decisions, by rung and configuration.
     pub async fn decisions(&self, sweep: &str) -> Result<Vec<DecisionRow>, StoreError> {
+        self.decisions_of(Some(sweep)).await
+    }
+
+    /// The stored decisions of a sweep (`None`: of every sweep), by sweep, rung and rank.
+    pub async fn decisions_of(
+        &self,
+        sweep: Option<&str>,
+    ) -> Result<Vec<DecisionRow>, StoreError> {
         sqlx::query_as(
-            "SELECT config, rung, method, metric, score, rank, cohort, quota, decision, jobs
-             FROM prune_decisions WHERE sweep = ? ORDER BY rung, config",
+            "SELECT sweep, config, rung, method, metric, score, rank, cohort, quota, decision, jobs
+             FROM prune_decisions WHERE ?1 IS NULL OR sweep = ?1 ORDER BY sweep, rung, rank",
         )
         .bind(sweep)
         .fetch_all(&self.pool)
@@ -209,6 +218,19 @@ impl Store {
         .await
         .map_err(self.sql())?;
         rows.iter().map(|r| self.queued_job(r)).collect()
+    }
+
+    /// Steps the sweep's jobs trained, and the steps their specs ask for: (trained, asked).
+    pub async fn steps_trained(&self, sweep: Option<&str>) -> Result<(i64, i64), StoreError> {
+        sqlx::query_as(
+            "SELECT COALESCE(SUM(COALESCE(j.steps_done, 0)), 0),
+                    COALESCE(SUM(json_extract(j.spec, '$.steps')), 0)
+             FROM jobs j WHERE j.id IN (SELECT job_id FROM sweep_jobs WHERE ?1 IS NULL OR sweep = ?1)",
+        )
+        .bind(sweep)
+        .fetch_one(&self.pool)
+        .await
+        .map_err(self.sql())
     }
 
     /// The grid file's name and text a sweep was recorded with.
