@@ -57,4 +57,22 @@ CREATE TABLE prune_decisions (
     PRIMARY KEY (sweep, config, rung)
 );
 
+-- Timing probes for compute estimates (`sweep --dry-run`), per machine: what one run
+-- spec's training step and evaluation cost there (`worker check probe`). `shape`: what the
+-- rates depend on (the model, the batch sizes, the device, the threads), `workload`: what
+-- the evaluation's size depends on (the data config and the evaluation spec).
+CREATE TABLE timing_probes (
+    machine          TEXT NOT NULL,
+    shape            TEXT NOT NULL,
+    workload         TEXT NOT NULL,
+    train_ms         REAL NOT NULL,
+    eval_ms_per_pair REAL NOT NULL,
+    eval_pairs       INTEGER NOT NULL,
+    rung_pairs       INTEGER,
+    params           INTEGER NOT NULL,
+    compute          TEXT NOT NULL,
+    measured_at      REAL NOT NULL,
+    PRIMARY KEY (machine, shape, workload)
+) WITHOUT ROWID;
+
 PRAGMA user_version = 5;

@@ -14,6 +14,7 @@ pub mod backend;
 pub mod cli;
 pub mod compare;
 pub mod dispatch;
+pub mod estimate;
 pub mod grid;
 pub mod pipeline;
 pub mod prune;

@@ -253,6 +253,7 @@ pub async fn run(a: &SweepOptions, file: &Path, after: &mut impl AfterSweep) -> 
             }
         );
         let mut total = 0;
+        let mut grids = Vec::new();
         for s in &def.stage {
             let adjust = Adjust {
                 name: Some(stage_name(s)),
@@ -273,8 +274,16 @@ pub async fn run(a: &SweepOptions, file: &Path, after: &mut impl AfterSweep) -> 
                 s.grid.display(),
                 grid.jobs.len()
             );
+            grids.push(grid);
         }
         println!("total: {total} jobs in {} stages", def.stage.len());
+        let refs: Vec<&Grid> = grids.iter().collect();
+        for l in sweep::estimate_grids(a, &refs).await? {
+            println!("{l}");
+        }
+        if def.stage.iter().any(|s| s.select_from.is_some()) {
+            println!("(a stage that retrains a selection is estimated at its own grid's conditions: the selected ones are known only when the stage before it ends)");
+        }
         return Ok(());
     }
     if a.slurm.no_wait {

@@ -51,9 +51,15 @@ pub struct SweepArgs {
     /// time behind another's kernels.
     #[arg(long, default_value_t = 1, value_name = "N")]
     pub jobs_per_gpu: usize,
-    /// List the jobs and their counts; run and store nothing.
+    /// List the jobs and their counts, where they would run, and the compute they need
+    /// (from timing probes of this machine, measured once per model shape and kept in the
+    /// database); run nothing.
     #[arg(long)]
     pub dry_run: bool,
+    /// With --dry-run: estimate from the probes the database keeps for this machine only
+    /// (shapes never probed here are listed as not estimated).
+    #[arg(long)]
+    pub no_probe: bool,
     /// Where run directories go (`<runs-dir>/<sweep>/<job id>`).
     #[arg(long, default_value = "runs")]
     pub runs_dir: PathBuf,
@@ -91,6 +97,8 @@ pub struct SweepOptions {
     pub sets: Vec<String>,
     pub db: PathBuf,
     pub dry_run: bool,
+    /// With `dry_run`: no new timing probes.
+    pub no_probe: bool,
     pub place: Placement,
     /// Local CPU worker processes.
     pub workers: usize,
@@ -167,6 +175,7 @@ impl SweepArgs {
             sets,
             db: self.db.db.clone(),
             dry_run: self.dry_run,
+            no_probe: self.no_probe,
             place: Placement {
                 runs_dir: self.runs_dir.clone(),
                 data_cache: self.data_cache.clone(),
@@ -611,12 +620,158 @@ pub async fn run(a: &SweepOptions, after: &mut impl AfterSweep) -> Result<()> {
                 );
             }
         }
+        for l in estimate_grids(a, &[&grid]).await? {
+            println!("{l}");
+        }
         return Ok(());
     }
     let (store, worker_bin) = open_for_sweep(a).await?;
     let r = execute(a, &store, &grid, &worker_bin, after).await;
     let r = closing(store, r).await?;
     r.into_result()
+}
+
+/// The compute estimate of `grids` (a sweep, or a pipeline's stages) for a dry run, in
+/// lines: per grid, and in total when there are several. Probes what this machine has not
+/// measured yet (unless `--no-probe`), keeping each in the database when it can take the
+/// writer's lock (a running sweep holds it: then the probes are used and not kept).
+pub async fn estimate_grids(a: &SweepOptions, grids: &[&Grid]) -> Result<Vec<String>> {
+    use crate::estimate::{describe, estimate, machine, probe_key};
+    let machine = machine();
+    let writer = if a.db.exists() || !a.no_probe {
+        Store::open_writer(&a.db).await.ok()
+    } else {
+        None
+    };
+    let reader = match &writer {
+        Some(_) => None,
+        None if a.db.exists() => Store::open_reader(&a.db).await.ok(),
+        None => None,
+    };
+    let store = writer.as_ref().or(reader.as_ref());
+    let mut probes = match store {
+        Some(st) => st.probes(&machine).await?,
+        None => Default::default(),
+    };
+    let mut failed = std::collections::HashMap::new();
+    if !a.no_probe {
+        let worker_bin = match &a.worker_bin {
+            Some(p) => p.clone(),
+            None => default_worker_bin()?,
+        };
+        // One job per missing probe, in grid order.
+        let mut todo: Vec<(&groundlab_shared::run::RunSpec, (String, String), Option<usize>)> =
+            Vec::new();
+        for g in grids {
+            for j in &g.jobs {
+                let key = probe_key(&j.spec, a.threads, g.prune.as_ref());
+                if !probes.contains_key(&key) && !todo.iter().any(|t| t.1 == key) {
+                    todo.push((&j.spec, key, g.prune.as_ref().map(|p| p.test_size)));
+                }
+            }
+        }
+        for (i, (spec, key, rung_m)) in todo.iter().enumerate() {
+            eprintln!(
+                "timing probe {} of {} on this machine: {} (kept in the database for later estimates)",
+                i + 1,
+                todo.len(),
+                key.0
+            );
+            match run_probe(&worker_bin, spec, *rung_m, a.threads) {
+                Ok(p) => {
+                    if let Some(w) = &writer {
+                        w.record_probe(&machine, &key.0, &key.1, &p).await?;
+                    }
+                    probes.insert(key.clone(), p);
+                }
+                Err(e) => {
+                    failed.insert(key.0.clone(), format!("the probe failed: {e:#}"));
+                }
+            }
+        }
+    }
+    if let Some(w) = writer {
+        w.close().await?;
+    }
+    let cpu_workers = if a.slurm.backend == Backend::Slurm {
+        0
+    } else {
+        a.workers * a.threads
+    };
+    let mut out = vec![format!(
+        "compute estimate from timing probes on {machine}, {} compute thread{} per worker (a probe times one worker alone: a floor)",
+        a.threads,
+        if a.threads == 1 { "" } else { "s" }
+    )];
+    let mut total = crate::estimate::Estimate::default();
+    for g in grids {
+        let e = estimate(g, g.jobs.iter(), &probes, a.threads, &failed);
+        let lines = describe(&e, cpu_workers);
+        if grids.len() > 1 {
+            out.push(format!("stage {}:", g.name));
+            out.extend(lines.iter().map(|l| format!("  {l}")));
+        } else {
+            out.extend(lines);
+        }
+        total.jobs += e.jobs;
+        total.unestimated += e.unestimated;
+        total.steps += e.steps;
+        total.core_hours += e.core_hours;
+        total.gpu_hours += e.gpu_hours;
+        total.missing.extend(e.missing);
+        if let Some((s, c, gh)) = e.pruned {
+            let t = total.pruned.get_or_insert((0.0, 0.0, 0.0));
+            t.0 += s;
+            t.1 += c;
+            t.2 += gh;
+        } else if total.pruned.is_some() || grids.iter().any(|g| g.prune.is_some()) {
+            let t = total.pruned.get_or_insert((0.0, 0.0, 0.0));
+            t.0 += e.steps;
+            t.1 += e.core_hours;
+            t.2 += e.gpu_hours;
+        }
+    }
+    if grids.len() > 1 {
+        total.missing.clear();
+        out.push("total:".into());
+        out.extend(describe(&total, cpu_workers).iter().map(|l| format!("  {l}")));
+    }
+    Ok(out)
+}
+
+/// Runs `worker check probe` on one job's spec (its data cache, a scratch run directory)
+/// with the sweep's compute threads.
+fn run_probe(
+    worker_bin: &Path,
+    spec: &groundlab_shared::run::RunSpec,
+    rung_test_size: Option<usize>,
+    threads: usize,
+) -> Result<groundlab_shared::run::Probe> {
+    let dir = std::env::temp_dir().join(format!("groundlab-probe-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut spec = spec.clone();
+    spec.out_dir = dir.join("run");
+    let file = dir.join("spec.toml");
+    std::fs::write(&file, toml::to_string(&spec)?)
+        .with_context(|| format!("cannot write {}", file.display()))?;
+    let mut cmd = std::process::Command::new(worker_bin);
+    cmd.args(["check", "probe", "--spec"])
+        .arg(&file)
+        .env("RAYON_NUM_THREADS", threads.to_string())
+        .stdin(std::process::Stdio::null());
+    if let Some(m) = rung_test_size {
+        cmd.args(["--rung-test-size", &m.to_string()]);
+    }
+    let out = cmd
+        .output()
+        .with_context(|| format!("cannot start {}", worker_bin.display()))?;
+    let _ = std::fs::remove_dir_all(&dir);
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        anyhow::bail!("{}", err.trim().lines().last().unwrap_or("no message"));
+    }
+    let line = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(line.trim()).context("the worker's probe is not a probe")
 }
 
 /// Closes the writer `store` (its WAL checkpointed into the `.db` file) after `r`, whatever

@@ -284,3 +284,17 @@ pub enum RunOutcome {
     Finished(Box<RunResult>),
     Rung(RungReport),
 }
+
+/// What a sweep's compute estimate needs of one run spec on one machine (`worker check
+/// probe`): the median training step, the evaluation's cost per pair, and the pairs of a
+/// full evaluation (and of a rung evaluation).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Probe {
+    pub train_ms: f64,
+    pub eval_ms_per_pair: f64,
+    pub eval_pairs: usize,
+    pub rung_pairs: Option<usize>,
+    pub params: usize,
+    /// What computed it (`cpu avx2+fma`, a CUDA device).
+    pub compute: String,
+}

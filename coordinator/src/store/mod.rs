@@ -10,6 +10,7 @@
 //! is the whole database, to copy, attach or commit. Only a coordinator killed outright
 //! leaves results in `<db>-wal`, which the next open folds back in.
 
+mod probes;
 mod prune;
 mod results;
 mod selections;

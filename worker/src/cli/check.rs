@@ -17,6 +17,25 @@ pub enum CheckCommand {
     /// Median time of a training step (forward, BCE, backward, Adam) on a device, on the
     /// benchmarks' random batch. One JSON line.
     StepTime(StepTimeArgs),
+    /// What a sweep's compute estimate needs of a run spec on this machine (the
+    /// coordinator's `--dry-run` runs it once per model shape and keeps it): the median
+    /// training step, the evaluation's cost per pair and the pairs of one evaluation. One
+    /// JSON line. Generates the run's dataset into its cache if it is missing.
+    Probe(ProbeArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct ProbeArgs {
+    /// The run spec (TOML, as `worker train --config` reads it).
+    #[arg(long)]
+    pub spec: PathBuf,
+    /// M of a pruned sweep's rung evaluation: also count its pairs.
+    #[arg(long)]
+    pub rung_test_size: Option<usize>,
+    #[arg(long, default_value_t = 8)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 2)]
+    pub warmup: usize,
 }
 
 #[derive(Args, Debug)]
@@ -87,6 +106,12 @@ pub fn run(cmd: CheckCommand, out: &mut impl Write) -> Result<()> {
                     failed.join(" | ")
                 );
             }
+        }
+        CheckCommand::Probe(a) => {
+            let spec = crate::cli::train::read_spec(&a.spec, &[])?;
+            spec.validate()?;
+            let p = timing::probe(&spec, a.rung_test_size, a.steps, a.warmup)?;
+            writeln!(out, "{}", serde_json::to_string(&p)?)?;
         }
         CheckCommand::StepTime(a) => {
             let cfg = a.model.config()?;

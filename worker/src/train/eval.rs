@@ -244,6 +244,39 @@ impl Evaluator<'_> {
         })
     }
 
+    /// How many (description, trace) pairs [`Evaluator::evaluate`] predicts: the same
+    /// samples, counted without a forward (for compute estimates).
+    pub fn pairs(&self) -> usize {
+        let ds = self.ds;
+        let s = self.spec;
+        let count = |traces: &Traces, pos: usize, m: usize, prop: f64| {
+            let n_pos = Dataset::n_positives(pos, m, prop);
+            n_pos + (m - n_pos).min(traces.n.saturating_sub(pos))
+        };
+        let mut n = 0;
+        for set in &ds.split.tests {
+            for &d in &set.ids {
+                let pos = ds.positives[d as usize].len();
+                n += count(&ds.traces, pos, s.test_size, s.test_pos_proportion);
+                if s.hard_negatives {
+                    if let Some(hard) = ds.hard_negatives.get(&d) {
+                        let n_pos = Dataset::n_positives(pos, s.test_size, s.test_pos_proportion);
+                        n += n_pos + (s.test_size - n_pos).min(hard.len());
+                    }
+                }
+            }
+        }
+        if s.obs_test && ds.obs_test.n > 0 {
+            for &d in &ds.split.train {
+                let pos = ds.obs_positives[d as usize].len();
+                if pos > 0 {
+                    n += count(&ds.obs_test, pos, s.obs_test_size, s.obs_pos_proportion);
+                }
+            }
+        }
+        n
+    }
+
     /// Every configured test set.
     pub fn evaluate(
         &self,

@@ -107,3 +107,69 @@ pub fn train_steps(
         params: model.parameter_count(),
     })
 }
+
+pub use groundlab_shared::run::Probe;
+
+/// Measures a [`Probe`] of `spec` on this machine: `steps` timed training steps on the
+/// benchmarks' batch at the spec's size, and one real evaluation of the run's own dataset
+/// at a tenth of its M. Generates the run's dataset into its cache if it is missing, as
+/// the run itself would.
+pub fn probe(
+    spec: &groundlab_shared::run::RunSpec,
+    rung_test_size: Option<usize>,
+    steps: usize,
+    warmup: usize,
+) -> anyhow::Result<Probe> {
+    use crate::grammar::Vocab;
+    let dev = crate::models::device(&spec.device)?;
+    let t = train_steps(&spec.model, spec.batch_size, steps, warmup, &dev)?;
+    let ds = super::dataset_for(spec)?;
+    let vocab = Vocab::new(spec.data.vocab);
+    let sampler = crate::data::Sampler::new(&ds, &vocab, 0.5, 0);
+    let one_hot = sampler.one_hot();
+    let evaluator = |e: &groundlab_shared::run::EvalSpec| super::eval::Evaluator {
+        ds: &ds,
+        spec: e,
+        one_hot: &one_hot,
+        vocab_size: vocab.size(),
+        device: &dev,
+    }
+    .pairs();
+    let eval_pairs = evaluator(&spec.eval);
+    let rung_pairs = rung_test_size.map(|m| {
+        evaluator(&groundlab_shared::run::EvalSpec {
+            test_size: m.min(spec.eval.test_size),
+            obs_test: false,
+            hard_negatives: false,
+            ..spec.eval.clone()
+        })
+    });
+    // A real evaluation at a tenth of the run's M (its own paths: traces shared between
+    // pairs, summaries reused), timed once warm.
+    let small = groundlab_shared::run::EvalSpec {
+        test_size: (spec.eval.test_size / 10).max(1),
+        obs_test_size: (spec.eval.obs_test_size / 10).max(1),
+        ..spec.eval.clone()
+    };
+    let model = Model::new(&spec.model, 0, &dev)?;
+    let e = super::eval::Evaluator {
+        ds: &ds,
+        spec: &small,
+        one_hot: &one_hot,
+        vocab_size: vocab.size(),
+        device: &dev,
+    };
+    let pairs = e.pairs().max(1);
+    e.evaluate(&model, &spec.data.split)?;
+    let t0 = Instant::now();
+    e.evaluate(&model, &spec.data.split)?;
+    let eval_ms_per_pair = t0.elapsed().as_secs_f64() * 1e3 / pairs as f64;
+    Ok(Probe {
+        train_ms: t.median(),
+        eval_ms_per_pair,
+        eval_pairs,
+        rung_pairs,
+        params: t.params,
+        compute: crate::models::compute_of(&dev),
+    })
+}
