@@ -195,6 +195,69 @@ pub fn estimate<'a>(
 }
 
 /// Hours to two significant figures below 1 (a small sweep's 0.0021), fewer above.
+/// What the jobs without a result still cost (`status`): each from the step it reached
+/// (`done`: the steps it trained, where the store knows them) to its end, at the probe of
+/// its shape measured on this machine with any thread count (the first found, from 1 up).
+/// Returns (core-hours, GPU-hours, jobs estimated, jobs without a probe).
+pub fn remaining(
+    grid: &Grid,
+    jobs: &[(&crate::grid::Job, usize)],
+    probes: &HashMap<(String, String), Probe>,
+) -> (f64, f64, usize, usize) {
+    let (mut core, mut gpu, mut n, mut missing) = (0.0, 0.0, 0, 0);
+    for (job, done) in jobs {
+        let spec = &job.spec;
+        let found = (1..=256).find_map(|t| {
+            probes
+                .get(&probe_key(spec, t, grid.prune.as_ref()))
+                .map(|p| (t, p))
+        });
+        let Some((threads, p)) = found else {
+            missing += 1;
+            continue;
+        };
+        let secs = if *done >= spec.steps {
+            0.0
+        } else {
+            seconds(spec, p, spec.steps, true, 0.0) - seconds(spec, p, *done, false, 0.0)
+        };
+        if spec.wants_cuda() {
+            gpu += secs / 3600.0;
+        } else {
+            core += secs * threads as f64 / 3600.0;
+        }
+        n += 1;
+    }
+    (core, gpu, n, missing)
+}
+
+/// [`remaining`] in words, for `status`.
+pub fn describe_remaining(r: (f64, f64, usize, usize), pruned: bool) -> String {
+    let (core, gpu, n, missing) = r;
+    if n == 0 && missing == 0 {
+        return String::new();
+    }
+    if n == 0 {
+        return format!("remaining compute: not estimated ({missing} jobs to run, no timing probe of this machine for their shapes: `coordinator sweep GRID --dry-run` measures them)");
+    }
+    let mut s = format!(
+        "remaining compute: {}about {} core-hours",
+        if pruned { "at most " } else { "" },
+        hours(core)
+    );
+    if gpu > 0.0 {
+        s.push_str(&format!(" and {} GPU-hours", hours(gpu)));
+    }
+    s.push_str(&format!(" for {n} jobs"));
+    if pruned {
+        s.push_str(" if every one trains to its end (the pruning stops most)");
+    }
+    if missing > 0 {
+        s.push_str(&format!("; {missing} more without a probe of this machine"));
+    }
+    s
+}
+
 fn hours(h: f64) -> String {
     if h >= 100.0 {
         format!("{h:.0}")
@@ -325,6 +388,28 @@ mod tests {
         let words = describe(&e, 1).join("\n");
         assert!(words.contains("with its pruning, as the rule is expected to promote"), "{words}");
         assert!(words.contains("(47 % of the steps)"), "{words}");
+    }
+
+    #[test]
+    fn what_remains_is_costed_from_where_each_job_stopped_at_any_thread_count() {
+        let g = grid("");
+        let mut probes = HashMap::new();
+        // Probed with 3 threads only: found, and counted at 3 cores.
+        probes.insert(probe_key(&g.jobs[0].spec, 3, None), probe());
+        let left: Vec<(&crate::grid::Job, usize)> =
+            vec![(&g.jobs[0], 0), (&g.jobs[1], 600), (&g.jobs[2], 5000)];
+        let r = remaining(&g, &left, &probes);
+        // 103 s from the start; from step 600: 40 s of training and the evaluations at
+        // 800 and the end (2 s); past its end: nothing.
+        assert!((r.0 - (103.0 + 42.0) * 3.0 / 3600.0).abs() < 1e-9, "{r:?}");
+        assert_eq!((r.1, r.2, r.3), (0.0, 3, 0));
+        assert_eq!(
+            describe_remaining(r, false),
+            "remaining compute: about 0.12 core-hours for 3 jobs"
+        );
+        let none = remaining(&g, &left, &HashMap::new());
+        assert!(describe_remaining(none, true).starts_with("remaining compute: not estimated (3 jobs to run"));
+        assert_eq!(describe_remaining(remaining(&g, &[], &probes), false), "");
     }
 
     #[test]

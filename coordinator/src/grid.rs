@@ -634,6 +634,22 @@ impl Grid {
         })
     }
 
+    /// A sweep's grid as the store keeps it (its file name and text, overrides applied),
+    /// for the commands that have no grid file (`status`, `sync`). Where files go does not
+    /// change a job's id. A pipeline stage's selected configurations are not in its text:
+    /// such a grid lists the stage's own conditions.
+    pub fn from_stored(sweep: &str, file: &str, text: &str) -> Result<Grid, GridError> {
+        let place = Placement {
+            runs_dir: PathBuf::new(),
+            data_cache: PathBuf::new(),
+        };
+        let adjust = Adjust {
+            name: Some(sweep.to_string()),
+            ..Default::default()
+        };
+        Grid::parse_adjusted(file, text, Path::new(file), &place, &adjust)
+    }
+
     /// The jobs as the pruner groups them: the seeds of a configuration share its key (the
     /// spec without its seed and run directory), configurations that share the `within`
     /// keys a group.

@@ -599,8 +599,39 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
             );
         }
         out.push_str(&pruning_status(store, name).await?);
+        out.push_str(&remaining_status(store, name).await?);
     }
     Ok(out)
+}
+
+/// What the sweep's jobs without a result still cost, from this machine's timing probes.
+async fn remaining_status(store: &Store, sweep: &str) -> Result<String, StoreError> {
+    let Some((file, text)) = store.sweep_grid(sweep).await? else {
+        return Ok(String::new());
+    };
+    let Ok(grid) = crate::grid::Grid::from_stored(sweep, &file, &text) else {
+        return Ok(String::new());
+    };
+    let status: BTreeMap<String, JobStatus> = store.job_statuses(sweep).await?.into_iter().collect();
+    let done: BTreeMap<String, i64> = store.steps_done(sweep).await?.into_iter().collect();
+    let left: Vec<(&crate::grid::Job, usize)> = grid
+        .jobs
+        .iter()
+        .filter(|j| match status.get(&j.id) {
+            Some(JobStatus::Pending | JobStatus::Running) => true,
+            Some(JobStatus::Pruned) => grid.prune.is_none(),
+            _ => false,
+        })
+        .map(|j| (j, done.get(&j.id).copied().unwrap_or(0).max(0) as usize))
+        .collect();
+    let probes = store.probes(&crate::estimate::machine()).await?;
+    let r = crate::estimate::remaining(&grid, &left, &probes);
+    let line = crate::estimate::describe_remaining(r, grid.prune.is_some());
+    Ok(if line.is_empty() {
+        line
+    } else {
+        format!("  {line}\n")
+    })
 }
 
 /// A pruned sweep's decisions for `status`: per rung, how many configurations were

@@ -915,16 +915,7 @@ async fn stored_pruning(store: &Store, sweep: &str) -> Result<Option<dispatch::P
     let Some((path, text)) = store.sweep_grid(sweep).await? else {
         return Ok(None);
     };
-    // Where files go does not change a job's id, nor what the pruner compares.
-    let place = crate::grid::Placement {
-        runs_dir: PathBuf::new(),
-        data_cache: PathBuf::new(),
-    };
-    let adjust = crate::grid::Adjust {
-        name: Some(sweep.to_string()),
-        ..Default::default()
-    };
-    match Grid::parse_adjusted(&path, &text, Path::new(&path), &place, &adjust) {
+    match Grid::from_stored(sweep, &path, &text) {
         Ok(grid) => pruning_of(store, &grid).await,
         Err(e) => {
             tracing::warn!(

@@ -699,6 +699,19 @@ fn a_pruned_sweep_stops_configurations_at_their_rung_and_trains_the_best_to_the_
     let pruned =
         format!("{base}\n[prune]\nmethod = \"asha\"\nrungs = [20]\nkeep = 0.33\ntest_size = 5\n");
     let g = env.write("pruned.toml", &pruned);
+    // The dry run probes the one model shape on this machine, keeps the probe, and
+    // estimates with and without the pruning; a second uses the kept probe.
+    let mut dry = env.sweep_args(&g, 2);
+    dry.push("--dry-run".into());
+    let dry: Vec<&str> = dry.iter().map(String::as_str).collect();
+    let out = env.cmd(&dry).output().unwrap();
+    let listing = ok(&out);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("timing probe 1 of 1 on this machine: lstm_flat h8 L1 k2 B16"), "{out:?}");
+    assert!(listing.contains("estimated compute: ") && listing.contains("core-hours for 6 jobs, 360 steps"), "{listing}");
+    assert!(listing.contains("with its pruning, as the rule is expected to promote: ") && listing.contains("200 steps (56 % of the steps)"), "{listing}");
+    let out = env.cmd(&dry).output().unwrap();
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("timing probe"), "{out:?}");
+    assert!(ok(&out).contains("estimated compute: "));
     let out = env.sweep(&g, 2);
     let table = ok(&out);
     let err = String::from_utf8_lossy(&out.stderr);

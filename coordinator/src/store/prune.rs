@@ -233,6 +233,19 @@ impl Store {
         .map_err(self.sql())
     }
 
+    /// The steps each of the sweep's jobs is known to have trained (at its result, or at
+    /// the rung it stopped at).
+    pub async fn steps_done(&self, sweep: &str) -> Result<Vec<(String, i64)>, StoreError> {
+        sqlx::query_as(
+            "SELECT j.id, j.steps_done FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id
+             WHERE s.sweep = ? AND j.steps_done IS NOT NULL",
+        )
+        .bind(sweep)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.sql())
+    }
+
     /// The grid file's name and text a sweep was recorded with.
     pub async fn sweep_grid(&self, sweep: &str) -> Result<Option<(String, String)>, StoreError> {
         sqlx::query_as("SELECT grid_path, grid_text FROM sweeps WHERE name = ?")
