@@ -19,6 +19,7 @@ pub mod grid;
 pub mod pipeline;
 pub mod prune;
 pub mod query;
+pub mod sequential;
 pub mod report;
 pub mod slurm;
 pub mod stats;

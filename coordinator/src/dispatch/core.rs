@@ -9,7 +9,7 @@
 //! each is tested without processes or sleeps; the end-to-end tests in `tests/` still run
 //! the real binaries over iceoryx2.
 
-use crate::prune::{Decision, Pruner};
+use crate::prune::{Decision, Next, Pruner};
 use crate::store::{after_lost_attempt, JobStatus, QueuedJob};
 use groundlab_shared::job::CODE_VERSION;
 use groundlab_shared::protocol::{JobOrder, ToCoordinator, ToWorker};
@@ -303,6 +303,18 @@ impl Core {
             if !decisions.is_empty() {
                 first.push(Action::Decisions(decisions));
             }
+            // A stopped job whose configuration went on already (a seed a grid gained after
+            // the promotion) goes on too.
+            let ready: Vec<String> = parked
+                .keys()
+                .filter(|id| p.pruner.next(id) != Next::Wait)
+                .cloned()
+                .collect();
+            for id in ready {
+                if let Some(j) = parked.remove(&id) {
+                    queue.push_front(j);
+                }
+            }
             p.pruner
         });
         let gpus = rules.slots.iter().any(|p| p.gpu().is_some());
@@ -577,7 +589,14 @@ impl Core {
                 let metric = p.config().metric.of(&report);
                 p.record(&job.id, stop.step, metric);
                 self.counts.rungs += 1;
-                self.parked.insert(job.id.clone(), (*job).clone());
+                if p.next(&job.id) == Next::Wait {
+                    self.parked.insert(job.id.clone(), (*job).clone());
+                } else {
+                    // Its configuration went on already (the seed was added after the
+                    // promotion): so does it.
+                    let class = self.class(k);
+                    self.queues[class].push_front((*job).clone());
+                }
                 out.push(Action::Rung {
                     worker: k,
                     job,

@@ -545,6 +545,9 @@ pub async fn sync_once(
                         monitor.job_stopped(h.shard, &h.job, r.rung, metric);
                         if let Some(p) = pruner {
                             p.record(&h.job.id, r.rung, metric);
+                            if p.next(&h.job.id) != crate::prune::Next::Wait {
+                                store.unpark(std::slice::from_ref(&h.job.id)).await?;
+                            }
                             decide(store, &sub.sweep, p, monitor).await?;
                         }
                     }
@@ -745,8 +748,16 @@ pub async fn run(
     let prunes = pruner.is_some();
     if let Some(mut p) = pruner {
         // What the stored reports allow already (a later run of a grid promotes what an
-        // earlier one stopped).
+        // earlier one stopped), and the stopped jobs whose configuration went on already.
         decide(store, sweep, &mut p, monitor).await?;
+        let ready: Vec<String> = store
+            .parked(sweep)
+            .await?
+            .into_iter()
+            .filter(|j| p.next(&j.id) != crate::prune::Next::Wait)
+            .map(|j| j.id)
+            .collect();
+        store.unpark(&ready).await?;
         follow.pruners.insert(sweep.to_string(), p);
     }
     let mut subs = submissions(store, Some(sweep), true).await?;

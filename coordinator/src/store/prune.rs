@@ -145,6 +145,22 @@ impl Store {
         Ok(())
     }
 
+    /// Stopped jobs that go on without a new decision (their configuration was promoted
+    /// before they reported: a seed added to the grid later): `pending` again.
+    pub async fn unpark(&self, ids: &[String]) -> Result<(), StoreError> {
+        let sql = self.sql();
+        let mut tx = self.pool.begin().await.map_err(&sql)?;
+        for id in ids {
+            sqlx::query("UPDATE jobs SET status = 'pending' WHERE id = ? AND status = 'pruned'")
+                .bind(id)
+                .execute(&mut *tx)
+                .await
+                .map_err(&sql)?;
+        }
+        tx.commit().await.map_err(&sql)?;
+        Ok(())
+    }
+
     /// Every rung report of the sweep's jobs: (job id, rung step, report).
     pub async fn rung_reports(
         &self,

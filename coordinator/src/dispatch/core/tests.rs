@@ -741,6 +741,41 @@ mod pruning {
     }
 
     #[test]
+    fn a_seed_added_after_its_configuration_was_promoted_goes_on_without_waiting() {
+        // Configuration x has seeds x0 (reported, and promoted by an earlier run) and x1
+        // (new to the grid).
+        let cfg = PruneConfig {
+            method: Method::Asha,
+            rungs: vec![5],
+            keep: 1.0 / 3.0,
+            metric: Metric::MeanCategoryF1,
+            test_size: 100,
+            within: vec![Within::Arch],
+        };
+        let jobs: Vec<PrunedJob> = ["x0", "x1"]
+            .iter()
+            .map(|i| PrunedJob {
+                id: i.to_string(),
+                config_key: "x".into(),
+                config_label: "config x".into(),
+                group_key: "g".into(),
+            })
+            .collect();
+        let mut p = Pruner::new(cfg, &jobs);
+        p.record("x0", 5, 0.5);
+        p.restore_promotion("config x", 5);
+        let (mut core, t0, _) = start(&["x1"], &["x0"], p, 1);
+        core.on_message(0, hello(), t0);
+        // x0 was parked in the store but its configuration went on: it is queued first.
+        assert_eq!(stops(&core.tick(t0)), [(0, "x0".into(), 1, None)]);
+        core.on_message(0, finished("x0", 1), t0);
+        assert_eq!(stops(&core.tick(t0)), [(0, "x1".into(), 1, Some(5))]);
+        let r = core.on_message(0, rung("x1", 1, 0.4), t0);
+        assert!(decisions(&r).is_empty());
+        assert_eq!(stops(&core.tick(t0)), [(0, "x1".into(), 2, None)]);
+    }
+
+    #[test]
     fn a_stale_rung_report_is_ignored() {
         let (mut core, t0, _) = start(&["a"], &[], pruner(&["a"]), 1);
         core.on_message(0, hello(), t0);

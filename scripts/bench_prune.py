@@ -1,0 +1,106 @@
+#!/usr/bin/env python3
+"""The pruning benchmark (issue 28): a scaled-down search run twice on local workers, once
+as its grid says (with [prune]) and once without the [prune] table, each into its own
+database and runs directory (sharing the dataset cache). Prints, for both: the steps the
+jobs trained, the wall time, and each architecture's selected configuration (the best mean
+over its seeds of the final evaluation's mean category F1 on the random split, among the
+configurations trained to the end); then whether the selections agree and the pruned
+sweep's share of the steps. Target: the same selection for <= 40 % of the steps.
+
+    python3 scripts/bench_prune.py [--grid experiments/bench/prune_search.toml]
+        [--out /tmp/groundlab-bench-prune] [--workers 2] [--bin target/release]
+"""
+import argparse, json, os, re, subprocess, sys, time
+from collections import defaultdict
+
+def run(cmd, **kw):
+    r = subprocess.run(cmd, capture_output=True, text=True, **kw)
+    if r.returncode != 0:
+        sys.exit(f"{' '.join(cmd)} failed ({r.returncode}):\n{r.stderr[-4000:]}")
+    return r
+
+def export(coord, db, what):
+    r = run([coord, "export", "--db", db, "--sweep", "all", "--what", what, "--format", "json"])
+    return json.loads(r.stdout)
+
+def sweep(coord, worker, grid, out, name, workers):
+    db = os.path.join(out, f"{name}.db")
+    for ext in ("", "-wal", "-shm"):
+        if os.path.exists(db + ext):
+            os.remove(db + ext)
+    t0 = time.time()
+    run([coord, "sweep", grid, "--db", db, "--workers", str(workers), "--worker-bin", worker,
+         "--runs-dir", os.path.join(out, f"runs-{name}"), "--data-cache", os.path.join(out, "data"),
+         "--no-report"])
+    wall = time.time() - t0
+    jobs = export(coord, db, "jobs")
+    steps = sum(j["steps_done"] or 0 for j in jobs)
+    asked = len(jobs) * int(re.search(r"^steps = (\d+)", open(grid).read(), re.M).group(1))
+    groups = export(coord, db, "groups")
+    last = {}
+    for g in groups:
+        last[g["job_id"]] = max(last.get(g["job_id"], 0), g["step"])
+    per_job = defaultdict(list)
+    for g in groups:
+        if g["step"] == last[g["job_id"]] and g["test_set"] == "random":
+            per_job[g["job_id"]].append(g["f1"])
+    by_config = defaultdict(list)
+    for j in jobs:
+        if j["status"] in ("completed", "collapsed") and j["job_id"] in per_job:
+            f = per_job[j["job_id"]]
+            by_config[(j["arch"], j["hidden"], j["lr"])].append(sum(f) / len(f))
+    best = {}
+    for (arch, h, lr), v in by_config.items():
+        m = sum(v) / len(v)
+        if arch not in best or m > best[arch][2]:
+            best[arch] = (h, lr, m, len(v))
+    statuses = defaultdict(int)
+    for j in jobs:
+        statuses[j["status"]] += 1
+    return {"db": db, "wall_s": wall, "steps": steps, "asked": asked, "best": best,
+            "statuses": dict(statuses)}
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--grid", default="experiments/bench/prune_search.toml")
+    ap.add_argument("--out", default="/tmp/groundlab-bench-prune")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--bin", default="target/release")
+    a = ap.parse_args()
+    os.makedirs(a.out, exist_ok=True)
+    coord, worker = os.path.join(a.bin, "coordinator"), os.path.join(a.bin, "worker")
+    text = open(a.grid).read()
+    table = re.search(r"^\[prune\]\s*$", text, re.M)
+    if not table:
+        sys.exit(f"{a.grid}: no [prune] table")
+    # The table is the file's last: everything before it is the same grid unpruned.
+    unpruned = os.path.join(a.out, "unpruned.toml")
+    open(unpruned, "w").write(text[: table.start()])
+    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?")
+    print(f"machine: {cpu}, {os.cpu_count()} cores; {a.workers} workers; grid {a.grid}")
+    # A dry run first: it generates the shared dataset (so that neither sweep's wall time
+    # includes it) and gives the estimate, with and without the pruning, to set beside
+    # what the sweeps measure.
+    est = run([coord, "sweep", a.grid, "--dry-run", "--db", os.path.join(a.out, "estimate.db"),
+               "--workers", str(a.workers), "--worker-bin", worker,
+               "--data-cache", os.path.join(a.out, "data")])
+    for l in est.stdout.splitlines():
+        if "compute" in l or "pruning" in l:
+            print(l)
+    full = sweep(coord, worker, unpruned, a.out, "full", a.workers)
+    pruned = sweep(coord, worker, a.grid, a.out, "pruned", a.workers)
+    for name, r in (("without [prune]", full), ("with [prune]", pruned)):
+        sel = ", ".join(f"{arch} h{h} lr{lr:g} (F1 {m:.3f}, n {n})" for arch, (h, lr, m, n) in sorted(r["best"].items()))
+        print(f"{name}: {r['steps']} of {r['asked']} steps ({100 * r['steps'] / r['asked']:.1f} %), "
+              f"wall {r['wall_s']:.0f} s, jobs {r['statuses']}; selected: {sel}")
+    same = all(full["best"].get(k, (None, None))[:2] == pruned["best"].get(k, (None, None))[:2]
+               for k in set(full["best"]) | set(pruned["best"]))
+    share = pruned["steps"] / full["steps"]
+    print(f"same selection: {'yes' if same else 'NO'}; pruned steps / unpruned steps = {share:.3f}; "
+          f"wall ratio {pruned['wall_s'] / full['wall_s']:.3f}")
+    ok = same and share <= 0.40
+    print(f"target (same selection, <= 40 % of the steps): {'met' if ok else 'NOT met'}")
+    sys.exit(0 if ok else 1)
+
+if __name__ == "__main__":
+    main()
