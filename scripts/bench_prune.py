@@ -9,6 +9,11 @@ sweep's share of the steps. Target: the same selection for <= 40 % of the steps.
 
     python3 scripts/bench_prune.py [--grid experiments/bench/prune_search.toml]
         [--out /tmp/groundlab-bench-prune] [--workers 2] [--bin target/release]
+        [--set prune.metric=loss ...] [--reuse-full]
+
+--set passes settings over the grid to the pruned sweep only (the unpruned one has no
+[prune] table); --reuse-full takes the unpruned sweep's figures from an earlier run into the
+same --out (its database and full.json) instead of training it again.
 """
 import argparse, json, os, re, subprocess, sys, time
 from collections import defaultdict
@@ -23,16 +28,28 @@ def export(coord, db, what):
     r = run([coord, "export", "--db", db, "--sweep", "all", "--what", what, "--format", "json"])
     return json.loads(r.stdout)
 
-def sweep(coord, worker, grid, out, name, workers):
+def sweep(coord, worker, grid, out, name, workers, sets=(), reuse=False):
     db = os.path.join(out, f"{name}.db")
+    saved = os.path.join(out, f"{name}.json")
+    if reuse and os.path.exists(saved):
+        return json.load(open(saved))
     for ext in ("", "-wal", "-shm"):
         if os.path.exists(db + ext):
             os.remove(db + ext)
+    runs = os.path.join(out, f"runs-{name}")
+    if os.path.exists(runs):
+        subprocess.run(["rm", "-rf", runs], check=True)
     t0 = time.time()
-    run([coord, "sweep", grid, "--db", db, "--workers", str(workers), "--worker-bin", worker,
-         "--runs-dir", os.path.join(out, f"runs-{name}"), "--data-cache", os.path.join(out, "data"),
-         "--no-report"])
+    run([coord, "sweep", grid, *sets, "--db", db, "--workers", str(workers), "--worker-bin", worker,
+         "--runs-dir", runs, "--data-cache", os.path.join(out, "data"), "--no-report"])
     wall = time.time() - t0
+    r = analyse(coord, db, grid, wall)
+    json.dump(r, open(saved, "w"))
+    return r
+
+def analyse(coord, db, grid, wall):
+    """A finished sweep's figures: steps trained and asked, wall time, each architecture's
+    selected configuration."""
     jobs = export(coord, db, "jobs")
     steps = sum(j["steps_done"] or 0 for j in jobs)
     asked = len(jobs) * int(re.search(r"^steps = (\d+)", open(grid).read(), re.M).group(1))
@@ -57,8 +74,8 @@ def sweep(coord, worker, grid, out, name, workers):
     statuses = defaultdict(int)
     for j in jobs:
         statuses[j["status"]] += 1
-    return {"db": db, "wall_s": wall, "steps": steps, "asked": asked, "best": best,
-            "statuses": dict(statuses)}
+    return {"db": db, "wall_s": wall, "steps": steps, "asked": asked,
+            "best": {k: list(v) for k, v in best.items()}, "statuses": dict(statuses)}
 
 def main():
     ap = argparse.ArgumentParser()
@@ -66,6 +83,8 @@ def main():
     ap.add_argument("--out", default="/tmp/groundlab-bench-prune")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--bin", default="target/release")
+    ap.add_argument("--set", action="append", default=[], dest="sets")
+    ap.add_argument("--reuse-full", action="store_true")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     coord, worker = os.path.join(a.bin, "coordinator"), os.path.join(a.bin, "worker")
@@ -87,13 +106,16 @@ def main():
     for l in est.stdout.splitlines():
         if "compute" in l or "pruning" in l:
             print(l)
-    full = sweep(coord, worker, unpruned, a.out, "full", a.workers)
-    pruned = sweep(coord, worker, a.grid, a.out, "pruned", a.workers)
+    full = sweep(coord, worker, unpruned, a.out, "full", a.workers, reuse=a.reuse_full)
+    pruned = sweep(coord, worker, a.grid, a.out, "pruned", a.workers, sets=a.sets)
+    if a.sets:
+        print(f"settings over the pruned grid: {' '.join(a.sets)}")
     for name, r in (("without [prune]", full), ("with [prune]", pruned)):
+        r["best"] = {k: tuple(v) for k, v in r["best"].items()}
         sel = ", ".join(f"{arch} h{h} lr{lr:g} (F1 {m:.3f}, n {n})" for arch, (h, lr, m, n) in sorted(r["best"].items()))
         print(f"{name}: {r['steps']} of {r['asked']} steps ({100 * r['steps'] / r['asked']:.1f} %), "
               f"wall {r['wall_s']:.0f} s, jobs {r['statuses']}; selected: {sel}")
-    same = all(full["best"].get(k, (None, None))[:2] == pruned["best"].get(k, (None, None))[:2]
+    same = all(list(full["best"].get(k, (None, None))[:2]) == list(pruned["best"].get(k, (None, None))[:2])
                for k in set(full["best"]) | set(pruned["best"]))
     share = pruned["steps"] / full["steps"]
     print(f"same selection: {'yes' if same else 'NO'}; pruned steps / unpruned steps = {share:.3f}; "

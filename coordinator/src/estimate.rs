@@ -362,7 +362,10 @@ mod tests {
         // 3 × 100,000 pairs × 0.01 ms = 3 s. Six jobs, two threads each.
         let per_job = 103.0;
         assert_eq!((e.jobs, e.unestimated, e.steps), (6, 0, 6000.0));
-        assert!((e.core_hours - 6.0 * per_job * 2.0 / 3600.0).abs() < 1e-9, "{e:?}");
+        assert!(
+            (e.core_hours - 6.0 * per_job * 2.0 / 3600.0).abs() < 1e-9,
+            "{e:?}"
+        );
         assert_eq!(e.gpu_hours, 0.0);
         assert!(e.pruned.is_none());
         let words = describe(&e, 2).join("\n");
@@ -370,7 +373,9 @@ mod tests {
         // A shape without a probe is named, not guessed.
         let e = estimate(&g, g.jobs.iter(), &HashMap::new(), 2, &HashMap::new());
         assert_eq!((e.unestimated, e.core_hours), (6, 0.0));
-        assert!(describe(&e, 2).join("\n").contains("not estimated: lstm_flat h8 L1 k8 B512 eval-B512 cpu threads 2: not probed"));
+        assert!(describe(&e, 2).join("\n").contains(
+            "not estimated: lstm_flat h8 L1 k8 B512 eval-B512 cpu threads 2: not probed"
+        ));
     }
 
     #[test]
@@ -382,11 +387,17 @@ mod tests {
         let (steps, core, _) = e.pruned.unwrap();
         // Three configurations: all train 200 steps and a rung evaluation (10,000 pairs);
         // one (a third) trains on to 1000 with its three evaluations.
-        assert!((steps - 6.0 * (200.0 + 800.0 / 3.0)).abs() < 1e-9, "{steps}");
+        assert!(
+            (steps - 6.0 * (200.0 + 800.0 / 3.0)).abs() < 1e-9,
+            "{steps}"
+        );
         let per_job = 20.0 + 0.1 + (80.0 + 3.0) / 3.0;
         assert!((core - 6.0 * per_job / 3600.0).abs() < 1e-9, "{core}");
         let words = describe(&e, 1).join("\n");
-        assert!(words.contains("with its pruning, as the rule is expected to promote"), "{words}");
+        assert!(
+            words.contains("with its pruning, as the rule is expected to promote"),
+            "{words}"
+        );
         assert!(words.contains("(47 % of the steps)"), "{words}");
     }
 
@@ -408,7 +419,8 @@ mod tests {
             "remaining compute: about 0.12 core-hours for 3 jobs"
         );
         let none = remaining(&g, &left, &HashMap::new());
-        assert!(describe_remaining(none, true).starts_with("remaining compute: not estimated (3 jobs to run"));
+        assert!(describe_remaining(none, true)
+            .starts_with("remaining compute: not estimated (3 jobs to run"));
         assert_eq!(describe_remaining(remaining(&g, &[], &probes), false), "");
     }
 
@@ -420,6 +432,8 @@ mod tests {
         let e = estimate(&g, g.jobs.iter(), &probes, 4, &HashMap::new());
         assert_eq!(e.core_hours, 0.0);
         assert!((e.gpu_hours - 6.0 * 103.0 / 3600.0).abs() < 1e-9);
-        assert!(describe(&e, 0).join("\n").contains("0 core-hours and 0.17 GPU-hours"));
+        assert!(describe(&e, 0)
+            .join("\n")
+            .contains("0 core-hours and 0.17 GPU-hours"));
     }
 }

@@ -612,7 +612,8 @@ async fn remaining_status(store: &Store, sweep: &str) -> Result<String, StoreErr
     let Ok(grid) = crate::grid::Grid::from_stored(sweep, &file, &text) else {
         return Ok(String::new());
     };
-    let status: BTreeMap<String, JobStatus> = store.job_statuses(sweep).await?.into_iter().collect();
+    let status: BTreeMap<String, JobStatus> =
+        store.job_statuses(sweep).await?.into_iter().collect();
     let done: BTreeMap<String, i64> = store.steps_done(sweep).await?.into_iter().collect();
     let left: Vec<(&crate::grid::Job, usize)> = grid
         .jobs

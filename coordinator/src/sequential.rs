@@ -38,7 +38,8 @@ fn erfc(x: f64) -> f64 {
                         + t * (-0.186_288_06
                             + t * (0.278_868_07
                                 + t * (-1.135_203_98
-                                    + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77)))))))))
+                                    + t * (1.488_515_87
+                                        + t * (-0.822_152_23 + t * 0.170_872_77)))))))))
             .exp();
     if x >= 0.0 {
         r
@@ -158,7 +159,8 @@ fn crossing(prev: &Density, i0: f64, i1: f64, c: f64) -> f64 {
         .map(|((&u, &fu), &wu)| {
             let m = u * i0.sqrt();
             let s = d.sqrt();
-            let tails = norm_cdf((-c * i1.sqrt() - m) / s) + 1.0 - norm_cdf((c * i1.sqrt() - m) / s);
+            let tails =
+                norm_cdf((-c * i1.sqrt() - m) / s) + 1.0 - norm_cdf((c * i1.sqrt() - m) / s);
             wu * fu * tails
         })
         .sum()
@@ -181,7 +183,12 @@ fn solve(target: f64, f: impl Fn(f64) -> f64) -> f64 {
 /// The boundaries c_1…c_K of a two-sided level-`alpha` test spending `spending` at the
 /// information levels `info` (increasing; fractions of the maximum, or any scale: only the
 /// ratios count, the last is taken as t = 1 unless `max_info` is larger).
-pub fn spending_boundaries(alpha: f64, spending: Spending, info: &[f64], max_info: f64) -> Vec<f64> {
+pub fn spending_boundaries(
+    alpha: f64,
+    spending: Spending,
+    info: &[f64],
+    max_info: f64,
+) -> Vec<f64> {
     assert!(!info.is_empty() && info.windows(2).all(|w| w[0] < w[1]) && info[0] > 0.0);
     let total = max_info.max(*info.last().expect("non-empty"));
     let mut c = Vec::with_capacity(info.len());
@@ -264,7 +271,10 @@ mod tests {
         let obf = [(2, 1.977), (3, 2.004), (4, 2.024), (5, 2.040)];
         for (k, want) in obf {
             let got = obrien_fleming_constant(0.05, k);
-            assert!((got - want).abs() < 6e-4, "O'Brien-Fleming K={k}: {got} vs {want}");
+            assert!(
+                (got - want).abs() < 6e-4,
+                "O'Brien-Fleming K={k}: {got} vs {want}"
+            );
         }
     }
 
@@ -274,9 +284,15 @@ mod tests {
     fn spending_boundaries_match_the_published_table() {
         let info = [1.0, 2.0, 3.0, 4.0, 5.0];
         let obf = spending_boundaries(0.05, Spending::OBrienFleming, &info, 5.0);
-        assert!(close(&obf, &[4.8769, 3.3569, 2.6803, 2.2898, 2.0310], 2e-4), "{obf:?}");
+        assert!(
+            close(&obf, &[4.8769, 3.3569, 2.6803, 2.2898, 2.0310], 2e-4),
+            "{obf:?}"
+        );
         let pocock = spending_boundaries(0.05, Spending::Pocock, &info, 5.0);
-        assert!(close(&pocock, &[2.438, 2.427, 2.410, 2.397, 2.386], 1e-3), "{pocock:?}");
+        assert!(
+            close(&pocock, &[2.438, 2.427, 2.410, 2.397, 2.386], 1e-3),
+            "{pocock:?}"
+        );
         // Either way the chance of ever crossing under H0 is α.
         for c in [&obf, &pocock] {
             let p = crossing_probability(c, &info);

@@ -660,8 +660,11 @@ pub async fn estimate_grids(a: &SweepOptions, grids: &[&Grid]) -> Result<Vec<Str
             None => default_worker_bin()?,
         };
         // One job per missing probe, in grid order.
-        let mut todo: Vec<(&groundlab_shared::run::RunSpec, (String, String), Option<usize>)> =
-            Vec::new();
+        let mut todo: Vec<(
+            &groundlab_shared::run::RunSpec,
+            (String, String),
+            Option<usize>,
+        )> = Vec::new();
         for g in grids {
             for j in &g.jobs {
                 let key = probe_key(&j.spec, a.threads, g.prune.as_ref());
@@ -734,7 +737,11 @@ pub async fn estimate_grids(a: &SweepOptions, grids: &[&Grid]) -> Result<Vec<Str
     if grids.len() > 1 {
         total.missing.clear();
         out.push("total:".into());
-        out.extend(describe(&total, cpu_workers).iter().map(|l| format!("  {l}")));
+        out.extend(
+            describe(&total, cpu_workers)
+                .iter()
+                .map(|l| format!("  {l}")),
+        );
     }
     Ok(out)
 }

@@ -706,11 +706,26 @@ fn a_pruned_sweep_stops_configurations_at_their_rung_and_trains_the_best_to_the_
     let dry: Vec<&str> = dry.iter().map(String::as_str).collect();
     let out = env.cmd(&dry).output().unwrap();
     let listing = ok(&out);
-    assert!(String::from_utf8_lossy(&out.stderr).contains("timing probe 1 of 1 on this machine: lstm_flat h8 L1 k2 B16"), "{out:?}");
-    assert!(listing.contains("estimated compute: ") && listing.contains("core-hours for 6 jobs, 360 steps"), "{listing}");
-    assert!(listing.contains("with its pruning, as the rule is expected to promote: ") && listing.contains("200 steps (56 % of the steps)"), "{listing}");
+    assert!(
+        String::from_utf8_lossy(&out.stderr)
+            .contains("timing probe 1 of 1 on this machine: lstm_flat h8 L1 k2 B16"),
+        "{out:?}"
+    );
+    assert!(
+        listing.contains("estimated compute: ")
+            && listing.contains("core-hours for 6 jobs, 360 steps"),
+        "{listing}"
+    );
+    assert!(
+        listing.contains("with its pruning, as the rule is expected to promote: ")
+            && listing.contains("200 steps (56 % of the steps)"),
+        "{listing}"
+    );
     let out = env.cmd(&dry).output().unwrap();
-    assert!(!String::from_utf8_lossy(&out.stderr).contains("timing probe"), "{out:?}");
+    assert!(
+        !String::from_utf8_lossy(&out.stderr).contains("timing probe"),
+        "{out:?}"
+    );
     assert!(ok(&out).contains("estimated compute: "));
     let out = env.sweep(&g, 2);
     let table = ok(&out);

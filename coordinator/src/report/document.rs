@@ -139,9 +139,16 @@ fn pruning_blocks(d: &ReportData) -> Vec<Block> {
         configs.len() - stopped.len(),
     )));
     let mut t = Table::new(
-        ["rung (step)", "configuration", "score", "rank", "compared when decided", "decision"]
-            .map(String::from)
-            .into(),
+        [
+            "rung (step)",
+            "configuration",
+            "score",
+            "rank",
+            "compared when decided",
+            "decision",
+        ]
+        .map(String::from)
+        .into(),
     );
     for x in &d.decisions {
         t.rows.push((

@@ -207,10 +207,7 @@ impl Store {
     }
 
     /// The stored decisions of a sweep (`None`: of every sweep), by sweep, rung and rank.
-    pub async fn decisions_of(
-        &self,
-        sweep: Option<&str>,
-    ) -> Result<Vec<DecisionRow>, StoreError> {
+    pub async fn decisions_of(&self, sweep: Option<&str>) -> Result<Vec<DecisionRow>, StoreError> {
         sqlx::query_as(
             "SELECT sweep, config, rung, method, metric, score, rank, cohort, quota, decision, jobs
              FROM prune_decisions WHERE ?1 IS NULL OR sweep = ?1 ORDER BY sweep, rung, rank",

@@ -127,14 +127,16 @@ pub fn probe(
     let vocab = Vocab::new(spec.data.vocab);
     let sampler = crate::data::Sampler::new(&ds, &vocab, 0.5, 0);
     let one_hot = sampler.one_hot();
-    let evaluator = |e: &groundlab_shared::run::EvalSpec| super::eval::Evaluator {
-        ds: &ds,
-        spec: e,
-        one_hot: &one_hot,
-        vocab_size: vocab.size(),
-        device: &dev,
-    }
-    .pairs();
+    let evaluator = |e: &groundlab_shared::run::EvalSpec| {
+        super::eval::Evaluator {
+            ds: &ds,
+            spec: e,
+            one_hot: &one_hot,
+            vocab_size: vocab.size(),
+            device: &dev,
+        }
+        .pairs()
+    };
     let eval_pairs = evaluator(&spec.eval);
     let rung_pairs = rung_test_size.map(|m| {
         evaluator(&groundlab_shared::run::EvalSpec {
