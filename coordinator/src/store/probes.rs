@@ -6,10 +6,22 @@ use std::collections::HashMap;
 
 type Probes = HashMap<(String, String), Probe>;
 
+#[derive(sqlx::FromRow)]
+struct ProbeRow {
+    shape: String,
+    workload: String,
+    train_ms: f64,
+    eval_ms_per_pair: f64,
+    eval_pairs: i64,
+    rung_pairs: Option<i64>,
+    params: i64,
+    compute: String,
+}
+
 impl Store {
     /// Every probe measured on `machine`, by (shape, workload).
     pub async fn probes(&self, machine: &str) -> Result<Probes, StoreError> {
-        let rows: Vec<(String, String, f64, f64, i64, Option<i64>, i64, String)> = sqlx::query_as(
+        let rows: Vec<ProbeRow> = sqlx::query_as(
             "SELECT shape, workload, train_ms, eval_ms_per_pair, eval_pairs, rung_pairs, params, compute
              FROM timing_probes WHERE machine = ?",
         )
@@ -19,16 +31,16 @@ impl Store {
         .map_err(self.sql())?;
         Ok(rows
             .into_iter()
-            .map(|(s, w, t, e, n, r, p, c)| {
+            .map(|r| {
                 (
-                    (s, w),
+                    (r.shape, r.workload),
                     Probe {
-                        train_ms: t,
-                        eval_ms_per_pair: e,
-                        eval_pairs: n as usize,
-                        rung_pairs: r.map(|r| r as usize),
-                        params: p as usize,
-                        compute: c,
+                        train_ms: r.train_ms,
+                        eval_ms_per_pair: r.eval_ms_per_pair,
+                        eval_pairs: r.eval_pairs as usize,
+                        rung_pairs: r.rung_pairs.map(|n| n as usize),
+                        params: r.params as usize,
+                        compute: r.compute,
                     },
                 )
             })
