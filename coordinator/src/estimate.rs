@@ -318,8 +318,16 @@ pub fn describe(e: &Estimate, cores: usize) -> Vec<String> {
         ));
         out.push(l);
     }
-    for (shape, why) in &e.missing {
+    const LISTED: usize = 5;
+    for (shape, why) in e.missing.iter().take(LISTED) {
         out.push(format!("  not estimated: {shape}: {why}"));
+    }
+    if e.missing.len() > LISTED {
+        out.push(format!(
+            "  … and {} more shapes not estimated ({} jobs in all)",
+            e.missing.len() - LISTED,
+            e.unestimated
+        ));
     }
     out
 }

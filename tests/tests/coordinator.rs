@@ -302,7 +302,13 @@ fn the_paper_grids_expand_to_the_papers_job_counts() {
         ("experiments/paper/retrain_systematic.toml", 80),
     ] {
         let out = Command::new(bin("coordinator"))
-            .args(["sweep", &root.join(file).display().to_string(), "--dry-run"])
+            // Without timing probes: the paper's shapes take minutes each to time here.
+            .args([
+                "sweep",
+                &root.join(file).display().to_string(),
+                "--dry-run",
+                "--no-probe",
+            ])
             .current_dir(std::env::temp_dir())
             .output()
             .unwrap();
@@ -322,6 +328,7 @@ fn the_paper_grids_expand_to_the_papers_job_counts() {
                 .display()
                 .to_string(),
             "--dry-run",
+            "--no-probe",
         ])
         .current_dir(std::env::temp_dir())
         .output()

@@ -112,7 +112,7 @@ pub use groundlab_shared::run::Probe;
 
 /// Measures a [`Probe`] of `spec` on this machine: `steps` timed training steps on the
 /// benchmarks' batch at the spec's size, and one real evaluation of the run's own dataset
-/// at a tenth of its M. Generates the run's dataset into its cache if it is missing, as
+/// shrunk to about 2,000 pairs (M scaled down). Generates the run's dataset into its cache if it is missing, as
 /// the run itself would.
 pub fn probe(
     spec: &groundlab_shared::run::RunSpec,
@@ -146,11 +146,13 @@ pub fn probe(
             ..spec.eval.clone()
         })
     });
-    // A real evaluation at a tenth of the run's M (its own paths: traces shared between
-    // pairs, summaries reused), timed once warm.
+    // A real evaluation of about 2,000 pairs (its own paths: traces shared between pairs,
+    // summaries reused), timed once warm: at the paper's M a tenth would be 300,000.
+    let per_pair = |e: &groundlab_shared::run::EvalSpec| evaluator(e).max(1) as f64;
+    let shrink = (2048.0 / per_pair(&spec.eval)).min(1.0);
     let small = groundlab_shared::run::EvalSpec {
-        test_size: (spec.eval.test_size / 10).max(1),
-        obs_test_size: (spec.eval.obs_test_size / 10).max(1),
+        test_size: ((spec.eval.test_size as f64 * shrink) as usize).max(1),
+        obs_test_size: ((spec.eval.obs_test_size as f64 * shrink) as usize).max(1),
         ..spec.eval.clone()
     };
     let model = Model::new(&spec.model, 0, &dev)?;
