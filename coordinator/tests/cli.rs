@@ -27,7 +27,14 @@ fn version_and_help_name_the_commands() {
 /// (the README's main job): the same jobs, named as the built-in grid.
 #[test]
 fn the_quick_sweep_dry_run_lists_six_jobs_and_is_the_built_in_grid() {
-    let out = coordinator(&["sweep", "../experiments/quick.toml", "--dry-run"]);
+    // Without timing probes: a probe's figures differ from run to run (and would keep a
+    // database and a dataset in the crate's folder).
+    let out = coordinator(&[
+        "sweep",
+        "../experiments/quick.toml",
+        "--dry-run",
+        "--no-probe",
+    ]);
     assert!(
         out.status.success(),
         "{}",
@@ -38,7 +45,7 @@ fn the_quick_sweep_dry_run_lists_six_jobs_and_is_the_built_in_grid() {
         text.contains("sweep quick: 6 jobs") && text.contains("total: 6 jobs"),
         "{text}"
     );
-    let built_in = coordinator(&["sweep", "--dry-run"]);
+    let built_in = coordinator(&["sweep", "--dry-run", "--no-probe"]);
     assert!(built_in.status.success());
     assert_eq!(built_in.stdout, out.stdout);
     assert!(
@@ -83,6 +90,7 @@ fn settings_over_the_grid_apply_and_misspelt_keys_are_refused() {
         "grid.seeds=1",
         "grid.archs=[\"lstm_flat\"]",
         "--dry-run",
+        "--no-probe",
     ]);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
@@ -91,7 +99,7 @@ fn settings_over_the_grid_apply_and_misspelt_keys_are_refused() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(text.starts_with("sweep quick: 1 jobs"), "{text}");
-    let out = coordinator(&["sweep", "grid.seeds=3", "--dry-run"]);
+    let out = coordinator(&["sweep", "grid.seeds=3", "--dry-run", "--no-probe"]);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
         text.starts_with("sweep quick: 9 jobs"),
