@@ -258,7 +258,7 @@ pub fn describe_remaining(r: (f64, f64, usize, usize), pruned: bool) -> String {
     s
 }
 
-fn hours(h: f64) -> String {
+pub fn hours(h: f64) -> String {
     if h >= 100.0 {
         format!("{h:.0}")
     } else if h >= 1.0 {

@@ -6,7 +6,9 @@
 //! condition × split, docs/spec/EXPERIMENTS.md §7.1), per-architecture overrides applied last (§7.2),
 //! each job identified by [`groundlab_shared::job::identify`].
 
+use crate::adaptive::{Design, Family};
 use crate::prune::{Method, Metric, PruneConfig, PrunedJob, Within};
+use crate::sequential::Spending;
 use groundlab_shared::job::identify;
 use groundlab_shared::run::RunSpec;
 use groundlab_shared::spec::{Arch, SplitSpec, SystematicPreset};
@@ -45,6 +47,32 @@ struct GridDef {
     /// Early stopping at rungs ([`crate::prune`]).
     #[serde(default)]
     prune: Option<PruneDef>,
+    /// Seeds in rounds until the comparisons are decided ([`crate::adaptive`]).
+    #[serde(default)]
+    seeds: Option<SeedsDef>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SeedsDef {
+    adaptive: Spanned<AdaptiveDef>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AdaptiveDef {
+    min: Spanned<i64>,
+    max: Spanned<i64>,
+    #[serde(default)]
+    step: Option<Spanned<i64>>,
+    #[serde(default)]
+    until: Option<Spanned<String>>,
+    #[serde(default)]
+    comparisons: Option<Spanned<String>>,
+    #[serde(default)]
+    spending: Option<Spanned<String>>,
+    #[serde(default)]
+    alpha: Option<Spanned<f64>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -76,8 +104,10 @@ pub const MAX_JOBS: u64 = 1_000_000;
 struct AxesDef {
     archs: Spanned<Vec<Spanned<String>>>,
     lrs: Spanned<Vec<Spanned<f64>>>,
-    /// How many seed slots (each job's seed comes from its id).
-    seeds: Spanned<u32>,
+    /// How many seed slots (each job's seed comes from its id); with `[seeds] adaptive`,
+    /// its `max`.
+    #[serde(default)]
+    seeds: Option<Spanned<u32>>,
     #[serde(default = "default_splits")]
     splits: Spanned<Vec<Spanned<SplitDef>>>,
     conditions: Spanned<Vec<Spanned<ConditionDef>>>,
@@ -153,6 +183,8 @@ pub struct Grid {
     pub duplicates: usize,
     /// The `[prune]` table, validated.
     pub prune: Option<PruneConfig>,
+    /// `[seeds] adaptive`, validated: the jobs are its `max` seed slots, run in rounds.
+    pub adaptive: Option<Design>,
 }
 
 /// Where the grid places files.
@@ -389,11 +421,52 @@ impl Grid {
                 ));
             }
         }
-        if *g.seeds.get_ref() == 0 {
+        let adaptive = def
+            .seeds
+            .as_ref()
+            .map(|s| {
+                adaptive_design(s.adaptive.get_ref(), &|span, key: &str, m| {
+                    err(at(span), key, m)
+                })
+            })
+            .transpose()?;
+        let seed_slots = match (&g.seeds, &adaptive, &def.seeds) {
+            (Some(s), None, _) if *s.get_ref() == 0 => {
+                return Err(err(
+                    at(s.span()),
+                    "grid.seeds",
+                    "0: at least one seed slot".into(),
+                ))
+            }
+            (Some(s), None, _) => *s.get_ref(),
+            (None, Some(d), _) => d.max,
+            (Some(s), Some(_), _) => {
+                return Err(err(
+                    at(s.span()),
+                    "grid.seeds",
+                    "set here and by [seeds] adaptive (whose max is the number of seed slots): keep one".into(),
+                ))
+            }
+            (None, None, _) => {
+                return Err(err(
+                    line_of_key(text, "grid"),
+                    "grid.seeds",
+                    "missing: the number of seed slots (or a [seeds] adaptive = { min, max } table)".into(),
+                ))
+            }
+        };
+        if let (Some(_), Some(sd)) = (&def.prune, &def.seeds) {
             return Err(err(
-                at(g.seeds.span()),
-                "grid.seeds",
-                "0: at least one seed slot".into(),
+                at(sd.adaptive.span()),
+                "seeds.adaptive",
+                "with [prune]: pruning stops configurations early in a search, adaptive seeds retrain chosen ones; a grid has one or the other".into(),
+            ));
+        }
+        if let (Some(sd), true) = (&def.seeds, g.splits.get_ref().len() > 1) {
+            return Err(err(
+                at(sd.adaptive.span()),
+                "seeds.adaptive",
+                format!("with {} splits: adaptive seeds compare configurations on one split; give each split its own grid (as experiments/paper/pipeline.toml does)", g.splits.get_ref().len()),
             ));
         }
         if g.splits.get_ref().is_empty() {
@@ -480,7 +553,7 @@ impl Grid {
         // The size, counted before anything is expanded.
         let sizes = [
             ("grid.lrs", g.lrs.get_ref().len() as u64),
-            ("grid.seeds", u64::from(*g.seeds.get_ref())),
+            ("grid.seeds", u64::from(seed_slots)),
             ("grid.archs", archs.len() as u64),
             ("grid.conditions", g.conditions.get_ref().len() as u64),
             ("grid.splits", splits.len() as u64),
@@ -513,7 +586,7 @@ impl Grid {
         let mut seen = HashSet::new();
         let mut duplicates = 0;
         for lr in g.lrs.get_ref() {
-            for slot in 0..*g.seeds.get_ref() {
+            for slot in 0..seed_slots {
                 for &arch in &archs {
                     for (ci, c) in g.conditions.get_ref().iter().enumerate() {
                         for (split_label, split) in &splits {
@@ -631,7 +704,16 @@ impl Grid {
             jobs,
             duplicates,
             prune,
+            adaptive,
         })
+    }
+
+    /// The same grid with only the jobs `keep` keeps (a round of adaptive seeds).
+    pub fn with_jobs(&self, keep: impl Fn(&Job) -> bool) -> Grid {
+        Grid {
+            jobs: self.jobs.iter().filter(|j| keep(j)).cloned().collect(),
+            ..self.clone()
+        }
     }
 
     /// A sweep's grid as the store keeps it (its file name and text, overrides applied),
@@ -806,6 +888,101 @@ fn prune_config(
         metric,
         test_size,
         within,
+    })
+}
+
+/// The most seeds an adaptive design may reach per configuration.
+const MAX_ADAPTIVE_SEEDS: i64 = 1000;
+
+fn adaptive_design(
+    a: &AdaptiveDef,
+    err: &dyn Fn(std::ops::Range<usize>, &str, String) -> GridError,
+) -> Result<Design, GridError> {
+    let min = *a.min.get_ref();
+    if !(2..=MAX_ADAPTIVE_SEEDS).contains(&min) {
+        return Err(err(
+            a.min.span(),
+            "seeds.adaptive.min",
+            format!(
+                "{min}: at least 2 (a t-test needs two runs a side), at most {MAX_ADAPTIVE_SEEDS}"
+            ),
+        ));
+    }
+    let max = *a.max.get_ref();
+    if !(min..=MAX_ADAPTIVE_SEEDS).contains(&max) {
+        return Err(err(
+            a.max.span(),
+            "seeds.adaptive.max",
+            format!("{max}: from min ({min}) to {MAX_ADAPTIVE_SEEDS}"),
+        ));
+    }
+    let step = match &a.step {
+        Some(s) if !(1..=MAX_ADAPTIVE_SEEDS).contains(s.get_ref()) => {
+            return Err(err(
+                s.span(),
+                "seeds.adaptive.step",
+                format!("{}: seeds added per round, at least 1", s.get_ref()),
+            ))
+        }
+        Some(s) => *s.get_ref(),
+        None => 1,
+    };
+    if let Some(u) = &a.until {
+        if u.get_ref() != "decisive" {
+            return Err(err(
+                u.span(),
+                "seeds.adaptive.until",
+                format!(
+                    "`{}`: expected decisive (seeds are added while a comparison is undecided)",
+                    u.get_ref()
+                ),
+            ));
+        }
+    }
+    let family = match a.comparisons.as_ref().map(|c| (c.get_ref().as_str(), c.span())) {
+        None | Some(("paper", _)) => Family::Paper,
+        Some(("all", _)) => Family::All,
+        Some((o, span)) => {
+            return Err(err(
+                span,
+                "seeds.adaptive.comparisons",
+                format!("`{o}`: expected paper (the paper's comparisons) or all (every pair of configurations)"),
+            ))
+        }
+    };
+    let spending = match a
+        .spending
+        .as_ref()
+        .map(|c| (c.get_ref().as_str(), c.span()))
+    {
+        None | Some(("pocock", _)) => Spending::Pocock,
+        Some(("obrien_fleming", _)) => Spending::OBrienFleming,
+        Some((o, span)) => {
+            return Err(err(
+                span,
+                "seeds.adaptive.spending",
+                format!("`{o}`: expected pocock or obrien_fleming"),
+            ))
+        }
+    };
+    let alpha = match &a.alpha {
+        Some(x) if !(*x.get_ref() > 0.0 && *x.get_ref() < 1.0) => {
+            return Err(err(
+                x.span(),
+                "seeds.adaptive.alpha",
+                format!("{}: must lie strictly between 0 and 1", x.get_ref()),
+            ))
+        }
+        Some(x) => *x.get_ref(),
+        None => 0.05,
+    };
+    Ok(Design {
+        min: min as u32,
+        max: max as u32,
+        step: step as u32,
+        family,
+        spending,
+        alpha,
     })
 }
 
@@ -1050,6 +1227,95 @@ test_size = 20
             )
         );
         assert!(parse(GOOD).unwrap().prune.is_none());
+    }
+
+    #[test]
+    fn a_seeds_table_is_checked_and_expands_to_its_max_slots() {
+        let adaptive = |table: &str| {
+            format!("{GOOD}\n[seeds]\nadaptive = {{ {table} }}\n").replace("seeds = 2\n", "")
+        };
+        let g = parse(&adaptive("min = 3, max = 5")).unwrap();
+        let d = g.adaptive.unwrap();
+        assert_eq!(
+            (d.min, d.max, d.step, d.family, d.spending, d.alpha),
+            (3, 5, 1, Family::Paper, Spending::Pocock, 0.05)
+        );
+        // 5 slots of 6 jobs (UT's lr override merges its two lr points); a fixed grid's
+        // slots are the same jobs.
+        assert_eq!(g.jobs.len(), 30);
+        let fixed = parse(&GOOD.replace("seeds = 2", "seeds = 5")).unwrap();
+        assert_eq!(
+            g.jobs.iter().map(|j| &j.id).collect::<Vec<_>>(),
+            fixed.jobs.iter().map(|j| &j.id).collect::<Vec<_>>()
+        );
+        let round = g.with_jobs(|j| j.seed_slot < 3);
+        assert_eq!(round.jobs.len(), 18);
+        let d = parse(&adaptive(
+            "min = 2, max = 9, step = 3, until = \"decisive\", comparisons = \"all\", spending = \"obrien_fleming\", alpha = 0.01",
+        ))
+        .unwrap()
+        .adaptive
+        .unwrap();
+        assert_eq!(
+            (d.min, d.max, d.step, d.family, d.spending, d.alpha),
+            (2, 9, 3, Family::All, Spending::OBrienFleming, 0.01)
+        );
+        let cases = [
+            (
+                "min = 1, max = 5",
+                "key `seeds.adaptive.min`: 1: at least 2",
+            ),
+            (
+                "min = 4, max = 3",
+                "key `seeds.adaptive.max`: 3: from min (4) to 1000",
+            ),
+            ("min = 3, max = 5, step = 0", "key `seeds.adaptive.step`: 0"),
+            (
+                "min = 3, max = 5, until = \"forever\"",
+                "key `seeds.adaptive.until`: `forever`: expected decisive",
+            ),
+            (
+                "min = 3, max = 5, comparisons = \"some\"",
+                "key `seeds.adaptive.comparisons`: `some`: expected paper",
+            ),
+            (
+                "min = 3, max = 5, spending = \"haybittle\"",
+                "key `seeds.adaptive.spending`: `haybittle`: expected pocock or obrien_fleming",
+            ),
+            (
+                "min = 3, max = 5, alpha = 1.5",
+                "key `seeds.adaptive.alpha`: 1.5: must lie strictly between 0 and 1",
+            ),
+            ("min = 3, max = 5, rounds = 2", "unknown field `rounds`"),
+            ("max = 5", "missing field `min`"),
+        ];
+        for (table, want) in cases {
+            let e = error(&adaptive(table));
+            assert!(
+                e.starts_with("g.toml:") && e.contains(want),
+                "want `{want}` in: {e}"
+            );
+        }
+        let both = format!("{GOOD}\n[seeds]\nadaptive = {{ min = 3, max = 5 }}\n");
+        assert!(error(&both).contains("key `grid.seeds`: set here and by [seeds] adaptive"));
+        let neither = GOOD.replace("seeds = 2\n", "");
+        assert!(
+            error(&neither).contains("key `grid.seeds`: missing"),
+            "{}",
+            error(&neither)
+        );
+        let pruned = format!(
+            "{}\n[prune]\nmethod = \"asha\"\nrungs = [3]\n",
+            adaptive("min = 3, max = 5")
+        );
+        assert!(error(&pruned).contains("key `seeds.adaptive`: with [prune]"));
+        let splits = adaptive("min = 3, max = 5")
+            .replace("[grid]", "[grid]\nsplits = [\"random\", \"systematic\"]");
+        assert!(
+            error(&splits).contains("key `seeds.adaptive`: with 2 splits"),
+            "{}",
+            error(&splits)
+        );
     }
 
     #[test]

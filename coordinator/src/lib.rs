@@ -10,7 +10,9 @@
 //! share), [`query`] (status, results, export), [`verdict`] (a test's decision, its power
 //! and the n it would need), [`stats`] (Welch, Holm, Hedges' g), [`store`] (the SQLite results store: all SQL), [`grid`] (grid files → jobs).
 
+pub mod adaptive;
 pub mod backend;
+pub mod claims;
 pub mod cli;
 pub mod compare;
 pub mod dispatch;

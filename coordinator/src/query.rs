@@ -779,6 +779,106 @@ pub async fn export(
     Ok(out)
 }
 
+/// A configuration as tables key it: (arch, hidden, layers, heads, lr's bits).
+pub type ConfigKey = (String, i64, i64, i64, u64);
+
+/// The configuration of a run spec.
+pub fn config_of(spec: &groundlab_shared::run::RunSpec) -> ConfigKey {
+    let m = &spec.model;
+    (
+        m.arch.name().to_string(),
+        m.hidden as i64,
+        m.layers as i64,
+        m.heads as i64,
+        spec.lr.to_bits(),
+    )
+}
+
+/// Labels configurations as the report does: by architecture where each has one
+/// configuration, else `arch hidden/layers/heads lr …`.
+pub fn config_labels(keys: impl IntoIterator<Item = ConfigKey>) -> BTreeMap<ConfigKey, String> {
+    let keys: std::collections::BTreeSet<ConfigKey> = keys.into_iter().collect();
+    let mut per_arch: BTreeMap<&str, usize> = BTreeMap::new();
+    for k in &keys {
+        *per_arch.entry(k.0.as_str()).or_default() += 1;
+    }
+    keys.iter()
+        .map(|k| {
+            let label = if per_arch[k.0.as_str()] == 1 {
+                k.0.clone()
+            } else {
+                format!(
+                    "{} {}/{}/{} lr {:e}",
+                    k.0,
+                    k.1,
+                    k.2,
+                    k.3,
+                    f64::from_bits(k.4)
+                )
+            };
+            (k.clone(), label)
+        })
+        .collect()
+}
+
+/// What the store holds of a sweep with adaptive seeds, for [`crate::adaptive::replay`]:
+/// each registered job's slot in its configuration's group, its status and final F1s.
+pub async fn seed_runs(store: &Store, sweep: &str) -> Result<crate::adaptive::Runs, StoreError> {
+    use crate::adaptive::Slot;
+    let jobs = store.seed_jobs(sweep).await?;
+    let mut f1s: BTreeMap<String, BTreeMap<(String, String), f64>> = BTreeMap::new();
+    for r in final_rows(store, Some(sweep)).await? {
+        f1s.entry(r.job_id)
+            .or_default()
+            .insert((r.test_set, r.category), r.f1);
+    }
+    let key =
+        |j: &crate::store::SeedJob| (j.arch.clone(), j.hidden, j.layers, j.heads, j.lr.to_bits());
+    let labels = config_labels(jobs.iter().map(key));
+    let mut runs: crate::adaptive::Runs = BTreeMap::new();
+    for j in &jobs {
+        let slot = if j.status.has_result() {
+            Slot::Result(f1s.remove(&j.id).unwrap_or_default())
+        } else if j.status == JobStatus::Error {
+            Slot::NoResult
+        } else {
+            Slot::Waiting
+        };
+        runs.entry(labels[&key(j)].clone())
+            .or_default()
+            .insert(j.seed_slot as u32, slot);
+    }
+    Ok(runs)
+}
+
+/// Where a sweep with adaptive seeds stands: comparisons decided, each group's seeds and
+/// why it stopped (or that its round runs).
+pub fn seeds_text(design: &crate::adaptive::Design, r: &crate::adaptive::Replay) -> String {
+    let mut out = String::new();
+    let decided = r.comparisons.iter().filter(|s| s.decided.is_some()).count();
+    let _ = writeln!(
+        out,
+        "adaptive seeds after round {}: {decided} of {} comparisons decided at α = {}",
+        r.rounds,
+        r.comparisons.len(),
+        design.alpha
+    );
+    for (g, s) in &r.groups {
+        let _ = writeln!(
+            out,
+            "  {g}: {} seeds{} ({})",
+            s.seeds,
+            if s.results < s.seeds as usize {
+                format!(", {} with a result", s.results)
+            } else {
+                String::new()
+            },
+            s.why()
+        );
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -91,8 +91,10 @@ impl Spending {
     }
 }
 
-/// Points of the integration grid across a continuation interval.
-const GRID: usize = 401;
+/// Points of the integration grid across a continuation interval. Simpson's rule on 101
+/// points keeps the published boundaries to 2e-4 (the tests) and a replay of many looks
+/// fast; 401 points changed them by less than 1e-5 and cost 16 times as much.
+const GRID: usize = 101;
 
 /// The density of Z_k on the continuation region after looks at `info` with boundaries
 /// `c` (both of length k), on a grid: (points, density values).
@@ -189,15 +191,26 @@ pub fn spending_boundaries(
     info: &[f64],
     max_info: f64,
 ) -> Vec<f64> {
-    assert!(!info.is_empty() && info.windows(2).all(|w| w[0] < w[1]) && info[0] > 0.0);
+    assert!(!info.is_empty());
     let total = max_info.max(*info.last().expect("non-empty"));
+    let fractions: Vec<f64> = info.iter().map(|i| i / total).collect();
+    boundaries_at(alpha, spending, info, &fractions)
+}
+
+/// The boundaries at looks with information `info` (increasing, on any scale: it sets how
+/// the statistics correlate) that spend `spending` by the fractions `fractions` (increasing,
+/// ≤ 1). The two differ at a final look that comes before the planned maximum information:
+/// it spends all that is left (fraction 1), as Lan & DeMets allow.
+pub fn boundaries_at(alpha: f64, spending: Spending, info: &[f64], fractions: &[f64]) -> Vec<f64> {
+    assert!(!info.is_empty() && info.windows(2).all(|w| w[0] < w[1]) && info[0] > 0.0);
+    assert_eq!(info.len(), fractions.len());
     let mut c = Vec::with_capacity(info.len());
     let mut spent = 0.0;
     let mut dens: Option<Density> = None;
     for (k, &ik) in info.iter().enumerate() {
-        let now = spending.spent(alpha, ik / total);
+        let now = spending.spent(alpha, fractions[k]);
         let step = (now - spent).max(1e-15);
-        spent = now;
+        spent = spent.max(now);
         let ck = match &dens {
             None => norm_quantile(1.0 - step / 2.0),
             Some(d) => solve(step, |x| crossing(d, info[k - 1], ik, x)),

@@ -7,7 +7,7 @@ use crate::grid::{Grid, Placement};
 use crate::slurm::Backend;
 use crate::store::{JobStatus, QueuedJob, Store};
 use crate::{query, DbArg};
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use groundlab_shared::run::RunResult;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
@@ -263,6 +263,15 @@ pub fn dry_run(grid: &Grid) -> String {
     let parts: Vec<String> = per.iter().map(|(a, n)| format!("{a} {n}")).collect();
     let _ = writeln!(out, "per architecture: {}", parts.join(", "));
     let _ = writeln!(out, "total: {} jobs", grid.jobs.len());
+    if let Some(d) = &grid.adaptive {
+        let first = grid.jobs.iter().filter(|j| j.seed_slot < d.min).count();
+        let _ = writeln!(
+            out,
+            "{}: the first round runs {first} of these jobs (seed slots below {}), later rounds at most the rest",
+            d.describe(),
+            d.min
+        );
+    }
     out
 }
 
@@ -709,7 +718,27 @@ pub async fn estimate_grids(a: &SweepOptions, grids: &[&Grid]) -> Result<Vec<Str
     let mut total = crate::estimate::Estimate::default();
     for g in grids {
         let e = estimate(g, g.jobs.iter(), &probes, a.threads, &failed);
-        let lines = describe(&e, cpu_workers);
+        let mut lines = describe(&e, cpu_workers);
+        if let Some(d) = &g.adaptive {
+            let least = estimate(
+                g,
+                g.jobs.iter().filter(|j| j.seed_slot < d.min),
+                &probes,
+                a.threads,
+                &failed,
+            );
+            lines.push(format!(
+                "  with adaptive seeds: that is the most ({} seeds a configuration); the first round alone, {} each, is {} core-hours{}",
+                d.max,
+                d.min,
+                crate::estimate::hours(least.core_hours),
+                if least.gpu_hours > 0.0 {
+                    format!(" and {} GPU-hours", crate::estimate::hours(least.gpu_hours))
+                } else {
+                    String::new()
+                }
+            ));
+        }
         if grids.len() > 1 {
             out.push(format!("stage {}:", g.name));
             out.extend(lines.iter().map(|l| format!("  {l}")));
@@ -934,7 +963,8 @@ async fn stored_pruning(store: &Store, sweep: &str) -> Result<Option<dispatch::P
     }
 }
 
-/// Records one grid as a sweep, runs what it lacks, prints its results table.
+/// Records one grid as a sweep, runs what it lacks, prints its results table (a grid with
+/// adaptive seeds: round after round, [`execute_adaptive`]).
 pub async fn execute(
     a: &SweepOptions,
     store: &Store,
@@ -942,6 +972,92 @@ pub async fn execute(
     worker_bin: &std::path::Path,
     after: &mut impl AfterSweep,
 ) -> Result<Outcome> {
+    if let Some(design) = &grid.adaptive {
+        return execute_adaptive(a, store, grid, design, worker_bin, after).await;
+    }
+    match run_grid(a, store, grid, worker_bin).await? {
+        Ran::Ended => print_outcome(a, store, grid, after).await,
+        // Not yet ended: the trials that run on are no error; `sync` tells how they end.
+        Ran::Continues => Ok(Outcome::default()),
+    }
+}
+
+/// How a grid's dispatch ended.
+enum Ran {
+    /// Every job ended, or the user stopped the sweep.
+    Ended,
+    /// Slurm runs on (`--no-wait`).
+    Continues,
+}
+
+/// Runs a grid with adaptive seeds: each round registers the seeds the design asks for
+/// (all of them: a sweep resumed or re-run sees every job it has) and runs those without a
+/// result; the rounds are replayed from the store, so a sweep resumed after a crash makes
+/// the decisions it would have made.
+async fn execute_adaptive(
+    a: &SweepOptions,
+    store: &Store,
+    grid: &Grid,
+    design: &crate::adaptive::Design,
+    worker_bin: &std::path::Path,
+    after: &mut impl AfterSweep,
+) -> Result<Outcome> {
+    use crate::adaptive::{replay, Next};
+    if a.slurm.no_wait {
+        bail!(
+            "{}: --no-wait: adaptive seeds choose each round from the last one's results; run it without --no-wait (on a login node, under tmux or screen)",
+            grid.path.display()
+        );
+    }
+    eprintln!("sweep {}: {}", grid.name, design.describe());
+    let labels = query::config_labels(grid.jobs.iter().map(|j| query::config_of(&j.spec)));
+    let group_of = |j: &crate::grid::Job| labels[&query::config_of(&j.spec)].clone();
+    let mut asked: Option<std::collections::BTreeMap<String, u32>> = None;
+    loop {
+        let r = replay(design, &query::seed_runs(store, &grid.name).await?);
+        let n = match &r.next {
+            Next::Run(n) => n.clone(),
+            Next::Done => r.seeds(),
+        };
+        let round = grid.with_jobs(|j| n.get(&group_of(j)).is_some_and(|&k| j.seed_slot < k));
+        if r.next == Next::Done {
+            store.register(&round).await?;
+            eprint!("{}", crate::query::seeds_text(design, &r));
+            return print_outcome(a, store, &round, after).await;
+        }
+        if asked.as_ref() == Some(&n) {
+            // The last round's jobs did not all end: the sweep was stopped (Ctrl-C).
+            eprintln!(
+                "sweep {}: round {} did not end; run the sweep again to go on",
+                grid.name,
+                r.rounds + 1
+            );
+            return Outcome::of(store, &grid.name).await;
+        }
+        if r.rounds > 0 {
+            eprint!("{}", crate::query::seeds_text(design, &r));
+        }
+        eprintln!(
+            "sweep {}: seeds round {}: {}",
+            grid.name,
+            r.rounds + 1,
+            n.iter()
+                .map(|(g, k)| format!("{g} {k}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        run_grid(a, store, &round, worker_bin).await?;
+        asked = Some(n);
+    }
+}
+
+/// Records a grid as a sweep and runs what it lacks, printing nothing after.
+async fn run_grid(
+    a: &SweepOptions,
+    store: &Store,
+    grid: &Grid,
+    worker_bin: &std::path::Path,
+) -> Result<Ran> {
     if a.slurm.backend == Backend::Slurm {
         // Before the sweep is recorded: a refused grid leaves nothing behind.
         crate::slurm::check_devices(&a.slurm.sbatch, (grid.jobs.len(), grid.cuda_jobs()))?;
@@ -969,7 +1085,7 @@ pub async fn execute(
         }
     );
     if a.slurm.backend == Backend::Slurm {
-        return execute_slurm(a, store, grid, worker_bin, reg, after).await;
+        return execute_slurm(a, store, grid, worker_bin, reg).await;
     }
     let queue: VecDeque<QueuedJob> = store.queue(&grid.name, grid.prune.is_none()).await?.into();
     let pruning = pruning_of(store, grid)
@@ -1022,7 +1138,7 @@ pub async fn execute(
         per_job_ms(stats.dispatch_time, stats.finished + stats.rungs + stats.errors),
         per_job_ms(stats.ingest_time, stats.finished),
     );
-    print_outcome(a, store, grid, after).await
+    Ok(Ran::Ended)
 }
 
 /// The sweep's results table (stdout) and status (stderr); then the caller's `after`; then
@@ -1094,8 +1210,7 @@ async fn execute_slurm(
     grid: &Grid,
     worker_bin: &std::path::Path,
     reg: crate::store::Registered,
-    after: &mut impl AfterSweep,
-) -> Result<Outcome> {
+) -> Result<Ran> {
     let slurm = crate::slurm::cluster::Slurm;
     let max_array = crate::slurm::array_limit(&slurm, a.slurm.max_array_size)?;
     let spec = crate::slurm::SubmitSpec {
@@ -1142,8 +1257,7 @@ async fn execute_slurm(
         );
         let st = Store::open_reader(&a.db).await?;
         eprint!("{}", query::status(&st, Some(&grid.name)).await?);
-        // Not yet ended: the trials that run on are no error; `sync` tells how they end.
-        return Ok(Outcome::default());
+        return Ok(Ran::Continues);
     }
     eprintln!(
         "sweep {}: {} results ingested, {} errors, {} trials lost (re-submitted up to the crash limit) in {:.1} s over {} submission(s); {:.1} trials/s; ingest {:.2} ms per result",
@@ -1156,7 +1270,7 @@ async fn execute_slurm(
         s.ingested as f64 / secs.max(1e-9),
         per_job_ms(stats.ingest_time, s.ingested),
     );
-    print_outcome(a, store, grid, after).await
+    Ok(Ran::Ended)
 }
 
 #[derive(clap::Args, Debug)]

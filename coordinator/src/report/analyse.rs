@@ -8,9 +8,8 @@ use crate::query::FinalRow;
 use crate::stats::{self, Welch};
 use crate::store::JobStatus;
 use crate::verdict::{self, Claim, Verdict};
-use groundlab_shared::spec::{Arch, DescrCategory, TestSet};
+use groundlab_shared::spec::{DescrCategory, TestSet};
 use std::collections::{BTreeMap, BTreeSet};
-use std::str::FromStr;
 
 /// Test set → configuration → group → the final F1 of each run.
 pub type Data = BTreeMap<String, BTreeMap<String, BTreeMap<String, Vec<f64>>>>;
@@ -103,20 +102,7 @@ fn curves_of(m: BTreeMap<String, BTreeMap<i64, Vec<f64>>>) -> Vec<(String, Curve
     out
 }
 
-pub fn arch_rank(label: &str) -> usize {
-    let arch = label.split(' ').next().unwrap_or(label);
-    Arch::from_str(arch)
-        .ok()
-        .and_then(|a| Arch::ALL.iter().position(|x| *x == a))
-        .unwrap_or(usize::MAX)
-}
-
-pub fn group_rank(g: &str) -> (usize, String) {
-    match DescrCategory::ALL.iter().position(|c| c.name() == g) {
-        Some(i) => (i, String::new()),
-        None => (10, g.to_string()),
-    }
-}
+pub use crate::claims::{arch_rank, group_rank};
 
 /// Where a test set goes in the report: random, the systematic sets, new observations,
 /// then the hard-negative controls in the same order; names this build does not know last.
@@ -142,22 +128,12 @@ pub fn set_title(s: &str) -> String {
     }
 }
 
-/// Labels configurations by architecture when each has one, else by arch and condition.
+/// Each job's configuration label ([`crate::query::config_labels`]).
 fn label_rows(rows: &[FinalRow]) -> BTreeMap<String, String> {
-    let mut configs: BTreeMap<String, std::collections::BTreeSet<String>> = BTreeMap::new();
-    let cfg = |r: &FinalRow| format!("{}/{}/{} lr {:e}", r.hidden, r.layers, r.heads, r.lr);
-    for r in rows {
-        configs.entry(r.arch.clone()).or_default().insert(cfg(r));
-    }
+    let key = |r: &FinalRow| (r.arch.clone(), r.hidden, r.layers, r.heads, r.lr.to_bits());
+    let labels = crate::query::config_labels(rows.iter().map(key));
     rows.iter()
-        .map(|r| {
-            let label = if configs[&r.arch].len() == 1 {
-                r.arch.clone()
-            } else {
-                format!("{} {}", r.arch, cfg(r))
-            };
-            (r.job_id.clone(), label)
-        })
+        .map(|r| (r.job_id.clone(), labels[&key(r)].clone()))
         .collect()
 }
 
@@ -258,24 +234,34 @@ pub fn analyse(d: &ReportData, alpha: f64) -> Analysis {
             t.set == set && t.group == g && ((t.a == x && t.b == y) || (t.a == y && t.b == x))
         })
     };
-    let comparisons = paper_comparisons(&data)
+    let has = |set: &str, c: &str| data.get(set).is_some_and(|m| m.contains_key(c));
+    let comparisons = crate::claims::paper_comparisons(has)
         .into_iter()
-        .filter_map(|(set, group, a, b, claim, direction)| {
-            let t = find(&set, &group, &a, &b)?;
-            // The test may hold the pair the other way round: the claim is about A − B.
-            let flipped = t.a != a;
-            let result = t.result.clone().map(|w| if flipped { flip(&w) } else { w });
-            let verdict = verdict::judge(&result, t.p_holm, direction, alpha);
-            Some(Comparison {
-                set,
-                group,
-                a,
-                b,
-                claim,
-                direction,
-                verdict,
-            })
-        })
+        .filter_map(
+            |crate::claims::PaperComparison {
+                 set,
+                 group,
+                 a,
+                 b,
+                 claim,
+                 direction,
+             }| {
+                let t = find(&set, &group, &a, &b)?;
+                // The test may hold the pair the other way round: the claim is about A − B.
+                let flipped = t.a != a;
+                let result = t.result.clone().map(|w| if flipped { flip(&w) } else { w });
+                let verdict = verdict::judge(&result, t.p_holm, direction, alpha);
+                Some(Comparison {
+                    set,
+                    group,
+                    a,
+                    b,
+                    claim,
+                    direction,
+                    verdict,
+                })
+            },
+        )
         .collect();
     let mut chance = Vec::new();
     for set in &sets {
@@ -566,92 +552,6 @@ impl Analysis {
         };
         Some(get(x)? - get(y)?)
     }
-}
-
-/// A paper comparison: (set, group, A, B, the claim in words, what it found for A − B).
-type PaperComparison = (String, String, String, String, &'static str, Option<Claim>);
-
-/// The paper's comparisons that this data can answer, with the direction and, where the
-/// paper gives the numbers (docs/spec/EXPERIMENTS.md §7.5, §8), the size it found.
-fn paper_comparisons(data: &Data) -> Vec<PaperComparison> {
-    let has = |set: &str, c: &str| data.get(set).is_some_and(|m| m.contains_key(c));
-    let mut out = Vec::new();
-    let st = DescrCategory::SpatioTemporal.name().to_string();
-    let random = TestSet::Random.name();
-    let random = random.as_str();
-    let mut push =
-        |set: &str, group: String, a: &str, b: &str, why: &'static str, c: Option<Claim>| {
-            if has(set, a) && has(set, b) {
-                out.push((set.to_string(), group, a.to_string(), b.to_string(), why, c));
-            }
-        };
-    let greater = |effect: Option<f64>| {
-        Some(Claim {
-            a_greater: effect.is_none_or(|e| e > 0.0),
-            effect,
-        })
-    };
-    push(
-        random,
-        st.clone(),
-        "transformer_ut",
-        "transformer_ut_wa",
-        "paper: UT-WA is worse than UT on spatio-temporal (p = 2.38e-10)",
-        greater(None),
-    );
-    // WA − non-WA: split 3 −0.14 / −0.15 / −0.20, split 5 +0.71 / +0.45 / +0.52 (UT / SFT /
-    // TFT); split 4 significant, its direction not given.
-    for (s, effects) in [
-        ("3", Some([-0.14, -0.15, -0.20])),
-        ("4", None),
-        ("5", Some([0.71, 0.45, 0.52])),
-    ] {
-        for (k, (x, y)) in [
-            ("transformer_ut_wa", "transformer_ut"),
-            ("transformer_sft_wa", "transformer_sft"),
-            ("transformer_tft_wa", "transformer_tft"),
-        ]
-        .into_iter()
-        .enumerate()
-        {
-            let claim = effects.map(|e| Claim {
-                a_greater: e[k] > 0.0,
-                effect: Some(e[k]),
-            });
-            push(
-                s,
-                s.to_string(),
-                x,
-                y,
-                "paper: WA vs non-WA on systematic splits 3–5 (p < 1e-4)",
-                claim,
-            );
-        }
-    }
-    // Random split, spatio-temporal: UT/TFT ± WA 0.89, SFT 0.75, LSTMs 0.80.
-    for x in ["transformer_ut", "transformer_tft"] {
-        push(
-            random,
-            st.clone(),
-            x,
-            "transformer_sft",
-            "paper: UT/TFT beat SFT on spatio-temporal",
-            greater(Some(0.89 - 0.75)),
-        );
-    }
-    for x in ["transformer_ut", "transformer_tft"] {
-        for y in ["lstm_flat", "lstm_factored"] {
-            push(
-                random,
-                st.clone(),
-                x,
-                y,
-                "paper: Transformers beat LSTMs on spatio-temporal",
-                greater(Some(0.89 - 0.80)),
-            );
-        }
-    }
-    out
 }
 
 #[cfg(test)]

@@ -19,8 +19,8 @@ mod status;
 
 pub use prune::{DecisionRow, PrunedRow};
 pub use results::{
-    CurvePoint, DescriptionCount, EvalPoint, FinalRow, OpenSubmission, RunningJob, StatusCount,
-    Table, UnsuccessfulJob,
+    CurvePoint, DescriptionCount, EvalPoint, FinalRow, OpenSubmission, RunningJob, SeedJob,
+    StatusCount, Table, UnsuccessfulJob,
 };
 pub use selections::{ConfiguredResult, SelectionRow};
 pub use slurm::{Held, Submission};

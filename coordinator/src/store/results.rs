@@ -24,6 +24,19 @@ pub struct FinalRow {
     pub f1: f64,
 }
 
+/// A job of a sweep with its configuration, seed slot and status.
+#[derive(Clone, Debug, sqlx::FromRow)]
+pub struct SeedJob {
+    pub id: String,
+    pub arch: String,
+    pub hidden: i64,
+    pub layers: i64,
+    pub heads: i64,
+    pub lr: f64,
+    pub seed_slot: i64,
+    pub status: super::JobStatus,
+}
+
 /// One point of a job's training curve: the mean loss of the window ending at `step`.
 #[derive(Clone, Debug, PartialEq, sqlx::FromRow)]
 pub struct CurvePoint {
@@ -109,6 +122,18 @@ pub enum Table {
 
 impl Store {
     /// The F1 of every group of every job's last evaluation.
+    /// Every job of `sweep` with its configuration and status, in grid order.
+    pub async fn seed_jobs(&self, sweep: &str) -> Result<Vec<SeedJob>, StoreError> {
+        sqlx::query_as(
+            "SELECT j.id, j.arch, j.hidden, j.layers, j.heads, j.lr, j.seed_slot, j.status
+             FROM jobs j JOIN sweep_jobs s ON s.job_id = j.id WHERE s.sweep = ? ORDER BY s.position",
+        )
+        .bind(sweep)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.sql())
+    }
+
     pub async fn final_rows(&self, sweep: Option<&str>) -> Result<Vec<FinalRow>, StoreError> {
         sqlx::query_as(
             "SELECT j.id AS job_id, s.sweep, j.arch, j.hidden, j.layers, j.heads, j.lr, j.split, j.seed_slot,
