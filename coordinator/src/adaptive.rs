@@ -164,7 +164,7 @@ pub enum Stop {
     Max { undecided: usize },
     /// It is in no comparison: `min` seeds.
     NoComparison,
-    /// Its seeds of this round are still running.
+    /// Seeds of its current round have no result yet.
     Running,
 }
 
@@ -186,7 +186,7 @@ impl GroupSeeds {
                 if *undecided == 1 { "" } else { "s" }
             ),
             Stop::NoComparison => "in no comparison".into(),
-            Stop::Running => "its round is running".into(),
+            Stop::Running => "its next seeds are to run".into(),
         }
     }
 }

@@ -599,9 +599,28 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
             );
         }
         out.push_str(&pruning_status(store, name).await?);
+        out.push_str(&seeds_status(store, name).await?);
         out.push_str(&remaining_status(store, name).await?);
     }
     Ok(out)
+}
+
+/// A sweep with adaptive seeds for `status`: its rounds replayed from what is stored.
+async fn seeds_status(store: &Store, sweep: &str) -> Result<String, StoreError> {
+    let Some((file, text)) = store.sweep_grid(sweep).await? else {
+        return Ok(String::new());
+    };
+    let Some(design) = crate::grid::Grid::from_stored(sweep, &file, &text)
+        .ok()
+        .and_then(|g| g.adaptive)
+    else {
+        return Ok(String::new());
+    };
+    let r = crate::adaptive::replay(&design, &seed_runs(store, sweep).await?);
+    Ok(seeds_text(&design, &r)
+        .lines()
+        .map(|l| format!("  {l}\n"))
+        .collect())
 }
 
 /// What the sweep's jobs without a result still cost, from this machine's timing probes.

@@ -1014,15 +1014,21 @@ async fn execute_adaptive(
     let group_of = |j: &crate::grid::Job| labels[&query::config_of(&j.spec)].clone();
     let mut asked: Option<std::collections::BTreeMap<String, u32>> = None;
     loop {
-        let r = replay(design, &query::seed_runs(store, &grid.name).await?);
+        let mut runs = query::seed_runs(store, &grid.name).await?;
+        // Groups of the grid not registered yet have every slot to run.
+        for g in labels.values() {
+            runs.entry(g.clone()).or_default();
+        }
+        let r = replay(design, &runs);
         let n = match &r.next {
             Next::Run(n) => n.clone(),
             Next::Done => r.seeds(),
         };
         let round = grid.with_jobs(|j| n.get(&group_of(j)).is_some_and(|&k| j.seed_slot < k));
         if r.next == Next::Done {
+            // The sweep holds exactly the seeds the design ran (`status`, printed with the
+            // outcome, says how many each group needed and why).
             store.register(&round).await?;
-            eprint!("{}", crate::query::seeds_text(design, &r));
             return print_outcome(a, store, &round, after).await;
         }
         if asked.as_ref() == Some(&n) {

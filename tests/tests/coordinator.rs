@@ -293,6 +293,78 @@ fn bad_grid_files_are_refused_with_file_line_and_key_and_leave_the_database_alon
     assert_eq!(env.export("jobs"), jobs_before);
 }
 
+/// Adaptive seeds end to end over real workers: two architectures start with 2 seeds each;
+/// after each round the comparisons are tested again, and seeds are added (one a round) to
+/// the groups of undecided ones, never past 4. What the runs score is this machine's, so the
+/// test checks what holds whatever they score: the seeds each group ran, that the jobs
+/// registered are exactly those slots, that a group below the maximum had every comparison
+/// decided, that the report and `status` say so, and that running the grid again replays the
+/// same rounds and runs nothing.
+#[test]
+fn adaptive_seeds_run_rounds_until_decided_or_at_max_and_a_rerun_replays_them() {
+    let env = Env::new("adaptive-seeds");
+    // Half the pairs positive, so that runs learn something in 60 steps and the tests have
+    // numbers to work on.
+    let text = grid("adaptive", &["lstm_flat", "transformer_ut"], 2, 60)
+        .replace("seeds = 2\n", "")
+        .replace("[fixed]\n", "[fixed]\npositive_ratio = 0.5\n")
+        + "\n[seeds]\nadaptive = { min = 2, max = 4, step = 1, comparisons = \"all\" }\n";
+    let g = env.write("adaptive.toml", &text);
+    let out = env.sweep(&g, 2);
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        err.contains("adaptive seeds: 2 to 4 per configuration, 1 more per round while a comparison is undecided (all comparisons; Pocock-type α-spending, Holm across comparisons, α = 0.05)"),
+        "{err}"
+    );
+    assert!(
+        err.contains("seeds round 1: lstm_flat 2, transformer_ut 2"),
+        "{err}"
+    );
+    let jobs = env.export("jobs");
+    let md = std::fs::read_to_string(env.dir.join("reports/adaptive/report.md")).unwrap();
+    assert!(md.contains("Adaptive seeds"), "{md}");
+    let mut most = 0;
+    for arch in ["lstm_flat", "transformer_ut"] {
+        let mut slots: Vec<i64> = jobs
+            .iter()
+            .filter(|j| j["arch"] == arch)
+            .map(|j| j["seed_slot"].as_i64().unwrap())
+            .collect();
+        slots.sort();
+        let n = slots.len();
+        assert!((2..=4).contains(&n), "{arch}: {n} seeds: {jobs:?}");
+        assert_eq!(slots, (0..n as i64).collect::<Vec<_>>(), "{arch}");
+        most = most.max(n);
+        let row = md
+            .lines()
+            .find(|l| l.starts_with(&format!("| {arch} | {n} |")))
+            .unwrap_or_else(|| panic!("no seeds row for {arch} with {n} seeds in\n{md}"));
+        if n == 4 {
+            assert!(row.contains("the maximum"), "{row}");
+        } else {
+            assert!(row.contains("every comparison decided"), "{row}");
+        }
+    }
+    // A round after the first ran only if some group needed more seeds.
+    assert_eq!(err.contains("seeds round 2"), most > 2, "{err}");
+    assert!(!err.contains("seeds round 4"), "{err}");
+    let status = ok(&env.cmd(&["status"]).output().unwrap());
+    assert!(status.contains("adaptive seeds after round"), "{status}");
+    // Again: the rounds replay from the store, nothing runs, the same jobs stand.
+    let again = env.sweep(&g, 2);
+    ok(&again);
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(!err.contains("seeds round"), "{err}");
+    assert!(!err.contains("jobs finished"), "{err}");
+    let ids = |js: &[Value]| {
+        let mut v: Vec<String> = js.iter().map(|j| j["job_id"].to_string()).collect();
+        v.sort();
+        v
+    };
+    assert_eq!(ids(&env.export("jobs")), ids(&jobs));
+}
+
 #[test]
 fn the_paper_grids_expand_to_the_papers_job_counts() {
     let root = groundlab_tests::repo_root();
@@ -300,6 +372,8 @@ fn the_paper_grids_expand_to_the_papers_job_counts() {
         ("experiments/paper/hparam_search.toml", 432),
         ("experiments/paper/retrain_random.toml", 80),
         ("experiments/paper/retrain_systematic.toml", 80),
+        ("experiments/paper/retrain_random_adaptive.toml", 160),
+        ("experiments/paper/retrain_systematic_adaptive.toml", 160),
     ] {
         let out = Command::new(bin("coordinator"))
             // Without timing probes: the paper's shapes take minutes each to time here.
@@ -319,6 +393,13 @@ fn the_paper_grids_expand_to_the_papers_job_counts() {
             .filter(|l| l.trim_start().starts_with(char::is_numeric))
             .count();
         assert_eq!(listed, n, "{file}");
+        if file.ends_with("_adaptive.toml") {
+            assert!(
+                text.contains("adaptive seeds: 3 to 20 per configuration")
+                    && text.contains("the first round runs 24 of these jobs"),
+                "{file}: {text}"
+            );
+        }
     }
     let out = Command::new(bin("coordinator"))
         .args([

@@ -78,6 +78,9 @@ pub struct Analysis {
     /// Per configuration, the random split's F1 (mean over its groups) at each evaluation,
     /// mean ± sd over runs; empty unless some configuration was evaluated more than once.
     pub f1_curves: Vec<(String, Curve)>,
+    /// A sweep with adaptive seeds: its design and its rounds, replayed. The comparisons
+    /// that decided the seeds take their verdicts from it.
+    pub seeds: Option<(crate::adaptive::Design, crate::adaptive::Replay)>,
 }
 
 /// (step, mean, sd over runs — 0 for one run) points.
@@ -299,6 +302,14 @@ pub fn analyse(d: &ReportData, alpha: f64) -> Analysis {
             }
         }
     }
+    let seeds = d
+        .seeds
+        .as_ref()
+        .map(|(design, runs)| (*design, crate::adaptive::replay(design, runs)));
+    let mut comparisons: Vec<Comparison> = comparisons;
+    if let Some((design, r)) = &seeds {
+        sequential_verdicts(design, r, &mut tests, &mut comparisons);
+    }
     let collapsed_runs = collapsed.values().map(BTreeSet::len).sum();
     let mut losses: BTreeMap<String, BTreeMap<i64, Vec<f64>>> = BTreeMap::new();
     for p in &d.curves {
@@ -357,6 +368,63 @@ pub fn analyse(d: &ReportData, alpha: f64) -> Analysis {
         loss_curves: curves_of(losses),
         f1_curves,
         budgets: d.budgets.clone(),
+        seeds,
+    }
+}
+
+/// The tests and paper comparisons that decided adaptive seeds take the sequential
+/// decision; their fixed-sample Holm p is dropped (it does not hold for seeds added until
+/// a test is decisive: the report shows each look's p and boundary instead).
+fn sequential_verdicts(
+    design: &crate::adaptive::Design,
+    r: &crate::adaptive::Replay,
+    tests: &mut [Test],
+    comparisons: &mut [Comparison],
+) {
+    let find = |set: &str, g: &str, x: &str, y: &str| {
+        r.comparisons.iter().find(|s| {
+            let c = &s.comparison;
+            c.set == set && c.group == g && ((c.a == x && c.b == y) || (c.a == y && c.b == x))
+        })
+    };
+    for t in tests.iter_mut() {
+        if let Some(s) = find(&t.set, &t.group, &t.a, &t.b) {
+            let v = s.verdict(design.alpha);
+            t.verdict = if s.comparison.a == t.a {
+                v
+            } else {
+                flip_verdict(v)
+            };
+            t.p_holm = None;
+        }
+    }
+    for c in comparisons.iter_mut() {
+        if let Some(s) = find(&c.set, &c.group, &c.a, &c.b) {
+            let mut s = s.clone();
+            if s.comparison.a != c.a {
+                // The paper's claim is about c.a − c.b: judge it that way round.
+                std::mem::swap(&mut s.comparison.a, &mut s.comparison.b);
+                for l in &mut s.looks {
+                    l.welch = l.welch.clone().map(|w| flip(&w));
+                }
+            }
+            s.comparison.claim = c.direction;
+            c.verdict = s.verdict(design.alpha);
+        }
+    }
+}
+
+/// A verdict of A against B read as B against A.
+fn flip_verdict(v: Verdict) -> Verdict {
+    match v {
+        Verdict::Significant { a_greater } => Verdict::Significant {
+            a_greater: !a_greater,
+        },
+        Verdict::NotSignificant(mut p) => {
+            p.effect = -p.effect;
+            Verdict::NotSignificant(p)
+        }
+        other => other,
     }
 }
 

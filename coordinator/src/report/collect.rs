@@ -33,6 +33,8 @@ pub struct ReportData {
     pub decisions: Vec<crate::store::DecisionRow>,
     /// (steps trained, steps the specs ask for) over the jobs.
     pub steps: (i64, i64),
+    /// A sweep with adaptive seeds: its design and what each seed slot holds.
+    pub seeds: Option<(crate::adaptive::Design, crate::adaptive::Runs)>,
 }
 
 /// Reads the chosen sweep (or all) of the database at `db`; an error where it has no
@@ -48,8 +50,25 @@ pub async fn collect(db: &Path, chosen: &query::Chosen) -> Result<ReportData> {
             db.display()
         );
     }
+    let seeds = match sweep {
+        Some(name) => match st.sweep_grid(name).await? {
+            Some((file, text)) => match crate::grid::Grid::from_stored(name, &file, &text) {
+                Ok(g) => match g.adaptive {
+                    Some(d) => Some((d, query::seed_runs(&st, name).await?)),
+                    None => None,
+                },
+                Err(e) => {
+                    tracing::warn!("sweep {name}: its stored grid does not parse ({e}); its seeds are reported as fixed");
+                    None
+                }
+            },
+            None => None,
+        },
+        None => None,
+    };
     Ok(ReportData {
         sweep: sweep.map(String::from),
+        seeds,
         scope: chosen.line.clone(),
         source: db.display().to_string(),
         chance: query::always_true_f1(&st, sweep, &rows).await?,

@@ -59,6 +59,16 @@ fn fmt_g(g: Option<f64>, n_a: usize, n_b: usize) -> String {
     }
 }
 
+/// A pairwise test's p: Holm-adjusted, or "sequential" where it decided adaptive seeds
+/// (the Adaptive seeds section gives its looks).
+fn fmt_test_p(t: &super::analyse::Test) -> String {
+    if t.p_holm.is_none() && t.result.is_ok() {
+        "sequential".into()
+    } else {
+        fmt_p(t.p_holm)
+    }
+}
+
 fn fmt_p(p: Option<f64>) -> String {
     match p {
         Some(p) if p < 1e-3 => format!("{p:.2e}"),
@@ -167,6 +177,120 @@ fn pruning_blocks(d: &ReportData) -> Vec<Block> {
     out
 }
 
+/// Adaptive seeds: how many each configuration needed and why it stopped, and each
+/// comparison's looks with the boundary it was held to.
+fn seeds_blocks(design: &crate::adaptive::Design, r: &crate::adaptive::Replay) -> Vec<Block> {
+    use crate::adaptive::Next;
+    let mut out = Vec::new();
+    let run: u32 = r.groups.values().map(|g| g.seeds).sum();
+    let most = r.groups.len() as u32 * design.max;
+    let decided = r.comparisons.iter().filter(|s| s.decided.is_some()).count();
+    out.push(Block::Para(format!(
+        "Seeds were run in rounds ({}). After each round every undecided comparison was tested again (a look); a comparison is decided when its Welch p at a look is at most its boundary: the nominal level that spends its share of α by that look's information fraction, 1 / (1/n_A + 1/n_B) over its value at {} seeds a side (Lan & DeMets 1983; the last look, at the maximum, spends what is left). Shares start at α / m over the m comparisons and pass in equal parts to the others when one is decided (Holm's procedure in graphical form, which holds for group-sequential tests: Maurer & Bretz 2013). So the chance of any decision where nothing differs is held at α = {} over all looks and comparisons (up to the approximations docs/adaptive-seeds.md names; simulated, it came out below α). {} round{}{}: {decided} of {} comparisons decided; {run} seeds run of the {most} the design allowed ({:.0} %). The intervals below are fixed-sample ones on every run of the pair: after stopping early they cover a little less than 95 % and the effect is a little overstated; docs/adaptive-seeds.md says more.",
+        design.describe(),
+        design.max,
+        design.alpha,
+        r.rounds,
+        if r.rounds == 1 { "" } else { "s" },
+        if matches!(r.next, Next::Run(_)) { " so far (a round is running)" } else { "" },
+        r.comparisons.len(),
+        100.0 * run as f64 / most.max(1) as f64,
+    )));
+    let mut t = Table::new(
+        ["configuration", "seeds", "with a result", "why it stopped"]
+            .map(String::from)
+            .into(),
+    );
+    for (g, s) in &r.groups {
+        t.rows.push((
+            None,
+            vec![
+                g.clone(),
+                s.seeds.to_string(),
+                s.results.to_string(),
+                s.why(),
+            ],
+        ));
+    }
+    out.push(Block::Table(t));
+    if r.comparisons.is_empty() {
+        out.push(Block::Para(format!(
+            "No comparison ({} family) applies to these configurations and test sets: every configuration ran its {} first seeds.",
+            design.family.name(),
+            design.min
+        )));
+        return out;
+    }
+    let mut t = Table::new(
+        [
+            "test set",
+            "group",
+            "A",
+            "B",
+            "looks: n A/B, p vs boundary",
+            "decision",
+            "A − B [95 % CI], all runs",
+            "Hedges' g [95 % CI]",
+        ]
+        .map(String::from)
+        .into(),
+    );
+    for s in &r.comparisons {
+        let c = &s.comparison;
+        let looks: Vec<String> = s
+            .looks
+            .iter()
+            .map(|l| match (&l.welch, l.boundary_p) {
+                (Ok(w), Some(b)) => format!(
+                    "{}/{}: {} {} {}",
+                    w.n_a,
+                    w.n_b,
+                    fmt_p(Some(w.p)),
+                    if w.p <= b { "≤" } else { ">" },
+                    fmt_p(Some(b))
+                ),
+                (Ok(w), None) => format!("{}/{}: {} (not judged)", w.n_a, w.n_b, fmt_p(Some(w.p))),
+                (Err(e), _) => format!("not testable ({})", e.0),
+            })
+            .collect();
+        let decision = match s.decided {
+            Some(k) => format!(
+                "decided at look {} (round {}), share of α {:.4}: {}",
+                k + 1,
+                s.looks[k].round,
+                s.looks[k].alpha,
+                s.verdict(design.alpha).explained()
+            ),
+            None => format!("undecided: {}", s.verdict(design.alpha).explained()),
+        };
+        let (diff, g) = match &s.last {
+            Ok(w) => (
+                format!(
+                    "{:.3} [{:.3}, {:.3}] (n {}/{})",
+                    w.diff, w.ci95.0, w.ci95.1, w.n_a, w.n_b
+                ),
+                fmt_g(w.hedges_g.as_ref().ok().copied(), w.n_a, w.n_b),
+            ),
+            Err(e) => (format!("not testable ({})", e.0), "–".into()),
+        };
+        t.rows.push((
+            None,
+            vec![
+                c.set.clone(),
+                c.group.clone(),
+                c.a.clone(),
+                c.b.clone(),
+                looks.join("; "),
+                decision,
+                diff,
+                g,
+            ],
+        ));
+    }
+    out.push(Block::Table(t));
+    out
+}
+
 /// Lays the report out. Figures are drawn here (their SVG text is part of the document).
 pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
     let mut blocks = Vec::new();
@@ -227,6 +351,11 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
     if !d.decisions.is_empty() {
         blocks.push(Block::Heading("Pruning".into()));
         blocks.extend(pruning_blocks(d));
+    }
+
+    if let Some((design, r)) = &a.seeds {
+        blocks.push(Block::Heading("Adaptive seeds".into()));
+        blocks.extend(seeds_blocks(design, r));
     }
 
     // Figures and tables per test set; systematic sets share one figure.
@@ -299,6 +428,11 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
     blocks.push(Block::Para(
         "Each cell: the Holm-adjusted p of the row against the column, Hedges' g with its 95 % interval, and the verdict at the report's α (n.s.: not significant, with the runs per group that 80 % power to detect the observed difference would need).".into(),
     ));
+    if a.seeds.is_some() {
+        blocks.push(Block::Para(
+            "These runs' seeds were added until comparisons were decided: a cell marked \"sequential\" is such a comparison, with the decision of the Adaptive seeds section (its fixed-sample p would not hold). The other cells' p-values are fixed-sample ones on runs whose number the design chose, and are approximate.".into(),
+        ));
+    }
     for set in &a.sets {
         let m = &a.data[set];
         let configs = configs(m);
@@ -347,7 +481,7 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
                                         }
                                         other => other.word(),
                                     };
-                                    format!("{}, g {gtxt}: {v}", fmt_p(t.p_holm))
+                                    format!("{}, g {gtxt}: {v}", fmt_test_p(t))
                                 }
                                 Err(e) => format!("not testable ({})", e.0),
                             },
@@ -410,7 +544,7 @@ pub fn layout(d: &ReportData, a: &Analysis) -> Result<Doc> {
                         format!("{ma:.3}"),
                         format!("{mb:.3}"),
                         format!("{:.3} [{lo:.3}, {hi:.3}]", s * w.diff),
-                        fmt_p(t.p_holm),
+                        fmt_test_p(t),
                         fmt_g(w.hedges_g.as_ref().ok().map(|g| s * g), w.n_a, w.n_b),
                         c.claim.to_string(),
                         c.verdict.explained(),

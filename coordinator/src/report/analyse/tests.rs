@@ -238,3 +238,69 @@ fn groups_at_or_below_chance_are_flagged_and_the_summary_says_what_beat_it() {
         "{s}"
     );
 }
+
+/// A sweep with adaptive seeds: the comparison that decided the seeds takes the sequential
+/// verdict, not the fixed-sample one, and its fixed-sample Holm p is dropped.
+#[test]
+fn adaptive_seeds_give_the_comparisons_their_sequential_verdicts() {
+    use crate::adaptive::{Design, Family, Next, Slot};
+    let ut = [0.66, 0.70, 0.79];
+    let lstm = [0.50, 0.52, 0.58];
+    let mut d = two_archs(3, &ut, &lstm);
+    let mut runs: crate::adaptive::Runs = BTreeMap::new();
+    for (arch, xs) in [("transformer_ut", &ut), ("lstm_flat", &lstm)] {
+        let slots = xs
+            .iter()
+            .enumerate()
+            .map(|(k, &x)| {
+                let m = BTreeMap::from([
+                    (("random".to_string(), "spatio-temporal".to_string()), x),
+                    (("random".to_string(), "basic".to_string()), 0.5),
+                ]);
+                (k as u32, Slot::Result(m))
+            })
+            .collect();
+        runs.insert(arch.to_string(), slots);
+    }
+    let design = Design {
+        min: 3,
+        max: 10,
+        step: 1,
+        family: Family::Paper,
+        spending: crate::sequential::Spending::Pocock,
+        alpha: 0.05,
+    };
+    // Fixed-sample: significant in the paper's direction.
+    let fixed = analyse(&d, 0.05);
+    assert_eq!(fixed.comparisons.len(), 1);
+    assert_eq!(fixed.comparisons[0].verdict, Verdict::Reproduced);
+    let p = fixed.tests.iter().find_map(|t| t.p_holm).unwrap();
+    d.seeds = Some((design, runs));
+    let a = analyse(&d, 0.05);
+    let (_, r) = a.seeds.as_ref().unwrap();
+    let bound = r.comparisons[0].looks[0].boundary_p.unwrap();
+    // Pocock-type spending by 3 of 10 seeds a side spends 0.0208 of 0.05: p is over it.
+    assert!(bound < p && p < 0.05, "p {p} boundary {bound}");
+    assert_eq!(
+        r.next,
+        Next::Run(BTreeMap::from([
+            ("lstm_flat".into(), 4),
+            ("transformer_ut".into(), 4)
+        ]))
+    );
+    assert!(matches!(
+        a.comparisons[0].verdict,
+        Verdict::NotSignificant(_)
+    ));
+    let st = a
+        .find("random", "spatio-temporal", "transformer_ut", "lstm_flat")
+        .unwrap();
+    assert_eq!(st.p_holm, None);
+    assert!(matches!(st.verdict, Verdict::NotSignificant(_)));
+    // The summary counts the sequential verdict.
+    assert!(
+        a.summary().iter().any(|l| l.contains("0 reproduced")),
+        "{:?}",
+        a.summary()
+    );
+}
