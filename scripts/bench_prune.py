@@ -15,7 +15,7 @@ sweep's share of the steps. Target: the same selection for <= 40 % of the steps.
 [prune] table); --reuse-full takes the unpruned sweep's figures from an earlier run into the
 same --out (its database and full.json) instead of training it again.
 """
-import argparse, json, os, re, subprocess, sys, time
+import argparse, json, os, random, re, subprocess, sys, time
 from collections import defaultdict
 
 def run(cmd, **kw):
@@ -46,6 +46,43 @@ def sweep(coord, worker, grid, out, name, workers, sets=(), reuse=False):
     r = analyse(coord, db, grid, wall)
     json.dump(r, open(saved, "w"))
     return r
+
+def config_scores(coord, db):
+    """(arch, hidden, lr) -> each seed's final mean category F1 on the random split, for the
+    configurations trained to the end; and the sweep's jobs."""
+    jobs = export(coord, db, "jobs")
+    groups = export(coord, db, "groups")
+    last = {}
+    for g in groups:
+        last[g["job_id"]] = max(last.get(g["job_id"], 0), g["step"])
+    per_job = defaultdict(list)
+    for g in groups:
+        if g["step"] == last[g["job_id"]] and g["test_set"] == "random":
+            per_job[g["job_id"]].append(g["f1"])
+    by_config = defaultdict(list)
+    for j in jobs:
+        if j["status"] in ("completed", "collapsed") and j["job_id"] in per_job:
+            f = per_job[j["job_id"]]
+            by_config[(j["arch"], j["hidden"], j["lr"])].append(sum(f) / len(f))
+    return by_config, jobs
+
+def stability(by_config, draws=10000, seed=28):
+    """How often each architecture's selection repeats when every configuration's seeds are
+    resampled with replacement (a bootstrap of the search itself): the share of agreement a
+    second unpruned search with fresh seeds can be expected to reach, pruning or not."""
+    rng = random.Random(seed)
+    archs = sorted({k[0] for k in by_config})
+    mean = lambda v: sum(v) / len(v)
+    out = {}
+    for arch in archs:
+        configs = {k: v for k, v in by_config.items() if k[0] == arch}
+        chosen = max(configs, key=lambda k: mean(configs[k]))
+        same = 0
+        for _ in range(draws):
+            best = max(configs, key=lambda k: mean([rng.choice(configs[k]) for _ in configs[k]]))
+            same += best == chosen
+        out[arch] = same / draws
+    return out
 
 def analyse(coord, db, grid, wall):
     """A finished sweep's figures: steps trained and asked, wall time, each architecture's
@@ -85,9 +122,22 @@ def main():
     ap.add_argument("--bin", default="target/release")
     ap.add_argument("--set", action="append", default=[], dest="sets")
     ap.add_argument("--reuse-full", action="store_true")
+    ap.add_argument("--stability-only", action="store_true",
+                    help="only the bootstrap stability of an earlier unpruned run's selection")
+    ap.add_argument("--rung-scan", action="store_true",
+                    help="offline, on an earlier unpruned run: for one rung at each logged step, "
+                         "whether the configuration with the lowest mean training loss there is "
+                         "the one the full search selects, and the steps one such rung costs")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     coord, worker = os.path.join(a.bin, "coordinator"), os.path.join(a.bin, "worker")
+    if a.stability_only:
+        by_config, _ = config_scores(coord, os.path.join(a.out, "full.db"))
+        print_stability(by_config)
+        return
+    if a.rung_scan:
+        rung_scan(coord, os.path.join(a.out, "full.db"), a.grid)
+        return
     text = open(a.grid).read()
     table = re.search(r"^\[prune\]\s*$", text, re.M)
     if not table:
@@ -115,6 +165,7 @@ def main():
         sel = ", ".join(f"{arch} h{h} lr{lr:g} (F1 {m:.3f}, n {n})" for arch, (h, lr, m, n) in sorted(r["best"].items()))
         print(f"{name}: {r['steps']} of {r['asked']} steps ({100 * r['steps'] / r['asked']:.1f} %), "
               f"wall {r['wall_s']:.0f} s, jobs {r['statuses']}; selected: {sel}")
+    print_stability(config_scores(coord, full["db"])[0])
     same = all(list(full["best"].get(k, (None, None))[:2]) == list(pruned["best"].get(k, (None, None))[:2])
                for k in set(full["best"]) | set(pruned["best"]))
     share = pruned["steps"] / full["steps"]
@@ -123,6 +174,39 @@ def main():
     ok = same and share <= 0.40
     print(f"target (same selection, <= 40 % of the steps): {'met' if ok else 'NOT met'}")
     sys.exit(0 if ok else 1)
+
+def rung_scan(coord, db, grid):
+    """One rung at step r, the loss metric, one configuration of four promoted per
+    architecture (ASHA's third, at least one): is the promoted one the search's selection?"""
+    by_config, jobs = config_scores(coord, db)
+    mean = lambda v: sum(v) / len(v)
+    chosen = {}
+    for k, v in by_config.items():
+        if k[0] not in chosen or mean(v) > mean(by_config[chosen[k[0]]]):
+            chosen[k[0]] = k
+    cfg = {j["job_id"]: (j["arch"], j["hidden"], j["lr"]) for j in jobs}
+    loss = defaultdict(dict)
+    for c in export(coord, db, "curves"):
+        loss[c["job_id"]][c["step"]] = c["loss"]
+    total = int(re.search(r"^steps = (\d+)", open(grid).read(), re.M).group(1))
+    n_jobs, per_config = len(jobs), len(jobs) // len(by_config)
+    steps = sorted({s for l in loss.values() for s in l if s < total})
+    for r in steps:
+        at = defaultdict(list)
+        for j, l in loss.items():
+            at[cfg[j]].append(l[max(s for s in l if s <= r)])
+        same = []
+        for arch, k in sorted(chosen.items()):
+            cs = {c: mean(v) for c, v in at.items() if c[0] == arch}
+            same.append(f"{arch} {'same' if min(cs, key=cs.get) == k else 'DIFFERENT'}")
+        cost = n_jobs * r + len(chosen) * per_config * (total - r)
+        print(f"rung {r}: {100 * cost / (n_jobs * total):.1f} % of the steps; " + ", ".join(same))
+
+def print_stability(by_config):
+    st = stability(by_config)
+    print("the unpruned search's selection under resampled seeds (bootstrap, 10,000 draws): "
+          + ", ".join(f"{arch} {100 * v:.0f} %" for arch, v in sorted(st.items()))
+          + " (the agreement a second search with fresh seeds may expect)")
 
 if __name__ == "__main__":
     main()
