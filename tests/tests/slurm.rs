@@ -493,3 +493,42 @@ fn a_pruned_sweep_on_slurm_promotes_through_the_result_files() {
     assert_eq!(decided(&env), decided(&reference));
     assert_eq!(env.finals(), reference.finals());
 }
+
+/// Adaptive seeds on Slurm: each round is a submission of the seeds it adds, and the rounds
+/// come out as a local sweep's of the same grid (the same runs score the same on one
+/// machine, so the same comparisons are decided and the same seeds run).
+#[test]
+fn adaptive_seeds_on_slurm_submit_one_round_at_a_time_as_a_local_sweep_decides() {
+    if !cluster("adaptive_seeds_on_slurm_submit_one_round_at_a_time_as_a_local_sweep_decides") {
+        return;
+    }
+    let g = grid("slurmseeds", &["lstm_flat", "transformer_ut"], 2, 40)
+        .replace("seeds = 2\n", "")
+        .replace("[fixed]\n", "[fixed]\npositive_ratio = 0.5\n")
+        + "\n[seeds]\nadaptive = { min = 2, max = 4, step = 1, comparisons = \"all\" }\n";
+    let reference = local_reference("slurm-seeds-ref", &g);
+    let env = Env::new("slurm-seeds");
+    let p = env.write("grid.toml", &g);
+    let out = run(&env, &slurm_args(&env, &p, &[]));
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    let ids = |e: &Env| {
+        let mut v: Vec<String> = e
+            .export("jobs")
+            .iter()
+            .map(|j| j["job_id"].as_str().unwrap().to_string())
+            .collect();
+        v.sort();
+        v
+    };
+    let (mine, local) = (ids(&env), ids(&reference));
+    assert_eq!(mine, local, "{err}");
+    // One submission per round: the first carries 2 seeds of each, each later one the seeds
+    // of the round.
+    let rounds = err.lines().filter(|l| l.contains("seeds round")).count();
+    let submitted: Vec<&str> = err.lines().filter(|l| l.starts_with("submitted")).collect();
+    assert_eq!(submitted.len(), rounds, "{err}");
+    assert!(submitted[0].starts_with("submitted 4 trials"), "{err}");
+    assert!((1..=3).contains(&rounds), "{err}");
+    assert_eq!(mine.len(), 4 + 2 * (rounds - 1).min(2), "{err}");
+}
