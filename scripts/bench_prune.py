@@ -87,22 +87,9 @@ def stability(by_config, draws=10000, seed=28):
 def analyse(coord, db, grid, wall):
     """A finished sweep's figures: steps trained and asked, wall time, each architecture's
     selected configuration."""
-    jobs = export(coord, db, "jobs")
+    by_config, jobs = config_scores(coord, db)
     steps = sum(j["steps_done"] or 0 for j in jobs)
     asked = len(jobs) * int(re.search(r"^steps = (\d+)", open(grid).read(), re.M).group(1))
-    groups = export(coord, db, "groups")
-    last = {}
-    for g in groups:
-        last[g["job_id"]] = max(last.get(g["job_id"], 0), g["step"])
-    per_job = defaultdict(list)
-    for g in groups:
-        if g["step"] == last[g["job_id"]] and g["test_set"] == "random":
-            per_job[g["job_id"]].append(g["f1"])
-    by_config = defaultdict(list)
-    for j in jobs:
-        if j["status"] in ("completed", "collapsed") and j["job_id"] in per_job:
-            f = per_job[j["job_id"]]
-            by_config[(j["arch"], j["hidden"], j["lr"])].append(sum(f) / len(f))
     best = {}
     for (arch, h, lr), v in by_config.items():
         m = sum(v) / len(v)
