@@ -1024,6 +1024,19 @@ async fn execute_adaptive(
             Next::Run(n) => n.clone(),
             Next::Done => r.seeds(),
         };
+        if r.rounds > 0 && r.comparisons.is_empty() {
+            eprintln!(
+                "sweep {}: warning: no {} comparison applies to these configurations and test sets, so each ran its first {} seeds only{}",
+                grid.name,
+                design.family.name(),
+                design.min,
+                if design.family == crate::adaptive::Family::Paper {
+                    " (comparisons = \"all\" compares every pair)"
+                } else {
+                    ""
+                }
+            );
+        }
         let round = grid.with_jobs(|j| n.get(&group_of(j)).is_some_and(|&k| j.seed_slot < k));
         if r.next == Next::Done {
             // The sweep holds exactly the seeds the design ran (`status`, printed with the

@@ -363,6 +363,24 @@ fn adaptive_seeds_run_rounds_until_decided_or_at_max_and_a_rerun_replays_them() 
         v
     };
     assert_eq!(ids(&env.export("jobs")), ids(&jobs));
+    // One architecture alone is in none of the paper's comparisons: its first seeds only,
+    // and the sweep says why.
+    let lone = text
+        .replace("name = \"adaptive\"", "name = \"lone\"")
+        .replace("\"lstm_flat\", \"transformer_ut\"", "\"lstm_flat\"")
+        .replace("comparisons = \"all\"", "comparisons = \"paper\"");
+    let out = env.sweep(&env.write("lone.toml", &lone), 2);
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("warning: no paper comparison applies to these configurations and test sets, so each ran its first 2 seeds only"),
+        "{err}"
+    );
+    let md = std::fs::read_to_string(env.dir.join("reports/lone/report.md")).unwrap();
+    assert!(
+        md.contains("| lstm_flat | 2 | 2 | in no comparison |"),
+        "{md}"
+    );
 }
 
 #[test]

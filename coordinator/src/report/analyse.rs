@@ -7,7 +7,7 @@ use super::collect::ReportData;
 use crate::query::FinalRow;
 use crate::stats::{self, Welch};
 use crate::store::JobStatus;
-use crate::verdict::{self, Claim, Verdict};
+use crate::verdict::{self, Verdict};
 use groundlab_shared::spec::{DescrCategory, TestSet};
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -29,16 +29,18 @@ pub struct Test {
 
 /// One of the paper's comparisons this data can answer: A against B on a set's group.
 pub struct Comparison {
-    pub set: String,
-    pub group: String,
-    pub a: String,
-    pub b: String,
-    /// The paper's claim.
-    pub claim: &'static str,
-    /// What the paper found for A against B (`None`: it gives no direction).
-    pub direction: Option<Claim>,
+    /// Which pair, where, and what the paper found.
+    pub paper: crate::claims::PaperComparison,
     /// The decision on these data.
     pub verdict: Verdict,
+}
+
+/// A comparison reads as the paper's: `c.set`, `c.a`, `c.claim`, `c.direction`.
+impl std::ops::Deref for Comparison {
+    type Target = crate::claims::PaperComparison;
+    fn deref(&self) -> &Self::Target {
+        &self.paper
+    }
 }
 
 /// A configuration against the always-true predictor on one test set's group.
@@ -240,31 +242,14 @@ pub fn analyse(d: &ReportData, alpha: f64) -> Analysis {
     let has = |set: &str, c: &str| data.get(set).is_some_and(|m| m.contains_key(c));
     let comparisons = crate::claims::paper_comparisons(has)
         .into_iter()
-        .filter_map(
-            |crate::claims::PaperComparison {
-                 set,
-                 group,
-                 a,
-                 b,
-                 claim,
-                 direction,
-             }| {
-                let t = find(&set, &group, &a, &b)?;
-                // The test may hold the pair the other way round: the claim is about A − B.
-                let flipped = t.a != a;
-                let result = t.result.clone().map(|w| if flipped { flip(&w) } else { w });
-                let verdict = verdict::judge(&result, t.p_holm, direction, alpha);
-                Some(Comparison {
-                    set,
-                    group,
-                    a,
-                    b,
-                    claim,
-                    direction,
-                    verdict,
-                })
-            },
-        )
+        .filter_map(|paper| {
+            let t = find(&paper.set, &paper.group, &paper.a, &paper.b)?;
+            // The test may hold the pair the other way round: the claim is about A − B.
+            let flipped = t.a != paper.a;
+            let result = t.result.clone().map(|w| if flipped { flip(&w) } else { w });
+            let verdict = verdict::judge(&result, t.p_holm, paper.direction, alpha);
+            Some(Comparison { paper, verdict })
+        })
         .collect();
     let mut chance = Vec::new();
     for set in &sets {
