@@ -430,24 +430,24 @@ impl Grid {
                 })
             })
             .transpose()?;
-        let seed_slots = match (&g.seeds, &adaptive, &def.seeds) {
-            (Some(s), None, _) if *s.get_ref() == 0 => {
+        let seed_slots = match (&g.seeds, &adaptive) {
+            (Some(s), None) if *s.get_ref() == 0 => {
                 return Err(err(
                     at(s.span()),
                     "grid.seeds",
                     "0: at least one seed slot".into(),
                 ))
             }
-            (Some(s), None, _) => *s.get_ref(),
-            (None, Some(d), _) => d.max,
-            (Some(s), Some(_), _) => {
+            (Some(s), None) => *s.get_ref(),
+            (None, Some(d)) => d.max,
+            (Some(s), Some(_)) => {
                 return Err(err(
                     at(s.span()),
                     "grid.seeds",
                     "set here and by [seeds] adaptive (whose max is the number of seed slots): keep one".into(),
                 ))
             }
-            (None, None, _) => {
+            (None, None) => {
                 return Err(err(
                     line_of_key(text, "grid"),
                     "grid.seeds",

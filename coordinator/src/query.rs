@@ -607,20 +607,39 @@ pub async fn status(store: &Store, sweep: Option<&str>) -> Result<String, StoreE
 
 /// A sweep with adaptive seeds for `status`: its rounds replayed from what is stored.
 async fn seeds_status(store: &Store, sweep: &str) -> Result<String, StoreError> {
-    let Some((file, text)) = store.sweep_grid(sweep).await? else {
+    let Some((design, runs)) = adaptive_state(store, sweep).await? else {
         return Ok(String::new());
     };
-    let Some(design) = crate::grid::Grid::from_stored(sweep, &file, &text)
-        .ok()
-        .and_then(|g| g.adaptive)
-    else {
-        return Ok(String::new());
-    };
-    let r = crate::adaptive::replay(&design, &seed_runs(store, sweep).await?);
+    let r = crate::adaptive::replay(&design, &runs);
     Ok(seeds_text(&design, &r)
         .lines()
         .map(|l| format!("  {l}\n"))
         .collect())
+}
+
+/// A sweep's adaptive-seeds design (from its stored grid) and what its seed slots hold;
+/// `None` for a sweep without one, or whose stored grid no longer parses (said in a warning:
+/// its seeds then read as fixed).
+pub async fn adaptive_state(
+    store: &Store,
+    sweep: &str,
+) -> Result<Option<(crate::adaptive::Design, crate::adaptive::Runs)>, StoreError> {
+    let Some((file, text)) = store.sweep_grid(sweep).await? else {
+        return Ok(None);
+    };
+    let design = match crate::grid::Grid::from_stored(sweep, &file, &text) {
+        Ok(g) => g.adaptive,
+        Err(e) => {
+            tracing::warn!(
+                "sweep {sweep}: its stored grid does not parse ({e}); its seeds are read as fixed"
+            );
+            None
+        }
+    };
+    Ok(match design {
+        Some(d) => Some((d, seed_runs(store, sweep).await?)),
+        None => None,
+    })
 }
 
 /// What the sweep's jobs without a result still cost, from this machine's timing probes.

@@ -240,7 +240,7 @@ pub fn analyse(d: &ReportData, alpha: f64) -> Analysis {
         })
     };
     let has = |set: &str, c: &str| data.get(set).is_some_and(|m| m.contains_key(c));
-    let comparisons = crate::claims::paper_comparisons(has)
+    let mut comparisons: Vec<Comparison> = crate::claims::paper_comparisons(has)
         .into_iter()
         .filter_map(|paper| {
             let t = find(&paper.set, &paper.group, &paper.a, &paper.b)?;
@@ -291,7 +291,6 @@ pub fn analyse(d: &ReportData, alpha: f64) -> Analysis {
         .seeds
         .as_ref()
         .map(|(design, runs)| (*design, crate::adaptive::replay(design, runs)));
-    let mut comparisons: Vec<Comparison> = comparisons;
     if let Some((design, r)) = &seeds {
         sequential_verdicts(design, r, &mut tests, &mut comparisons);
     }
@@ -374,43 +373,34 @@ fn sequential_verdicts(
     };
     for t in tests.iter_mut() {
         if let Some(s) = find(&t.set, &t.group, &t.a, &t.b) {
-            let v = s.verdict(design.alpha);
-            t.verdict = if s.comparison.a == t.a {
-                v
-            } else {
-                flip_verdict(v)
-            };
+            // A pairwise test has no claim: A > B, A < B or not significant.
+            t.verdict = oriented(s, &t.a, None).verdict(design.alpha);
             t.p_holm = None;
         }
     }
     for c in comparisons.iter_mut() {
         if let Some(s) = find(&c.set, &c.group, &c.a, &c.b) {
-            let mut s = s.clone();
-            if s.comparison.a != c.a {
-                // The paper's claim is about c.a − c.b: judge it that way round.
-                std::mem::swap(&mut s.comparison.a, &mut s.comparison.b);
-                for l in &mut s.looks {
-                    l.welch = l.welch.clone().map(|w| flip(&w));
-                }
-            }
-            s.comparison.claim = c.direction;
-            c.verdict = s.verdict(design.alpha);
+            c.verdict = oriented(s, &c.a, c.direction).verdict(design.alpha);
         }
     }
 }
 
-/// A verdict of A against B read as B against A.
-fn flip_verdict(v: Verdict) -> Verdict {
-    match v {
-        Verdict::Significant { a_greater } => Verdict::Significant {
-            a_greater: !a_greater,
-        },
-        Verdict::NotSignificant(mut p) => {
-            p.effect = -p.effect;
-            Verdict::NotSignificant(p)
+/// `s` read as `a` against the other, judged against `claim`.
+fn oriented(
+    s: &crate::adaptive::Sequential,
+    a: &str,
+    claim: Option<verdict::Claim>,
+) -> crate::adaptive::Sequential {
+    let mut s = s.clone();
+    if s.comparison.a != a {
+        std::mem::swap(&mut s.comparison.a, &mut s.comparison.b);
+        for l in &mut s.looks {
+            l.welch = l.welch.clone().map(|w| flip(&w));
         }
-        other => other,
+        s.last = s.last.clone().map(|w| flip(&w));
     }
+    s.comparison.claim = claim;
+    s
 }
 
 /// `w` with its groups swapped (B against A).

@@ -51,19 +51,7 @@ pub async fn collect(db: &Path, chosen: &query::Chosen) -> Result<ReportData> {
         );
     }
     let seeds = match sweep {
-        Some(name) => match st.sweep_grid(name).await? {
-            Some((file, text)) => match crate::grid::Grid::from_stored(name, &file, &text) {
-                Ok(g) => match g.adaptive {
-                    Some(d) => Some((d, query::seed_runs(&st, name).await?)),
-                    None => None,
-                },
-                Err(e) => {
-                    tracing::warn!("sweep {name}: its stored grid does not parse ({e}); its seeds are reported as fixed");
-                    None
-                }
-            },
-            None => None,
-        },
+        Some(name) => query::adaptive_state(&st, name).await?,
         None => None,
     };
     Ok(ReportData {
