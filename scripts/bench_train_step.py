@@ -26,10 +26,13 @@ restricts the run to the cells named (e.g. `transformer_tft:512:train`).
 current one, for before/after figures from one run. The GEMM yardstick (candle's matmul on
 2048³) is measured at the start and at the end; the table gives each training step's GEMM
 FLOP rate as a share of it. So is the FMA peak (`train_step --peak`: multiply-adds held in
-registers, the fastest any f32 arithmetic runs here), and a second table divides each cell's
-GEMM FLOPs by it: a floor under the step's time that no kernel can go below, and that floor
-as a share of PyTorch's time (above 0.5, a target of 0.5 × PyTorch cannot be met on this
-machine by any implementation that does the model's arithmetic).
+registers on the widest vector unit the CPU has, AVX-512 where it has it, the fastest any f32
+arithmetic runs here; never taken below the yardstick, and flagged if it reads below it), and
+a second table divides each cell's GEMM FLOPs by it: a floor under the step's time that no
+kernel can go below, and that floor as a share of PyTorch's time (above 0.5, a target of
+0.5 × PyTorch cannot be met on this machine by any implementation that does the model's
+arithmetic). Every table opens with the machine: the CPU's model, the instruction set our
+kernels dispatched to (`kernels::isa()`) and the probe's.
 """
 import argparse, glob, json, os, subprocess, sys
 
@@ -44,6 +47,11 @@ def our_bench(root):
                    cwd=root, check=True, stdout=subprocess.DEVNULL)
     exes = [p for p in glob.glob(os.path.join(root, "target/release/deps/train_step-*")) if not p.endswith(".d")]
     return max(exes, key=os.path.getmtime)
+
+def machine_line(peak):
+    """The line every table opens with: the CPU, the ISA our kernels dispatched to, the probe's."""
+    return (f"Machine: {peak.get('cpu', '?')}; our kernels: {peak.get('kernels_isa', '?')}; "
+            f"FMA probe: {peak.get('isa', '?')}; {peak.get('threads', '?')} threads")
 
 def run(cmd):
     """One timing as a dict; a run that fails (e.g. killed for memory) gives its error."""
@@ -65,6 +73,8 @@ def run_together(cmds, env):
 def throughput(exe, torch, twin, cells, n):
     """`n` one-thread processes per side at once, ours then PyTorch's, cell by cell."""
     env1 = dict(os.environ, RAYON_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    print(machine_line(run([exe, "--peak"])))
+    print()
     print(f"| model | B | ours: {n} × 1 thread, ms per step / {n} | PyTorch: {n} × 1 thread, ms / {n} | ours / PyTorch |")
     print("|---|---:|---:|---:|---:|")
     for (arch, h, l, heads), b in cells:
@@ -175,9 +185,14 @@ def main():
           f"{gemm[1].get('gflops', 0):.0f} at the end")
     # The ceiling is the best reading: a floor computed from it is the lowest it can be.
     ceiling = max(f.get("gflops", 0) for f in fma)
-    print(f"FMA peak (train_step --peak, {fma[0].get('threads', '?')} threads): "
-          f"{fma[0].get('gflops', 0):.0f} GFLOP/s at the start, {fma[1].get('gflops', 0):.0f} at the end "
-          f"(one thread: {fma[0].get('gflops_one_thread', 0):.0f}, {fma[1].get('gflops_one_thread', 0):.0f})")
+    for when, f in zip(("start", "end"), fma):
+        threads = ", ".join(f"{n} threads {g:.0f}" for n, g in f.get("isas", [{}])[0].get("by_threads", []))
+        print(f"FMA peak at the {when} (train_step --peak, {f.get('isa', '?')}, {f.get('chains', '?')} chains "
+              f"a thread): {threads} GFLOP/s; the yardstick in the same run {f.get('yardstick_gflops', 0):.0f}"
+              + (" — the probe read BELOW the yardstick: the ceiling is the yardstick's" if f.get("below_yardstick") else ""))
+    print()
+    print(machine_line(fma[0]))
+    print()
     # One ratio as is; several as their median and range.
     spread = lambda rs: "–" if not rs else f"{rs[0]:.2f}" if len(rs) == 1 else f"{med(rs):.2f} ({min(rs):.2f}–{max(rs):.2f})"
     print("| model | B | mode | before ms | before / torch | ours ms | ours samples/s | ours cpu/wall | GEMM GFLOP/s (share of yardstick) | torch ms | torch samples/s | torch cpu/wall | ours / torch |")
@@ -202,6 +217,8 @@ def main():
         print()
         print(f"Floor at the FMA peak ({ceiling:.0f} GFLOP/s): the cell's GEMM FLOPs alone at the fastest rate "
               "this machine's cores multiply-add")
+        print()
+        print(machine_line(fma[0]))
         print()
         print("| model | B | mode | GEMM GFLOP per step | floor ms | torch ms | floor / torch |")
         print("|---|---|---|---:|---:|---:|---:|")

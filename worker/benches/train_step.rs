@@ -205,6 +205,8 @@ fn main() -> anyhow::Result<()> {
             "samples_per_s": batch as f64 / median * 1e3, "cpu_seconds": cpu, "wall_seconds": wall,
             "cpu_per_wall": cpu / wall, "other_cpu_seconds": (machine - cpu).max(0.0),
             "threads": candle_core::utils::get_num_threads(), "params": model.parameter_count(),
+            "cpu": groundlab_worker::models::kernels::peak::cpu_model(),
+            "kernels_isa": groundlab_worker::models::kernels::isa(),
             "gemm_gflop_per_step": flops / 1e9, "gemm_gflops": flops / median / 1e6,
             "forward_ms": phases[0] / timed, "backward_ms": phases[1] / timed,
             "update_ms": phases[2] / timed,
@@ -231,6 +233,25 @@ fn gemm_throughput(mnk: &str) -> anyhow::Result<()> {
     let [m, n, k] = d[..] else {
         anyhow::bail!("--gemm wants M,N,K");
     };
+    let (med, gflops) = gemm_timing(m, n, k)?;
+    println!(
+        "{}",
+        serde_json::json!({
+            "impl": "groundlab-candle", "gemm": [m, n, k], "median_ms": med * 1e3,
+            "gflops": gflops, "threads": candle_core::utils::get_num_threads(),
+            "cpu": groundlab_worker::models::kernels::peak::cpu_model(),
+            "kernels_isa": groundlab_worker::models::kernels::isa(),
+        })
+    );
+    Ok(())
+}
+
+fn gemm_gflops(m: usize, n: usize, k: usize) -> anyhow::Result<f64> {
+    Ok(gemm_timing(m, n, k)?.1)
+}
+
+/// The median seconds and GFLOP/s of candle's matmul on `[M,K]·[K,N]`.
+fn gemm_timing(m: usize, n: usize, k: usize) -> anyhow::Result<(f64, f64)> {
     let dev = Device::Cpu;
     let a = Tensor::ones((m, k), candle_core::DType::F32, &dev)?;
     let b = Tensor::ones((k, n), candle_core::DType::F32, &dev)?;
@@ -242,102 +263,42 @@ fn gemm_throughput(mnk: &str) -> anyhow::Result<()> {
         let _ = a.matmul(&b)?;
         times.push(t.elapsed().as_secs_f64());
     }
-    times.sort_by(|a, b| a.total_cmp(b));
-    let med = times[reps / 2];
-    println!(
-        "{}",
-        serde_json::json!({
-            "impl": "groundlab-candle", "gemm": [m, n, k], "median_ms": med * 1e3,
-            "gflops": 2.0 * (m * n * k) as f64 / med / 1e9,
-            "threads": candle_core::utils::get_num_threads(),
-        })
-    );
-    Ok(())
+    let med = median_of(&mut times);
+    Ok((med, 2.0 * (m * n * k) as f64 / med / 1e9))
 }
 
-/// `--peak`: the FLOP rate of fused multiply-adds alone, on one thread and on as many as
-/// candle uses, each thread running independent chains held in registers (no memory
-/// traffic, no dependencies a core waits on). No program of f32 arithmetic on this machine
-/// runs faster, so a step's GEMM FLOPs divided by it is a floor under the step's time that
-/// no kernel can beat: the bound a speed target is held against.
+/// `--peak`: the cores' multiply-add ceiling (`kernels::peak`): every FMA instruction set of
+/// this CPU, widest first, at 1, 2, 4, … threads up to as many as candle uses; and candle's
+/// 2048³ matmul, the yardstick, in the same run. `gflops` (the ceiling the bench script holds
+/// floors against) is the widest set's rate at candle's thread count, never below the
+/// yardstick: a GEMM that outruns the probe proves the probe missed something, which
+/// `below_yardstick` and a warning say.
 fn fma_peak() -> anyhow::Result<()> {
+    use groundlab_worker::models::kernels::{isa, peak};
     let threads = candle_core::utils::get_num_threads().max(1);
-    // 2 · 10⁹ iterations of 192 FLOP ≈ 4 s per thread at 90 GFLOP/s: long against the
-    // timer, short for a benchmark; the best of three takes the VM's good moments.
-    const ITERS: u64 = 2_000_000_000 / 8;
-    let rate = |n: usize| -> anyhow::Result<f64> {
-        let mut best = 0f64;
-        for _ in 0..3 {
-            let t = Instant::now();
-            let sums = std::thread::scope(|s| {
-                let hs: Vec<_> = (0..n).map(|_| s.spawn(|| fma_chains(ITERS))).collect();
-                hs.into_iter()
-                    .map(|h| h.join())
-                    .collect::<Result<Vec<_>, _>>()
-            })
-            .map_err(|_| anyhow::anyhow!("an FMA thread panicked"))?;
-            let secs = t.elapsed().as_secs_f64();
-            std::hint::black_box(sums);
-            best = best.max((n as u64 * ITERS * FLOP_PER_ITER) as f64 / secs / 1e9);
-        }
-        Ok(best)
-    };
-    let one = rate(1)?;
-    let all = rate(threads)?;
+    // 3·10¹⁰ FLOP per thread and trial: 0.1–0.3 s at 100–300 GFLOP/s a core, long against
+    // the timer; best of three.
+    let isas = peak::probe(threads, 3e10, 3);
+    let widest = &isas[0];
+    let fma = widest.by_threads.last().map_or(0.0, |&(_, g)| g);
+    let yardstick = gemm_gflops(2048, 2048, 2048)?;
+    let below = fma < yardstick;
+    if below {
+        eprintln!(
+            "warning: the FMA probe ({} on {threads} threads: {fma:.0} GFLOP/s) reads below \
+             candle's GEMM ({yardstick:.0} GFLOP/s): the ceiling is the GEMM's",
+            widest.isa
+        );
+    }
     println!(
         "{}",
         serde_json::json!({
-            "impl": "groundlab-candle", "peak": "fma", "threads": threads,
-            "gflops_one_thread": one, "gflops": all,
+            "impl": "groundlab-candle", "peak": "fma", "cpu": peak::cpu_model(),
+            "isa": widest.isa, "kernels_isa": isa(), "threads": threads,
+            "chains": widest.chains, "gflops_one_thread": widest.gflops_one_thread,
+            "fma_gflops": fma, "yardstick_gflops": yardstick, "below_yardstick": below,
+            "gflops": fma.max(yardstick), "isas": isas,
         })
     );
     Ok(())
-}
-
-/// Independent accumulators per thread: enough to cover an FMA's latency on both of a
-/// core's FMA pipes (Zen 2: 5 cycles × 2 pipes = 10 in flight).
-const CHAINS: usize = 12;
-/// FLOP per iteration of `fma_chains`: `CHAINS` FMAs of 8 lanes, 2 FLOP each.
-const FLOP_PER_ITER: u64 = (CHAINS * 8 * 2) as u64;
-
-/// `iters` rounds of `CHAINS` independent 8-lane FMAs; returns a value that depends on all
-/// of them, so that none is optimised away. (Unsafe: calling a function compiled for CPU
-/// features that the build's baseline lacks.)
-#[allow(unsafe_code)]
-fn fma_chains(iters: u64) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("fma") && std::arch::is_x86_feature_detected!("avx") {
-        // SAFETY: the features the function is compiled for were detected just above.
-        return unsafe { fma_chains_avx(iters) };
-    }
-    // Elsewhere: scalar chains the compiler may vectorise (a lower ceiling than the
-    // machine's, reported as such).
-    let mut acc = [0f32; CHAINS * 8];
-    for _ in 0..iters {
-        for a in acc.iter_mut() {
-            *a = a.mul_add(0.999_999, 1e-7);
-        }
-    }
-    acc.iter().sum()
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx,fma")]
-#[allow(unsafe_code)]
-unsafe fn fma_chains_avx(iters: u64) -> f32 {
-    use std::arch::x86_64::*;
-    let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
-    let mut acc = [_mm256_setzero_ps(); CHAINS];
-    for _ in 0..iters {
-        for r in acc.iter_mut() {
-            *r = _mm256_fmadd_ps(*r, a, b);
-        }
-    }
-    let mut out = [0f32; 8];
-    let mut sum = _mm256_setzero_ps();
-    for r in acc {
-        sum = _mm256_add_ps(sum, r);
-    }
-    _mm256_storeu_ps(out.as_mut_ptr(), sum);
-    out.iter().sum()
 }

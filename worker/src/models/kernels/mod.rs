@@ -28,6 +28,7 @@ mod buffers;
 mod data;
 mod dropout;
 mod matmul;
+pub mod peak;
 mod simd;
 
 use buffers::*;
