@@ -12,21 +12,13 @@ use crate::prune::PruneConfig;
 use groundlab_shared::run::{Probe, RunSpec};
 use std::collections::{BTreeMap, HashMap};
 
-/// This machine as probes are filed under: its host name and CPU model.
+/// This machine as probes are filed under: its host name and CPU (model name, family and
+/// model: a host whose VM moves to another CPU kind gets probed again).
 pub fn machine() -> String {
     let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
         .map(|h| h.trim().to_string())
         .unwrap_or_else(|_| "unknown-host".into());
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|c| {
-            c.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split_once(':'))
-                .map(|(_, m)| m.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    format!("{host} ({cpu})")
+    format!("{host} ({})", groundlab_shared::machine::cpu_model())
 }
 
 /// What a job's step and evaluation rates depend on.

@@ -70,25 +70,7 @@ pub fn fma_isas() -> Vec<FmaIsa> {
     out
 }
 
-/// The CPU's model name with its family and model numbers (`/proc/cpuinfo`), for the tables
-/// a benchmark prints: a VM's name can be as bare as "AMD EPYC", which Zen 2 (family 23) and
-/// Zen 3 (family 25) machines share.
-pub fn cpu_model() -> String {
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let field = |key: &str| {
-        info.lines()
-            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == key))
-            .and_then(|l| l.split_once(':'))
-            .map(|(_, v)| v.trim().to_string())
-    };
-    match (field("model name"), field("cpu family"), field("model")) {
-        (Some(name), Some(family), Some(model)) => {
-            format!("{name} (family {family}, model {model})")
-        }
-        (Some(name), _, _) => name,
-        _ => std::env::consts::ARCH.to_string(),
-    }
-}
+pub use groundlab_shared::machine::cpu_model;
 
 /// `iters` rounds of `chains` independent FMAs on `isa`'s vectors; returns a value that
 /// depends on every one of them, so that none is optimised away.
