@@ -150,53 +150,57 @@ fn chains_scalar(iters: u64) -> f32 {
     total
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx,fma")]
-unsafe fn chains_avx2<const N: usize>(iters: u64) -> f32 {
-    use std::arch::x86_64::*;
-    let (a, b) = (_mm256_set1_ps(A), _mm256_set1_ps(B));
-    let mut acc = [_mm256_setzero_ps(); N];
-    for _ in 0..iters {
-        for r in acc.iter_mut() {
-            *r = _mm256_fmadd_ps(*r, a, b);
+/// One vector width's chains: `N` accumulators of `$lanes` lanes, `acc ← acc · A + B` with
+/// one FMA each, then the sum of every chain and lane in the order the reference adds them.
+macro_rules! vector_chains {
+    ($name:ident, $feature:literal, $lanes:literal, $set1:ident, $zero:ident, $fma:ident,
+     $add:ident, $store:ident) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $feature)]
+        unsafe fn $name<const N: usize>(iters: u64) -> f32 {
+            use std::arch::x86_64::*;
+            let (a, b) = ($set1(A), $set1(B));
+            let mut acc = [$zero(); N];
+            for _ in 0..iters {
+                for r in acc.iter_mut() {
+                    *r = $fma(*r, a, b);
+                }
+            }
+            let mut sum = $zero();
+            for r in acc {
+                sum = $add(sum, r);
+            }
+            let mut out = [0f32; $lanes];
+            $store(out.as_mut_ptr(), sum);
+            let mut total = 0f32;
+            for x in out {
+                total += x;
+            }
+            total
         }
-    }
-    let mut sum = _mm256_setzero_ps();
-    for r in acc {
-        sum = _mm256_add_ps(sum, r);
-    }
-    let mut out = [0f32; 8];
-    _mm256_storeu_ps(out.as_mut_ptr(), sum);
-    let mut total = 0f32;
-    for x in out {
-        total += x;
-    }
-    total
+    };
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn chains_avx512<const N: usize>(iters: u64) -> f32 {
-    use std::arch::x86_64::*;
-    let (a, b) = (_mm512_set1_ps(A), _mm512_set1_ps(B));
-    let mut acc = [_mm512_setzero_ps(); N];
-    for _ in 0..iters {
-        for r in acc.iter_mut() {
-            *r = _mm512_fmadd_ps(*r, a, b);
-        }
-    }
-    let mut sum = _mm512_setzero_ps();
-    for r in acc {
-        sum = _mm512_add_ps(sum, r);
-    }
-    let mut out = [0f32; 16];
-    _mm512_storeu_ps(out.as_mut_ptr(), sum);
-    let mut total = 0f32;
-    for x in out {
-        total += x;
-    }
-    total
-}
+vector_chains!(
+    chains_avx2,
+    "avx,fma",
+    8,
+    _mm256_set1_ps,
+    _mm256_setzero_ps,
+    _mm256_fmadd_ps,
+    _mm256_add_ps,
+    _mm256_storeu_ps
+);
+vector_chains!(
+    chains_avx512,
+    "avx512f",
+    16,
+    _mm512_set1_ps,
+    _mm512_setzero_ps,
+    _mm512_fmadd_ps,
+    _mm512_add_ps,
+    _mm512_storeu_ps
+);
 
 /// GFLOP/s of `threads` threads each running `fma_chains(isa, chains, ·)` for about
 /// `flop_per_thread` FLOP; the best of `trials` (the VM's good moments).
