@@ -48,10 +48,11 @@ def our_bench(root):
     exes = [p for p in glob.glob(os.path.join(root, "target/release/deps/train_step-*")) if not p.endswith(".d")]
     return max(exes, key=os.path.getmtime)
 
-def machine_line(peak):
-    """The line every table opens with: the CPU, the ISA our kernels dispatched to, the probe's."""
+def machine_line(peak, layout=None):
+    """The line every table opens with: the CPU, the ISA our kernels dispatched to, the probe's,
+    and how the cells ran (`layout`; by default each side on the probe's thread count)."""
     return (f"Machine: {peak.get('cpu', '?')}; our kernels: {peak.get('kernels_isa', '?')}; "
-            f"FMA probe: {peak.get('isa', '?')}; {peak.get('threads', '?')} threads")
+            f"FMA probe: {peak.get('isa', '?')}; " + (layout or f"{peak.get('threads', '?')} threads a side"))
 
 def run(cmd):
     """One timing as a dict; a run that fails (e.g. killed for memory) gives its error."""
@@ -73,7 +74,7 @@ def run_together(cmds, env):
 def throughput(exe, torch, twin, cells, n):
     """`n` one-thread processes per side at once, ours then PyTorch's, cell by cell."""
     env1 = dict(os.environ, RAYON_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    print(machine_line(run([exe, "--peak"])))
+    print(machine_line(run([exe, "--peak"]), f"{n} one-thread processes a side at once"))
     print()
     print(f"| model | B | ours: {n} × 1 thread, ms per step / {n} | PyTorch: {n} × 1 thread, ms / {n} | ours / PyTorch |")
     print("|---|---:|---:|---:|---:|")
