@@ -205,7 +205,7 @@ fn main() -> anyhow::Result<()> {
             "samples_per_s": batch as f64 / median * 1e3, "cpu_seconds": cpu, "wall_seconds": wall,
             "cpu_per_wall": cpu / wall, "other_cpu_seconds": (machine - cpu).max(0.0),
             "threads": candle_core::utils::get_num_threads(), "params": model.parameter_count(),
-            "cpu": groundlab_worker::models::kernels::peak::cpu_model(),
+            "cpu": groundlab_shared::machine::cpu_model(),
             "kernels_isa": groundlab_worker::models::kernels::isa(),
             "gemm_gflop_per_step": flops / 1e9, "gemm_gflops": flops / median / 1e6,
             "forward_ms": phases[0] / timed, "backward_ms": phases[1] / timed,
@@ -239,15 +239,11 @@ fn gemm_throughput(mnk: &str) -> anyhow::Result<()> {
         serde_json::json!({
             "impl": "groundlab-candle", "gemm": [m, n, k], "median_ms": med * 1e3,
             "gflops": gflops, "threads": candle_core::utils::get_num_threads(),
-            "cpu": groundlab_worker::models::kernels::peak::cpu_model(),
+            "cpu": groundlab_shared::machine::cpu_model(),
             "kernels_isa": groundlab_worker::models::kernels::isa(),
         })
     );
     Ok(())
-}
-
-fn gemm_gflops(m: usize, n: usize, k: usize) -> anyhow::Result<f64> {
-    Ok(gemm_timing(m, n, k)?.1)
 }
 
 /// The median seconds and GFLOP/s of candle's matmul on `[M,K]·[K,N]`.
@@ -281,7 +277,7 @@ fn fma_peak() -> anyhow::Result<()> {
     let isas = peak::probe(threads, 3e10, 3);
     let widest = &isas[0];
     let fma = widest.by_threads.last().map_or(0.0, |&(_, g)| g);
-    let yardstick = gemm_gflops(2048, 2048, 2048)?;
+    let (_, yardstick) = gemm_timing(2048, 2048, 2048)?;
     let below = fma < yardstick;
     if below {
         eprintln!(
@@ -293,9 +289,9 @@ fn fma_peak() -> anyhow::Result<()> {
     println!(
         "{}",
         serde_json::json!({
-            "impl": "groundlab-candle", "peak": "fma", "cpu": peak::cpu_model(),
+            "impl": "groundlab-candle", "peak": "fma", "cpu": groundlab_shared::machine::cpu_model(),
             "isa": widest.isa, "kernels_isa": isa(), "threads": threads,
-            "chains": widest.chains, "gflops_one_thread": widest.gflops_one_thread,
+            "chains": widest.chains, "gflops_one_thread": widest.by_threads[0].1,
             "fma_gflops": fma, "yardstick_gflops": yardstick, "below_yardstick": below,
             "gflops": fma.max(yardstick), "isas": isas,
         })

@@ -21,7 +21,7 @@ pub enum FmaIsa {
     Avx512,
     /// 8 f32 lanes (ymm registers, 16 of them).
     Avx2Fma,
-    /// Scalar `mul_add` chains the compiler may vectorise for the baseline target.
+    /// One chain of 8 scalar `mul_add`s the compiler may vectorise for the baseline target.
     Scalar,
 }
 
@@ -48,12 +48,13 @@ impl FmaIsa {
         match self {
             FmaIsa::Avx512 => &[8, 12, 16, 24],
             FmaIsa::Avx2Fma => &[8, 10, 12, 14],
-            FmaIsa::Scalar => &[8],
+            FmaIsa::Scalar => &[1],
         }
     }
 }
 
-/// The FMA instruction sets this CPU runs, widest first (the scalar chains always).
+/// The vector FMA instruction sets this CPU runs, widest first; the scalar chains where it
+/// has none.
 pub fn fma_isas() -> Vec<FmaIsa> {
     let mut out = Vec::new();
     #[cfg(target_arch = "x86_64")]
@@ -66,11 +67,11 @@ pub fn fma_isas() -> Vec<FmaIsa> {
             out.push(FmaIsa::Avx2Fma);
         }
     }
-    out.push(FmaIsa::Scalar);
+    if out.is_empty() {
+        out.push(FmaIsa::Scalar);
+    }
     out
 }
-
-pub use groundlab_shared::machine::cpu_model;
 
 /// `iters` rounds of `chains` independent FMAs on `isa`'s vectors; returns a value that
 /// depends on every one of them, so that none is optimised away.
@@ -106,7 +107,10 @@ pub fn fma_chains(isa: FmaIsa, chains: usize, iters: u64) -> f32 {
         }
         #[cfg(not(target_arch = "x86_64"))]
         FmaIsa::Avx512 | FmaIsa::Avx2Fma => panic!("no x86 vector unit on this CPU"),
-        FmaIsa::Scalar => chains_scalar(iters),
+        FmaIsa::Scalar => {
+            assert_eq!(chains, 1, "the scalar probe is one chain of 8 lanes");
+            chains_scalar(iters)
+        }
     }
 }
 
@@ -124,7 +128,6 @@ pub fn fma_chains_reference(isa: FmaIsa, chains: usize, iters: u64) -> f32 {
     }
     // Every lane of every chain holds the same value; the sum runs chain by chain, then lane
     // by lane, as the vector code adds them.
-    let chains = if isa == FmaIsa::Scalar { 1 } else { chains };
     let mut per_lane = 0f32;
     for _ in 0..chains {
         per_lane += acc;
@@ -211,7 +214,7 @@ pub fn fma_rate(
     flop_per_thread: f64,
     trials: usize,
 ) -> f64 {
-    let flop_per_iter = (if isa == FmaIsa::Scalar { 1 } else { chains } * isa.lanes() * 2) as f64;
+    let flop_per_iter = (chains * isa.lanes() * 2) as f64;
     let iters = (flop_per_thread / flop_per_iter).max(1.0) as u64;
     let mut best = 0f64;
     for _ in 0..trials.max(1) {
@@ -237,22 +240,19 @@ pub fn fma_rate(
 pub struct IsaPeak {
     pub isa: &'static str,
     pub chains: usize,
-    pub gflops_one_thread: f64,
-    /// (threads, GFLOP/s) for 1, 2, 4, … and the count asked for.
+    /// (threads, GFLOP/s) for 1, 2, 4, … and the count asked for; one thread first.
     pub by_threads: Vec<(usize, f64)>,
 }
 
-/// Measures every FMA instruction set of this CPU (the scalar chains only where it has none)
-/// at 1, 2, 4, … up to `threads`.
+/// Measures every FMA instruction set of this CPU ([`fma_isas`]) at 1, 2, 4, … up to
+/// `threads`.
 pub fn probe(threads: usize, flop_per_thread: f64, trials: usize) -> Vec<IsaPeak> {
     let mut counts: Vec<usize> = std::iter::successors(Some(1usize), |n| Some(n * 2))
         .take_while(|&n| n < threads)
         .collect();
     counts.push(threads.max(1));
-    let isas = fma_isas();
-    let vector = isas.iter().any(|&i| i != FmaIsa::Scalar);
-    isas.into_iter()
-        .filter(|&i| !(vector && i == FmaIsa::Scalar))
+    fma_isas()
+        .into_iter()
         .map(|isa| {
             let (chains, one) = isa
                 .chain_counts()
@@ -273,7 +273,6 @@ pub fn probe(threads: usize, flop_per_thread: f64, trials: usize) -> Vec<IsaPeak
             IsaPeak {
                 isa: isa.name(),
                 chains,
-                gflops_one_thread: one,
                 by_threads,
             }
         })
@@ -288,7 +287,11 @@ mod tests {
     /// intrinsics are FMAs over every chain and lane, not something cheaper.
     #[test]
     fn every_fma_probe_computes_its_reference() {
-        for isa in fma_isas() {
+        let mut isas = fma_isas();
+        if !isas.contains(&FmaIsa::Scalar) {
+            isas.push(FmaIsa::Scalar);
+        }
+        for isa in isas {
             for &c in isa.chain_counts() {
                 assert_eq!(
                     fma_chains(isa, c, 1_000).to_bits(),
@@ -303,22 +306,29 @@ mod tests {
         }
     }
 
-    /// The probe measures the widest set the CPU has, and only the scalar chains where it
-    /// has no vector FMA.
+    /// The probe measures every vector FMA set the CPU reports, widest first, at 1, 2, 4, …
+    /// threads and the count asked for; the scalar chains only on a CPU without one.
     #[test]
     fn the_probe_measures_every_vector_isa_of_the_cpu() {
-        let got: Vec<&str> = probe(1, 1e6, 1).iter().map(|p| p.isa).collect();
-        let want: Vec<&str> = fma_isas()
-            .into_iter()
-            .filter(|&i| i != FmaIsa::Scalar || fma_isas().len() == 1)
-            .map(FmaIsa::name)
-            .collect();
-        assert_eq!(got, want);
+        let mut want = Vec::new();
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            assert_eq!(got[0], "avx512");
-        } else if std::arch::is_x86_feature_detected!("fma") {
-            assert_eq!(got[0], "avx2+fma");
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                want.push("avx512");
+            }
+            if std::arch::is_x86_feature_detected!("fma") {
+                want.push("avx2+fma");
+            }
+        }
+        if want.is_empty() {
+            want.push("scalar");
+        }
+        let got = probe(3, 1e6, 1);
+        assert_eq!(got.iter().map(|p| p.isa).collect::<Vec<_>>(), want);
+        for p in &got {
+            let threads: Vec<usize> = p.by_threads.iter().map(|t| t.0).collect();
+            assert_eq!(threads, [1, 2, 3], "{}", p.isa);
+            assert!(p.by_threads.iter().all(|t| t.1 > 0.0), "{p:?}");
         }
     }
 }
