@@ -9,11 +9,13 @@ sweep's share of the steps. Target: the same selection for <= 40 % of the steps.
 
     python3 scripts/bench_prune.py [--grid experiments/bench/prune_search.toml]
         [--out /tmp/groundlab-bench-prune] [--workers 2] [--bin target/release]
-        [--set prune.metric=loss ...] [--reuse-full]
+        [--set prune.metric=loss ...] [--reuse-full] [--name pruned-loss]
 
 --set passes settings over the grid to the pruned sweep only (the unpruned one has no
 [prune] table); --reuse-full takes the unpruned sweep's figures from an earlier run into the
-same --out (its database and full.json) instead of training it again.
+same --out (its database and full.json) instead of training it again; --name names the
+pruned sweep's database and figures in --out (default `pruned`), so that variants of the
+pruning (--set prune.evidence=0.05, --set prune.metric=loss) keep theirs side by side.
 """
 import argparse, json, os, random, re, subprocess, sys, time
 from collections import defaultdict
@@ -109,12 +111,18 @@ def main():
     ap.add_argument("--bin", default="target/release")
     ap.add_argument("--set", action="append", default=[], dest="sets")
     ap.add_argument("--reuse-full", action="store_true")
+    ap.add_argument("--name", default="pruned", help="the pruned sweep's files in --out")
     ap.add_argument("--stability-only", action="store_true",
                     help="only the bootstrap stability of an earlier unpruned run's selection")
     ap.add_argument("--rung-scan", action="store_true",
                     help="offline, on an earlier unpruned run: for one rung at each logged step, "
                          "whether the configuration with the lowest mean training loss there is "
                          "the one the full search selects, and the steps one such rung costs")
+    ap.add_argument("--chance-scan", action="store_true",
+                    help="offline, on an earlier unpruned run: for each configuration, the first "
+                         "logged step at which its seeds' mean training loss is 0.005 below ln 2 "
+                         "(the constant predictor's at half the pairs positive): before it, a rung "
+                         "ranks configurations that have learned nothing yet")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     coord, worker = os.path.join(a.bin, "coordinator"), os.path.join(a.bin, "worker")
@@ -124,6 +132,9 @@ def main():
         return
     if a.rung_scan:
         rung_scan(coord, os.path.join(a.out, "full.db"), a.grid)
+        return
+    if a.chance_scan:
+        chance_scan(coord, os.path.join(a.out, "full.db"))
         return
     text = open(a.grid).read()
     table = re.search(r"^\[prune\]\s*$", text, re.M)
@@ -144,7 +155,7 @@ def main():
         if "compute" in l or "pruning" in l:
             print(l)
     full = sweep(coord, worker, unpruned, a.out, "full", a.workers, reuse=a.reuse_full)
-    pruned = sweep(coord, worker, a.grid, a.out, "pruned", a.workers, sets=a.sets)
+    pruned = sweep(coord, worker, a.grid, a.out, a.name, a.workers, sets=a.sets)
     if a.sets:
         print(f"settings over the pruned grid: {' '.join(a.sets)}")
     for name, r in (("without [prune]", full), ("with [prune]", pruned)):
@@ -188,6 +199,19 @@ def rung_scan(coord, db, grid):
             same.append(f"{arch} {'same' if min(cs, key=cs.get) == k else 'DIFFERENT'}")
         cost = n_jobs * r + len(chosen) * per_config * (total - r)
         print(f"rung {r}: {100 * cost / (n_jobs * total):.1f} % of the steps; " + ", ".join(same))
+
+def chance_scan(coord, db):
+    """The first logged step at which each configuration's mean training loss over its seeds
+    is 0.005 below ln 2."""
+    import math
+    _, jobs = config_scores(coord, db)
+    cfg = {j["job_id"]: (j["arch"], j["hidden"], j["lr"]) for j in jobs}
+    at = defaultdict(lambda: defaultdict(list))
+    for c in export(coord, db, "curves"):
+        at[cfg[c["job_id"]]][c["step"]].append(c["loss"])
+    for k in sorted(at):
+        below = [s for s in sorted(at[k]) if sum(at[k][s]) / len(at[k][s]) < math.log(2) - 0.005]
+        print(f"{k[0]} h{k[1]} lr{k[2]:g}: " + (f"loss under ln 2 − 0.005 from step {below[0]}" if below else "loss never under ln 2 − 0.005"))
 
 def print_stability(by_config):
     st = stability(by_config)

@@ -111,6 +111,9 @@ pub struct Estimate {
     pub gpu_hours: f64,
     /// The same with the grid's pruning, as expected.
     pub pruned: Option<(f64, f64, f64)>,
+    /// The grid's pruning stops only on evidence: the rule's top goes on, and so may the
+    /// ties, so `pruned` is the least it costs.
+    pub pruned_at_least: bool,
     /// Shapes without a probe (not estimated), with why.
     pub missing: BTreeMap<String, String>,
     /// Jobs left out for lack of a probe.
@@ -180,8 +183,9 @@ pub fn estimate<'a>(
             pruned.2 += g;
         }
     }
-    if prune.is_some() {
+    if let Some(cfg) = prune {
         e.pruned = Some(pruned);
+        e.pruned_at_least = cfg.evidence.is_some();
     }
     e
 }
@@ -298,15 +302,21 @@ pub fn describe(e: &Estimate, cores: usize) -> Vec<String> {
             0.0
         };
         let mut l = format!(
-            "  with its pruning, as the rule is expected to promote: {} core-hours",
+            "  with its pruning, as the rule is expected to promote: {}{} core-hours",
+            if e.pruned_at_least { "at least " } else { "" },
             hours(c)
         );
         if g > 0.0 {
             l.push_str(&format!(" and {} GPU-hours", hours(g)));
         }
         l.push_str(&format!(
-            ", {} steps ({share:.0} % of the steps); the sweep's own count depends on the scores",
-            big(steps)
+            ", {} steps ({share:.0} % of the steps); the sweep's own count depends on the scores{}",
+            big(steps),
+            if e.pruned_at_least {
+                " (with evidence, ties go on too)"
+            } else {
+                ""
+            }
         ));
         out.push(l);
     }

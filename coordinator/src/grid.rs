@@ -88,6 +88,8 @@ struct PruneDef {
     test_size: Option<Spanned<i64>>,
     #[serde(default)]
     within: Option<Spanned<Vec<Spanned<String>>>>,
+    #[serde(default)]
+    evidence: Option<Spanned<f64>>,
 }
 
 /// The rung evaluation's M unless `[prune] test_size` says otherwise (each job's own
@@ -695,6 +697,13 @@ impl Grid {
                     ),
                 ));
             }
+            if let (Some(e), true) = (&pd.evidence, seed_slots < 2) {
+                return Err(err(
+                    at(e.span()),
+                    "prune.evidence",
+                    format!("with {seed_slots} seed per configuration: the evidence is a Welch test of a configuration's seeds, which needs at least 2"),
+                ));
+            }
         }
         Ok(Grid {
             name: name.clone(),
@@ -881,6 +890,20 @@ fn prune_config(
             v
         }
     };
+    let evidence = match &p.evidence {
+        Some(e) if !(*e.get_ref() > 0.0 && *e.get_ref() < 1.0) => {
+            return Err(err(
+                e.span(),
+                "prune.evidence",
+                format!(
+                    "{}: the level at which a configuration must test worse than the lowest promoted one to stop, in (0, 1)",
+                    e.get_ref()
+                ),
+            ))
+        }
+        Some(e) => Some(*e.get_ref()),
+        None => None,
+    };
     Ok(PruneConfig {
         method,
         rungs: steps,
@@ -888,6 +911,7 @@ fn prune_config(
         metric,
         test_size,
         within,
+        evidence,
     })
 }
 
@@ -1210,6 +1234,8 @@ test_size = 20
             ("method = \"asha\"\nrungs = [3]\nwithin = [\"lr\"]", "key `prune.within[0]`: `lr`: expected arch or split"),
             ("method = \"asha\"\nrungs = [3]\ntest_size = 0", "key `prune.test_size`: 0: must be ≥ 1"),
             ("method = \"asha\"\nrungs = [3]\neta = 3", "unknown field `eta`"),
+            ("method = \"asha\"\nrungs = [3]\nevidence = 0", "key `prune.evidence`: 0: the level at which a configuration must test worse than the lowest promoted one to stop, in (0, 1)"),
+            ("method = \"asha\"\nrungs = [3]\nevidence = 1.0", "key `prune.evidence`: 1: the level"),
         ];
         for (extra, want) in cases {
             let e = parse(&with(extra)).unwrap_err().to_string();
@@ -1227,6 +1253,17 @@ test_size = 20
             )
         );
         assert!(parse(GOOD).unwrap().prune.is_none());
+        assert_eq!(p.evidence, None);
+        let e = parse(&with("method = \"asha\"\nrungs = [3]\nevidence = 0.05")).unwrap();
+        assert_eq!(e.prune.unwrap().evidence, Some(0.05));
+        // A Welch test of one seed against one is no evidence: refused, naming the key.
+        let one = with("method = \"asha\"\nrungs = [3]\nevidence = 0.05")
+            .replace("seeds = 2", "seeds = 1");
+        let e = parse(&one).unwrap_err().to_string();
+        assert!(
+            e.contains("key `prune.evidence`: with 1 seed per configuration"),
+            "{e}"
+        );
     }
 
     #[test]

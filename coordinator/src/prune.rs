@@ -21,6 +21,17 @@
 //!   the rungs): a configuration goes on if its score is at least the median of the scores
 //!   reported at that rung so far.
 //!
+//! * **Evidence** (`evidence = α`, off by default): a rank alone decides nothing where the
+//!   configurations' seeds overlap, and early in training they often do (every curve still
+//!   at chance). With `evidence`, a configuration outside the rule's top is stopped only
+//!   where a one-sided Welch test of its seeds' metrics against those of the lowest
+//!   configuration the rule promotes (the bar) finds it worse at level α; otherwise it is
+//!   promoted with the top, as a tie. The racing idea of Maron & Moore ("Hoeffding
+//!   races", NIPS 1993) and Birattari et al. ("A racing algorithm for configuring
+//!   metaheuristics", GECCO 2002) applied at ASHA's rungs. Without `evidence` the test is
+//!   still made and stored with each stopped configuration, so that `status` and the
+//!   report say which stops the seeds bore out.
+//!
 //! Nothing is final while the sweep runs: a configuration stopped at a rung is promoted
 //! later if the rule comes to rank it high enough (more configurations reporting lowers the
 //! median and widens ASHA's top), and a later run of the grid can promote it too.
@@ -121,6 +132,9 @@ pub struct PruneConfig {
     /// M of the rung evaluation (capped at each job's own `eval.test_size`).
     pub test_size: usize,
     pub within: Vec<Within>,
+    /// `evidence = α`: stop a configuration only where the seeds show it worse than the
+    /// bar (see the module's documentation); `None`: by rank alone.
+    pub evidence: Option<f64>,
 }
 
 impl PruneConfig {
@@ -176,6 +190,21 @@ pub struct Decision {
     pub quota: usize,
     pub promoted: bool,
     pub jobs: Vec<String>,
+    /// For a configuration outside the rule's top: the bar it was tested against (the
+    /// lowest configuration the rule promotes there).
+    pub bar: Option<String>,
+    /// The one-sided Welch p that this configuration's seeds score worse than the bar's
+    /// (`None`: inside the top, or not testable: fewer than 2 seeds, or no variance).
+    pub p_worse: Option<f64>,
+    /// The grid's `evidence` level, which the decision acted on (`None`: by rank alone).
+    pub evidence: Option<f64>,
+}
+
+impl Decision {
+    /// Promoted from outside the rule's top: the seeds did not show it worse than the bar.
+    pub fn tie(&self) -> bool {
+        self.promoted && self.rank > self.quota
+    }
 }
 
 /// Where a job goes next.
@@ -205,9 +234,13 @@ struct Config {
 impl Config {
     /// The mean over the seeds at rung `k`, once every seed has reported there.
     fn score(&self, k: usize) -> Option<f64> {
-        let s = &self.scores[k];
-        let all: Option<Vec<f64>> = s.iter().copied().collect();
-        all.map(|v| v.iter().sum::<f64>() / v.len() as f64)
+        self.seeds(k)
+            .map(|v| v.iter().sum::<f64>() / v.len() as f64)
+    }
+
+    /// Every seed's metric at rung `k`, once all have reported there.
+    fn seeds(&self, k: usize) -> Option<Vec<f64>> {
+        self.scores[k].iter().copied().collect()
     }
 }
 
@@ -421,30 +454,51 @@ impl Pruner {
                 complete.push(done);
                 let cohort = self.cohort(g, k);
                 let quota = self.quota(&cohort, done);
-                for (rank, &(c, score)) in cohort.iter().enumerate().take(quota) {
-                    if self.configs[c].promoted[k] {
+                for rank in 0..cohort.len() {
+                    let c = cohort[rank].0;
+                    if self.configs[c].promoted[k] || (rank >= quota && self.cfg.evidence.is_none())
+                    {
                         continue;
                     }
-                    self.configs[c].promoted[k] = true;
-                    out.push(self.decision(c, k, score, rank, cohort.len(), quota, true));
+                    let d = self.decision(k, &cohort, rank, quota, true);
+                    // Inside the top, or (with `evidence`) not shown worse than its bar.
+                    let goes_on = rank < quota
+                        || self.cfg.evidence.is_some_and(|alpha| {
+                            d.bar.is_some() && d.p_worse.is_none_or(|p| p >= alpha)
+                        });
+                    if goes_on {
+                        self.configs[c].promoted[k] = true;
+                        out.push(d);
+                    }
                 }
             }
         }
         out
     }
 
-    #[allow(clippy::too_many_arguments)]
+    /// The decision on the configuration at `rank` (0-based) of `cohort` at rung `k`, where
+    /// the rule's top is `quota`: outside it, with its test against the bar.
     fn decision(
         &self,
-        c: usize,
         k: usize,
-        score: f64,
+        cohort: &[(usize, f64)],
         rank: usize,
-        cohort: usize,
         quota: usize,
         promoted: bool,
     ) -> Decision {
+        let (c, score) = cohort[rank];
         let cf = &self.configs[c];
+        let bar = (rank >= quota && quota > 0).then(|| cohort[quota - 1].0);
+        // Scores are oriented so that higher is better (a loss negated): "worse than the
+        // bar" is "the bar's mean is greater".
+        let p_worse = bar.and_then(|b| {
+            let (Some(mine), Some(theirs)) = (cf.seeds(k), self.configs[b].seeds(k)) else {
+                return None;
+            };
+            crate::stats::welch(&theirs, &mine)
+                .ok()
+                .map(|w| w.p_greater())
+        });
         Decision {
             config: cf.label.clone(),
             rung: self.cfg.rungs[k],
@@ -454,10 +508,13 @@ impl Pruner {
                 -score
             },
             rank: rank + 1,
-            cohort,
+            cohort: cohort.len(),
             quota,
             promoted,
             jobs: cf.jobs.clone(),
+            bar: bar.map(|b| self.configs[b].label.clone()),
+            p_worse,
+            evidence: self.cfg.evidence,
         }
     }
 
@@ -472,11 +529,11 @@ impl Pruner {
                 complete.push(done);
                 let cohort = self.cohort(g, k);
                 let quota = self.quota(&cohort, done);
-                for (rank, &(c, score)) in cohort.iter().enumerate() {
+                for (rank, &(c, _)) in cohort.iter().enumerate() {
                     let cf = &self.configs[c];
                     let last = k + 1 == self.cfg.rungs.len() || cf.score(k + 1).is_none();
                     if !cf.promoted[k] && last {
-                        out.push(self.decision(c, k, score, rank, cohort.len(), quota, false));
+                        out.push(self.decision(k, &cohort, rank, quota, false));
                     }
                 }
             }

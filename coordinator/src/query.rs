@@ -673,6 +673,47 @@ async fn remaining_status(store: &Store, sweep: &str) -> Result<String, StoreErr
     })
 }
 
+/// What a decision outside the rule's top was tested against, in words: the bar, and the
+/// one-sided Welch p that the configuration's seeds score worse than the bar's with the
+/// seeds on each side (from the bar's own decision at that rung, among `all`).
+pub fn against(d: &crate::store::DecisionRow, all: &[crate::store::DecisionRow]) -> String {
+    let seeds = |x: &crate::store::DecisionRow| {
+        serde_json::from_str::<Vec<String>>(&x.jobs).map_or(0, |v| v.len())
+    };
+    let n_bar = all
+        .iter()
+        .find(|x| Some(&x.config) == d.bar.as_ref() && x.rung == d.rung && x.sweep == d.sweep)
+        .map_or("?".to_string(), |x| seeds(x).to_string());
+    match (&d.bar, d.p_worse) {
+        (None, _) => "not tested: no configuration promoted there to test against".into(),
+        (Some(b), None) => format!(
+            "not testable against {b} (fewer than 2 seeds a side, or no variance): no evidence"
+        ),
+        (Some(b), Some(p)) => {
+            let alpha = d.evidence.unwrap_or(0.05);
+            let shown = if p < alpha {
+                "worse than"
+            } else {
+                "not shown worse than"
+            };
+            format!(
+                "{shown} {b}, one-sided Welch p = {}, n = {} / {n_bar} seeds",
+                fmt_p_worse(p),
+                seeds(d)
+            )
+        }
+    }
+}
+
+/// A p-value at the precision its use needs (against a level such as 0.05).
+fn fmt_p_worse(p: f64) -> String {
+    if p < 0.001 {
+        "< 0.001".into()
+    } else {
+        format!("{p:.3}")
+    }
+}
+
 /// A pruned sweep's decisions for `status`: per rung, how many configurations were
 /// compared and promoted; each configuration stopped, with its score and rank; the jobs
 /// waiting at a rung.
@@ -684,18 +725,42 @@ async fn pruning_status(store: &Store, sweep: &str) -> Result<String, StoreError
         return Ok(out);
     }
     if let Some(d) = decisions.first() {
-        let _ = writeln!(out, "  pruning ({}, metric {}):", d.method, d.metric);
+        let evidence = d.evidence.map_or(String::new(), |a| {
+            format!(", stopping only on evidence at α = {a}")
+        });
+        let _ = writeln!(
+            out,
+            "  pruning ({}, metric {}{evidence}):",
+            d.method, d.metric
+        );
     }
-    let mut rungs: BTreeMap<i64, (usize, usize)> = BTreeMap::new();
+    let mut rungs: BTreeMap<i64, (usize, usize, usize)> = BTreeMap::new();
     for d in &decisions {
         let e = rungs.entry(d.rung).or_default();
         e.0 += 1;
         e.1 += usize::from(d.decision == "promoted");
+        e.2 += usize::from(d.tie());
     }
-    for (rung, (n, promoted)) in &rungs {
+    for (rung, (n, promoted, ties)) in &rungs {
+        let ties = match ties {
+            0 => String::new(),
+            t => format!(" ({t} as ties: not shown worse than the lowest of the top)"),
+        };
         let _ = writeln!(
             out,
-            "    rung at step {rung}: {promoted} of {n} configurations decided there promoted"
+            "    rung at step {rung}: {promoted} of {n} configurations decided there promoted{ties}"
+        );
+    }
+    for d in decisions.iter().filter(|d| d.tie()) {
+        let _ = writeln!(
+            out,
+            "    promoted as a tie at step {}: {} (score {:.4}, rank {} of {}; {})",
+            d.rung,
+            d.config,
+            d.score,
+            d.rank,
+            d.cohort,
+            against(d, &decisions)
         );
     }
     // A stopped configuration that scored what a promoted one did lost a tie, which the
@@ -709,7 +774,7 @@ async fn pruning_status(store: &Store, sweep: &str) -> Result<String, StoreError
         let tied = worst_promoted.get(&d.rung).is_some_and(|w| *w == d.score);
         let _ = writeln!(
             out,
-            "    stopped at step {}: {} (score {:.4}, rank {} of {}{})",
+            "    stopped at step {}: {} (score {:.4}, rank {} of {}{}; {})",
             d.rung,
             d.config,
             d.score,
@@ -719,7 +784,8 @@ async fn pruning_status(store: &Store, sweep: &str) -> Result<String, StoreError
                 "; tied with a promoted configuration, ranked by grid order"
             } else {
                 ""
-            }
+            },
+            against(d, &decisions)
         );
     }
     const LISTED: usize = 20;
@@ -762,7 +828,8 @@ pub enum ExportWhat {
     /// each rung it reached.
     Rungs,
     /// A pruned sweep's decisions: per configuration and rung, its score, rank, the cohort
-    /// and the quota, promoted or pruned.
+    /// and the quota, promoted or pruned, and outside the top the bar it was tested
+    /// against with the one-sided Welch p that it is worse.
     Decisions,
 }
 

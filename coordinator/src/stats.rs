@@ -34,6 +34,18 @@ pub struct Welch {
     pub hedges_g: Result<f64, Undefined>,
 }
 
+impl Welch {
+    /// The one-sided p-value for `mean_a > mean_b` (scipy's `alternative='greater'`): half
+    /// the two-sided p where t is positive, one minus that half where it is not.
+    pub fn p_greater(&self) -> f64 {
+        if self.t > 0.0 {
+            self.p / 2.0
+        } else {
+            1.0 - self.p / 2.0
+        }
+    }
+}
+
 pub fn mean(x: &[f64]) -> f64 {
     x.iter().sum::<f64>() / x.len() as f64
 }
@@ -205,6 +217,19 @@ mod tests {
                 }
                 (Err(_), None) => {}
                 (got, want) => panic!("{}: got {got:?}, scipy {want:?}", c.name),
+            }
+            // The one-sided p of either direction, from the same t and df: the two add
+            // to 1, and the direction the difference points has the smaller.
+            if let (Ok(w), Ok(s)) = (welch(&c.a, &c.b), welch(&c.b, &c.a)) {
+                let (g, l) = (w.p_greater(), s.p_greater());
+                assert!((g + l - 1.0).abs() < 1e-12, "{}: {g} + {l}", c.name);
+                assert!(
+                    (w.diff > 0.0) == (g < l) || w.diff == 0.0,
+                    "{}: diff {} with p_greater {g}",
+                    c.name,
+                    w.diff
+                );
+                assert!((g.min(l) - w.p / 2.0).abs() < 1e-15, "{}", c.name);
             }
         }
     }

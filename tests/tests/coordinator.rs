@@ -792,6 +792,74 @@ fn settings_over_the_grid_run_and_are_recorded() {
     );
 }
 
+/// `[prune] evidence` end to end over real workers: whatever the seeds score at the rung,
+/// every configuration stopped there tests worse than the lowest promoted one at the level,
+/// every other one trains to the end, and `status` and the report say the rule.
+#[test]
+fn a_sweep_that_prunes_on_evidence_stops_only_what_its_seeds_show_worse() {
+    let env = Env::new("evidence-sweep");
+    let base = grid("evidence", &["lstm_flat"], 3, 60)
+        .replace("lrs = [1e-3]", "lrs = [1e-2, 1e-3, 1e-5]")
+        .replace("checkpoint_every = 20", "checkpoint_every = 50");
+    let g = env.write(
+        "evidence.toml",
+        &format!("{base}\n[prune]\nmethod = \"asha\"\nrungs = [20]\nkeep = 0.33\nmetric = \"loss\"\ntest_size = 5\nevidence = 0.05\n"),
+    );
+    let dry = env.sweep_args(&g, 2);
+    let mut dry: Vec<&str> = dry.iter().map(String::as_str).collect();
+    dry.push("--dry-run");
+    let listing = ok(&env.cmd(&dry).output().unwrap());
+    assert!(
+        listing.contains("as the rule is expected to promote: at least ")
+            && listing.contains("(with evidence, ties go on too)"),
+        "{listing}"
+    );
+    ok(&env.sweep(&g, 2));
+    let jobs = env.export("jobs");
+    let decisions = env.export("decisions");
+    assert_eq!((jobs.len(), decisions.len()), (9, 3), "{decisions:?}");
+    for d in &decisions {
+        let ids: Vec<String> = serde_json::from_str(d["jobs"].as_str().unwrap()).unwrap();
+        let status: Vec<&str> = ids
+            .iter()
+            .map(|id| {
+                jobs.iter().find(|j| j["job_id"] == id.as_str()).unwrap()["status"]
+                    .as_str()
+                    .unwrap()
+            })
+            .collect();
+        let p = d["p_worse"].as_f64();
+        assert_eq!(d["evidence"], 0.05, "{d}");
+        if d["decision"] == "pruned" {
+            assert!(p.is_some_and(|p| p < 0.05), "stopped without evidence: {d}");
+            assert!(status.iter().all(|s| *s == "pruned"), "{status:?}");
+        } else {
+            assert!(
+                d["rank"] == 1 || p.is_none_or(|p| p >= 0.05),
+                "promoted though shown worse: {d}"
+            );
+            assert!(
+                status
+                    .iter()
+                    .all(|s| ["completed", "collapsed"].contains(s)),
+                "{status:?}"
+            );
+        }
+    }
+    let status = ok(&env.cmd(&["status"]).output().unwrap());
+    assert!(
+        status.contains("pruning (asha, metric loss, stopping only on evidence at α = 0.05)"),
+        "{status}"
+    );
+    let md = std::fs::read_to_string(env.dir.join("reports/evidence/report.md")).unwrap();
+    assert!(
+        md.contains(
+            "With evidence = 0.05, a configuration outside the rule's top stopped only where"
+        ),
+        "{md}"
+    );
+}
+
 /// ASHA end to end over real workers: three configurations of two seeds stop at the rung,
 /// the best (by the mean of its seeds' rung F1) is promoted and trains on from its rung
 /// checkpoint; the others end `pruned` with their rung and metric, shown by `status` and
@@ -910,11 +978,31 @@ fn a_pruned_sweep_stops_configurations_at_their_rung_and_trains_the_best_to_the_
                 .any(|id| done.iter().any(|j| j["job_id"] == id.as_str())),
             "{d}"
         );
+        // A stopped configuration was tested against the promoted one (the rank decided:
+        // no evidence level), a promoted one against nothing.
+        let top = decisions.iter().find(|x| x["rank"] == 1).unwrap();
+        assert_eq!(promoted, d["bar"].is_null(), "{d}");
+        if !promoted {
+            assert_eq!(d["bar"], top["config"], "{d}");
+        }
+        assert!(d["evidence"].is_null(), "{d}");
     }
-    // Only completed configurations are results; the report says what was decided.
+    // Only completed configurations are results; the report says what was decided, and
+    // which of its stops the seeds bore out.
     assert!(table.contains("lstm_flat"), "{table}");
     let md = std::fs::read_to_string(env.dir.join("reports/pruned/report.md")).unwrap();
     assert!(md.contains("Pruning"), "{md}");
+    let weak = decisions
+        .iter()
+        .filter(|d| d["decision"] == "pruned")
+        .filter(|d| d["p_worse"].as_f64().is_none_or(|p| p >= 0.05))
+        .count();
+    let said = if weak == 0 {
+        "Each of the 2 stops is borne out by the seeds".to_string()
+    } else {
+        format!("**{weak} of the 2 stops rest on rank alone**")
+    };
+    assert!(md.contains(&said), "want `{said}` in {md}");
     assert!(
         md.contains("Of 3 configurations compared, 2 stopped at a rung and 1 went on")
             && md.contains("The jobs trained 200 of the 360 steps their specs ask for (56 %)"),
@@ -933,6 +1021,12 @@ fn a_pruned_sweep_stops_configurations_at_their_rung_and_trains_the_best_to_the_
     assert!(
         status.contains("stopped at step 20: lstm_flat h8 L1 k2 lr"),
         "{status}"
+    );
+    assert_eq!(
+        status.matches("one-sided Welch p = ").count()
+            + status.matches("not testable against").count(),
+        2,
+        "each stop with its test: {status}"
     );
     // Run again: nothing to do, and it says why.
     let again = env.sweep(&g, 2);

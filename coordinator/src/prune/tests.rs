@@ -10,6 +10,7 @@ fn cfg(method: Method, rungs: &[usize], keep: f64) -> PruneConfig {
         metric: Metric::MeanCategoryF1,
         test_size: 100,
         within: vec![Within::Arch],
+        evidence: None,
     }
 }
 
@@ -194,4 +195,114 @@ fn keep_reads_a_rounded_third_as_a_third() {
         cfg(Method::Median, &[5, 20], 0.0).expected_survivors(5),
         [5, 3, 2]
     );
+}
+
+/// Every seed of configurations `c{i}` reports `scores[i]` at rung `rung`; the decisions
+/// after the last report.
+fn report_all(p: &mut Pruner, rung: usize, scores: &[&[f64]]) -> Vec<Decision> {
+    let mut d = Vec::new();
+    for (c, seeds) in scores.iter().enumerate() {
+        for (s, &v) in seeds.iter().enumerate() {
+            assert!(p.record(&format!("c{c}s{s}"), rung, v));
+            d.extend(p.decide());
+        }
+    }
+    d
+}
+
+// Three configurations of three seeds at one rung, a third kept: c0 leads, c1 overlaps it
+// (mean 0.49 against 0.50, sd 0.02 each: t = 0.61, df = 4, one-sided p = 0.29), c2 is far
+// below (0.11).
+const CLOSE: [&[f64]; 3] = [
+    &[0.50, 0.52, 0.48],
+    &[0.49, 0.51, 0.47],
+    &[0.10, 0.12, 0.11],
+];
+
+#[test]
+fn with_evidence_a_configuration_the_seeds_do_not_show_worse_goes_on_as_a_tie() {
+    let mut c = cfg(Method::Asha, &[10], 1.0 / 3.0);
+    c.evidence = Some(0.05);
+    let mut p = Pruner::new(c, &jobs(3, 3, 1));
+    let d = report_all(&mut p, 10, &CLOSE);
+    assert_eq!(promoted(&d), ["c0", "c1"]);
+    let tie = &d[1];
+    assert!(tie.tie() && !d[0].tie());
+    assert_eq!(
+        (tie.rank, tie.quota, tie.bar.as_deref()),
+        (2, 1, Some("c0"))
+    );
+    let p1 = tie.p_worse.unwrap();
+    assert!((p1 - 0.2862).abs() < 1e-3, "one-sided Welch p {p1}");
+    assert_eq!(
+        (d[0].bar.clone(), d[0].p_worse),
+        (None, None),
+        "inside the top: no test"
+    );
+    assert_eq!(p.next("c1s0"), Next::End);
+    assert_eq!(p.next("c2s0"), Next::Wait);
+    // c2 stops, on evidence: its test against c0 is stored with it.
+    let s = p.stopped();
+    assert_eq!(s.len(), 1);
+    assert_eq!(
+        (s[0].config.as_str(), s[0].bar.as_deref()),
+        ("c2", Some("c0"))
+    );
+    assert!(s[0].p_worse.unwrap() < 1e-3 && s[0].evidence == Some(0.05));
+}
+
+#[test]
+fn without_evidence_the_rank_decides_and_the_test_is_still_stored() {
+    let mut p = Pruner::new(cfg(Method::Asha, &[10], 1.0 / 3.0), &jobs(3, 3, 1));
+    assert_eq!(promoted(&report_all(&mut p, 10, &CLOSE)), ["c0"]);
+    let mut s = p.stopped();
+    s.sort_by(|a, b| a.config.cmp(&b.config));
+    let got: Vec<(&str, bool)> = s
+        .iter()
+        .map(|d| (d.config.as_str(), d.p_worse.unwrap() < 0.05))
+        .collect();
+    // c1 stopped on rank alone (p 0.29): the report says so; c2's stop is borne out.
+    assert_eq!(got, [("c1", false), ("c2", true)]);
+    assert!(s
+        .iter()
+        .all(|d| d.evidence.is_none() && d.bar.as_deref() == Some("c0")));
+}
+
+#[test]
+fn with_evidence_nothing_stops_where_no_test_can_be_made() {
+    let mut c = cfg(Method::Asha, &[10, 20], 1.0 / 3.0);
+    c.evidence = Some(0.05);
+    // Every seed still at an F1 of 0 (all at chance): no variance, no test, no stop.
+    let mut p = Pruner::new(c.clone(), &jobs(3, 2, 1));
+    let d = report_all(&mut p, 10, &[&[0.0, 0.0], &[0.0, 0.0], &[0.0, 0.0]]);
+    assert_eq!(promoted(&d), ["c0", "c1", "c2"]);
+    assert!(d[1].tie() && d[1].p_worse.is_none() && d[1].bar.as_deref() == Some("c0"));
+    assert_eq!(p.next("c2s1"), Next::Rung(20));
+    // Before a cohort is complete its top may be empty (⌊2/3⌋ = 0): nothing to test
+    // against, so nothing goes on as a tie either.
+    let mut p = Pruner::new(c, &jobs(3, 2, 1));
+    let d = report_all(&mut p, 10, &[&[0.5, 0.4], &[0.5, 0.4]]);
+    assert!(d.is_empty(), "{d:?}");
+}
+
+#[test]
+fn with_evidence_a_loss_is_tested_the_right_way_round() {
+    let mut c = cfg(Method::Asha, &[10], 0.5);
+    c.metric = Metric::Loss;
+    c.evidence = Some(0.05);
+    let mut p = Pruner::new(c, &jobs(2, 3, 1));
+    // c1's loss is clearly higher: worse, so it stops; its score is kept as a loss.
+    let d = report_all(&mut p, 10, &[&[0.60, 0.61, 0.59], &[0.69, 0.70, 0.695]]);
+    assert_eq!(promoted(&d), ["c0"]);
+    let s = p.stopped();
+    assert_eq!(s[0].config, "c1");
+    assert!((s[0].score - 0.695).abs() < 1e-12);
+    assert!(s[0].p_worse.unwrap() < 0.01, "{:?}", s[0].p_worse);
+    // The other way round, the better one would not be "worse" at all.
+    let mut c = cfg(Method::Asha, &[10], 0.5);
+    c.metric = Metric::Loss;
+    let mut p = Pruner::new(c, &jobs(2, 3, 1));
+    report_all(&mut p, 10, &[&[0.69, 0.70, 0.695], &[0.60, 0.61, 0.59]]);
+    assert_eq!(p.stopped()[0].config, "c0");
+    assert!(p.stopped()[0].p_worse.unwrap() < 0.01);
 }

@@ -148,6 +148,7 @@ fn pruning_blocks(d: &ReportData) -> Vec<Block> {
         stopped.len(),
         configs.len() - stopped.len(),
     )));
+    out.push(Block::Para(evidence_sentence(&d.decisions)));
     let mut t = Table::new(
         [
             "rung (step)",
@@ -156,11 +157,22 @@ fn pruning_blocks(d: &ReportData) -> Vec<Block> {
             "rank",
             "compared when decided",
             "decision",
+            "outside the top: against the lowest promoted",
         ]
         .map(String::from)
         .into(),
     );
     for x in &d.decisions {
+        let decision = if x.tie() {
+            "promoted (a tie)".to_string()
+        } else {
+            x.decision.clone()
+        };
+        let against = if x.rank <= x.quota {
+            "–".to_string()
+        } else {
+            query::against(x, &d.decisions)
+        };
         t.rows.push((
             None,
             vec![
@@ -169,12 +181,50 @@ fn pruning_blocks(d: &ReportData) -> Vec<Block> {
                 format!("{:.4}", x.score),
                 x.rank.to_string(),
                 x.cohort.to_string(),
-                x.decision.clone(),
+                decision,
+                against,
             ],
         ));
     }
     out.push(Block::Table(t));
     out
+}
+
+/// What the seeds said about the stops: with `evidence`, the rule it acted on and the ties it
+/// promoted; without, how many stops the seeds do not bear out at the conventional 5 %.
+fn evidence_sentence(decisions: &[crate::store::DecisionRow]) -> String {
+    let stopped: Vec<_> = decisions
+        .iter()
+        .filter(|x| x.decision == "pruned")
+        .collect();
+    let ties = decisions.iter().filter(|x| x.tie()).count();
+    let shown = |x: &&crate::store::DecisionRow, alpha: f64| x.p_worse.is_some_and(|p| p < alpha);
+    match decisions.iter().find_map(|x| x.evidence) {
+        Some(alpha) => format!(
+            "With evidence = {alpha}, a configuration outside the rule's top stopped only where a one-sided Welch test of its seeds' scores against those of the lowest configuration the rule promoted at that rung found it worse at level {alpha}. {}; {} of the {} stopped rest on such a test (a stop decided before the grid set `evidence` may not).",
+            match ties {
+                0 => "No configuration went on as a tie".to_string(),
+                1 => "1 configuration went on as a tie".to_string(),
+                t => format!("{t} configurations went on as ties"),
+            },
+            stopped.iter().filter(|x| shown(x, alpha)).count(),
+            stopped.len(),
+        ),
+        None => {
+            let weak = stopped.iter().filter(|x| !shown(x, 0.05)).count();
+            if weak == 0 {
+                format!(
+                    "Each of the {} stops is borne out by the seeds: a one-sided Welch test of the stopped configuration's seeds against those of the lowest promoted one at its rung finds it worse at p < 0.05.",
+                    stopped.len()
+                )
+            } else {
+                format!(
+                    "**{weak} of the {} stops rest on rank alone**: the seeds do not show the stopped configuration worse than the lowest promoted one at its rung (one-sided Welch, p ≥ 0.05, or not testable), so where it stopped the ranking was within the seeds' noise, and the rule may have stopped the configuration the search would have selected. `evidence = 0.05` in the grid's [prune] table stops only on evidence and trains such configurations on.",
+                    stopped.len()
+                )
+            }
+        }
+    }
 }
 
 /// Adaptive seeds: how many each configuration needed and why it stopped, and each

@@ -30,6 +30,20 @@ pub struct DecisionRow {
     pub decision: String,
     /// JSON array of job ids.
     pub jobs: String,
+    /// Outside the rule's top: the configuration it was tested against.
+    pub bar: Option<String>,
+    /// The one-sided Welch p that it scores worse than the bar (`None`: not tested, or
+    /// not testable).
+    pub p_worse: Option<f64>,
+    /// The `evidence` level the decision acted on (`None`: by rank alone).
+    pub evidence: Option<f64>,
+}
+
+impl DecisionRow {
+    /// Promoted from outside the rule's top (with `evidence`: not shown worse than its bar).
+    pub fn tie(&self) -> bool {
+        self.decision == "promoted" && self.rank > self.quota
+    }
 }
 
 impl Store {
@@ -111,8 +125,9 @@ impl Store {
         for d in decisions {
             sqlx::query(
                 "INSERT OR REPLACE INTO prune_decisions
-                   (sweep, config, rung, method, metric, score, rank, cohort, quota, decision, jobs, at)
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                   (sweep, config, rung, method, metric, score, rank, cohort, quota, decision, jobs, at,
+                    bar, p_worse, evidence)
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             )
             .bind(sweep)
             .bind(&d.config)
@@ -126,6 +141,9 @@ impl Store {
             .bind(if d.promoted { "promoted" } else { "pruned" })
             .bind(serde_json::to_string(&d.jobs).expect("ids serialize"))
             .bind(t)
+            .bind(&d.bar)
+            .bind(d.p_worse)
+            .bind(d.evidence)
             .execute(&mut *tx)
             .await
             .map_err(&sql)?;
@@ -209,7 +227,8 @@ impl Store {
     /// The stored decisions of a sweep (`None`: of every sweep), by sweep, rung and rank.
     pub async fn decisions_of(&self, sweep: Option<&str>) -> Result<Vec<DecisionRow>, StoreError> {
         sqlx::query_as(
-            "SELECT sweep, config, rung, method, metric, score, rank, cohort, quota, decision, jobs
+            "SELECT sweep, config, rung, method, metric, score, rank, cohort, quota, decision, jobs,
+                    bar, p_worse, evidence
              FROM prune_decisions WHERE ?1 IS NULL OR sweep = ?1 ORDER BY sweep, rung, rank",
         )
         .bind(sweep)

@@ -592,6 +592,7 @@ mod pruning {
             metric: Metric::MeanCategoryF1,
             test_size: 100,
             within: vec![Within::Arch],
+            evidence: None,
         };
         let jobs: Vec<PrunedJob> = ids
             .iter()
@@ -751,6 +752,7 @@ mod pruning {
             metric: Metric::MeanCategoryF1,
             test_size: 100,
             within: vec![Within::Arch],
+            evidence: None,
         };
         let jobs: Vec<PrunedJob> = ["x0", "x1"]
             .iter()
