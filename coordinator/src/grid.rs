@@ -769,6 +769,7 @@ impl Grid {
                     config_key: serde_json::to_string(&key).expect("a spec serializes"),
                     config_label: config_label(j),
                     group_key: group.join(" "),
+                    chance_loss: crate::prune::chance_loss(j.spec.positive_ratio),
                 }
             })
             .collect()

@@ -26,7 +26,11 @@
 //!   at chance). With `evidence`, a configuration outside the rule's top is stopped only
 //!   where a one-sided Welch test of its seeds' metrics against those of the lowest
 //!   configuration the rule promotes (the bar) finds it worse at level α; otherwise it is
-//!   promoted with the top, as a tie. The racing idea of Maron & Moore ("Hoeffding
+//!   promoted with the top, as a tie. Nor does a bar that has learned nothing yet (its
+//!   seeds' training loss not shown below the constant predictor's, `H(positive_ratio)`,
+//!   at level α) stop anything: configurations that all still sit at chance differ in how
+//!   near the constant predictor they are — a bigger model's loss at chance is higher —
+//!   which says nothing of what they will learn. The racing idea of Maron & Moore ("Hoeffding
 //!   races", NIPS 1993) and Birattari et al. ("A racing algorithm for configuring
 //!   metaheuristics", GECCO 2002) applied at ASHA's rungs. Without `evidence` the test is
 //!   still made and stored with each stopped configuration, so that `status` and the
@@ -198,6 +202,9 @@ pub struct Decision {
     pub p_worse: Option<f64>,
     /// The grid's `evidence` level, which the decision acted on (`None`: by rank alone).
     pub evidence: Option<f64>,
+    /// With a bar: the one-sided p that the bar's seeds' training loss at the rung is below
+    /// the constant predictor's (that the bar has learned anything; `None`: not testable).
+    pub bar_p_learned: Option<f64>,
 }
 
 impl Decision {
@@ -225,6 +232,10 @@ struct Config {
     jobs: Vec<String>,
     /// `scores[k][s]`: seed `s`'s metric at rung `k` (higher is better: a loss is negated).
     scores: Vec<Vec<Option<f64>>>,
+    /// `losses[k][s]`: seed `s`'s training loss at rung `k`.
+    losses: Vec<Vec<Option<f64>>>,
+    /// The training loss of the constant predictor at the configuration's positive ratio.
+    chance_loss: f64,
     promoted: Vec<bool>,
     /// A seed ended without reaching the rungs it still had (a failed run, an error): the
     /// configuration cannot be compared any more.
@@ -242,6 +253,15 @@ impl Config {
     fn seeds(&self, k: usize) -> Option<Vec<f64>> {
         self.scores[k].iter().copied().collect()
     }
+
+    /// The one-sided p that the seeds' training loss at rung `k` is below the constant
+    /// predictor's (`None`: not every seed there, or not testable).
+    fn p_learned(&self, k: usize) -> Option<f64> {
+        let losses: Vec<f64> = self.losses[k].iter().copied().collect::<Option<_>>()?;
+        crate::stats::one_sample(&losses, self.chance_loss)
+            .ok()
+            .map(|(_, _, _, p_above)| 1.0 - p_above)
+    }
 }
 
 /// The pruning state of one sweep.
@@ -255,13 +275,23 @@ pub struct Pruner {
 }
 
 /// One job as the pruner needs it: its id, the key its configuration has (the jobs of one
-/// configuration share it) with a label for people, and the key of its group.
+/// configuration share it) with a label for people, the key of its group, and the training
+/// loss of the constant predictor at its positive ratio ([`chance_loss`]).
 #[derive(Clone, Debug)]
 pub struct PrunedJob {
     pub id: String,
     pub config_key: String,
     pub config_label: String,
     pub group_key: String,
+    pub chance_loss: f64,
+}
+
+/// The mean binary cross-entropy of the constant predictor on pairs that are positive with
+/// probability `p`: H(p) = −p ln p − (1 − p) ln(1 − p) nats (ln 2 at half the pairs
+/// positive). A training loss not below it has learned nothing.
+pub fn chance_loss(p: f64) -> f64 {
+    let h = |x: f64| if x > 0.0 { -x * x.ln() } else { 0.0 };
+    h(p) + h(1.0 - p)
 }
 
 impl Pruner {
@@ -289,6 +319,8 @@ impl Pruner {
                     group,
                     jobs: Vec::new(),
                     scores: vec![Vec::new(); rungs],
+                    losses: vec![Vec::new(); rungs],
+                    chance_loss: j.chance_loss,
                     promoted: vec![false; rungs],
                     out: false,
                 });
@@ -297,7 +329,7 @@ impl Pruner {
             let cf = &mut configs[c];
             of_job.insert(j.id.clone(), (c, cf.jobs.len()));
             cf.jobs.push(j.id.clone());
-            for s in &mut cf.scores {
+            for s in cf.scores.iter_mut().chain(&mut cf.losses) {
                 s.push(None);
             }
         }
@@ -317,9 +349,9 @@ impl Pruner {
         self.cfg.rungs.iter().position(|&r| r == step)
     }
 
-    /// A job's metric at the rung at `rung_step` (a rung this grid does not have is
-    /// ignored). Returns whether it was new.
-    pub fn record(&mut self, job: &str, rung_step: usize, metric: f64) -> bool {
+    /// A job's metric and training loss at the rung at `rung_step` (a rung this grid does
+    /// not have is ignored). Returns whether it was new.
+    pub fn record(&mut self, job: &str, rung_step: usize, metric: f64, loss: f64) -> bool {
         let (Some(&(c, s)), Some(k)) = (self.jobs.get(job), self.rung_index(rung_step)) else {
             return false;
         };
@@ -328,6 +360,7 @@ impl Pruner {
         } else {
             -metric
         };
+        self.configs[c].losses[k][s] = Some(loss);
         let slot = &mut self.configs[c].scores[k][s];
         let new = slot.is_none();
         *slot = Some(v);
@@ -461,10 +494,12 @@ impl Pruner {
                         continue;
                     }
                     let d = self.decision(k, &cohort, rank, quota, true);
-                    // Inside the top, or (with `evidence`) not shown worse than its bar.
+                    // Inside the top, or (with `evidence`) not shown worse than a bar that has
+                    // learned something.
                     let goes_on = rank < quota
                         || self.cfg.evidence.is_some_and(|alpha| {
-                            d.bar.is_some() && d.p_worse.is_none_or(|p| p >= alpha)
+                            let shown = |p: Option<f64>| p.is_some_and(|p| p < alpha);
+                            d.bar.is_some() && !(shown(d.p_worse) && shown(d.bar_p_learned))
                         });
                     if goes_on {
                         self.configs[c].promoted[k] = true;
@@ -515,6 +550,7 @@ impl Pruner {
             bar: bar.map(|b| self.configs[b].label.clone()),
             p_worse,
             evidence: self.cfg.evidence,
+            bar_p_learned: bar.and_then(|b| self.configs[b].p_learned(k)),
         }
     }
 

@@ -684,13 +684,16 @@ pub fn against(d: &crate::store::DecisionRow, all: &[crate::store::DecisionRow])
         .iter()
         .find(|x| Some(&x.config) == d.bar.as_ref() && x.rung == d.rung && x.sweep == d.sweep)
         .map_or("?".to_string(), |x| seeds(x).to_string());
-    match (&d.bar, d.p_worse) {
-        (None, _) => "not tested: no configuration promoted there to test against".into(),
+    let alpha = d.evidence.unwrap_or(0.05);
+    let test = match (&d.bar, d.p_worse) {
+        (None, _) if d.quota == 0 => {
+            return "not tested: no configuration promoted there to test against".into()
+        }
+        (None, _) => return "not tested (decided before groundlab stored these tests)".into(),
         (Some(b), None) => format!(
             "not testable against {b} (fewer than 2 seeds a side, or no variance): no evidence"
         ),
         (Some(b), Some(p)) => {
-            let alpha = d.evidence.unwrap_or(0.05);
             let shown = if p < alpha {
                 "worse than"
             } else {
@@ -702,7 +705,21 @@ pub fn against(d: &crate::store::DecisionRow, all: &[crate::store::DecisionRow])
                 seeds(d)
             )
         }
+    };
+    if bar_learned(d, alpha) {
+        test
+    } else {
+        let p = d
+            .bar_p_learned
+            .map_or("not testable".into(), |p| format!("p = {}", fmt_p_worse(p)));
+        format!("{test}; but the bar had learned nothing yet (its training loss not shown below the constant predictor's, one-sided t-test {p}), so no rank there says more than how near chance each sits")
     }
+}
+
+/// Whether a decision's bar was shown, at `alpha`, to have learned something (its training
+/// loss below the constant predictor's).
+pub fn bar_learned(d: &crate::store::DecisionRow, alpha: f64) -> bool {
+    d.bar_p_learned.is_some_and(|p| p < alpha)
 }
 
 /// A p-value at the precision its use needs (against a level such as 0.05).

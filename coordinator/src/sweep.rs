@@ -927,7 +927,7 @@ pub async fn pruning_of(store: &Store, grid: &Grid) -> Result<Option<dispatch::P
     };
     let mut pruner = Pruner::new(cfg.clone(), &grid.pruned_jobs());
     for (job, rung, report) in store.rung_reports(&grid.name).await? {
-        pruner.record(&job, rung, cfg.metric.of(&report));
+        pruner.record(&job, rung, cfg.metric.of(&report), report.loss);
     }
     for d in store.decisions(&grid.name).await? {
         if d.decision == "promoted" {

@@ -828,14 +828,18 @@ fn a_sweep_that_prunes_on_evidence_stops_only_what_its_seeds_show_worse() {
                     .unwrap()
             })
             .collect();
-        let p = d["p_worse"].as_f64();
+        // Evidence: worse than the bar, and the bar has learned something.
+        let shown = |key: &str| d[key].as_f64().is_some_and(|p| p < 0.05);
         assert_eq!(d["evidence"], 0.05, "{d}");
         if d["decision"] == "pruned" {
-            assert!(p.is_some_and(|p| p < 0.05), "stopped without evidence: {d}");
+            assert!(
+                shown("p_worse") && shown("bar_p_learned"),
+                "stopped without evidence: {d}"
+            );
             assert!(status.iter().all(|s| *s == "pruned"), "{status:?}");
         } else {
             assert!(
-                d["rank"] == 1 || p.is_none_or(|p| p >= 0.05),
+                d["rank"] == 1 || !(shown("p_worse") && shown("bar_p_learned")),
                 "promoted though shown worse: {d}"
             );
             assert!(
@@ -995,12 +999,15 @@ fn a_pruned_sweep_stops_configurations_at_their_rung_and_trains_the_best_to_the_
     let weak = decisions
         .iter()
         .filter(|d| d["decision"] == "pruned")
-        .filter(|d| d["p_worse"].as_f64().is_none_or(|p| p >= 0.05))
+        .filter(|d| {
+            d["p_worse"].as_f64().is_none_or(|p| p >= 0.05)
+                || d["bar_p_learned"].as_f64().is_none_or(|p| p >= 0.05)
+        })
         .count();
     let said = if weak == 0 {
         "Each of the 2 stops is borne out by the seeds".to_string()
     } else {
-        format!("**{weak} of the 2 stops rest on rank alone**")
+        format!("**{weak} of the 2 stop(s) rest on rank alone**")
     };
     assert!(md.contains(&said), "want `{said}` in {md}");
     assert!(

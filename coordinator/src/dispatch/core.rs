@@ -587,7 +587,7 @@ impl Core {
                     return out;
                 };
                 let metric = p.config().metric.of(&report);
-                p.record(&job.id, stop.step, metric);
+                p.record(&job.id, stop.step, metric, report.loss);
                 self.counts.rungs += 1;
                 if p.next(&job.id) == Next::Wait {
                     self.parked.insert(job.id.clone(), (*job).clone());

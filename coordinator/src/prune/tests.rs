@@ -25,6 +25,7 @@ fn jobs(configs: usize, seeds: usize, groups: usize) -> Vec<PrunedJob> {
                 config_key: format!("key{c}"),
                 config_label: format!("c{c}"),
                 group_key: format!("g{}", c % groups),
+                chance_loss: std::f64::consts::LN_2,
             });
         }
     }
@@ -39,7 +40,7 @@ fn promoted(d: &[Decision]) -> Vec<String> {
 }
 
 fn report(p: &mut Pruner, job: &str, rung: usize, v: f64) -> Vec<String> {
-    assert!(p.record(job, rung, v));
+    assert!(p.record(job, rung, v, v));
     promoted(&p.decide())
 }
 
@@ -69,7 +70,7 @@ fn asha_promotes_the_top_third_as_soon_as_a_configuration_enters_it() {
     assert!(report(&mut p, "c3s0", 30, 0.8).is_empty());
     let d = p.decide();
     assert!(d.is_empty());
-    assert!(p.record("c6s0", 30, 0.75));
+    assert!(p.record("c6s0", 30, 0.75, 0.75));
     let d = p.decide();
     assert_eq!(promoted(&d), ["c3"]);
     assert_eq!(
@@ -149,7 +150,7 @@ fn a_loss_is_better_lower_and_groups_are_ranked_apart() {
     assert!(report(&mut p, "c0s0", 10, 0.30).is_empty());
     assert!(report(&mut p, "c1s0", 10, 0.90).is_empty());
     let d = {
-        p.record("c2s0", 10, 0.20);
+        p.record("c2s0", 10, 0.20, 0.20);
         p.decide()
     };
     assert_eq!(promoted(&d), ["c2"]);
@@ -172,11 +173,14 @@ fn a_configuration_that_drops_out_leaves_the_cohort_complete() {
 fn restored_promotions_are_kept_and_reports_of_other_rungs_ignored() {
     let mut p = Pruner::new(cfg(Method::Asha, &[10, 20], 1.0 / 3.0), &jobs(3, 1, 1));
     for (j, v) in [("c0s0", 0.1), ("c1s0", 0.2), ("c2s0", 0.3)] {
-        assert!(p.record(j, 10, v));
+        assert!(p.record(j, 10, v, v));
     }
     // An earlier run promoted c0 (with fewer configurations, or another rule).
     p.restore_promotion("c0", 10);
-    assert!(!p.record("c0s0", 15, 0.9), "15 is not a rung of this grid");
+    assert!(
+        !p.record("c0s0", 15, 0.9, 0.9),
+        "15 is not a rung of this grid"
+    );
     assert_eq!(p.next("c0s0"), Next::Rung(20));
     assert_eq!(promoted(&p.decide()), ["c2"]);
 }
@@ -197,13 +201,25 @@ fn keep_reads_a_rounded_third_as_a_third() {
     );
 }
 
-/// Every seed of configurations `c{i}` reports `scores[i]` at rung `rung`; the decisions
-/// after the last report.
+/// Every seed of configurations `c{i}` reports `scores[i]` at rung `rung`, with a training
+/// loss that has left chance (0.5 + 0.01 · seed, against ln 2); the decisions after the
+/// last report.
 fn report_all(p: &mut Pruner, rung: usize, scores: &[&[f64]]) -> Vec<Decision> {
+    report_losses(p, rung, scores, |_, s| 0.5 + 0.01 * s as f64)
+}
+
+/// [`report_all`] with the training loss of seed `s` of configuration `c` given by `loss`
+/// (`None` in `loss`'s place: the metric is the loss).
+fn report_losses(
+    p: &mut Pruner,
+    rung: usize,
+    scores: &[&[f64]],
+    loss: impl Fn(usize, usize) -> f64,
+) -> Vec<Decision> {
     let mut d = Vec::new();
     for (c, seeds) in scores.iter().enumerate() {
         for (s, &v) in seeds.iter().enumerate() {
-            assert!(p.record(&format!("c{c}s{s}"), rung, v));
+            assert!(p.record(&format!("c{c}s{s}"), rung, v, loss(c, s)));
             d.extend(p.decide());
         }
     }
@@ -292,7 +308,8 @@ fn with_evidence_a_loss_is_tested_the_right_way_round() {
     c.evidence = Some(0.05);
     let mut p = Pruner::new(c, &jobs(2, 3, 1));
     // c1's loss is clearly higher: worse, so it stops; its score is kept as a loss.
-    let d = report_all(&mut p, 10, &[&[0.60, 0.61, 0.59], &[0.69, 0.70, 0.695]]);
+    const LOSSES: [&[f64]; 2] = [&[0.60, 0.61, 0.59], &[0.69, 0.70, 0.695]];
+    let d = report_losses(&mut p, 10, &LOSSES, |c, s| LOSSES[c][s]);
     assert_eq!(promoted(&d), ["c0"]);
     let s = p.stopped();
     assert_eq!(s[0].config, "c1");
@@ -302,7 +319,53 @@ fn with_evidence_a_loss_is_tested_the_right_way_round() {
     let mut c = cfg(Method::Asha, &[10], 0.5);
     c.metric = Metric::Loss;
     let mut p = Pruner::new(c, &jobs(2, 3, 1));
-    report_all(&mut p, 10, &[&[0.69, 0.70, 0.695], &[0.60, 0.61, 0.59]]);
+    report_losses(&mut p, 10, &[LOSSES[1], LOSSES[0]], |c, s| LOSSES[1 - c][s]);
     assert_eq!(p.stopped()[0].config, "c0");
     assert!(p.stopped()[0].p_worse.unwrap() < 0.01);
+}
+
+#[test]
+fn with_evidence_nothing_stops_against_a_bar_that_has_learned_nothing() {
+    // The F1s say c2 is worse (p < 0.001), but every training loss is still above ln 2:
+    // no configuration has learned anything, and the rank says only how near chance each
+    // sits. With evidence c2 goes on; without, it stops and the report can say why that
+    // stop means little.
+    let at_chance = |_: usize, s: usize| 0.694 + 0.001 * s as f64;
+    for evidence in [Some(0.05), None] {
+        let mut c = cfg(Method::Asha, &[10], 1.0 / 3.0);
+        c.evidence = evidence;
+        let mut p = Pruner::new(c, &jobs(3, 3, 1));
+        let d = report_losses(&mut p, 10, &CLOSE, at_chance);
+        let went_on = promoted(&d);
+        let stopped: Vec<String> = p.stopped().into_iter().map(|d| d.config).collect();
+        if evidence.is_some() {
+            assert_eq!(
+                (went_on, stopped.len()),
+                (vec!["c0".into(), "c1".into(), "c2".into()], 0)
+            );
+            let c2 = d.iter().find(|d| d.config == "c2").unwrap();
+            assert!(c2.tie() && c2.p_worse.unwrap() < 1e-3);
+            assert!(c2.bar_p_learned.unwrap() > 0.5, "{:?}", c2.bar_p_learned);
+        } else {
+            assert_eq!(
+                (went_on, stopped),
+                (vec!["c0".into()], vec!["c1".into(), "c2".into()])
+            );
+        }
+    }
+    // Once the bar's loss is below ln 2, the same F1s stop c2.
+    let mut c = cfg(Method::Asha, &[10], 1.0 / 3.0);
+    c.evidence = Some(0.05);
+    let mut p = Pruner::new(c, &jobs(3, 3, 1));
+    let d = report_losses(&mut p, 10, &CLOSE, |_, s| 0.60 + 0.001 * s as f64);
+    assert_eq!(promoted(&d), ["c0", "c1"]);
+    assert!(d[1].bar_p_learned.unwrap() < 1e-3);
+}
+
+#[test]
+fn the_constant_predictors_loss_is_the_entropy_of_the_labels() {
+    assert!((chance_loss(0.5) - std::f64::consts::LN_2).abs() < 1e-15);
+    // p = 0.1 (the paper's): −0.1 ln 0.1 − 0.9 ln 0.9.
+    assert!((chance_loss(0.1) - 0.325_082_973_391_448_2).abs() < 1e-12);
+    assert_eq!((chance_loss(0.0), chance_loss(1.0)), (0.0, 0.0));
 }

@@ -198,10 +198,13 @@ fn evidence_sentence(decisions: &[crate::store::DecisionRow]) -> String {
         .filter(|x| x.decision == "pruned")
         .collect();
     let ties = decisions.iter().filter(|x| x.tie()).count();
-    let shown = |x: &&crate::store::DecisionRow, alpha: f64| x.p_worse.is_some_and(|p| p < alpha);
+    // Borne out: shown worse than a bar that had itself learned something.
+    let shown = |x: &&crate::store::DecisionRow, alpha: f64| {
+        x.p_worse.is_some_and(|p| p < alpha) && query::bar_learned(x, alpha)
+    };
     match decisions.iter().find_map(|x| x.evidence) {
         Some(alpha) => format!(
-            "With evidence = {alpha}, a configuration outside the rule's top stopped only where a one-sided Welch test of its seeds' scores against those of the lowest configuration the rule promoted at that rung found it worse at level {alpha}. {}; {} of the {} stopped rest on such a test (a stop decided before the grid set `evidence` may not).",
+            "With evidence = {alpha}, a configuration outside the rule's top stopped only where a one-sided Welch test of its seeds' scores against those of the lowest configuration the rule promoted at that rung (the bar) found it worse at level {alpha}, and the bar had learned something (its seeds' training loss below the constant predictor's, one-sided t-test at the same level). {}; {} of the {} stopped rest on such tests (a stop decided before the grid set `evidence` may not).",
             match ties {
                 0 => "No configuration went on as a tie".to_string(),
                 1 => "1 configuration went on as a tie".to_string(),
@@ -211,15 +214,23 @@ fn evidence_sentence(decisions: &[crate::store::DecisionRow]) -> String {
             stopped.len(),
         ),
         None => {
+            // A stop with no bar was not tested (no top there, or stored before the tests
+            // were): it is neither borne out nor shown to rest on noise.
+            let stopped: Vec<_> = stopped.into_iter().filter(|x| x.bar.is_some()).collect();
             let weak = stopped.iter().filter(|x| !shown(x, 0.05)).count();
-            if weak == 0 {
+            if stopped.is_empty() {
+                "No stop was tested against the configurations promoted at its rung.".into()
+            } else if weak == 0 {
                 format!(
-                    "Each of the {} stops is borne out by the seeds: a one-sided Welch test of the stopped configuration's seeds against those of the lowest promoted one at its rung finds it worse at p < 0.05.",
-                    stopped.len()
+                    "{} borne out by the seeds: a one-sided Welch test of the stopped configuration's seeds against those of the lowest promoted one at its rung (the bar) finds it worse at p < 0.05, and the bar had learned something there (its training loss below the constant predictor's at p < 0.05).",
+                    match stopped.len() {
+                        1 => "The one stop is".to_string(),
+                        n => format!("Each of the {n} stops is"),
+                    }
                 )
             } else {
                 format!(
-                    "**{weak} of the {} stops rest on rank alone**: the seeds do not show the stopped configuration worse than the lowest promoted one at its rung (one-sided Welch, p ≥ 0.05, or not testable), so where it stopped the ranking was within the seeds' noise, and the rule may have stopped the configuration the search would have selected. `evidence = 0.05` in the grid's [prune] table stops only on evidence and trains such configurations on.",
+                    "**{weak} of the {} stop(s) rest on rank alone**: the seeds do not show the stopped configuration worse than the lowest promoted one at its rung (one-sided Welch, p ≥ 0.05, or not testable), or that one had itself learned nothing yet (its training loss not below the constant predictor's at p < 0.05). Where it stopped, the ranking was within the seeds' noise or measured only nearness to chance, and the rule may have stopped the configuration the search would have selected. `evidence = 0.05` in the grid's [prune] table stops only on evidence and trains such configurations on.",
                     stopped.len()
                 )
             }

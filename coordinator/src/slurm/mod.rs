@@ -544,7 +544,7 @@ pub async fn sync_once(
                         follow.ingest_time += t0.elapsed();
                         monitor.job_stopped(h.shard, &h.job, r.rung, metric);
                         if let Some(p) = pruner {
-                            p.record(&h.job.id, r.rung, metric);
+                            p.record(&h.job.id, r.rung, metric, r.loss);
                             if p.next(&h.job.id) != crate::prune::Next::Wait {
                                 store.unpark(std::slice::from_ref(&h.job.id)).await?;
                             }

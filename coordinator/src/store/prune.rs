@@ -37,6 +37,8 @@ pub struct DecisionRow {
     pub p_worse: Option<f64>,
     /// The `evidence` level the decision acted on (`None`: by rank alone).
     pub evidence: Option<f64>,
+    /// The one-sided p that the bar's training loss was below the constant predictor's.
+    pub bar_p_learned: Option<f64>,
 }
 
 impl DecisionRow {
@@ -126,8 +128,8 @@ impl Store {
             sqlx::query(
                 "INSERT OR REPLACE INTO prune_decisions
                    (sweep, config, rung, method, metric, score, rank, cohort, quota, decision, jobs, at,
-                    bar, p_worse, evidence)
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    bar, p_worse, evidence, bar_p_learned)
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             )
             .bind(sweep)
             .bind(&d.config)
@@ -144,6 +146,7 @@ impl Store {
             .bind(&d.bar)
             .bind(d.p_worse)
             .bind(d.evidence)
+            .bind(d.bar_p_learned)
             .execute(&mut *tx)
             .await
             .map_err(&sql)?;
@@ -228,7 +231,7 @@ impl Store {
     pub async fn decisions_of(&self, sweep: Option<&str>) -> Result<Vec<DecisionRow>, StoreError> {
         sqlx::query_as(
             "SELECT sweep, config, rung, method, metric, score, rank, cohort, quota, decision, jobs,
-                    bar, p_worse, evidence
+                    bar, p_worse, evidence, bar_p_learned
              FROM prune_decisions WHERE ?1 IS NULL OR sweep = ?1 ORDER BY sweep, rung, rank",
         )
         .bind(sweep)

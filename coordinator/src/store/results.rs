@@ -360,8 +360,8 @@ fn export_sql(table: Table) -> (&'static [&'static str], &'static str) {
              WHERE (?1 IS NULL OR s.sweep = ?1) ORDER BY s.sweep, s.position, r.rung",
         ),
         Table::Decisions => (
-            &["sweep", "config", "rung", "method", "metric", "score", "rank", "cohort", "quota", "decision", "jobs", "at", "bar", "p_worse", "evidence"],
-            "SELECT sweep, config, rung, method, metric, score, rank, cohort, quota, decision, jobs, at, bar, p_worse, evidence
+            &["sweep", "config", "rung", "method", "metric", "score", "rank", "cohort", "quota", "decision", "jobs", "at", "bar", "p_worse", "evidence", "bar_p_learned"],
+            "SELECT sweep, config, rung, method, metric, score, rank, cohort, quota, decision, jobs, at, bar, p_worse, evidence, bar_p_learned
              FROM prune_decisions WHERE (?1 IS NULL OR sweep = ?1) ORDER BY sweep, rung, rank",
         ),
         Table::Sweeps => (

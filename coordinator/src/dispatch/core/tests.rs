@@ -601,6 +601,7 @@ mod pruning {
                 config_key: i.to_string(),
                 config_label: format!("config {i}"),
                 group_key: "lstm_flat".into(),
+                chance_loss: std::f64::consts::LN_2,
             })
             .collect();
         Pruner::new(cfg, &jobs)
@@ -708,8 +709,8 @@ mod pruning {
     #[test]
     fn a_restart_promotes_what_the_stored_reports_allow_and_starts_a_worker_for_it() {
         let mut p = pruner(&["a", "b"]);
-        p.record("a", 5, 0.3);
-        p.record("b", 5, 0.7);
+        p.record("a", 5, 0.3, 0.3);
+        p.record("b", 5, 0.7, 0.7);
         // Both stopped at the rung; nothing queued. The cohort is complete: b goes on.
         let (mut core, t0, a) = start(&[], &["a", "b"], p, 2);
         assert_eq!(decisions(&a), [("config b".into(), true, 1)]);
@@ -761,10 +762,11 @@ mod pruning {
                 config_key: "x".into(),
                 config_label: "config x".into(),
                 group_key: "g".into(),
+                chance_loss: std::f64::consts::LN_2,
             })
             .collect();
         let mut p = Pruner::new(cfg, &jobs);
-        p.record("x0", 5, 0.5);
+        p.record("x0", 5, 0.5, 0.5);
         p.restore_promotion("config x", 5);
         let (mut core, t0, _) = start(&["x1"], &["x0"], p, 1);
         core.on_message(0, hello(), t0);
