@@ -706,13 +706,14 @@ pub fn against(d: &crate::store::DecisionRow, all: &[crate::store::DecisionRow])
             )
         }
     };
-    if bar_learned(d, alpha) {
+    // The bar's own test matters only where the configuration was shown worse than it.
+    if bar_learned(d, alpha) || !d.p_worse.is_some_and(|p| p < alpha) {
         test
     } else {
         let p = d
             .bar_p_learned
             .map_or("not testable".into(), |p| format!("p = {}", fmt_p_worse(p)));
-        format!("{test}; but the bar had learned nothing yet (its training loss not shown below the constant predictor's, one-sided t-test {p}), so no rank there says more than how near chance each sits")
+        format!("{test}, but the bar was not shown to have learned anything (its training loss below the constant predictor's: one-sided t-test {p}), and a rank at chance says nothing")
     }
 }
 
