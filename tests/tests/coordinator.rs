@@ -792,15 +792,21 @@ fn settings_over_the_grid_run_and_are_recorded() {
     );
 }
 
+/// The pruning tests' grid: three LSTM-flat configurations (lr 1e-2, 1e-3, 1e-5) of `seeds`
+/// seeds, 60 steps, checkpoints at 50 (and at a rung).
+fn three_lrs(name: &str, seeds: u32) -> String {
+    grid(name, &["lstm_flat"], seeds, 60)
+        .replace("lrs = [1e-3]", "lrs = [1e-2, 1e-3, 1e-5]")
+        .replace("checkpoint_every = 20", "checkpoint_every = 50")
+}
+
 /// `[prune] evidence` end to end over real workers: whatever the seeds score at the rung,
 /// every configuration stopped there tests worse than the lowest promoted one at the level,
 /// every other one trains to the end, and `status` and the report say the rule.
 #[test]
 fn a_sweep_that_prunes_on_evidence_stops_only_what_its_seeds_show_worse() {
     let env = Env::new("evidence-sweep");
-    let base = grid("evidence", &["lstm_flat"], 3, 60)
-        .replace("lrs = [1e-3]", "lrs = [1e-2, 1e-3, 1e-5]")
-        .replace("checkpoint_every = 20", "checkpoint_every = 50");
+    let base = three_lrs("evidence", 3);
     let g = env.write(
         "evidence.toml",
         &format!("{base}\n[prune]\nmethod = \"asha\"\nrungs = [20]\nkeep = 0.33\nmetric = \"loss\"\ntest_size = 5\nevidence = 0.05\n"),
@@ -871,9 +877,7 @@ fn a_sweep_that_prunes_on_evidence_stops_only_what_its_seeds_show_worse() {
 #[test]
 fn a_pruned_sweep_stops_configurations_at_their_rung_and_trains_the_best_to_the_end() {
     let env = Env::new("pruned-sweep");
-    let base = grid("pruned", &["lstm_flat"], 2, 60)
-        .replace("lrs = [1e-3]", "lrs = [1e-2, 1e-3, 1e-5]")
-        .replace("checkpoint_every = 20", "checkpoint_every = 50");
+    let base = three_lrs("pruned", 2);
     let pruned =
         format!("{base}\n[prune]\nmethod = \"asha\"\nrungs = [20]\nkeep = 0.33\ntest_size = 5\n");
     let g = env.write("pruned.toml", &pruned);
