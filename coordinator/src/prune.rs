@@ -286,6 +286,15 @@ pub struct PrunedJob {
     pub chance_loss: f64,
 }
 
+/// The evidence `evidence = alpha` asks for to stop a configuration: its seeds shown worse
+/// than the bar's (`p_worse`) and the bar shown to have learned something (`bar_p_learned`),
+/// both at `alpha`. An untestable p (`None`) is no evidence. The one definition behind the
+/// rule, `status` and the report.
+pub fn shown_worse(p_worse: Option<f64>, bar_p_learned: Option<f64>, alpha: f64) -> bool {
+    let shown = |p: Option<f64>| p.is_some_and(|p| p < alpha);
+    shown(p_worse) && shown(bar_p_learned)
+}
+
 /// The mean binary cross-entropy of the constant predictor on pairs that are positive with
 /// probability `p`: H(p) = −p ln p − (1 − p) ln(1 − p) nats (ln 2 at half the pairs
 /// positive). A training loss not below it has learned nothing.
@@ -498,8 +507,7 @@ impl Pruner {
                     // learned something.
                     let goes_on = rank < quota
                         || self.cfg.evidence.is_some_and(|alpha| {
-                            let shown = |p: Option<f64>| p.is_some_and(|p| p < alpha);
-                            d.bar.is_some() && !(shown(d.p_worse) && shown(d.bar_p_learned))
+                            d.bar.is_some() && !shown_worse(d.p_worse, d.bar_p_learned, alpha)
                         });
                     if goes_on {
                         self.configs[c].promoted[k] = true;

@@ -706,8 +706,10 @@ pub fn against(d: &crate::store::DecisionRow, all: &[crate::store::DecisionRow])
             )
         }
     };
-    // The bar's own test matters only where the configuration was shown worse than it.
-    if bar_learned(d, alpha) || !d.p_worse.is_some_and(|p| p < alpha) {
+    // The bar's own test matters only where it alone kept the configuration from stopping:
+    // shown worse than a bar not shown to have learned.
+    let worse = d.p_worse.is_some_and(|p| p < alpha);
+    if !worse || crate::prune::shown_worse(d.p_worse, d.bar_p_learned, alpha) {
         test
     } else {
         let p = d
@@ -715,12 +717,6 @@ pub fn against(d: &crate::store::DecisionRow, all: &[crate::store::DecisionRow])
             .map_or("not testable".into(), |p| format!("p = {}", fmt_p_worse(p)));
         format!("{test}, but the bar was not shown to have learned anything (its training loss below the constant predictor's: one-sided t-test {p}), and a rank at chance says nothing")
     }
-}
-
-/// Whether a decision's bar was shown, at `alpha`, to have learned something (its training
-/// loss below the constant predictor's).
-pub fn bar_learned(d: &crate::store::DecisionRow, alpha: f64) -> bool {
-    d.bar_p_learned.is_some_and(|p| p < alpha)
 }
 
 /// A p-value at the precision its use needs (against a level such as 0.05).

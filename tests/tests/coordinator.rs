@@ -824,6 +824,15 @@ fn a_sweep_that_prunes_on_evidence_stops_only_what_its_seeds_show_worse() {
     let jobs = env.export("jobs");
     let decisions = env.export("decisions");
     assert_eq!((jobs.len(), decisions.len()), (9, 3), "{decisions:?}");
+    // Whatever the scores, the two configurations outside the top (⌊3/3⌋ = 1) were each
+    // tested against the top one on the real path: their bar is stored.
+    let top = decisions.iter().find(|d| d["rank"] == 1).unwrap();
+    let outside: Vec<&Value> = decisions.iter().filter(|d| d["rank"] != 1).collect();
+    assert_eq!(outside.len(), 2, "{decisions:?}");
+    assert!(
+        outside.iter().all(|d| d["bar"] == top["config"]),
+        "{decisions:?}"
+    );
     for d in &decisions {
         let ids: Vec<String> = serde_json::from_str(d["jobs"].as_str().unwrap()).unwrap();
         let status: Vec<&str> = ids

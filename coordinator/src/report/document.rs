@@ -200,7 +200,7 @@ fn evidence_sentence(decisions: &[crate::store::DecisionRow]) -> String {
     let ties = decisions.iter().filter(|x| x.tie()).count();
     // Borne out: shown worse than a bar that had itself learned something.
     let shown = |x: &&crate::store::DecisionRow, alpha: f64| {
-        x.p_worse.is_some_and(|p| p < alpha) && query::bar_learned(x, alpha)
+        crate::prune::shown_worse(x.p_worse, x.bar_p_learned, alpha)
     };
     match decisions.iter().find_map(|x| x.evidence) {
         Some(alpha) => format!(
