@@ -6,6 +6,7 @@
 //! costs one atomic load.
 //!
 //! Points: `checkpoint-written` (worker: a checkpoint and `LATEST` are on disk),
+//! `checkpoint-discarding` (worker: an old checkpoint is renamed to trash, not yet deleted),
 //! `result-committed` (coordinator: a result's transaction has committed).
 
 use std::sync::atomic::{AtomicUsize, Ordering};

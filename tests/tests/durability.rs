@@ -9,7 +9,7 @@ use groundlab_tests::sweep::{grid, ok, wait_for, Env};
 use groundlab_tests::{bin, children, kill9, ppid, scratch, shared_data_cache};
 use serde_json::Value;
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
@@ -60,9 +60,27 @@ fn jobs(env: &Env) -> BTreeMap<String, (String, i64)> {
         .collect()
 }
 
+/// The temporaries (`.tmp-…`, `.trash-…`) under `runs`, at any depth.
+fn leftovers(runs: &Path) -> Vec<PathBuf> {
+    let mut found = Vec::new();
+    let mut stack = vec![runs.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let name = e.file_name().to_string_lossy().to_string();
+            if name.contains(".tmp-") || name.starts_with(".trash-") {
+                found.push(e.path());
+            } else if e.path().is_dir() {
+                stack.push(e.path());
+            }
+        }
+    }
+    found
+}
+
 /// Every file a run directory holds is whole: each checkpoint verifies (its checksums), each
-/// JSON file parses. Temporaries (`.tmp-…`) of a writer killed mid-write are skipped: they
-/// are never read, and the next checkpoint of the run removes those of dead writers.
+/// JSON file parses. Temporaries of a writer killed mid-write (`.tmp-…`) or mid-removal
+/// (`.trash-…`) are skipped: they are never read, and the run removes those of dead writers
+/// when it resumes or checkpoints.
 fn assert_runs_whole(runs: &Path) {
     let mut stack = vec![runs.to_path_buf()];
     let mut checkpoints = 0;
@@ -70,7 +88,7 @@ fn assert_runs_whole(runs: &Path) {
         for e in std::fs::read_dir(&d).unwrap().flatten() {
             let p = e.path();
             let name = e.file_name().to_string_lossy().to_string();
-            if name.contains(".tmp-") {
+            if name.contains(".tmp-") || name.starts_with(".trash-") {
                 continue;
             }
             if p.is_dir() {
@@ -226,6 +244,33 @@ fn crashes_right_after_a_checkpoint_and_right_after_a_commit_leave_whole_files()
     assert!(err.contains("resuming from step"), "{err}");
     assert_eq!(env.finals(), expected);
     assert_runs_whole(&env.dir.join("runs"));
+
+    // Every worker process aborts in the middle of removing an old checkpoint (renamed out
+    // of the `step_` names, not yet deleted): no half-deleted checkpoint is ever taken for
+    // one, and what the removal left is cleared when the run resumes.
+    let env = Env::new("worst-discard");
+    let g = env.write("g.toml", &text);
+    let mut args = env.sweep_args(&g, 2);
+    args.extend(["--crash-limit".into(), "1000".into()]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = env
+        .cmd(&args)
+        .env(groundlab_shared::fault::ENV, "checkpoint-discarding:1")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("killed by signal 6"),
+        "the workers died at the crash point:\n{err}"
+    );
+    assert_eq!(env.finals(), expected);
+    assert_runs_whole(&env.dir.join("runs"));
+    assert_eq!(
+        leftovers(&env.dir.join("runs")),
+        Vec::<PathBuf>::new(),
+        "every resumed run cleared its dead writers' trash"
+    );
 
     // The coordinator aborts right after its first result commits, run after run.
     let env = Env::new("worst-commit");

@@ -84,7 +84,7 @@ pub fn save(
     sync_dir(&tmp)?;
     let dir = root.join(&name);
     if dir.exists() {
-        std::fs::remove_dir_all(&dir)?;
+        discard(&dir)?;
     }
     rename_durable(&tmp, &dir)?;
     write_atomic(&root.join(LATEST), name.as_bytes())?;
@@ -100,15 +100,38 @@ pub fn save(
         .collect();
     old.sort();
     while old.len() > 1 {
-        std::fs::remove_dir_all(old.remove(0)).ok();
+        discard(&old.remove(0)).ok();
     }
     groundlab_shared::fault::point("checkpoint-written");
     Ok(dir)
 }
 
-/// Removes the temporary directories of writers that died mid-checkpoint (`kill -9`, a node
-/// lost): `.tmp-<name>-<pid>` of a pid that is no longer alive. Never read, they only take
-/// space. A live writer's (an orphaned worker finishing its write) is left alone.
+/// Removes a checkpoint directory so that no crash leaves half of it under its `step_` name:
+/// it is first renamed out of that namespace (`.trash-<name>-<pid>`, the rename flushed), then
+/// deleted. A `kill -9` during the deletion leaves only a trash directory, which nothing reads
+/// and [`remove_abandoned`] clears; a half-deleted `step_` directory would be taken for a
+/// checkpoint (and fail its checks) on the next resume.
+fn discard(dir: &Path) -> std::io::Result<()> {
+    let (Some(root), Some(name)) = (dir.parent(), dir.file_name()) else {
+        return std::fs::remove_dir_all(dir);
+    };
+    let trash = root.join(format!(
+        ".trash-{}-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    if trash.exists() {
+        std::fs::remove_dir_all(&trash)?;
+    }
+    rename_durable(dir, &trash)?;
+    groundlab_shared::fault::point("checkpoint-discarding");
+    std::fs::remove_dir_all(&trash)
+}
+
+/// Removes what writers that died mid-checkpoint (`kill -9`, a node lost) left behind: the
+/// temporary directory of a write (`.tmp-<name>-<pid>`) or of a removal (`.trash-<name>-<pid>`)
+/// of a pid that is no longer alive. Never read, they only take space. A live writer's (an
+/// orphaned worker finishing its write) is left alone.
 fn remove_abandoned(root: &Path) {
     let Ok(rd) = std::fs::read_dir(root) else {
         return;
@@ -117,6 +140,7 @@ fn remove_abandoned(root: &Path) {
         let name = e.file_name().to_string_lossy().into_owned();
         let pid = name
             .strip_prefix(".tmp-")
+            .or_else(|| name.strip_prefix(".trash-"))
             .and_then(|rest| rest.rsplit('-').next())
             .and_then(|p| p.parse::<u32>().ok());
         if let Some(pid) = pid {
@@ -183,14 +207,18 @@ fn step_dirs(root: &Path) -> Vec<PathBuf> {
 /// truncated file, a checksum that does not match) is logged with its step, removed, and
 /// the previous one tried; when none is intact the run starts over (logged too).
 pub fn load_newest_intact(out: &Path) -> anyhow::Result<Option<Loaded>> {
-    let dirs = step_dirs(&checkpoints_dir(out));
+    let root = checkpoints_dir(out);
+    // What a killed predecessor left mid-write or mid-removal goes now, not at the next save:
+    // a run resumed at its last step saves nothing more.
+    remove_abandoned(&root);
+    let dirs = step_dirs(&root);
     let n = dirs.len();
     for dir in dirs {
         match load(&dir) {
             Ok(ck) => return Ok(Some(ck)),
             Err(e) => {
                 tracing::warn!("{e:#}; removing it and trying the previous checkpoint");
-                std::fs::remove_dir_all(&dir).ok();
+                discard(&dir).ok();
             }
         }
     }
@@ -236,4 +264,111 @@ pub fn load(dir: &Path) -> anyhow::Result<Loaded> {
         model,
         optim,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use groundlab_tests::Scratch;
+
+    fn state(step: usize) -> TrainState {
+        let rng = RngState {
+            seed: [7; 32],
+            stream: 0,
+            word_pos: "0".into(),
+        };
+        TrainState {
+            step,
+            sampler_rng: rng.clone(),
+            dropout_rng: rng,
+            window: Window::default(),
+            curve: Vec::new(),
+            evals: Vec::new(),
+            train_seconds: 0.0,
+            eval_seconds: 0.0,
+            files: BTreeMap::new(),
+        }
+    }
+
+    fn save_step(out: &Path, step: usize) -> PathBuf {
+        let w = format!("weights {step}").into_bytes();
+        save(out, state(step), w, b"moments".to_vec()).unwrap()
+    }
+
+    fn names(root: &Path) -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(root)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    }
+
+    /// A pid that is not alive: above the kernel's `pid_max` ceiling (2^22).
+    const DEAD: u32 = 4_194_305;
+
+    #[test]
+    fn two_checkpoints_are_kept_and_a_removal_killed_midway_leaves_no_step_directory() {
+        let out = Scratch::new("groundlab-checkpoint-tests", "keep");
+        let root = checkpoints_dir(&out);
+        for step in [10, 20, 30] {
+            save_step(&out, step);
+        }
+        assert_eq!(
+            names(&root),
+            ["LATEST", "step_0000000020", "step_0000000030"]
+        );
+        assert_eq!(latest_step(&out), Some(30));
+
+        // A writer killed while it deleted step 20: renamed out of the `step_` names first,
+        // only a trash directory is left, missing files and all; and one killed mid-write.
+        let trash = root.join(format!(".trash-step_0000000020-{DEAD}"));
+        std::fs::rename(root.join("step_0000000020"), &trash).unwrap();
+        std::fs::remove_file(trash.join(STATE_FILE)).unwrap();
+        std::fs::create_dir(root.join(format!(".tmp-step_0000000040-{DEAD}"))).unwrap();
+        // A live writer's temporary is not touched (this process is alive).
+        let live = root.join(format!(".tmp-step_0000000040-{}", std::process::id()));
+        std::fs::create_dir(&live).unwrap();
+        let ck = load_newest_intact(&out)
+            .unwrap()
+            .expect("step 30 is intact");
+        assert_eq!(ck.state.step, 30);
+        assert_eq!(ck.model, b"weights 30");
+        std::fs::remove_dir(&live).unwrap();
+        assert_eq!(
+            names(&root),
+            ["LATEST", "step_0000000030"],
+            "the dead writers' leftovers are gone at resume"
+        );
+
+        save_step(&out, 40);
+        save_step(&out, 50);
+        assert_eq!(
+            names(&root),
+            ["LATEST", "step_0000000040", "step_0000000050"]
+        );
+        for n in ["step_0000000040", "step_0000000050"] {
+            load(&root.join(n)).unwrap();
+        }
+    }
+
+    #[test]
+    fn a_damaged_checkpoint_is_discarded_whole_and_its_predecessor_loaded() {
+        let out = Scratch::new("groundlab-checkpoint-tests", "damaged");
+        let root = checkpoints_dir(&out);
+        save_step(&out, 1);
+        let newest = save_step(&out, 2);
+        std::fs::write(newest.join(MODEL_FILE), b"truncated").unwrap();
+        let ck = load_newest_intact(&out).unwrap().unwrap();
+        assert_eq!(ck.state.step, 1);
+        assert_eq!(names(&root), ["LATEST", "step_0000000001"]);
+        // Saving a step that already exists replaces it whole.
+        save_step(&out, 1);
+        assert_eq!(
+            load(&root.join("step_0000000001")).unwrap().model,
+            b"weights 1"
+        );
+        assert_eq!(names(&root), ["LATEST", "step_0000000001"]);
+    }
 }
