@@ -4,7 +4,8 @@
 //! run is drawn from a normal with the paper's per-architecture mean and sd on the random
 //! split's spatio-temporal group (docs/spec/EXPERIMENTS.md §8); no model is trained, so
 //! this measures the statistics, not the machine. Prints a table and one JSON line per
-//! scenario.
+//! scenario. The rows with `futility` drop a comparison whose conditional power falls under
+//! that level (`[seeds] adaptive = { …, futility = γ }`).
 //!
 //! `cargo bench -p groundlab-coordinator --bench adaptive_seeds` (`SEEDS_STUDIES`, default
 //! 1000 studies per scenario and design).
@@ -52,6 +53,14 @@ fn design(min: u32, max: u32, spending: Spending) -> Design {
         family: Family::Paper,
         spending,
         alpha: 0.05,
+        futility: None,
+    }
+}
+
+fn futile(d: Design, gamma: f64) -> Design {
+    Design {
+        futility: Some(gamma),
+        ..d
     }
 }
 
@@ -89,13 +98,21 @@ fn main() {
             design(3, MAX, Spending::OBrienFleming),
         ),
         (
+            "adaptive 3–20, Pocock, futility 0.1",
+            futile(design(3, MAX, Spending::Pocock), 0.1),
+        ),
+        (
+            "adaptive 3–20, Pocock, futility 0.2",
+            futile(design(3, MAX, Spending::Pocock), 0.2),
+        ),
+        (
             "fixed 10 (the paper), Holm",
             design(10, 10, Spending::Pocock),
         ),
         ("fixed 20, Holm", design(MAX, MAX, Spending::Pocock)),
     ];
     println!(
-        "{:<22} {:<32} {:>12} {:>14} {:>16} {:>10}",
+        "{:<22} {:<38} {:>12} {:>14} {:>16} {:>10}",
         "scenario", "design", "seeds/study", "decided (all)", "any decided", "ms/study"
     );
     for (name, arms) in [
@@ -123,7 +140,7 @@ fn main() {
             let ms = t0.elapsed().as_secs_f64() * 1e3 / studies as f64;
             let n = studies as f64;
             println!(
-                "{name:<22} {label:<32} {:>12.1} {:>13.1} % {:>15.1} % {ms:>10.2}",
+                "{name:<22} {label:<38} {:>12.1} {:>13.1} % {:>15.1} % {ms:>10.2}",
                 seeds as f64 / n,
                 100.0 * decided as f64 / comparisons.max(1) as f64,
                 100.0 * any as f64 / n

@@ -16,9 +16,19 @@
 //!   graphical approaches", Stat. Biopharm. Res. 5, 2013): each comparison starts with
 //!   α / m; when one is rejected its share passes in equal parts to those not rejected,
 //!   whose latest looks are judged again at their larger level.
+//!
+//! With `futility = γ` a comparison also stops asking for seeds once its conditional power
+//! under the current trend ([`crate::sequential::conditional_power`]) falls below γ: the
+//! chance, if the effect stays at the size its seeds estimate now, that the test at `max`
+//! seeds a side would reject. The rule is non-binding — a futile comparison is still judged
+//! at every look and may still be decided (when another's share of α passes to it) — so it
+//! can only remove chances to reject, and the familywise error stays at most α. It spends
+//! power instead: an effect that is real but small at the first looks may be dropped.
 
 use crate::claims::{self, arch_rank, group_rank};
-use crate::sequential::{boundaries_at, nominal_p, Spending};
+use crate::sequential::{
+    boundaries_at, conditional_power, nominal_p, norm_quantile, z_of_p, Spending,
+};
 use crate::stats::{self, Undefined, Welch};
 use crate::verdict::{self, Claim, Verdict};
 use std::collections::{BTreeMap, BTreeSet};
@@ -54,6 +64,9 @@ pub struct Design {
     pub spending: Spending,
     /// The familywise level the comparisons are decided at.
     pub alpha: f64,
+    /// Conditional power under which an undecided comparison stops asking for seeds (`None`:
+    /// every undecided comparison grows to `max`).
+    pub futility: Option<f64>,
 }
 
 impl Design {
@@ -70,7 +83,12 @@ impl Design {
                 Spending::OBrienFleming => "O'Brien–Fleming-type",
             },
             self.alpha
-        )
+        ) + &match self.futility {
+            Some(f) => format!(
+                "; a comparison whose conditional power at the maximum falls below {f} is dropped as futile"
+            ),
+            None => String::new(),
+        }
     }
 }
 
@@ -113,6 +131,9 @@ pub struct Look {
     /// stood at then (`None`: no test at this look).
     pub alpha: f64,
     pub boundary_p: Option<f64>,
+    /// Conditional power at `max` seeds a side under the current trend, where the design has
+    /// a futility rule and the look had a test before the last one.
+    pub cp: Option<f64>,
 }
 
 /// A comparison's sequence of looks and how it ended.
@@ -122,6 +143,9 @@ pub struct Sequential {
     pub looks: Vec<Look>,
     /// The look at which it was rejected (significant).
     pub decided: Option<usize>,
+    /// The look at which its conditional power fell below the design's futility level: from
+    /// then on it asks for no more seeds (it may still be decided).
+    pub futile: Option<usize>,
     /// Its share of α now (0 once rejected: passed on).
     pub weight: f64,
     /// The test on every run at the end (for the estimate: its interval is the fixed-sample
@@ -153,6 +177,11 @@ impl Sequential {
     fn involves(&self, g: &str) -> bool {
         self.comparison.a == g || self.comparison.b == g
     }
+
+    /// Whether it still asks for seeds: neither decided nor dropped as futile.
+    fn open(&self) -> bool {
+        self.decided.is_none() && self.futile.is_none()
+    }
 }
 
 /// Why a group ran as many seeds as it did.
@@ -162,6 +191,13 @@ pub enum Stop {
     Decisive { round: usize },
     /// `max` reached with this many of its comparisons undecided.
     Max { undecided: usize },
+    /// Every comparison it is in was decided (`decided` of them) or dropped as futile
+    /// (`futile`), the last in this round.
+    Futile {
+        round: usize,
+        futile: usize,
+        decided: usize,
+    },
     /// It is in no comparison: `min` seeds.
     NoComparison,
     /// Seeds of its current round have no result yet.
@@ -181,6 +217,23 @@ impl GroupSeeds {
     pub fn why(&self) -> String {
         match &self.stop {
             Stop::Decisive { round } => format!("every comparison decided (round {round})"),
+            Stop::Futile {
+                round,
+                futile,
+                decided,
+            } => {
+                let s = |n: usize| if n == 1 { "" } else { "s" };
+                match decided {
+                    0 => format!(
+                        "its {futile} comparison{} futile (round {round})",
+                        s(*futile)
+                    ),
+                    d => format!(
+                        "{futile} comparison{} futile, {d} decided (round {round})",
+                        s(*futile)
+                    ),
+                }
+            }
             Stop::Max { undecided } => format!(
                 "the maximum, {undecided} comparison{} still undecided",
                 if *undecided == 1 { "" } else { "s" }
@@ -334,6 +387,7 @@ pub fn replay(design: &Design, runs: &Runs) -> Replay {
                     comparison: c,
                     looks: Vec::new(),
                     decided: None,
+                    futile: None,
                     weight: w,
                     last: Err(Undefined("no runs".into())),
                 })
@@ -358,17 +412,16 @@ pub fn replay(design: &Design, runs: &Runs) -> Replay {
                 info,
                 alpha: 0.0,
                 boundary_p: None,
+                cp: None,
             });
         }
         judge(design, seqs_now, &n);
+        if let Some(gamma) = design.futility {
+            futility(design, gamma, seqs_now, round);
+        }
         let grow: Vec<String> = n
             .iter()
-            .filter(|(g, &k)| {
-                k < max
-                    && seqs_now
-                        .iter()
-                        .any(|s| s.decided.is_none() && s.involves(g))
-            })
+            .filter(|(g, &k)| k < max && seqs_now.iter().any(|s| s.open() && s.involves(g)))
             .map(|(g, _)| g.clone())
             .collect();
         if grow.is_empty() {
@@ -384,6 +437,34 @@ pub fn replay(design: &Design, runs: &Runs) -> Replay {
         for g in grow {
             let k = n.get_mut(&g).expect("a group");
             *k = (*k + design.step).min(max);
+        }
+    }
+}
+
+/// Marks futile the open comparisons whose look of this round has a conditional power at
+/// `max` seeds a side under `gamma`. The critical value is the fixed-sample one at the whole
+/// α: never above the final boundary the comparison would face (α-spending leaves the last
+/// look at most what is left, and its share is at most α), so the power is overstated and
+/// the rule drops only what even that overstated chance calls hopeless.
+fn futility(design: &Design, gamma: f64, seqs: &mut [Sequential], round: usize) {
+    let full = design.max as f64 / 2.0;
+    let c = -norm_quantile(design.alpha / 2.0);
+    for s in seqs.iter_mut().filter(|s| s.open()) {
+        let Some(k) = s.looks.len().checked_sub(1) else {
+            continue;
+        };
+        let look = &mut s.looks[k];
+        let Ok(w) = &look.welch else {
+            continue;
+        };
+        let t = look.info / full;
+        if look.round != round || t >= 1.0 {
+            continue;
+        }
+        let cp = conditional_power(z_of_p(w.p), t, c);
+        look.cp = Some(cp);
+        if cp < gamma {
+            s.futile = Some(k);
         }
     }
 }
@@ -469,10 +550,22 @@ fn group_states(
                 .count();
             let mine: Vec<&Sequential> = seqs.iter().filter(|s| s.involves(g)).collect();
             let undecided = mine.iter().filter(|s| s.decided.is_none()).count();
+            let open = mine.iter().filter(|s| s.open()).count();
             let stop = if !done {
                 Stop::Running
             } else if mine.is_empty() {
                 Stop::NoComparison
+            } else if undecided > 0 && open == 0 && k < design.max {
+                let last = mine
+                    .iter()
+                    .filter_map(|s| s.decided.or(s.futile).map(|d| s.looks[d].round))
+                    .max()
+                    .unwrap_or(round);
+                Stop::Futile {
+                    round: last,
+                    futile: undecided,
+                    decided: mine.len() - undecided,
+                }
             } else if undecided == 0 {
                 let last = mine
                     .iter()

@@ -73,6 +73,8 @@ struct AdaptiveDef {
     spending: Option<Spanned<String>>,
     #[serde(default)]
     alpha: Option<Spanned<f64>>,
+    #[serde(default)]
+    futility: Option<Spanned<f64>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -1001,6 +1003,20 @@ fn adaptive_design(
         Some(x) => *x.get_ref(),
         None => 0.05,
     };
+    let futility = match &a.futility {
+        Some(x) if !(*x.get_ref() > 0.0 && *x.get_ref() < 1.0) => {
+            return Err(err(
+                x.span(),
+                "seeds.adaptive.futility",
+                format!(
+                    "{}: a conditional power, strictly between 0 and 1 (e.g. 0.1: drop a comparison once its chance of being decided by max falls under 10 %)",
+                    x.get_ref()
+                ),
+            ))
+        }
+        Some(x) => Some(*x.get_ref()),
+        None => None,
+    };
     Ok(Design {
         min: min as u32,
         max: max as u32,
@@ -1008,6 +1024,7 @@ fn adaptive_design(
         family,
         spending,
         alpha,
+        futility,
     })
 }
 
@@ -1298,6 +1315,12 @@ test_size = 20
             (d.min, d.max, d.step, d.family, d.spending, d.alpha),
             (2, 9, 3, Family::All, Spending::OBrienFleming, 0.01)
         );
+        assert_eq!(d.futility, None);
+        let d = parse(&adaptive("min = 3, max = 5, futility = 0.1"))
+            .unwrap()
+            .adaptive
+            .unwrap();
+        assert_eq!(d.futility, Some(0.1));
         let cases = [
             (
                 "min = 1, max = 5",
@@ -1323,6 +1346,14 @@ test_size = 20
             (
                 "min = 3, max = 5, alpha = 1.5",
                 "key `seeds.adaptive.alpha`: 1.5: must lie strictly between 0 and 1",
+            ),
+            (
+                "min = 3, max = 5, futility = 0",
+                "key `seeds.adaptive.futility`: 0: a conditional power, strictly between 0 and 1",
+            ),
+            (
+                "min = 3, max = 5, futility = 1.0",
+                "key `seeds.adaptive.futility`: 1: a conditional power",
             ),
             ("min = 3, max = 5, rounds = 2", "unknown field `rounds`"),
             ("max = 5", "missing field `min`"),

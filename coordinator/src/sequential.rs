@@ -258,9 +258,61 @@ pub fn nominal_p(c: f64) -> f64 {
     2.0 * (1.0 - norm_cdf(c))
 }
 
+/// The |z| a two-sided p-value stands for: Φ⁻¹(1 − p/2), found in the lower tail so that a
+/// tiny p keeps its size (1 − p/2 would round to 1).
+pub fn z_of_p(p: f64) -> f64 {
+    -norm_quantile((p / 2.0).clamp(f64::MIN_POSITIVE, 0.5))
+}
+
+/// Conditional power under the current trend (stochastic curtailment: Lan, Simon & Halperin,
+/// Commun. Statist. C 1, 1982; the B-value form of Lan & Wittes, Biometrics 44, 1988): the
+/// chance that the test at the planned end (information fraction 1) crosses the critical
+/// value `c`, in the direction seen so far, if the effect stays at the size estimated now,
+/// given |z| at information fraction `t` in (0, 1). With B(t) = z√t and the drift estimated
+/// as θ̂ = B(t)/t, B(1) − B(t) ~ N(θ̂(1 − t), 1 − t), so
+/// CP = 1 − Φ((c − z/√t) / √(1 − t)). At `t` ≥ 1 no look is left: 1 if z ≥ c, else 0.
+pub fn conditional_power(z: f64, t: f64, c: f64) -> f64 {
+    if t >= 1.0 {
+        return if z >= c { 1.0 } else { 0.0 };
+    }
+    let t = t.max(f64::MIN_POSITIVE);
+    1.0 - norm_cdf((c - z / t.sqrt()) / (1.0 - t).sqrt())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Values from the closed form evaluated independently (Python's `math.erf` and
+    /// `statistics.NormalDist`, c = Φ⁻¹(0.975)), and the identity CP = ½ where the trend
+    /// extrapolates exactly onto the boundary (z/√t = c).
+    #[test]
+    fn conditional_power_matches_the_closed_form() {
+        let c = norm_quantile(0.975);
+        let cases = [
+            (1.0, 0.5, 0.220_114_180),
+            (0.5, 0.15, 0.234_042_213),
+            (2.0, 0.25, 0.990_754_354),
+            (0.0, 0.3, 0.009_574_822),
+            (1.5, 0.8, 0.263_493_295),
+        ];
+        for (z, t, want) in cases {
+            let got = conditional_power(z, t, c);
+            assert!((got - want).abs() < 1e-6, "z {z} t {t}: {got} vs {want}");
+        }
+        for t in [0.1, 0.4, 0.9] {
+            let z = c * f64::sqrt(t);
+            assert!((conditional_power(z, t, c) - 0.5).abs() < 1e-6);
+        }
+        // More evidence now, more power later; none left at the end.
+        assert!(conditional_power(1.2, 0.3, c) > conditional_power(1.0, 0.3, c));
+        assert_eq!(conditional_power(2.5, 1.0, c), 1.0);
+        assert_eq!(conditional_power(1.5, 1.0, c), 0.0);
+        // A p-value's z, in both tails' precision.
+        assert!((z_of_p(0.05) - c).abs() < 1e-6);
+        assert!((z_of_p(1e-30) - 11.5239).abs() < 1e-3, "{}", z_of_p(1e-30));
+        assert!(z_of_p(1.0).abs() < 1e-6, "{}", z_of_p(1.0));
+    }
 
     fn close(a: &[f64], b: &[f64], tol: f64) -> bool {
         a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol)

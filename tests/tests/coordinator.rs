@@ -363,6 +363,53 @@ fn adaptive_seeds_run_rounds_until_decided_or_at_max_and_a_rerun_replays_them() 
         v
     };
     assert_eq!(ids(&env.export("jobs")), ids(&jobs));
+    // A futility rule no undecided comparison can pass at the first look (conditional power
+    // 0.99: at 2 of 4 seeds a side it asks for p ≤ 0.011, under which the look's own boundary,
+    // 0.031, has decided it already): every group stops at its first 2 seeds, decided or
+    // futile, and the report and `status` say which.
+    let futile = text
+        .replace("name = \"adaptive\"", "name = \"futile\"")
+        .replace(
+            "comparisons = \"all\" }",
+            "comparisons = \"all\", futility = 0.99 }",
+        );
+    let out = env.sweep(&env.write("futile.toml", &futile), 2);
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("a comparison whose conditional power at the maximum falls below 0.99 is dropped as futile"),
+        "{err}"
+    );
+    assert!(!err.contains("seeds round 2"), "{err}");
+    let md = std::fs::read_to_string(env.dir.join("reports/futile/report.md")).unwrap();
+    for arch in ["lstm_flat", "transformer_ut"] {
+        let row = md
+            .lines()
+            .find(|l| l.starts_with(&format!("| {arch} | 2 | 2 |")))
+            .unwrap_or_else(|| panic!("no 2-seed row for {arch} in\n{md}"));
+        assert!(
+            row.contains("every comparison decided (round 1)")
+                || row.contains(" futile (round 1)")
+                || row.contains(" decided (round 1)"),
+            "{row}"
+        );
+    }
+    // Whichever it was for each comparison, the report says it.
+    let futile_rows = md
+        .matches("futile at look 1 (round 1), conditional power")
+        .count();
+    let decided_rows = md.matches("decided at look 1 (round 1)").count();
+    assert!(futile_rows + decided_rows > 0, "{md}");
+    assert!(md.contains("dropped as futile."), "{md}");
+    let status = ok(&env.cmd(&["status", "--sweep", "futile"]).output().unwrap());
+    assert!(
+        status.contains(&format!(
+            "{decided_rows} of {} comparisons decided at α = 0.05, {futile_rows} dropped as futile (conditional power under 0.99)",
+            decided_rows + futile_rows
+        )),
+        "{status}\n{md}"
+    );
+
     // One architecture alone is in none of the paper's comparisons: its first seeds only,
     // and the sweep says why.
     let lone = text

@@ -118,6 +118,25 @@ fn assert_runs_whole(runs: &Path) {
 
 const CHAOS_JOBS: usize = 8;
 
+/// The runs under `runs` that have written their `result.json` (ended).
+fn results_written(runs: &Path) -> usize {
+    let mut n = 0;
+    let mut stack = vec![runs.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let Ok(rd) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in rd.flatten() {
+            if e.file_name() == "result.json" {
+                n += 1;
+            } else if e.path().is_dir() && e.file_name() != "checkpoints" {
+                stack.push(e.path());
+            }
+        }
+    }
+    n
+}
+
 /// A sweep of 8 small jobs under 24 kill -9s at seeded random moments — of workers mostly,
 /// of the coordinator every fourth time (restarted at once, as a user would) — resumed to
 /// completion: every job has exactly one result, equal to the uninterrupted run's.
@@ -146,7 +165,14 @@ fn a_sweep_under_two_dozen_kill9s_ends_with_the_uninterrupted_results() {
     let (mut worker_kills, mut coordinator_kills) = (0, 0);
     let mut log = 0;
     while worker_kills + coordinator_kills < 24 {
-        std::thread::sleep(Duration::from_secs_f64(rng.between(1.0, 2.0) * mean_gap));
+        // The reference may have shared the cores with the other tests of this file (and the
+        // chaos run not), so its length is only a first guess: a schedule that falls behind
+        // the jobs' progress closes its gaps to the floor, so that the kills still land
+        // while jobs run.
+        let done = results_written(&env.dir.join("runs")) as f64 / CHAOS_JOBS as f64;
+        let behind = done > (worker_kills + coordinator_kills) as f64 / 24.0;
+        let gap = if behind { 0.3 } else { mean_gap };
+        std::thread::sleep(Duration::from_secs_f64(rng.between(1.0, 2.0) * gap));
         if let Some(status) = coord.try_wait().unwrap() {
             // Finished before the schedule did: the kills so far stand; the sweep is done.
             assert!(status.success(), "{status:?}");

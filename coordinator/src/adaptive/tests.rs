@@ -14,6 +14,7 @@ fn design(min: u32, max: u32, step: u32, family: Family) -> Design {
         family,
         spending: Spending::Pocock,
         alpha: 0.05,
+        futility: None,
     }
 }
 
@@ -266,20 +267,24 @@ fn the_paper_family_takes_the_papers_comparisons_and_directions() {
 /// significant stays at α: 400 constructed studies of three alike groups (three
 /// comparisons), 3 to 8 seeds, Pocock-type spending and Holm. Without the corrections the
 /// same studies reject far more often.
-#[test]
-fn the_familywise_error_stays_at_alpha_when_nothing_differs() {
-    // A small deterministic generator (xorshift64*) and Box–Muller normals.
-    let mut state: u64 = 0x9E37_79B9_7F4A_7C15;
+/// A small deterministic generator (xorshift64*) of standard normals (Box–Muller).
+fn normals(seed: u64) -> impl FnMut() -> f64 {
+    let mut state = seed;
     let mut uniform = move || {
         state ^= state >> 12;
         state ^= state << 25;
         state ^= state >> 27;
         (state.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
     };
-    let mut normal = move || {
+    move || {
         let (u, v) = (uniform().max(1e-300), uniform());
         (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-    };
+    }
+}
+
+#[test]
+fn the_familywise_error_stays_at_alpha_when_nothing_differs() {
+    let mut normal = normals(0x9E37_79B9_7F4A_7C15);
     let d = design(3, 8, 1, Family::All);
     let studies = 400;
     let (mut corrected, mut naive) = (0, 0);
@@ -308,4 +313,139 @@ fn the_familywise_error_stays_at_alpha_when_nothing_differs() {
     // Binomial sd at 0.05 over 400 studies is 0.011: 0.05 + 3 sd.
     assert!(rate <= 0.083, "familywise error {rate}");
     assert!(naive as f64 / studies as f64 > 0.12, "naive {naive}");
+}
+
+fn with_futility(d: Design, gamma: f64) -> Design {
+    Design {
+        futility: Some(gamma),
+        ..d
+    }
+}
+
+#[test]
+fn with_futility_a_comparison_going_nowhere_stops_before_max() {
+    let same = around(0.7, 0.05, 20);
+    let mut other = same.clone();
+    other.rotate_left(1);
+    let all = runs(&[("a", &same), ("b", &other)]);
+    let d = with_futility(design(3, 8, 2, Family::All), 0.1);
+    let r = replay(&d, &all);
+    assert_eq!(r.next, Next::Done);
+    let s = &r.comparisons[0];
+    assert_eq!(s.decided, None);
+    let k = s.futile.expect("dropped as futile");
+    let look = &s.looks[k];
+    // Its conditional power, recomputed from the look: z of its p, fraction n/2 over 8/2,
+    // the fixed-sample critical value at the whole α.
+    let w = look.welch.as_ref().unwrap();
+    let t = look.info / 4.0;
+    let c = crate::sequential::norm_quantile(0.975);
+    let cp = crate::sequential::conditional_power(crate::sequential::z_of_p(w.p), t, c);
+    assert!(
+        (look.cp.unwrap() - cp).abs() < 1e-12 && cp < 0.1,
+        "{look:?}"
+    );
+    // Every earlier look was above the level, and none after it was made.
+    assert!(s.looks[..k].iter().all(|l| l.cp.unwrap() >= 0.1));
+    assert_eq!(s.looks.len(), k + 1);
+    for g in ["a", "b"] {
+        let gs = &r.groups[g];
+        assert!(gs.seeds < 8, "{gs:?}");
+        assert_eq!(
+            gs.stop,
+            Stop::Futile {
+                round: look.round,
+                futile: 1,
+                decided: 0
+            }
+        );
+        assert_eq!(
+            gs.why(),
+            format!("its 1 comparison futile (round {})", look.round)
+        );
+    }
+    assert!(d.describe().contains("below 0.1 is dropped as futile"));
+    // The same runs without the rule grow to the maximum (the test above).
+    let r = replay(&design(3, 8, 2, Family::All), &all);
+    assert!(r.groups.values().all(|g| g.seeds == 8));
+
+    // A clear difference is decided at the first look, the rule or not.
+    let clear = runs(&[("a", &around(0.9, 0.01, 20)), ("b", &around(0.5, 0.01, 20))]);
+    let r = replay(&d, &clear);
+    assert_eq!(r.comparisons[0].decided, Some(0));
+    assert_eq!(r.comparisons[0].futile, None);
+    assert!(r
+        .groups
+        .values()
+        .all(|g| g.stop == Stop::Decisive { round: 1 }));
+}
+
+/// A futile comparison asks for no seeds, but the others it shares a group with still do: a
+/// group goes on while any of its comparisons is open.
+#[test]
+fn a_futile_comparison_does_not_stop_a_group_another_comparison_needs() {
+    let d = with_futility(design(3, 10, 1, Family::All), 0.2);
+    let base = around(0.7, 0.05, 20);
+    let mut b = base.clone();
+    b.rotate_left(2);
+    // c sits a little above a and b: not decided at 3 seeds, promising.
+    let c: Vec<f64> = base.iter().map(|x| x + 0.06).collect();
+    let r = replay(&d, &runs(&[("a", &base), ("b", &b), ("c", &c)]));
+    let ab = r
+        .comparisons
+        .iter()
+        .find(|s| s.comparison.a == "a" && s.comparison.b == "b")
+        .unwrap();
+    assert!(ab.futile.is_some(), "{ab:?}");
+    for s in &r.comparisons {
+        assert!(s.decided.is_some() || s.futile.is_some(), "{s:?}");
+    }
+    // a and b went on past the look where their own comparison was dropped, for c's sake.
+    let dropped_at = ab.looks[ab.futile.unwrap()].info * 2.0;
+    let grew = r.groups["a"].seeds as f64 > dropped_at || r.groups["b"].seeds as f64 > dropped_at;
+    assert!(grew, "{:?} {:?}", r.groups, ab.looks);
+}
+
+/// The rule removes chances to reject and nothing else: over studies where nothing differs
+/// the familywise error stays at α and fewer seeds are run; over studies with a real
+/// difference of 1.5 sd the rule decides nearly as often as without it.
+#[test]
+fn futility_keeps_the_error_at_alpha_and_saves_seeds_for_a_little_power() {
+    let mut normal = normals(0x2545_F491_4F6C_DD1D);
+    let plain = design(3, 12, 1, Family::All);
+    let rule = with_futility(plain, 0.1);
+    let studies = 300;
+    let (mut err, mut err_plain, mut seeds, mut seeds_plain) = (0, 0, 0u32, 0u32);
+    let (mut power, mut power_plain) = (0, 0);
+    for _ in 0..studies {
+        let null: Vec<Vec<f64>> = (0..2)
+            .map(|_| (0..12).map(|_| 0.7 + 0.05 * normal()).collect())
+            .collect();
+        let data = runs(&[("a", &null[0]), ("b", &null[1])]);
+        let (r, rp) = (replay(&rule, &data), replay(&plain, &data));
+        err += usize::from(r.comparisons[0].decided.is_some());
+        err_plain += usize::from(rp.comparisons[0].decided.is_some());
+        seeds += r.seeds().values().sum::<u32>();
+        seeds_plain += rp.seeds().values().sum::<u32>();
+        let a: Vec<f64> = (0..12).map(|_| 0.775 + 0.05 * normal()).collect();
+        let b: Vec<f64> = (0..12).map(|_| 0.7 + 0.05 * normal()).collect();
+        let data = runs(&[("a", &a), ("b", &b)]);
+        power += usize::from(replay(&rule, &data).comparisons[0].decided.is_some());
+        power_plain += usize::from(replay(&plain, &data).comparisons[0].decided.is_some());
+    }
+    let n = studies as f64;
+    let (rate, rate_plain) = (err as f64 / n, err_plain as f64 / n);
+    let saved = 1.0 - seeds as f64 / seeds_plain as f64;
+    let (pw, pw_plain) = (power as f64 / n, power_plain as f64 / n);
+    eprintln!(
+        "error {rate} (without the rule {rate_plain}); seeds saved under H0 {saved:.3}; power {pw} (without {pw_plain})"
+    );
+    assert!(err <= err_plain, "non-binding: never more rejections");
+    // Binomial sd at 0.05 over 300 studies is 0.0126: 0.05 + 3 sd.
+    assert!(rate <= 0.088, "{rate}");
+    assert!(saved > 0.2, "seeds saved under H0: {saved}");
+    assert!(
+        pw >= pw_plain - 0.15 && pw_plain > 0.5,
+        "power {pw} vs {pw_plain}"
+    );
 }

@@ -246,8 +246,21 @@ fn seeds_blocks(design: &crate::adaptive::Design, r: &crate::adaptive::Replay) -
     let run: u32 = r.groups.values().map(|g| g.seeds).sum();
     let most = r.groups.len() as u32 * design.max;
     let decided = r.comparisons.iter().filter(|s| s.decided.is_some()).count();
+    let futile = r
+        .comparisons
+        .iter()
+        .filter(|s| s.decided.is_none() && s.futile.is_some())
+        .count();
+    let futility = match design.futility {
+        Some(g) => format!(
+            " A comparison stopped asking for seeds once its conditional power fell below {g}: the chance, were the difference to stay at the size its seeds estimate at that look, that the test at {} seeds a side would decide it (current-trend stochastic curtailment: Lan, Simon & Halperin 1982; Lan & Wittes 1988; computed against the fixed-sample critical value at the whole α, which overstates that chance). The rule is non-binding: a futile comparison is still judged at every look, so it removes chances to decide and never adds one; α holds, and what it costs is power. {futile} comparison{} dropped as futile.",
+            design.max,
+            if futile == 1 { " was" } else { "s were" }
+        ),
+        None => String::new(),
+    };
     out.push(Block::Para(format!(
-        "Seeds were run in rounds ({}). After each round every undecided comparison was tested again (a look); a comparison is decided when its Welch p at a look is at most its boundary: the nominal level that spends its share of α by that look's information fraction, 1 / (1/n_A + 1/n_B) over its value at {} seeds a side (Lan & DeMets 1983; the last look, at the maximum, spends what is left). Shares start at α / m over the m comparisons and pass in equal parts to the others when one is decided (Holm's procedure in graphical form, which holds for group-sequential tests: Maurer & Bretz 2013). So the chance of any decision where nothing differs is held at α = {} over all looks and comparisons (up to the approximations docs/adaptive-seeds.md names; simulated, it came out below α). {} round{}{}: {decided} of {} comparisons decided; {run} seeds run of the {most} the design allowed ({:.0} %). The intervals below are fixed-sample ones on every run of the pair: after stopping early they cover a little less than 95 % and the effect is a little overstated; docs/adaptive-seeds.md says more.",
+        "Seeds were run in rounds ({}). After each round every undecided comparison was tested again (a look); a comparison is decided when its Welch p at a look is at most its boundary: the nominal level that spends its share of α by that look's information fraction, 1 / (1/n_A + 1/n_B) over its value at {} seeds a side (Lan & DeMets 1983; the last look, at the maximum, spends what is left). Shares start at α / m over the m comparisons and pass in equal parts to the others when one is decided (Holm's procedure in graphical form, which holds for group-sequential tests: Maurer & Bretz 2013). So the chance of any decision where nothing differs is held at α = {} over all looks and comparisons (up to the approximations docs/adaptive-seeds.md names; simulated, it came out below α). {} round{}{}: {decided} of {} comparisons decided; {run} seeds run of the {most} the design allowed ({:.0} %). The intervals below are fixed-sample ones on every run of the pair: after stopping early they cover a little less than 95 % and the effect is a little overstated; docs/adaptive-seeds.md says more.{futility}",
         design.describe(),
         design.max,
         design.alpha,
@@ -303,12 +316,16 @@ fn seeds_blocks(design: &crate::adaptive::Design, r: &crate::adaptive::Replay) -
             .iter()
             .map(|l| match (&l.welch, l.boundary_p) {
                 (Ok(w), Some(b)) => format!(
-                    "{}/{}: {} {} {}",
+                    "{}/{}: {} {} {}{}",
                     w.n_a,
                     w.n_b,
                     fmt_p(Some(w.p)),
                     if w.p <= b { "≤" } else { ">" },
-                    fmt_p(Some(b))
+                    fmt_p(Some(b)),
+                    match l.cp {
+                        Some(cp) => format!(", conditional power {:.0} %", 100.0 * cp),
+                        None => String::new(),
+                    }
                 ),
                 (Ok(w), None) => format!("{}/{}: {} (not judged)", w.n_a, w.n_b, fmt_p(Some(w.p))),
                 (Err(e), _) => format!("not testable ({})", e.0),
@@ -322,7 +339,17 @@ fn seeds_blocks(design: &crate::adaptive::Design, r: &crate::adaptive::Replay) -
                 s.looks[k].alpha,
                 s.verdict(design.alpha).explained()
             ),
-            None => format!("undecided: {}", s.verdict(design.alpha).explained()),
+            None => match s.futile {
+                Some(k) => format!(
+                    "futile at look {} (round {}), conditional power {:.0} % at {} seeds a side: {}",
+                    k + 1,
+                    s.looks[k].round,
+                    100.0 * s.looks[k].cp.unwrap_or(0.0),
+                    design.max,
+                    s.verdict(design.alpha).explained()
+                ),
+                None => format!("undecided: {}", s.verdict(design.alpha).explained()),
+            },
         };
         let (diff, g) = match &s.last {
             Ok(w) => (

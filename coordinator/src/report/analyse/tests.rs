@@ -269,6 +269,7 @@ fn adaptive_seeds_give_the_comparisons_their_sequential_verdicts() {
         family: Family::Paper,
         spending: crate::sequential::Spending::Pocock,
         alpha: 0.05,
+        futility: None,
     };
     // Fixed-sample: significant in the paper's direction.
     let fixed = analyse(&d, 0.05);
