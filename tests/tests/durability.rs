@@ -237,6 +237,28 @@ fn a_sweep_under_two_dozen_kill9s_ends_with_the_uninterrupted_results() {
     assert_runs_whole(&env.dir.join("runs"));
 }
 
+/// Runs grid `text` in `env` to completion with every worker process aborting at crash point
+/// `at` (`point:n`), retried as often as it takes; asserts that the sweep succeeded and that
+/// workers died there, and returns its stderr.
+fn sweep_crashing_workers(env: &Env, text: &str, at: &str) -> String {
+    let g = env.write("g.toml", text);
+    let mut args = env.sweep_args(&g, 2);
+    args.extend(["--crash-limit".into(), "1000".into()]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = env
+        .cmd(&args)
+        .env(groundlab_shared::fault::ENV, at)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("killed by signal 6"),
+        "the workers died at the crash point {at}:\n{err}"
+    );
+    err
+}
+
 /// A crash at the worst moments: right after each checkpoint is on disk (every attempt of
 /// every job dies there, so each resumes from the checkpoint it just wrote), and right after
 /// each result commits (the coordinator dies; the next one must not run that job again).
@@ -252,21 +274,7 @@ fn crashes_right_after_a_checkpoint_and_right_after_a_commit_leave_whole_files()
 
     // Every worker process aborts right after its second checkpoint.
     let env = Env::new("worst-checkpoint");
-    let g = env.write("g.toml", &text);
-    let mut args = env.sweep_args(&g, 2);
-    args.extend(["--crash-limit".into(), "1000".into()]);
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let out = env
-        .cmd(&args)
-        .env(groundlab_shared::fault::ENV, "checkpoint-written:2")
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(out.status.success(), "{err}");
-    assert!(
-        err.contains("killed by signal 6"),
-        "the workers died at the crash point:\n{err}"
-    );
+    let err = sweep_crashing_workers(&env, &text, "checkpoint-written:2");
     assert!(err.contains("resuming from step"), "{err}");
     assert_eq!(env.finals(), expected);
     assert_runs_whole(&env.dir.join("runs"));
@@ -275,21 +283,7 @@ fn crashes_right_after_a_checkpoint_and_right_after_a_commit_leave_whole_files()
     // of the `step_` names, not yet deleted): no half-deleted checkpoint is ever taken for
     // one, and what the removal left is cleared when the run resumes.
     let env = Env::new("worst-discard");
-    let g = env.write("g.toml", &text);
-    let mut args = env.sweep_args(&g, 2);
-    args.extend(["--crash-limit".into(), "1000".into()]);
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let out = env
-        .cmd(&args)
-        .env(groundlab_shared::fault::ENV, "checkpoint-discarding:1")
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(out.status.success(), "{err}");
-    assert!(
-        err.contains("killed by signal 6"),
-        "the workers died at the crash point:\n{err}"
-    );
+    sweep_crashing_workers(&env, &text, "checkpoint-discarding:1");
     assert_eq!(env.finals(), expected);
     assert_runs_whole(&env.dir.join("runs"));
     assert_eq!(
