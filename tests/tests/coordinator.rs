@@ -363,22 +363,24 @@ fn adaptive_seeds_run_rounds_until_decided_or_at_max_and_a_rerun_replays_them() 
         v
     };
     assert_eq!(ids(&env.export("jobs")), ids(&jobs));
-    // A futility rule no undecided comparison can pass at the first look (conditional power
-    // 0.99: at 2 of 4 seeds a side it asks for p ≤ 0.011, under which the look's own boundary,
-    // 0.031, has decided it already): every group stops at its first 2 seeds, decided or
-    // futile, and the report and `status` say which. Only a comparison with no test at all
+    // A futility rule no undecided comparison can pass at the first look: conditional power
+    // 0.999 at 2 of 4 seeds a side (fraction ½) asks for z/√½ ≥ 1.96 + 3.09·√½, i.e.
+    // p ≤ 0.0034, under which the look's own boundary has decided it already (Pocock's
+    // 0.05 · ln(1 + (e − 1)/2) / m = 0.031 / m for m ≤ 9 comparisons; these grids have 4).
+    // So every group stops at its first 2 seeds, decided or futile, and the report and
+    // `status` say which. Only a comparison with no test at all
     // (both sides' F1s equal, as when every run answers always true) stays open.
     let futile = text
         .replace("name = \"adaptive\"", "name = \"futile\"")
         .replace(
             "comparisons = \"all\" }",
-            "comparisons = \"all\", futility = 0.99 }",
+            "comparisons = \"all\", futility = 0.999 }",
         );
     let out = env.sweep(&env.write("futile.toml", &futile), 2);
     ok(&out);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("a comparison whose conditional power at the maximum falls below 0.99 is dropped as futile"),
+        err.contains("a comparison whose conditional power at the maximum falls below 0.999 is dropped as futile"),
         "{err}"
     );
     let md = std::fs::read_to_string(env.dir.join("reports/futile/report.md")).unwrap();
@@ -410,7 +412,7 @@ fn adaptive_seeds_run_rounds_until_decided_or_at_max_and_a_rerun_replays_them() 
     assert!(
         status.contains(&format!("{decided_rows} of "))
             && status.contains(&format!(
-                "comparisons decided at α = 0.05, {futile_rows} dropped as futile (conditional power under 0.99)"
+                "comparisons decided at α = 0.05, {futile_rows} dropped as futile (conditional power under 0.999)"
             )),
         "{status}\n{md}"
     );
