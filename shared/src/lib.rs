@@ -8,6 +8,7 @@ pub mod atomic;
 pub mod fault;
 pub mod ipc;
 pub mod job;
+pub mod leftovers;
 pub mod machine;
 pub mod protocol;
 pub mod run;

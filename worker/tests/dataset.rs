@@ -154,10 +154,29 @@ fn store_round_trip_reuse_and_refusals() {
     let place = cache2.join(store::config_hash(&cfg));
     std::fs::create_dir_all(&place).unwrap();
     std::fs::write(place.join("partial.bin"), b"half").unwrap();
+    // And what writers killed mid-save left: this host's dead writer's temporary goes (the
+    // pid is above the kernel's ceiling, never alive); another node's stays, its writer may
+    // be alive there.
+    let tag = groundlab_shared::leftovers::writer_tag();
+    let host = tag.split_once('@').unwrap().1;
+    let dead = cache2.join(format!(".tmp-abc-0-4194305@{host}"));
+    std::fs::create_dir(&dead).unwrap();
+    std::fs::write(dead.join(store::TRACES_FILE), b"half a dataset").unwrap();
+    let remote = cache2.join(".tmp-abc-0-4194305@some-other-node");
+    std::fs::create_dir(&remote).unwrap();
     let dir2 = store::save(&cache2, &cfg, g).unwrap();
     assert_eq!(dir2, place);
     assert!(!place.join("partial.bin").exists());
     assert_eq!(Dataset::load(&dir2).unwrap().traces, g.traces);
+    assert!(!dead.exists(), "a dead writer's temporary is removed");
+    assert!(remote.exists(), "another host's is left");
+    let names: Vec<String> = std::fs::read_dir(&*cache2)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.') && n != ".tmp-abc-0-4194305@some-other-node")
+        .collect();
+    assert!(names.is_empty(), "nothing else left behind: {names:?}");
 }
 
 #[test]

@@ -187,7 +187,11 @@ pub fn save(cache: &Path, cfg: &DataConfig, g: &Generated) -> Result<PathBuf, St
     // each build their own copy, and the first rename wins.
     static SEQ: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let seq = SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let tmp = cache.join(format!(".tmp-{hash}-{}-{seq}", std::process::id()));
+    // What writers killed mid-save left (this host's, known dead) goes first: up to a
+    // dataset's size each, never read.
+    groundlab_shared::leftovers::remove_dead_writers(cache, &[".tmp-", ".stale-"]);
+    let tag = groundlab_shared::leftovers::writer_tag();
+    let tmp = cache.join(format!(".tmp-{hash}-{seq}-{tag}"));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }
@@ -274,7 +278,7 @@ pub fn save(cache: &Path, cfg: &DataConfig, g: &Generated) -> Result<PathBuf, St
             // whole): a leftover of something else. It is moved aside and removed, once.
             Err(_) if dir.is_dir() && !moved_stale => {
                 moved_stale = true;
-                let stale = cache.join(format!(".stale-{hash}-{}-{seq}", std::process::id()));
+                let stale = cache.join(format!(".stale-{hash}-{seq}-{tag}"));
                 tracing::warn!(
                     "{}: no {MANIFEST}, not a dataset; replacing it",
                     dir.display()

@@ -52,6 +52,7 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 
 pub use groundlab_shared::atomic::write_atomic;
 use groundlab_shared::atomic::{rename_durable, sync_dir, write_new_synced};
+use groundlab_shared::leftovers::writer_tag;
 
 pub fn checkpoints_dir(out: &Path) -> PathBuf {
     out.join("checkpoints")
@@ -68,7 +69,7 @@ pub fn save(
     let root = checkpoints_dir(out);
     std::fs::create_dir_all(&root)?;
     let name = format!("step_{:010}", state.step);
-    let tmp = root.join(format!(".tmp-{name}-{}", std::process::id()));
+    let tmp = root.join(format!(".tmp-{name}-{}", writer_tag()));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)?;
     }
@@ -118,7 +119,7 @@ fn discard(dir: &Path) -> std::io::Result<()> {
     let trash = root.join(format!(
         ".trash-{}-{}",
         name.to_string_lossy(),
-        std::process::id()
+        writer_tag()
     ));
     if trash.exists() {
         std::fs::remove_dir_all(&trash)?;
@@ -129,28 +130,13 @@ fn discard(dir: &Path) -> std::io::Result<()> {
 }
 
 /// Removes what writers that died mid-checkpoint (`kill -9`, a node lost) left behind: the
-/// temporary directory of a write (`.tmp-<name>-<pid>`) or of a removal (`.trash-<name>-<pid>`)
-/// of a pid that is no longer alive. Never read, they only take space. A live writer's (an
-/// orphaned worker finishing its write) is left alone.
+/// temporary directory of a write (`.tmp-<name>-<tag>`) or of a removal
+/// (`.trash-<name>-<tag>`) whose writer is known dead (this host, no such pid:
+/// [`groundlab_shared::leftovers`]). Never read, they only take space. A live writer's (an
+/// orphaned worker finishing its write, here or on another node of a shared filesystem) is
+/// left alone.
 fn remove_abandoned(root: &Path) {
-    let Ok(rd) = std::fs::read_dir(root) else {
-        return;
-    };
-    for e in rd.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let pid = name
-            .strip_prefix(".tmp-")
-            .or_else(|| name.strip_prefix(".trash-"))
-            .and_then(|rest| rest.rsplit('-').next())
-            .and_then(|p| p.parse::<u32>().ok());
-        if let Some(pid) = pid {
-            let alive = Path::new("/proc").join(pid.to_string()).exists()
-                || !Path::new("/proc/self").exists();
-            if !alive {
-                std::fs::remove_dir_all(e.path()).ok();
-            }
-        }
-    }
+    groundlab_shared::leftovers::remove_dead_writers(root, &[".tmp-", ".trash-"]);
 }
 
 /// A verified checkpoint: its state and the bytes of its two tensor files.
@@ -327,15 +313,21 @@ mod tests {
         std::fs::rename(root.join("step_0000000020"), &trash).unwrap();
         std::fs::remove_file(trash.join(STATE_FILE)).unwrap();
         std::fs::create_dir(root.join(format!(".tmp-step_0000000040-{DEAD}"))).unwrap();
-        // A live writer's temporary is not touched (this process is alive).
-        let live = root.join(format!(".tmp-step_0000000040-{}", std::process::id()));
+        // A live writer's temporary is not touched (this process is alive), nor another
+        // host's (a node sharing the filesystem); a dead writer's of this host goes.
+        let live = root.join(format!(".tmp-step_0000000040-{}", writer_tag()));
         std::fs::create_dir(&live).unwrap();
+        let remote = root.join(format!(".tmp-step_0000000040-{DEAD}@some-other-node"));
+        std::fs::create_dir(&remote).unwrap();
+        let host = writer_tag().split_once('@').unwrap().1.to_string();
+        std::fs::create_dir(root.join(format!(".trash-step_0000000010-{DEAD}@{host}"))).unwrap();
         let ck = load_newest_intact(&out)
             .unwrap()
             .expect("step 30 is intact");
         assert_eq!(ck.state.step, 30);
         assert_eq!(ck.model, b"weights 30");
         std::fs::remove_dir(&live).unwrap();
+        std::fs::remove_dir(&remote).unwrap();
         assert_eq!(
             names(&root),
             ["LATEST", "step_0000000030"],
