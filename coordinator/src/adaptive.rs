@@ -26,9 +26,7 @@
 //! power instead: an effect that is real but small at the first looks may be dropped.
 
 use crate::claims::{self, arch_rank, group_rank};
-use crate::sequential::{
-    boundaries_at, conditional_power, nominal_p, norm_quantile, z_of_p, Spending,
-};
+use crate::sequential::{boundaries_at, conditional_power, nominal_p, z_of_p, Spending};
 use crate::stats::{self, Undefined, Welch};
 use crate::verdict::{self, Claim, Verdict};
 use std::collections::{BTreeMap, BTreeSet};
@@ -132,7 +130,7 @@ pub struct Look {
     pub alpha: f64,
     pub boundary_p: Option<f64>,
     /// Conditional power at `max` seeds a side under the current trend, where the design has
-    /// a futility rule and the look had a test before the last one.
+    /// a futility rule and the look had a test short of `max` seeds a side.
     pub cp: Option<f64>,
 }
 
@@ -181,6 +179,11 @@ impl Sequential {
     /// Whether it still asks for seeds: neither decided nor dropped as futile.
     fn open(&self) -> bool {
         self.decided.is_none() && self.futile.is_none()
+    }
+
+    /// Whether it ended dropped as futile (and was not decided after all).
+    pub fn dropped(&self) -> bool {
+        self.decided.is_none() && self.futile.is_some()
     }
 }
 
@@ -448,7 +451,7 @@ pub fn replay(design: &Design, runs: &Runs) -> Replay {
 /// the rule drops only what even that overstated chance calls hopeless.
 fn futility(design: &Design, gamma: f64, seqs: &mut [Sequential], round: usize) {
     let full = design.max as f64 / 2.0;
-    let c = -norm_quantile(design.alpha / 2.0);
+    let c = z_of_p(design.alpha);
     for s in seqs.iter_mut().filter(|s| s.open()) {
         let Some(k) = s.looks.len().checked_sub(1) else {
             continue;
@@ -551,27 +554,23 @@ fn group_states(
             let mine: Vec<&Sequential> = seqs.iter().filter(|s| s.involves(g)).collect();
             let undecided = mine.iter().filter(|s| s.decided.is_none()).count();
             let open = mine.iter().filter(|s| s.open()).count();
+            // The round of the last decision (or drop) among its comparisons.
+            let last = mine
+                .iter()
+                .filter_map(|s| s.decided.or(s.futile).map(|d| s.looks[d].round))
+                .max()
+                .unwrap_or(round);
             let stop = if !done {
                 Stop::Running
             } else if mine.is_empty() {
                 Stop::NoComparison
             } else if undecided > 0 && open == 0 && k < design.max {
-                let last = mine
-                    .iter()
-                    .filter_map(|s| s.decided.or(s.futile).map(|d| s.looks[d].round))
-                    .max()
-                    .unwrap_or(round);
                 Stop::Futile {
                     round: last,
                     futile: undecided,
                     decided: mine.len() - undecided,
                 }
             } else if undecided == 0 {
-                let last = mine
-                    .iter()
-                    .filter_map(|s| s.decided.map(|d| s.looks[d].round))
-                    .max()
-                    .unwrap_or(round);
                 Stop::Decisive { round: last }
             } else {
                 debug_assert!(k >= design.max);

@@ -975,11 +975,7 @@ pub async fn seed_runs(store: &Store, sweep: &str) -> Result<crate::adaptive::Ru
 pub fn seeds_text(design: &crate::adaptive::Design, r: &crate::adaptive::Replay) -> String {
     let mut out = String::new();
     let decided = r.comparisons.iter().filter(|s| s.decided.is_some()).count();
-    let futile = r
-        .comparisons
-        .iter()
-        .filter(|s| s.decided.is_none() && s.futile.is_some())
-        .count();
+    let futile = r.comparisons.iter().filter(|s| s.dropped()).count();
     let _ = writeln!(
         out,
         "adaptive seeds after round {}: {decided} of {} comparisons decided at α = {}{}",

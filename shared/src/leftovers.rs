@@ -6,6 +6,7 @@
 //! live writer's temporary from another node, whose pid means nothing here.
 
 use std::path::Path;
+use std::sync::OnceLock;
 
 /// This process's tag, `<pid>@<host>`, for the end of its temporaries' names.
 pub fn writer_tag() -> String {
@@ -13,19 +14,22 @@ pub fn writer_tag() -> String {
 }
 
 /// The host name as the kernel has it, reduced to characters a file name and the tag's
-/// parser keep (`@` and `/` dropped).
-fn host() -> String {
-    let raw = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
-    let h: String = raw
-        .trim()
-        .chars()
-        .filter(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '.' | '_'))
-        .collect();
-    if h.is_empty() {
-        "localhost".into()
-    } else {
-        h
-    }
+/// parser keep (`@` and `/` dropped); read once per process.
+pub fn host() -> &'static str {
+    static HOST: OnceLock<String> = OnceLock::new();
+    HOST.get_or_init(|| {
+        let raw = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+        let h: String = raw
+            .trim()
+            .chars()
+            .filter(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '.' | '_'))
+            .collect();
+        if h.is_empty() {
+            "localhost".into()
+        } else {
+            h
+        }
+    })
 }
 
 /// Whether the writer of temporary `name` (`<prefix><anything>-<pid>@<host>`, or the older

@@ -60,21 +60,44 @@ fn jobs(env: &Env) -> BTreeMap<String, (String, i64)> {
         .collect()
 }
 
-/// The temporaries (`.tmp-…`, `.trash-…`) under `runs`, at any depth.
-fn leftovers(runs: &Path) -> Vec<PathBuf> {
+/// A temporary of a writer killed mid-write (`.tmp-…`) or mid-removal (`.trash-…`).
+fn is_temporary(name: &str) -> bool {
+    name.contains(".tmp-") || name.starts_with(".trash-")
+}
+
+/// Every entry under `runs`, at any depth, without looking inside temporaries. Directories
+/// that vanish while it reads (a sweep still running) are skipped.
+fn entries_under(runs: &Path) -> Vec<PathBuf> {
     let mut found = Vec::new();
     let mut stack = vec![runs.to_path_buf()];
     while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap().flatten() {
-            let name = e.file_name().to_string_lossy().to_string();
-            if name.contains(".tmp-") || name.starts_with(".trash-") {
-                found.push(e.path());
-            } else if e.path().is_dir() {
-                stack.push(e.path());
+        let Ok(rd) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_dir() && !is_temporary(&e.file_name().to_string_lossy()) {
+                stack.push(p.clone());
             }
+            found.push(p);
         }
     }
     found
+}
+
+fn name_of(p: &Path) -> String {
+    p.file_name()
+        .unwrap_or_default()
+        .to_string_lossy()
+        .into_owned()
+}
+
+/// The temporaries under `runs`, at any depth.
+fn leftovers(runs: &Path) -> Vec<PathBuf> {
+    entries_under(runs)
+        .into_iter()
+        .filter(|p| is_temporary(&name_of(p)))
+        .collect()
 }
 
 /// Every file a run directory holds is whole: each checkpoint verifies (its checksums), each
@@ -88,7 +111,7 @@ fn assert_runs_whole(runs: &Path) {
         for e in std::fs::read_dir(&d).unwrap().flatten() {
             let p = e.path();
             let name = e.file_name().to_string_lossy().to_string();
-            if name.contains(".tmp-") || name.starts_with(".trash-") {
+            if is_temporary(&name) {
                 continue;
             }
             if p.is_dir() {
@@ -120,21 +143,10 @@ const CHAOS_JOBS: usize = 8;
 
 /// The runs under `runs` that have written their `result.json` (ended).
 fn results_written(runs: &Path) -> usize {
-    let mut n = 0;
-    let mut stack = vec![runs.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        let Ok(rd) = std::fs::read_dir(&d) else {
-            continue;
-        };
-        for e in rd.flatten() {
-            if e.file_name() == "result.json" {
-                n += 1;
-            } else if e.path().is_dir() && e.file_name() != "checkpoints" {
-                stack.push(e.path());
-            }
-        }
-    }
-    n
+    entries_under(runs)
+        .iter()
+        .filter(|p| name_of(p) == "result.json")
+        .count()
 }
 
 /// A sweep of 8 small jobs under 24 kill -9s at seeded random moments — of workers mostly,

@@ -157,8 +157,7 @@ fn store_round_trip_reuse_and_refusals() {
     // And what writers killed mid-save left: this host's dead writer's temporary goes (the
     // pid is above the kernel's ceiling, never alive); another node's stays, its writer may
     // be alive there.
-    let tag = groundlab_shared::leftovers::writer_tag();
-    let host = tag.split_once('@').unwrap().1;
+    let host = groundlab_shared::leftovers::host();
     let dead = cache2.join(format!(".tmp-abc-0-4194305@{host}"));
     std::fs::create_dir(&dead).unwrap();
     std::fs::write(dead.join(store::TRACES_FILE), b"half a dataset").unwrap();

@@ -246,11 +246,7 @@ fn seeds_blocks(design: &crate::adaptive::Design, r: &crate::adaptive::Replay) -
     let run: u32 = r.groups.values().map(|g| g.seeds).sum();
     let most = r.groups.len() as u32 * design.max;
     let decided = r.comparisons.iter().filter(|s| s.decided.is_some()).count();
-    let futile = r
-        .comparisons
-        .iter()
-        .filter(|s| s.decided.is_none() && s.futile.is_some())
-        .count();
+    let futile = r.comparisons.iter().filter(|s| s.dropped()).count();
     let futility = match design.futility {
         Some(g) => format!(
             " A comparison stopped asking for seeds once its conditional power fell below {g}: the chance, were the difference to stay at the size its seeds estimate at that look, that the test at {} seeds a side would decide it (current-trend stochastic curtailment: Lan, Simon & Halperin 1982; Lan & Wittes 1988; computed against the fixed-sample critical value at the whole α, which overstates that chance). The rule is non-binding: a futile comparison is still judged at every look, so it removes chances to decide and never adds one; α holds, and what it costs is power. {futile} comparison{} dropped as futile.",

@@ -108,7 +108,7 @@ pub fn save(
 }
 
 /// Removes a checkpoint directory so that no crash leaves half of it under its `step_` name:
-/// it is first renamed out of that namespace (`.trash-<name>-<pid>`, the rename flushed), then
+/// it is first renamed out of that namespace (`.trash-<name>-<tag>`, the rename flushed), then
 /// deleted. A `kill -9` during the deletion leaves only a trash directory, which nothing reads
 /// and [`remove_abandoned`] clears; a half-deleted `step_` directory would be taken for a
 /// checkpoint (and fail its checks) on the next resume.
@@ -319,7 +319,7 @@ mod tests {
         std::fs::create_dir(&live).unwrap();
         let remote = root.join(format!(".tmp-step_0000000040-{DEAD}@some-other-node"));
         std::fs::create_dir(&remote).unwrap();
-        let host = writer_tag().split_once('@').unwrap().1.to_string();
+        let host = groundlab_shared::leftovers::host();
         std::fs::create_dir(root.join(format!(".trash-step_0000000010-{DEAD}@{host}"))).unwrap();
         let ck = load_newest_intact(&out)
             .unwrap()
