@@ -16,6 +16,14 @@ sweep's share of the steps. Target: the same selection for <= 40 % of the steps.
 same --out (its database and full.json) instead of training it again; --name names the
 pruned sweep's database and figures in --out (default `pruned`), so that variants of the
 pruning (--set prune.evidence=0.05, --set prune.metric=loss) keep theirs side by side.
+
+--full-from-pruned runs the pruned sweep first and then obtains the unpruned one by running
+the grid without [prune] on a copy of the pruned sweep's database and on its runs directory:
+every stopped job trains on from its rung checkpoint, and a job stopped at its rungs and
+resumed ends with exactly the numbers of one that never stopped (worker/tests/train.rs,
+`a_run_stopped_at_its_rungs_and_resumed_ends_as_one_that_never_stopped`), so the unpruned
+search costs only the steps the pruned one did not train. Its wall time is then the pruned
+sweep's plus the continuation's (both printed). For grids too long to train twice.
 """
 import argparse, json, os, random, re, subprocess, sys, time
 from collections import defaultdict
@@ -47,6 +55,33 @@ def sweep(coord, worker, grid, out, name, workers, sets=(), reuse=False):
     wall = time.time() - t0
     r = analyse(coord, db, grid, wall)
     json.dump(r, open(saved, "w"))
+    return r
+
+def continue_unpruned(coord, worker, unpruned, out, name, workers, pruned):
+    """The unpruned search from the pruned one: the grid without [prune] on a copy of the
+    pruned sweep's database, in its runs directory (its figures are already in <name>.json)."""
+    db = os.path.join(out, "full.db")
+    for ext in ("", "-wal", "-shm"):
+        if os.path.exists(db + ext):
+            os.remove(db + ext)
+    # The coordinator has exited: its database is whole in the main file once the WAL is
+    # folded in, which sqlite3's backup does from a consistent snapshot.
+    import sqlite3
+    src = sqlite3.connect(pruned["db"])
+    dst = sqlite3.connect(db)
+    src.backup(dst)
+    dst.close()
+    src.close()
+    runs = os.path.join(out, f"runs-{name}")
+    t0 = time.time()
+    run([coord, "sweep", unpruned, "--db", db, "--workers", str(workers), "--worker-bin", worker,
+         "--runs-dir", runs, "--data-cache", os.path.join(out, "data"), "--no-report"])
+    rest = time.time() - t0
+    r = analyse(coord, db, unpruned, pruned["wall_s"] + rest)
+    r["continuation_wall_s"] = rest
+    json.dump(r, open(os.path.join(out, "full.json"), "w"))
+    print(f"unpruned search from the pruned one: continuation wall {rest:.0f} s after the pruned "
+          f"sweep's {pruned['wall_s']:.0f} s")
     return r
 
 def config_scores(coord, db):
@@ -111,6 +146,8 @@ def main():
     ap.add_argument("--bin", default="target/release")
     ap.add_argument("--set", action="append", default=[], dest="sets")
     ap.add_argument("--reuse-full", action="store_true")
+    ap.add_argument("--full-from-pruned", action="store_true",
+                    help="the unpruned search as the pruned one trained on without [prune]")
     ap.add_argument("--name", default="pruned", help="the pruned sweep's files in --out")
     ap.add_argument("--stability-only", action="store_true",
                     help="only the bootstrap stability of an earlier unpruned run's selection")
@@ -154,8 +191,12 @@ def main():
     for l in est.stdout.splitlines():
         if "compute" in l or "pruning" in l:
             print(l)
-    full = sweep(coord, worker, unpruned, a.out, "full", a.workers, reuse=a.reuse_full)
-    pruned = sweep(coord, worker, a.grid, a.out, a.name, a.workers, sets=a.sets)
+    if a.full_from_pruned:
+        pruned = sweep(coord, worker, a.grid, a.out, a.name, a.workers, sets=a.sets)
+        full = continue_unpruned(coord, worker, unpruned, a.out, a.name, a.workers, pruned)
+    else:
+        full = sweep(coord, worker, unpruned, a.out, "full", a.workers, reuse=a.reuse_full)
+        pruned = sweep(coord, worker, a.grid, a.out, a.name, a.workers, sets=a.sets)
     if a.sets:
         print(f"settings over the pruned grid: {' '.join(a.sets)}")
     for name, r in (("without [prune]", full), ("with [prune]", pruned)):

@@ -4,9 +4,17 @@
 //! and flushed to disk, renamed over the target, and the directory is flushed so that the
 //! rename itself survives a power cut. Readers see the old file or the new one, never a
 //! part; after a crash the target is the old file or the new one, never an empty one.
+//!
+//! The temporary is `.<name>.tmp-<pid>@<host>` (the writer's tag, [`crate::leftovers`]). A
+//! writer killed between creating it and the rename leaves it behind; the first replacement
+//! a process makes in a directory removes what dead writers of this host left there.
 
+use std::collections::HashSet;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use crate::leftovers;
 
 /// Writes `bytes` to `path` atomically and durably (see the module's doc). The error names
 /// the file.
@@ -66,7 +74,8 @@ fn replace(path: &Path, bytes: &[u8], sync: bool) -> std::io::Result<()> {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    clear_dead_writers_once(dir);
+    let tmp = dir.join(format!(".{name}.tmp-{}", leftovers::writer_tag()));
     let written = (|| {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;
@@ -89,6 +98,35 @@ fn replace(path: &Path, bytes: &[u8], sync: bool) -> std::io::Result<()> {
     Ok(())
 }
 
+/// Whether `name` is a file temporary of [`write_atomic`]'s shape, `.<name>.tmp-<tag>`.
+pub fn is_file_temporary(name: &str) -> bool {
+    name.starts_with('.') && name[1..].contains(".tmp-")
+}
+
+/// Removes dead writers' file temporaries in `dir`, once per directory and process: a
+/// directory is listed at its first replacement, not at every one (a shard's results
+/// directory holds thousands of files and takes a write per trial).
+fn clear_dead_writers_once(dir: &Path) {
+    static SWEPT: Mutex<Option<HashSet<PathBuf>>> = Mutex::new(None);
+    let first = SWEPT
+        .lock()
+        .map(|mut s| s.get_or_insert_with(HashSet::new).insert(dir.to_path_buf()))
+        .unwrap_or(false);
+    if !first {
+        return;
+    }
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in rd.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if is_file_temporary(&name) && leftovers::writer_dead(&name) {
+            // Ignored on failure: the next process to write here tries again.
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -109,6 +147,33 @@ mod tests {
         assert_eq!(names, ["a.json"]);
         let e = write_atomic(&dir.join("no/such/dir/b"), b"x").unwrap_err();
         assert!(e.to_string().contains("no/such/dir"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_dead_writers_temporary_goes_at_the_first_write_into_its_directory() {
+        let dir = std::env::temp_dir().join(format!("groundlab-atomic-left-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let h = leftovers::host();
+        // A pid above the kernel's pid_max ceiling (2^22) is never alive.
+        let dead = dir.join(format!(".a.json.tmp-4194305@{h}"));
+        let dead_old_shape = dir.join(".b.json.tmp-4194305");
+        let other_host = dir.join(".a.json.tmp-4194305@some-other-node");
+        let live = dir.join(format!(".c.json.tmp-{}", leftovers::writer_tag()));
+        let not_ours = dir.join(".tmp-step_0000000020-4194305");
+        for p in [&dead, &dead_old_shape, &other_host, &live, &not_ours] {
+            std::fs::write(p, b"part").unwrap();
+        }
+        write_atomic(&dir.join("a.json"), b"whole").unwrap();
+        assert!(!dead.exists() && !dead_old_shape.exists());
+        assert!(other_host.exists() && live.exists() && not_ours.exists());
+        assert_eq!(std::fs::read(dir.join("a.json")).unwrap(), b"whole");
+        // Listed once per process: a leftover that appears later waits for the next process.
+        std::fs::write(&dead, b"part").unwrap();
+        write_atomic(&dir.join("a.json"), b"again").unwrap();
+        assert!(dead.exists());
+        assert!(is_file_temporary(".a.json.tmp-1@h") && !is_file_temporary("a.json.tmp-1"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
