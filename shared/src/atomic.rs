@@ -152,7 +152,8 @@ mod tests {
 
     #[test]
     fn a_dead_writers_temporary_goes_at_the_first_write_into_its_directory() {
-        let dir = std::env::temp_dir().join(format!("groundlab-atomic-left-{}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("groundlab-atomic-left-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         let h = leftovers::host();
