@@ -24,6 +24,7 @@ resumed ends with exactly the numbers of one that never stopped (worker/tests/tr
 `a_run_stopped_at_its_rungs_and_resumed_ends_as_one_that_never_stopped`), so the unpruned
 search costs only the steps the pruned one did not train. Its wall time is then the pruned
 sweep's plus the continuation's (both printed). For grids too long to train twice.
+--summary-only reprints the comparison from the figures a finished run saved in --out.
 """
 import argparse, json, os, random, re, subprocess, sys, time
 from collections import defaultdict
@@ -146,6 +147,8 @@ def main():
     ap.add_argument("--bin", default="target/release")
     ap.add_argument("--set", action="append", default=[], dest="sets")
     ap.add_argument("--reuse-full", action="store_true")
+    ap.add_argument("--summary-only", action="store_true",
+                    help="only the comparison, from the figures an earlier run saved in --out")
     ap.add_argument("--full-from-pruned", action="store_true",
                     help="the unpruned search as the pruned one trained on without [prune]")
     ap.add_argument("--name", default="pruned", help="the pruned sweep's files in --out")
@@ -180,6 +183,11 @@ def main():
     # The table is the file's last: everything before it is the same grid unpruned.
     unpruned = os.path.join(a.out, "unpruned.toml")
     open(unpruned, "w").write(text[: table.start()])
+    if a.summary_only:
+        full = json.load(open(os.path.join(a.out, "full.json")))
+        pruned = json.load(open(os.path.join(a.out, f"{a.name}.json")))
+        summarise(coord, full, pruned, a.sets)
+        return
     cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?")
     print(f"machine: {cpu}, {os.cpu_count()} cores; {a.workers} workers; grid {a.grid}")
     # A dry run first: it generates the shared dataset (so that neither sweep's wall time
@@ -197,19 +205,26 @@ def main():
     else:
         full = sweep(coord, worker, unpruned, a.out, "full", a.workers, reuse=a.reuse_full)
         pruned = sweep(coord, worker, a.grid, a.out, a.name, a.workers, sets=a.sets)
-    if a.sets:
-        print(f"settings over the pruned grid: {' '.join(a.sets)}")
+    summarise(coord, full, pruned, a.sets)
+
+def summarise(coord, full, pruned, sets):
+    if sets:
+        print(f"settings over the pruned grid: {' '.join(sets)}")
     for name, r in (("without [prune]", full), ("with [prune]", pruned)):
         r["best"] = {k: tuple(v) for k, v in r["best"].items()}
         sel = ", ".join(f"{arch} h{h} lr{lr:g} (F1 {m:.3f}, n {n})" for arch, (h, lr, m, n) in sorted(r["best"].items()))
         print(f"{name}: {r['steps']} of {r['asked']} steps ({100 * r['steps'] / r['asked']:.1f} %), "
               f"wall {r['wall_s']:.0f} s, jobs {r['statuses']}; selected: {sel}")
-    print_stability(config_scores(coord, full["db"])[0])
+    full_scores = config_scores(coord, full["db"])[0]
+    print_stability(full_scores)
+    print_regret(full_scores, full["best"], pruned["best"])
     same = all(list(full["best"].get(k, (None, None))[:2]) == list(pruned["best"].get(k, (None, None))[:2])
                for k in set(full["best"]) | set(pruned["best"]))
     share = pruned["steps"] / full["steps"]
     print(f"same selection: {'yes' if same else 'NO'}; pruned steps / unpruned steps = {share:.3f}; "
-          f"wall ratio {pruned['wall_s'] / full['wall_s']:.3f}")
+          f"wall ratio {pruned['wall_s'] / full['wall_s']:.3f}"
+          + (f" (the unpruned wall: the pruned sweep's and the continuation's {full['continuation_wall_s']:.0f} s)"
+             if "continuation_wall_s" in full else ""))
     ok = same and share <= 0.40
     print(f"target (same selection, <= 40 % of the steps): {'met' if ok else 'NOT met'}")
     sys.exit(0 if ok else 1)
@@ -259,6 +274,23 @@ def print_stability(by_config):
     print("the unpruned search's selection under resampled seeds (bootstrap, 10,000 draws): "
           + ", ".join(f"{arch} {100 * v:.0f} %" for arch, v in sorted(st.items()))
           + " (the agreement a second search with fresh seeds may expect)")
+
+def print_regret(by_config, full_best, pruned_best):
+    """Where the selections differ, what the pruned search's pick scores in the unpruned
+    search beside the unpruned selection (mean ± sd over seeds): a different pick inside the
+    seeds' spread costs nothing a second search could tell."""
+    def stats(v):
+        m = sum(v) / len(v)
+        sd = (sum((x - m) ** 2 for x in v) / (len(v) - 1)) ** 0.5 if len(v) > 1 else float("nan")
+        return m, sd
+    for arch in sorted(set(full_best) & set(pruned_best)):
+        f, p = tuple(full_best[arch][:2]), tuple(pruned_best[arch][:2])
+        if f == p:
+            continue
+        fm, fs = stats(by_config[(arch, *f)])
+        pm, ps = stats(by_config[(arch, *p)])
+        print(f"{arch}: the pruned pick h{p[0]} lr{p[1]:g} scores {pm:.3f} ± {ps:.3f} in the unpruned "
+              f"search, its selection h{f[0]} lr{f[1]:g} {fm:.3f} ± {fs:.3f}: {fm - pm:.3f} lower")
 
 if __name__ == "__main__":
     main()
