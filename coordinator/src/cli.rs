@@ -73,6 +73,12 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Bring a database written by an older groundlab up to this one's schema (the read-only
+    /// commands refuse an older one; a sweep or sync of it upgrades it too).
+    Upgrade {
+        #[command(flatten)]
+        db: DbArg,
+    },
     /// Print the shell completion script for SHELL, e.g. `coordinator completions bash >
     /// ~/.local/share/bash-completion/completions/coordinator`.
     Completions {
@@ -211,6 +217,15 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
                 eprintln!("{}", chosen.line);
                 emit(&text)
             }
+        }
+        Command::Upgrade { db } => {
+            let (before, after) = store::Store::upgrade(&db.db).await?;
+            let what = if before == after {
+                format!("schema version {after}, already this groundlab's")
+            } else {
+                format!("schema version {before} upgraded to {after}")
+            };
+            emit(&format!("{}: {what}\n", db.db.display()))
         }
         Command::Completions { shell } => {
             let mut script = Vec::new();

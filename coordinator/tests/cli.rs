@@ -18,7 +18,9 @@ fn version_and_help_name_the_commands() {
     assert!(v.status.success());
     assert!(String::from_utf8_lossy(&v.stdout).contains(env!("CARGO_PKG_VERSION")));
     let h = String::from_utf8_lossy(&coordinator(&["--help"]).stdout).to_string();
-    for c in ["sweep", "status", "results", "compare", "report", "export"] {
+    for c in [
+        "sweep", "status", "results", "compare", "report", "export", "upgrade",
+    ] {
         assert!(h.contains(c), "help lacks {c}: {h}");
     }
 }

@@ -141,6 +141,18 @@ fn a_tiny_sweep_completes_and_a_rerun_is_a_resume() {
         .unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown key `colour`"));
+
+    // `upgrade` on a current database changes nothing and says so; the results read the same.
+    let up = ok(&env.cmd(&["upgrade"]).output().unwrap());
+    assert!(up.contains(", already this groundlab's"), "{up}");
+    assert_eq!(env.finals(), after);
+    let missing = env
+        .cmd(&["upgrade", "--db", "no-such.db"])
+        .output()
+        .unwrap();
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("no-such.db: no such database"));
+    assert!(!env.dir.join("no-such.db").exists());
 }
 
 /// Relies on bit-identity per CPU kind: the killed and the uninterrupted run are both on this

@@ -56,7 +56,7 @@ pub enum StoreError {
     },
     #[error("{path}: schema version {found} is newer than this groundlab's ({SCHEMA_VERSION}); use the groundlab that wrote it, or a newer one")]
     Newer { path: String, found: i64 },
-    #[error("{path}: schema version {found} is older than this groundlab's ({SCHEMA_VERSION}); `coordinator sweep` or `coordinator sync` upgrades it")]
+    #[error("{path}: schema version {found} is older than this groundlab's ({SCHEMA_VERSION}); `coordinator upgrade --db {path}` brings it up to date (so does the next `coordinator sweep` or `sync` of it)")]
     Older { path: String, found: i64 },
     #[error("{path}: no such database (run `coordinator sweep` first, or pass --db)")]
     Missing { path: String },
@@ -291,8 +291,30 @@ impl Store {
         })
     }
 
-    /// Opens an existing database read-only (allowed while a sweep writes to it).
-    pub async fn open_reader(path: &Path) -> Result<Store, StoreError> {
+    /// Brings an existing database's schema up to this groundlab's: takes the writer lock
+    /// (refused while a sweep holds it), applies the missing migrations (each in its own
+    /// transaction, as a sweep's opening does), checkpoints and closes. Returns the schema
+    /// versions before and after.
+    pub async fn upgrade(path: &Path) -> Result<(i64, i64), StoreError> {
+        let before = {
+            let st = Store::open_existing_read_only(path).await?;
+            let v = Store::check_version(&st, path).await?;
+            st.close().await;
+            v
+        };
+        if before == 0 {
+            return Err(StoreError::Missing {
+                path: path.display().to_string(),
+            });
+        }
+        let store = Store::open_writer(path).await?;
+        let after = Store::check_version(&store.pool, path).await?;
+        store.close().await?;
+        Ok((before, after))
+    }
+
+    /// A read-only pool on an existing file, without the version check.
+    async fn open_existing_read_only(path: &Path) -> Result<SqlitePool, StoreError> {
         let p = path.display().to_string();
         refuse_directory(path)?;
         if !path.exists() {
@@ -302,11 +324,17 @@ impl Store {
             .filename(path)
             .read_only(true)
             .busy_timeout(Duration::from_secs(10));
-        let pool = SqlitePoolOptions::new()
+        SqlitePoolOptions::new()
             .max_connections(2)
             .connect_with(opts)
             .await
-            .map_err(sql_at(&p))?;
+            .map_err(sql_at(&p))
+    }
+
+    /// Opens an existing database read-only (allowed while a sweep writes to it).
+    pub async fn open_reader(path: &Path) -> Result<Store, StoreError> {
+        let p = path.display().to_string();
+        let pool = Store::open_existing_read_only(path).await?;
         let v = Store::check_version(&pool, path).await?;
         if v == 0 {
             return Err(StoreError::Missing { path: p });
@@ -822,17 +850,40 @@ mod tests {
             .expect("older")
             .to_string();
         assert!(
-            e.contains("schema version 1 is older") && e.contains("upgrades it"),
+            e.contains("schema version 1 is older")
+                && e.contains(&format!("`coordinator upgrade --db {}`", p.display())),
             "{e}"
         );
-        let w = Store::open_writer(&p).await.unwrap();
-        let v: i64 = sqlx::query_scalar("PRAGMA user_version")
-            .fetch_one(&w.pool)
-            .await
-            .unwrap();
-        assert_eq!(v, SCHEMA_VERSION);
-        drop(w);
+        // Refused while a sweep holds the writer lock.
+        let held = Store::open_writer(&p).await.unwrap();
+        let e = Store::upgrade(&p).await.err().expect("locked").to_string();
+        assert!(e.contains("in use"), "{e}");
+        held.pool.close().await;
+        drop(held);
+        // open_writer migrated it above; a fresh schema-1 file for the upgrade itself.
+        std::fs::remove_file(&p).unwrap();
+        for ext in ["-wal", "-shm"] {
+            let _ = std::fs::remove_file(format!("{}{ext}", p.display()));
+        }
+        let pool = SqlitePool::connect_with(
+            SqliteConnectOptions::new()
+                .filename(&p)
+                .create_if_missing(true),
+        )
+        .await
+        .unwrap();
+        old.run(&pool).await.unwrap();
+        pool.close().await;
+        assert_eq!(Store::upgrade(&p).await.unwrap(), (1, SCHEMA_VERSION));
+        assert_eq!(
+            Store::upgrade(&p).await.unwrap(),
+            (SCHEMA_VERSION, SCHEMA_VERSION)
+        );
         Store::open_reader(&p).await.expect("upgraded");
+        // No file, no database: the upgrade creates nothing.
+        let none = p.with_file_name("none.db");
+        assert!(Store::upgrade(&none).await.is_err());
+        assert!(!none.exists());
     }
 
     #[tokio::test]
