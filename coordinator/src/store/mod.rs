@@ -856,7 +856,7 @@ mod tests {
         );
         // Refused while a sweep holds the writer lock.
         let held = Store::open_writer(&p).await.unwrap();
-        let e = Store::upgrade(&p).await.err().expect("locked").to_string();
+        let e = Store::upgrade(&p).await.expect_err("locked").to_string();
         assert!(e.contains("in use"), "{e}");
         held.pool.close().await;
         drop(held);
