@@ -26,7 +26,7 @@ search costs only the steps the pruned one did not train. Its wall time is then 
 sweep's plus the continuation's (both printed). For grids too long to train twice.
 --summary-only reprints the comparison from the figures a finished run saved in --out.
 """
-import argparse, json, os, random, re, subprocess, sys, time
+import argparse, json, os, random, re, sqlite3, subprocess, sys, time
 from collections import defaultdict
 
 def run(cmd, **kw):
@@ -39,45 +39,47 @@ def export(coord, db, what):
     r = run([coord, "export", "--db", db, "--sweep", "all", "--what", what, "--format", "json"])
     return json.loads(r.stdout)
 
+def remove_db(db):
+    """An earlier run's database, with its WAL and shared-memory files."""
+    for ext in ("", "-wal", "-shm"):
+        if os.path.exists(db + ext):
+            os.remove(db + ext)
+
 def sweep(coord, worker, grid, out, name, workers, sets=(), reuse=False):
     db = os.path.join(out, f"{name}.db")
     saved = os.path.join(out, f"{name}.json")
     if reuse and os.path.exists(saved):
         return json.load(open(saved))
-    for ext in ("", "-wal", "-shm"):
-        if os.path.exists(db + ext):
-            os.remove(db + ext)
+    remove_db(db)
     runs = os.path.join(out, f"runs-{name}")
     if os.path.exists(runs):
         subprocess.run(["rm", "-rf", runs], check=True)
-    t0 = time.time()
-    run([coord, "sweep", grid, *sets, "--db", db, "--workers", str(workers), "--worker-bin", worker,
-         "--runs-dir", runs, "--data-cache", os.path.join(out, "data"), "--no-report"])
-    wall = time.time() - t0
+    wall = run_sweep(coord, worker, grid, db, runs, out, workers, sets)
     r = analyse(coord, db, grid, wall)
     json.dump(r, open(saved, "w"))
     return r
+
+def run_sweep(coord, worker, grid, db, runs, out, workers, sets=()):
+    """One `coordinator sweep` on local workers, the dataset cache shared in --out; its wall
+    time in seconds."""
+    t0 = time.time()
+    run([coord, "sweep", grid, *sets, "--db", db, "--workers", str(workers), "--worker-bin", worker,
+         "--runs-dir", runs, "--data-cache", os.path.join(out, "data"), "--no-report"])
+    return time.time() - t0
 
 def continue_unpruned(coord, worker, unpruned, out, name, workers, pruned):
     """The unpruned search from the pruned one: the grid without [prune] on a copy of the
     pruned sweep's database, in its runs directory (its figures are already in <name>.json)."""
     db = os.path.join(out, "full.db")
-    for ext in ("", "-wal", "-shm"):
-        if os.path.exists(db + ext):
-            os.remove(db + ext)
+    remove_db(db)
     # The coordinator has exited: its database is whole in the main file once the WAL is
     # folded in, which sqlite3's backup does from a consistent snapshot.
-    import sqlite3
     src = sqlite3.connect(pruned["db"])
     dst = sqlite3.connect(db)
     src.backup(dst)
     dst.close()
     src.close()
-    runs = os.path.join(out, f"runs-{name}")
-    t0 = time.time()
-    run([coord, "sweep", unpruned, "--db", db, "--workers", str(workers), "--worker-bin", worker,
-         "--runs-dir", runs, "--data-cache", os.path.join(out, "data"), "--no-report"])
-    rest = time.time() - t0
+    rest = run_sweep(coord, worker, unpruned, db, os.path.join(out, f"runs-{name}"), out, workers)
     r = analyse(coord, db, unpruned, pruned["wall_s"] + rest)
     r["continuation_wall_s"] = rest
     json.dump(r, open(os.path.join(out, "full.json"), "w"))

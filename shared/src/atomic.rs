@@ -9,7 +9,7 @@
 //! writer killed between creating it and the rename leaves it behind; the first replacement
 //! a process makes in a directory removes what dead writers of this host left there.
 
-use std::collections::HashSet;
+use std::collections::BTreeSet;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -99,31 +99,22 @@ fn replace(path: &Path, bytes: &[u8], sync: bool) -> std::io::Result<()> {
 }
 
 /// Whether `name` is a file temporary of [`write_atomic`]'s shape, `.<name>.tmp-<tag>`.
-pub fn is_file_temporary(name: &str) -> bool {
+fn is_file_temporary(name: &str) -> bool {
     name.starts_with('.') && name[1..].contains(".tmp-")
 }
 
 /// Removes dead writers' file temporaries in `dir`, once per directory and process: a
 /// directory is listed at its first replacement, not at every one (a shard's results
-/// directory holds thousands of files and takes a write per trial).
+/// directory holds thousands of files and takes a write per trial, a run directory a
+/// progress file every few steps).
 fn clear_dead_writers_once(dir: &Path) {
-    static SWEPT: Mutex<Option<HashSet<PathBuf>>> = Mutex::new(None);
+    static SWEPT: Mutex<BTreeSet<PathBuf>> = Mutex::new(BTreeSet::new());
     let first = SWEPT
         .lock()
-        .map(|mut s| s.get_or_insert_with(HashSet::new).insert(dir.to_path_buf()))
+        .map(|mut s| !s.contains(dir) && s.insert(dir.to_path_buf()))
         .unwrap_or(false);
-    if !first {
-        return;
-    }
-    let Ok(rd) = std::fs::read_dir(dir) else {
-        return;
-    };
-    for e in rd.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        if is_file_temporary(&name) && leftovers::writer_dead(&name) {
-            // Ignored on failure: the next process to write here tries again.
-            let _ = std::fs::remove_file(e.path());
-        }
+    if first {
+        leftovers::remove_dead_writers_where(dir, is_file_temporary);
     }
 }
 

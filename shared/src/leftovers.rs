@@ -56,13 +56,18 @@ pub fn writer_dead(name: &str) -> bool {
 /// are dead ([`writer_dead`]); returns how many went. Errors are ignored: a leftover that
 /// cannot be removed now is tried again by the next writer.
 pub fn remove_dead_writers(dir: &Path, prefixes: &[&str]) -> usize {
+    remove_dead_writers_where(dir, |name| prefixes.iter().any(|p| name.starts_with(p)))
+}
+
+/// [`remove_dead_writers`] for the temporaries whose names `is_temporary` recognises.
+pub fn remove_dead_writers_where(dir: &Path, is_temporary: impl Fn(&str) -> bool) -> usize {
     let Ok(rd) = std::fs::read_dir(dir) else {
         return 0;
     };
     let mut removed = 0;
     for e in rd.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        if prefixes.iter().any(|p| name.starts_with(p)) && writer_dead(&name) {
+        if is_temporary(&name) && writer_dead(&name) {
             let p = e.path();
             let gone = if p.is_dir() {
                 std::fs::remove_dir_all(&p)

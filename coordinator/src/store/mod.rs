@@ -825,7 +825,7 @@ mod tests {
     }
 
     #[tokio::test]
-    async fn a_schema_1_database_is_upgraded_by_a_writer_and_refused_by_readers_before() {
+    async fn a_schema_1_database_is_refused_by_readers_until_upgraded() {
         let (p, _dir) = temp_db("upgrade");
         // A database as groundlab with schema 1 left it: only the first migration.
         let only_first = p.with_file_name("migrations-1");
@@ -854,31 +854,16 @@ mod tests {
                 && e.contains(&format!("`coordinator upgrade --db {}`", p.display())),
             "{e}"
         );
-        // Refused while a sweep holds the writer lock.
-        let held = Store::open_writer(&p).await.unwrap();
-        let e = Store::upgrade(&p).await.expect_err("locked").to_string();
-        assert!(e.contains("in use"), "{e}");
-        held.pool.close().await;
-        drop(held);
-        // open_writer migrated it above; a fresh schema-1 file for the upgrade itself.
-        std::fs::remove_file(&p).unwrap();
-        for ext in ["-wal", "-shm"] {
-            let _ = std::fs::remove_file(format!("{}{ext}", p.display()));
-        }
-        let pool = SqlitePool::connect_with(
-            SqliteConnectOptions::new()
-                .filename(&p)
-                .create_if_missing(true),
-        )
-        .await
-        .unwrap();
-        old.run(&pool).await.unwrap();
-        pool.close().await;
         assert_eq!(Store::upgrade(&p).await.unwrap(), (1, SCHEMA_VERSION));
         assert_eq!(
             Store::upgrade(&p).await.unwrap(),
             (SCHEMA_VERSION, SCHEMA_VERSION)
         );
+        // Refused while a sweep holds the writer lock.
+        let held = Store::open_writer(&p).await.unwrap();
+        let e = Store::upgrade(&p).await.expect_err("locked").to_string();
+        assert!(e.contains("in use"), "{e}");
+        held.close().await.unwrap();
         Store::open_reader(&p).await.expect("upgraded");
         // No file, no database: the upgrade creates nothing.
         let none = p.with_file_name("none.db");
