@@ -273,8 +273,10 @@ fn fma_peak() -> anyhow::Result<()> {
     use groundlab_worker::models::kernels::{isa, peak};
     let threads = candle_core::utils::get_num_threads().max(1);
     // 3·10¹⁰ FLOP per thread and trial: 0.1–0.3 s at 100–300 GFLOP/s a core, long against
-    // the timer; best of three.
-    let isas = peak::probe(threads, 3e10, 3);
+    // the timer; best of seven. With three, a Zen 5 VM once read 219 GFLOP/s on two threads,
+    // one thread's rate (the other vCPU held elsewhere for the half second the three took),
+    // beside a yardstick of 270 and 360 on two threads a few minutes later.
+    let isas = peak::probe(threads, 3e10, 7);
     let widest = &isas[0];
     let fma = widest.by_threads.last().map_or(0.0, |&(_, g)| g);
     let (_, yardstick) = gemm_timing(2048, 2048, 2048)?;

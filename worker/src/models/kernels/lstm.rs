@@ -5,7 +5,7 @@
 //! about twice as fast at small batch sizes, and the four gates of one unit sit together.
 //! The rows of `W_hh` are permuted to that gate order once per call.
 //!
-//! The batch is cut into groups of `SEQS` sequences that run forward and backward through
+//! The batch is cut into groups of [`seqs`] sequences that run forward and backward through
 //! time as independent single-threaded tasks: sequences never interact in the recurrence,
 //! so this needs no synchronisation per time step (a fork and join per step and phase had
 //! left one of two cores idle for about a sixth of an LSTM training step).
@@ -17,11 +17,13 @@ use std::sync::Mutex;
 /// h]`, from a zero state (gates i, f, g, o). The gate activations and cell states of the
 /// forward pass are kept for backward (in the op, which the graph owns and drops with itself).
 struct LstmRecurrence {
+    /// Sequences per group ([`seqs`]).
+    seqs: usize,
     saved: Mutex<Option<Saved>>,
 }
 
 struct Saved {
-    /// One per group of `SEQS` sequences, in batch order.
+    /// One per group of [`seqs`] sequences, in batch order.
     chunks: Vec<Chunk>,
     /// `W_hh` with rows in unit-major gate order (`[h][4]` × h).
     wp: Vec<f32>,
@@ -35,8 +37,23 @@ struct Chunk {
     cs: Vec<f32>,
 }
 
-/// Sequences per independent group of the recurrence.
-const SEQS: usize = 16;
+/// Sequences per independent group of the recurrence: one GEMM row block of the ISA's
+/// microkernel with two vector registers per column. gemm turns each step's `[4h × bsz]`
+/// product to `bsz` rows, and a row block of one vector holds only 6 accumulators, fewer
+/// than the 8 FMAs two pipes with a 4-cycle latency keep in flight. On a Zen 5 EPYC with
+/// AVX-512 (16 lanes a register) the LSTM-flat 512 recurrence's products ran at 87–99
+/// GFLOP/s on one thread with 16 sequences (40–45 % of the probe's 219–224) and at 138–165
+/// with 32; AVX2 (8 lanes) runs 16 as fast as 32 (`examples/gemm_shapes.rs`,
+/// docs/perf-history.md). A function of the build and the CPU alone, never of the thread
+/// count, so results do not depend on the pool; nor do they depend on the group size
+/// (`the_group_size_changes_no_bit_of_outputs_or_gradients`).
+fn seqs() -> usize {
+    if isa() == "avx512" {
+        32
+    } else {
+        16
+    }
+}
 
 #[inline(always)]
 fn sigm(x: f32) -> f32 {
@@ -475,9 +492,10 @@ impl CustomOp3 for LstmRecurrence {
         // Groups of sequences run their whole recurrence as independent tasks: no fork and
         // join per time step, one single-threaded GEMM per step and group. The group size is
         // fixed (not the thread count's share), so results do not depend on the thread count.
+        let seqs = self.seqs;
         let chunks: Vec<Chunk> = hs
-            .par_chunks_mut(SEQS * len * h)
-            .zip(xi.par_chunks(SEQS * len * h4))
+            .par_chunks_mut(seqs * len * h)
+            .zip(xi.par_chunks(seqs * len * h4))
             .map(|(hs, xi)| forward_chunk(xi, &wp, hs, (len, h)))
             .collect();
         *self.saved.lock().expect("lstm state") = Some(Saved { chunks, wp });
@@ -508,8 +526,9 @@ impl CustomOp3 for LstmRecurrence {
                     with_data(wih, |wih| {
                         let mut dxi = zeroed(m * h4);
                         // Each group of sequences back through time on its own, as in forward.
-                        dxi.par_chunks_mut(SEQS * len * h4)
-                            .zip(g.par_chunks(SEQS * len * h))
+                        let seqs = self.seqs;
+                        dxi.par_chunks_mut(seqs * len * h4)
+                            .zip(g.par_chunks(seqs * len * h))
                             .zip(s.chunks.par_iter())
                             .for_each(|((dxi, g), c)| backward_chunk(c, &wpt, g, dxi, (len, h)));
                         // dW_hh = Σ_t dG_tᵀ h_{t−1}: one GEMM over every (sequence, step) pair,
@@ -559,11 +578,23 @@ impl CustomOp3 for LstmRecurrence {
 /// inside it), so no `[B, len, 4h]` tensor passes through candle's graph, whose backward
 /// would zero and add one on the calling thread.
 pub fn lstm_layer(x: &Tensor, wih: &Tensor, bias: &Tensor, whh: &Tensor) -> Result<Tensor> {
+    lstm_layer_grouped(x, wih, bias, whh, seqs())
+}
+
+/// [`lstm_layer`] with `seqs` sequences per group.
+fn lstm_layer_grouped(
+    x: &Tensor,
+    wih: &Tensor,
+    bias: &Tensor,
+    whh: &Tensor,
+    seqs: usize,
+) -> Result<Tensor> {
     let wb = Tensor::cat(&[whh, &bias.unsqueeze(1)?], 1)?;
     x.contiguous()?.apply_op3(
         &wih.contiguous()?,
         &wb,
         LstmRecurrence {
+            seqs,
             saved: Mutex::new(None),
         },
     )
@@ -572,6 +603,41 @@ pub fn lstm_layer(x: &Tensor, wih: &Tensor, bias: &Tensor, whh: &Tensor) -> Resu
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::{Device, Var};
+
+    /// The group size only decides which sequences share a task: every output and every
+    /// gradient is the same to the bit for groups of 16 and 32 (and a batch that leaves a
+    /// partial group), so the size can follow the ISA without moving a trajectory. h = 160
+    /// makes the backward recurrence's products 640 deep, past the 512 at which gemm splits
+    /// the depth into blocks.
+    #[test]
+    fn the_group_size_changes_no_bit_of_outputs_or_gradients() -> Result<()> {
+        let dev = Device::Cpu;
+        let (b, len, d_in, h) = (40, 7, 24, 160);
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, len, d_in), &dev)?)?;
+        let wih = Var::from_tensor(&Tensor::randn(0f32, 0.2, (4 * h, d_in), &dev)?)?;
+        let bias = Var::from_tensor(&Tensor::randn(0f32, 0.2, 4 * h, &dev)?)?;
+        let whh = Var::from_tensor(&Tensor::randn(0f32, 0.2, (4 * h, h), &dev)?)?;
+        let weights = Tensor::randn(0f32, 1.0, (b, len, h), &dev)?;
+        let run = |seqs: usize| -> Result<Vec<Vec<f32>>> {
+            let y = lstm_layer_grouped(&x, &wih, &bias, &whh, seqs)?;
+            let grads = (&y * &weights)?.sum_all()?.backward()?;
+            let mut out = vec![y.flatten_all()?.to_vec1::<f32>()?];
+            for v in [&x, &wih, &bias, &whh] {
+                let g = grads
+                    .get(v.as_tensor())
+                    .expect("every input gets a gradient");
+                out.push(g.flatten_all()?.to_vec1::<f32>()?);
+            }
+            Ok(out)
+        };
+        let (a, c) = (run(16)?, run(32)?);
+        for (k, (a, c)) in a.iter().zip(&c).enumerate() {
+            let same = a.iter().zip(c).all(|(p, q)| p.to_bits() == q.to_bits());
+            assert!(same, "part {k} (output, then dx, dW_ih, db, dW_hh) differs");
+        }
+        Ok(())
+    }
 
     /// The 8 × 8 block transposition (AVX where present) against its definition, with row
     /// strides other than 8 on both sides and nothing outside the block touched.
