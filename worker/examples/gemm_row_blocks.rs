@@ -4,45 +4,23 @@
 //! shared out by the pool. Rounds alternate the variants; the medians' ratios are printed.
 //!
 //! `cargo run --release -p groundlab-worker --example gemm_row_blocks [-- ROUNDS]`
-#![allow(unsafe_code)]
+#[path = "common/strided.rs"]
+mod strided;
 
 use rayon::prelude::*;
 use std::time::Instant;
+use strided::{product, span};
 
 /// Row-major `c [m, n] = a [m, k] · b [k, n]`.
-fn product(
+fn dense(
     c: &mut [f32],
     a: &[f32],
     b: &[f32],
     (m, n, k): (usize, usize, usize),
     par: gemm::Parallelism,
 ) {
-    assert!(c.len() == m * n && a.len() == m * k && b.len() == k * n);
-    // SAFETY: the three slices hold exactly the dense row-major matrices the strides
-    // describe (asserted above), and `c` is borrowed mutably, so it aliases neither input.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            a.as_ptr(),
-            1,
-            k as isize,
-            b.as_ptr(),
-            1,
-            n as isize,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
-        );
-    }
+    assert!(a.len() == span(m, k, (k, 1)) && b.len() == span(k, n, (n, 1)));
+    product(c, (m, n, k), a, (k, 1), b, (n, 1), par);
 }
 
 fn main() {
@@ -75,13 +53,13 @@ fn main() {
                 let start = Instant::now();
                 for _ in 0..reps {
                     if v == 0 {
-                        product(&mut c, &a, &b, (m, n, k), gemm::Parallelism::Rayon(threads));
+                        dense(&mut c, &a, &b, (m, n, k), gemm::Parallelism::Rayon(threads));
                     } else {
                         let r = blocks[v - 1].min(m.div_ceil(2).next_multiple_of(16));
                         c.par_chunks_mut(r * n)
                             .zip(a.par_chunks(r * k))
                             .for_each(|(c, a)| {
-                                product(c, a, &b, (a.len() / k, n, k), gemm::Parallelism::None)
+                                dense(c, a, &b, (a.len() / k, n, k), gemm::Parallelism::None)
                             });
                     }
                 }

@@ -8,58 +8,35 @@
 //!
 //! `cargo run --release -p groundlab-worker --example gemm_shapes [-- ROUNDS]` and the same
 //! with `--no-default-features` (another `CARGO_TARGET_DIR` keeps both builds).
-#![allow(unsafe_code)]
+#[path = "common/strided.rs"]
+mod strided;
 
 use std::time::Instant;
+use strided::{product, span};
 
-/// One product `c [m, n] = a [m, k] · b [k, n]` with its strides (row, column) for each
-/// operand, as the kernels' views give them.
+/// One product `[m, k] · [k, n]` with the strides (row, column) of each operand, as the
+/// kernels' views give them, and the threads it runs on.
 struct Shape {
     what: &'static str,
-    m: usize,
-    n: usize,
-    k: usize,
-    /// `a`'s row and column strides, `b`'s.
+    mnk: (usize, usize, usize),
     a: (usize, usize),
     b: (usize, usize),
     threads: usize,
 }
 
-/// Floats a strided operand spans.
-fn span(rows: usize, cols: usize, (rs, cs): (usize, usize)) -> usize {
-    (rows - 1) * rs + (cols - 1) * cs + 1
-}
-
-fn run(s: &Shape, c: &mut [f32], a: &[f32], b: &[f32]) {
-    let par = if s.threads > 1 {
-        gemm::Parallelism::Rayon(s.threads)
-    } else {
-        gemm::Parallelism::None
-    };
-    // SAFETY: `a` and `b` span every element their strides reach (`span`), `c` is a dense
-    // `[m, n]` buffer borrowed mutably, so it aliases neither input.
-    unsafe {
-        gemm::gemm(
-            s.m,
-            s.n,
-            s.k,
-            c.as_mut_ptr(),
-            1,
-            s.n as isize,
-            false,
-            a.as_ptr(),
-            s.a.1 as isize,
-            s.a.0 as isize,
-            b.as_ptr(),
-            s.b.1 as isize,
-            s.b.0 as isize,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
-        );
+fn shape(
+    what: &'static str,
+    mnk: (usize, usize, usize),
+    a: (usize, usize),
+    b: (usize, usize),
+    threads: usize,
+) -> Shape {
+    Shape {
+        what,
+        mnk,
+        a,
+        b,
+        threads,
     }
 }
 
@@ -68,165 +45,59 @@ fn main() {
         .nth(1)
         .map_or(7, |s| s.parse().expect("ROUNDS"));
     let pool = rayon::current_num_threads();
-    let row = |k: usize| (k, 1);
-    let col = |m: usize| (1, m);
+    // A dense row-major operand of `k` columns, and the transpose of one of `m` columns.
+    let r = |k: usize| (k, 1);
+    let c = |m: usize| (1, m);
     // UT 256/4/8 (129 tokens, dh 32) and TFT 256/4/4 (39 tokens, dh 64): q, k, v are
     // column blocks of the packed `[l, 3h]` projection (row stride 768).
+    let (q, kt, v) = ((768, 1), (1, 768), (768, 1));
+    // One product a line: a table.
+    #[rustfmt::skip]
     let shapes = [
-        Shape {
-            what: "UT scores q·kᵀ (129 tokens, dh 32)",
-            m: 129,
-            n: 129,
-            k: 32,
-            a: (768, 1),
-            b: (1, 768),
-            threads: 1,
-        },
-        Shape {
-            what: "UT probabilities · v",
-            m: 129,
-            n: 32,
-            k: 129,
-            a: row(129),
-            b: (768, 1),
-            threads: 1,
-        },
-        Shape {
-            what: "TFT scores q·kᵀ (39 tokens, dh 64)",
-            m: 39,
-            n: 39,
-            k: 64,
-            a: (768, 1),
-            b: (1, 768),
-            threads: 1,
-        },
-        Shape {
-            what: "TFT probabilities · v",
-            m: 39,
-            n: 64,
-            k: 39,
-            a: row(39),
-            b: (768, 1),
-            threads: 1,
-        },
-        Shape {
-            what: "LSTM-flat 512 recurrence W_hh · h (16 sequences)",
-            m: 2048,
-            n: 16,
-            k: 512,
-            a: row(512),
-            b: row(16),
-            threads: 1,
-        },
-        Shape {
-            what: "LSTM-flat 512 recurrence backward W_hhᵀ · d",
-            m: 512,
-            n: 16,
-            k: 2048,
-            a: col(512),
-            b: row(16),
-            threads: 1,
-        },
-        Shape {
-            what: "the same recurrence, 32 sequences",
-            m: 2048,
-            n: 32,
-            k: 512,
-            a: row(512),
-            b: row(32),
-            threads: 1,
-        },
-        Shape {
-            what: "its backward, 32 sequences",
-            m: 512,
-            n: 32,
-            k: 2048,
-            a: col(512),
-            b: row(32),
-            threads: 1,
-        },
-        Shape {
-            what: "the same recurrence, 64 sequences",
-            m: 2048,
-            n: 64,
-            k: 512,
-            a: row(512),
-            b: row(64),
-            threads: 1,
-        },
-        Shape {
-            what: "UT B64 input projection",
-            m: 8256,
-            n: 768,
-            k: 256,
-            a: row(256),
-            b: row(768),
-            threads: pool,
-        },
-        Shape {
-            what: "UT B64 feed-forward",
-            m: 8256,
-            n: 256,
-            k: 256,
-            a: row(256),
-            b: row(256),
-            threads: pool,
-        },
-        Shape {
-            what: "UT B64 input projection's weight gradient",
-            m: 768,
-            n: 256,
-            k: 8256,
-            a: col(768),
-            b: row(256),
-            threads: pool,
-        },
-        Shape {
-            what: "TFT B512 input projection",
-            m: 79872,
-            n: 768,
-            k: 256,
-            a: row(256),
-            b: row(768),
-            threads: pool,
-        },
-        Shape {
-            what: "LSTM-flat B512 input projection",
-            m: 15360,
-            n: 2048,
-            k: 512,
-            a: row(512),
-            b: row(2048),
-            threads: pool,
-        },
+        shape("UT scores q·kᵀ (129 tokens, dh 32)", (129, 129, 32), q, kt, 1),
+        shape("UT probabilities · v", (129, 32, 129), r(129), v, 1),
+        shape("TFT scores q·kᵀ (39 tokens, dh 64)", (39, 39, 64), q, kt, 1),
+        shape("TFT probabilities · v", (39, 64, 39), r(39), v, 1),
+        shape("LSTM-flat 512 W_hh · h, 16 sequences", (2048, 16, 512), r(512), r(16), 1),
+        shape("its backward W_hhᵀ · d, 16 sequences", (512, 16, 2048), c(512), r(16), 1),
+        shape("LSTM-flat 512 W_hh · h, 32 sequences", (2048, 32, 512), r(512), r(32), 1),
+        shape("its backward W_hhᵀ · d, 32 sequences", (512, 32, 2048), c(512), r(32), 1),
+        shape("LSTM-flat 512 W_hh · h, 64 sequences", (2048, 64, 512), r(512), r(64), 1),
+        shape("UT B64 input projection", (8256, 768, 256), r(256), r(768), pool),
+        shape("UT B64 feed-forward", (8256, 256, 256), r(256), r(256), pool),
+        shape("UT B64 its weight gradient", (768, 256, 8256), c(768), r(256), pool),
+        shape("TFT B512 input projection", (79872, 768, 256), r(256), r(768), pool),
+        shape("LSTM-flat B512 input projection", (15360, 2048, 512), r(512), r(2048), pool),
     ];
     println!(
         "kernels {}, pool {pool}, {rounds} rounds: median GFLOP/s per shape",
         groundlab_worker::models::kernels::isa()
     );
     for s in &shapes {
-        let a = vec![0.5f32; span(s.m, s.k, s.a)];
-        let b = vec![0.25f32; span(s.k, s.n, s.b)];
-        let mut c = vec![0f32; s.m * s.n];
-        let flop = 2.0 * (s.m * s.n * s.k) as f64;
+        let (m, n, k) = s.mnk;
+        let a = vec![0.5f32; span(m, k, s.a)];
+        let b = vec![0.25f32; span(k, n, s.b)];
+        let mut c = vec![0f32; m * n];
+        let par = if s.threads > 1 {
+            gemm::Parallelism::Rayon(s.threads)
+        } else {
+            gemm::Parallelism::None
+        };
+        let flop = 2.0 * (m * n * k) as f64;
         let reps = ((2e9 / flop) as usize).clamp(3, 100_000);
         let mut rates: Vec<f64> = (0..rounds)
             .map(|_| {
                 let t = Instant::now();
                 for _ in 0..reps {
-                    run(s, &mut c, &a, &b);
+                    product(&mut c, s.mnk, &a, s.a, &b, s.b, par);
                 }
                 flop * reps as f64 / t.elapsed().as_secs_f64() / 1e9
             })
             .collect();
         rates.sort_by(f64::total_cmp);
         println!(
-            "{:<50} [{} x {}] · [{} x {}], {} thread(s): {:.1}",
+            "{:<50} [{m} x {k}] · [{k} x {n}], {} thread(s): {:.1}",
             s.what,
-            s.m,
-            s.k,
-            s.k,
-            s.n,
             s.threads,
             rates[rates.len() / 2]
         );
