@@ -603,7 +603,16 @@ fn lstm_layer_grouped(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rng::{Seeded, Source};
     use candle_core::{Device, Var};
+
+    /// A tensor of uniform draws in `[-a, a)` from the seeded stream.
+    fn uniform(r: &mut Seeded, shape: &[usize], a: f64) -> Result<Tensor> {
+        let v = (0..shape.iter().product())
+            .map(|_| r.range(-a, a) as f32)
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu)
+    }
 
     /// The group size only decides which sequences share a task: every output and every
     /// gradient is the same to the bit for groups of 16 and 32 (and a batch that leaves a
@@ -612,13 +621,13 @@ mod tests {
     /// the depth into blocks.
     #[test]
     fn the_group_size_changes_no_bit_of_outputs_or_gradients() -> Result<()> {
-        let dev = Device::Cpu;
         let (b, len, d_in, h) = (40, 7, 24, 160);
-        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, len, d_in), &dev)?)?;
-        let wih = Var::from_tensor(&Tensor::randn(0f32, 0.2, (4 * h, d_in), &dev)?)?;
-        let bias = Var::from_tensor(&Tensor::randn(0f32, 0.2, 4 * h, &dev)?)?;
-        let whh = Var::from_tensor(&Tensor::randn(0f32, 0.2, (4 * h, h), &dev)?)?;
-        let weights = Tensor::randn(0f32, 1.0, (b, len, h), &dev)?;
+        let mut r = Seeded::new(11, 0);
+        let x = Var::from_tensor(&uniform(&mut r, &[b, len, d_in], 1.0)?)?;
+        let wih = Var::from_tensor(&uniform(&mut r, &[4 * h, d_in], 0.2)?)?;
+        let bias = Var::from_tensor(&uniform(&mut r, &[4 * h], 0.2)?)?;
+        let whh = Var::from_tensor(&uniform(&mut r, &[4 * h, h], 0.2)?)?;
+        let weights = uniform(&mut r, &[b, len, h], 1.0)?;
         let run = |seqs: usize| -> Result<Vec<Vec<f32>>> {
             let y = lstm_layer_grouped(&x, &wih, &bias, &whh, seqs)?;
             let grads = (&y * &weights)?.sum_all()?.backward()?;
