@@ -4,12 +4,15 @@
 //!
 //! `cargo bench -p groundlab-worker --bench train_step -- --arch transformer_ut --hidden 256
 //!  --layers 4 --heads 8 --batch 64 [--eval [--pairs-per-trace K]] [--steps 20] [--warmup 3]
-//!  [--ab-row-blocks | --ab-trace-prefix]`, or `-- --gemm M,N,K` (candle's matmul on
+//!  [--ab-row-blocks | --ab-trace-prefix | --ab-dense-weights | --ab-on-pool]`, or
+//!  `-- --gemm M,N,K` (candle's matmul on
 //! `[M,K]·[K,N]`), or `-- --peak` (the cores' multiply-add ceiling, see `fma_peak`).
 //!
 //! `--ab-row-blocks` (`--ab-trace-prefix`): every other step without the kernels' row-blocked
 //! GEMMs (`kernels::set_row_blocks`; without the first layer attending grouped by trace,
-//! `kernels::set_trace_prefix`, with `--pairs-per-trace`); the timings
+//! `kernels::set_trace_prefix`, with `--pairs-per-trace`; without the dense `Wᵀ` copies of
+//! the tall linear products, `kernels::set_dense_weights`; started from the calling thread
+//! instead of a pool thread, `kernels::on_pool`, which runs every other step); the timings
 //! (`median_ms`, the phases) are the steps with them, and `ab` gives the median without and
 //! the geometric mean of with / without over neighbouring pairs of steps.
 //!
@@ -24,6 +27,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use candle_core::{Device, Tensor};
 use groundlab_shared::spec::{Arch, ModelConfig};
+use groundlab_worker::models::kernels::on_pool;
 use groundlab_worker::models::params::named;
 use groundlab_worker::models::{bce_loss, Mode, Model, Net};
 use groundlab_worker::rng::Seeded;
@@ -84,11 +88,15 @@ fn main() -> anyhow::Result<()> {
     let steps: usize = arg(&args, "--steps").map_or(Ok(20), |s| s.parse())?;
     let warmup: usize = arg(&args, "--warmup").map_or(Ok(3), |s| s.parse())?;
     let eval = args.iter().any(|a| a == "--eval");
-    let ab_row_blocks = args.iter().any(|a| a == "--ab-row-blocks");
-    let ab_trace_prefix = args.iter().any(|a| a == "--ab-trace-prefix");
-    if ab_row_blocks && ab_trace_prefix {
-        anyhow::bail!("--ab-row-blocks and --ab-trace-prefix: one A/B at a time");
+    // At most one A/B: every other step without the feature it names.
+    let abs: Vec<&str> = ["row-blocks", "trace-prefix", "dense-weights", "on-pool"]
+        .into_iter()
+        .filter(|f| args.iter().any(|a| *a == format!("--ab-{f}")))
+        .collect();
+    if abs.len() > 1 {
+        anyhow::bail!("--ab-{}: one A/B at a time", abs.join(" and --ab-"));
     }
+    let ab_feature = abs.first().copied();
     let per_trace: Option<usize> = arg(&args, "--pairs-per-trace")
         .map(|s| s.parse())
         .transpose()?;
@@ -146,28 +154,31 @@ fn main() -> anyhow::Result<()> {
         Ok(())
     };
     for _ in 0..warmup {
-        step(&mut [0f64; 3])?;
+        on_pool(|| step(&mut [0f64; 3]))?;
     }
     let f0 = groundlab_worker::models::kernels::gemm_flops();
     let (c0, m0, w0) = (cpu_seconds(), machine_cpu_seconds(), Instant::now());
     let mut times = Vec::with_capacity(steps);
     // With `--ab-…`, every other step runs without the feature.
     let mut off_times = Vec::new();
-    let toggle = |on: bool| {
-        if ab_row_blocks {
-            groundlab_worker::models::kernels::set_row_blocks(on);
-        }
-        if ab_trace_prefix {
-            groundlab_worker::models::kernels::set_trace_prefix(on);
-        }
+    let toggle = |on: bool| match ab_feature {
+        Some("row-blocks") => groundlab_worker::models::kernels::set_row_blocks(on),
+        Some("trace-prefix") => groundlab_worker::models::kernels::set_trace_prefix(on),
+        Some("dense-weights") => groundlab_worker::models::kernels::set_dense_weights(on),
+        _ => {}
     };
     for i in 0..steps {
-        let off = (ab_row_blocks || ab_trace_prefix) && i % 2 == 1;
+        let off = ab_feature.is_some() && i % 2 == 1;
         toggle(!off);
         let t = Instant::now();
-        // The phases, like the step times, are the blocked steps'.
+        // The phases, like the step times, are the steps with the feature's.
         let mut discarded = [0f64; 3];
-        step(if off { &mut discarded } else { &mut phases })?;
+        let phases = if off { &mut discarded } else { &mut phases };
+        if off && ab_feature == Some("on-pool") {
+            step(phases)?;
+        } else {
+            on_pool(|| step(phases))?;
+        }
         let ms = t.elapsed().as_secs_f64() * 1e3;
         if off {
             off_times.push(ms);
@@ -211,7 +222,7 @@ fn main() -> anyhow::Result<()> {
             "forward_ms": phases[0] / timed, "backward_ms": phases[1] / timed,
             "update_ms": phases[2] / timed,
             "ab": ab.map(|r| serde_json::json!({
-                "what": if ab_row_blocks { "row blocks" } else { "trace prefix" }, "result": r})),
+                "what": ab_feature, "result": r})),
         })
     );
     Ok(())

@@ -118,6 +118,23 @@ fn linear_at_sizes_the_gemm_runs_in_parallel_or_in_row_blocks() {
     }
 }
 
+/// `on_pool` moves its closure onto a thread of the pool and hands back its value; called
+/// from a pool thread it runs the closure where it is.
+#[test]
+fn on_pool_runs_on_a_pool_thread() {
+    assert_eq!(
+        rayon::current_thread_index(),
+        None,
+        "the test thread is not the pool's"
+    );
+    let (outer, inner) = kernels::on_pool(|| {
+        let outer = rayon::current_thread_index();
+        (outer, kernels::on_pool(rayon::current_thread_index))
+    });
+    assert!(outer.is_some(), "the closure ran outside the pool");
+    assert_eq!(inner, outer, "a nested call moved to another thread");
+}
+
 #[test]
 fn layer_norm() {
     let mut r = Seeded::new(3, 0);

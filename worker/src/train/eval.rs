@@ -277,8 +277,16 @@ impl Evaluator<'_> {
         n
     }
 
-    /// Every configured test set.
+    /// Every configured test set, on a pool thread (`kernels::on_pool`).
     pub fn evaluate(
+        &self,
+        model: &Model,
+        split: &SplitSpec,
+    ) -> candle_core::Result<Vec<TestSetResult>> {
+        crate::models::kernels::on_pool(|| self.evaluate_here(model, split))
+    }
+
+    fn evaluate_here(
         &self,
         model: &Model,
         split: &SplitSpec,

@@ -14,6 +14,7 @@ pub mod timing;
 
 use crate::data::{generate, store, Batch, Dataset, Sampler};
 use crate::grammar::Vocab;
+use crate::models::kernels::on_pool;
 use crate::models::params::named;
 use crate::models::{bce_loss, device, Mode, Model};
 use crate::rng::{mix_seed, Seeded};
@@ -210,20 +211,27 @@ pub fn train_to(
         let body = Tensor::from_slice(&batch.body, (b, t, 1, 3), &dev)?;
         let descr = Tensor::from_slice(&batch.descr, (b, 8, v), &dev)?;
         let labels = Tensor::from_slice(&batch.labels, b, &dev)?;
-        let prob = model.forward(&objs, &body, &descr, &mut Mode::Train(&mut dropout_rng))?;
-        let loss = bce_loss(&prob, &labels)?;
-        let lv = loss.to_scalar::<f32>()? as f64;
+        // The step runs on a pool thread (`kernels::on_pool`): its parallel loops then start
+        // without waking a thread each way. No update follows a non-finite loss.
+        let (lv, p) = on_pool(|| -> Result<(f64, Vec<f32>)> {
+            let prob = model.forward(&objs, &body, &descr, &mut Mode::Train(&mut dropout_rng))?;
+            let loss = bce_loss(&prob, &labels)?;
+            let lv = loss.to_scalar::<f32>()? as f64;
+            if !lv.is_finite() {
+                return Ok((lv, Vec::new()));
+            }
+            let p: Vec<f32> = prob.flatten_all()?.to_vec1()?;
+            opt.step(&loss.backward()?)?;
+            Ok((lv, p))
+        })?;
         if !lv.is_finite() {
             failure = Some(format!("non-finite loss ({lv}) at step {}", st.step + 1));
             break;
         }
-        let p: Vec<f32> = prob.flatten_all()?.to_vec1()?;
         let mut c = Counts::default();
         for (pi, yi) in p.iter().zip(&batch.labels) {
             c.add(*pi > 0.5, *yi > 0.5);
         }
-        let grads = loss.backward()?;
-        opt.step(&grads)?;
         st.step += 1;
         let w = &mut st.window;
         w.n += 1;

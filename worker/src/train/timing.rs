@@ -5,6 +5,7 @@
 //! and GEMM accounting) and `worker check step-time` (any device: scripts/gpu-check.sh)
 //! time the same step on the same batch as the PyTorch twin's `torch_train_step.py`.
 
+use crate::models::kernels::on_pool;
 use crate::models::params::named;
 use crate::models::{bce_loss, Mode, Model};
 use crate::rng::{Seeded, Source};
@@ -92,13 +93,14 @@ pub fn train_steps(
         opt.step(&grads)?;
         dev.synchronize()
     };
+    // On a pool thread, as training runs its steps (`kernels::on_pool`).
     for _ in 0..warmup {
-        step()?;
+        on_pool(&mut step)?;
     }
     let mut sorted_ms = Vec::with_capacity(steps);
     for _ in 0..steps {
         let t = Instant::now();
-        step()?;
+        on_pool(&mut step)?;
         sorted_ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
     sorted_ms.sort_by(f64::total_cmp);

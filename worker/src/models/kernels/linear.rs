@@ -11,6 +11,19 @@ pub(super) fn forward(
     (m, k, n): (usize, usize, usize),
     relu: bool,
 ) -> Vec<f32> {
+    forward_reading(x, w, b, (m, k, n), relu, dense_weight(m))
+}
+
+/// [`forward`], the GEMM reading a dense copy of `Wᵀ` when `dense`, else W through a
+/// transposed view.
+fn forward_reading(
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    (m, k, n): (usize, usize, usize),
+    relu: bool,
+    dense: bool,
+) -> Vec<f32> {
     assert_eq!(b.len(), n, "linear: bias width");
     // SAFETY: every row is a copy of the n-wide bias, written in full (`b` is fresh input,
     // not the output being written).
@@ -21,14 +34,22 @@ pub(super) fn forward(
             }
         })
     };
+    // A tall product reads a dense copy of Wᵀ (see `dense_weight`).
+    let wt;
+    let (wb, wv) = if dense {
+        wt = transposed(w, n, k);
+        (&wt[..], View::dense(0, k, n, n))
+    } else {
+        (w, View::dense(0, n, k, k).t())
+    };
     gemm(
         &mut y,
         View::dense(0, m, n, n),
         true,
         x,
         View::dense(0, m, k, k),
-        w,
-        View::dense(0, n, k, k).t(),
+        wb,
+        wv,
         1.0,
         threads_for(m, n, k),
     );
@@ -219,4 +240,39 @@ impl CustomOp3 for Linear {
 pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, relu: bool) -> Result<Tensor> {
     x.contiguous()?
         .apply_op3(&w.contiguous()?, &b.contiguous()?, Linear { relu })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The dense `Wᵀ` copy changes how gemm packs W, not what it sums: the same bits either
+    /// way, in row blocks and in one product (a UT input projection's shape, and odd ones).
+    #[test]
+    fn a_dense_copy_of_the_weight_changes_no_bit() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        for (m, k, n) in [(2100, 48, 40), (1030, 256, 768), (333, 37, 29)] {
+            let x: Vec<f32> = (0..m * k).map(|_| next()).collect();
+            let w: Vec<f32> = (0..n * k).map(|_| next()).collect();
+            let b: Vec<f32> = (0..n).map(|_| next()).collect();
+            let dense = forward_reading(&x, &w, &b, (m, k, n), true, true);
+            let view = forward_reading(&x, &w, &b, (m, k, n), true, false);
+            let differ = dense
+                .iter()
+                .zip(&view)
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count();
+            assert_eq!(
+                differ, 0,
+                "[{m} x {k}] · [{k} x {n}]: {differ} elements differ"
+            );
+            assert!(dense.iter().any(|&v| v > 0.0), "ReLU left nothing");
+        }
+    }
 }

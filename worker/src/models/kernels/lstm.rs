@@ -275,26 +275,6 @@ fn relayout(
     }
 }
 
-/// `src [rows, cols]` transposed into `[cols, rows]`, by the pool in 32 × 32 tiles (one
-/// column at a time, every read was in another cache line).
-fn transposed(src: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    const TILE: usize = 32;
-    let mut dst = zeroed(rows * cols);
-    dst.par_chunks_mut(TILE * rows)
-        .enumerate()
-        .for_each(|(t, block)| {
-            let c0 = t * TILE;
-            for r0 in (0..rows).step_by(TILE) {
-                for (c, out) in block.chunks_mut(rows).enumerate() {
-                    for r in r0..rows.min(r0 + TILE) {
-                        out[r] = src[r * cols + c0 + c];
-                    }
-                }
-            }
-        });
-    dst
-}
-
 /// `W_hh` (the first h columns of each `[W_hh | b]` row, `h + 1` apart) with its rows
 /// reordered from gate-major (`q·h + j`) to unit-major (`j·4 + q`).
 fn permute_rows(wb: &[f32], h: usize) -> Vec<f32> {

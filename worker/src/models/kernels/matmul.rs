@@ -52,6 +52,50 @@ pub fn gemm_flops() -> u64 {
     GEMM_FLOPS.load(std::sync::atomic::Ordering::Relaxed)
 }
 
+/// `src [rows, cols]` transposed into `[cols, rows]`, by the pool in 32 × 32 tiles (one
+/// column at a time, every read was in another cache line).
+pub(super) fn transposed(src: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    const TILE: usize = 32;
+    let mut dst = zeroed(rows * cols);
+    dst.par_chunks_mut(TILE * rows)
+        .enumerate()
+        .for_each(|(t, block)| {
+            let c0 = t * TILE;
+            for r0 in (0..rows).step_by(TILE) {
+                for (c, out) in block.chunks_mut(rows).enumerate() {
+                    for r in r0..rows.min(r0 + TILE) {
+                        out[r] = src[r * cols + c0 + c];
+                    }
+                }
+            }
+        });
+    dst
+}
+
+/// Rows from which a product `x · Wᵀ` (W row-major `[n, k]`, the layout PyTorch's weights
+/// have) runs on a dense copy of `Wᵀ` instead of the strided view. gemm turns a row-major
+/// product around and packs W as its left operand, so the view is packed by gathering
+/// one float per row of W, again for every row block; the copy is packed by contiguous
+/// reads. On the token-wise products of 8,256–79,872 rows (AVX-512, 2 cores, both layouts
+/// alternating in one run) the copy made them 9–26 % faster, and it costs one pass over W.
+/// A gemm result does not depend on how its operands were laid out (the same products
+/// summed in the same order), so this changes no bit.
+const DENSE_WEIGHT_ROWS: usize = 1024;
+
+/// Whether `x · Wᵀ` with `m` rows reads a dense copy of `Wᵀ` (see [`DENSE_WEIGHT_ROWS`]).
+pub(super) fn dense_weight(m: usize) -> bool {
+    m >= DENSE_WEIGHT_ROWS && DENSE_WEIGHTS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Whether [`dense_weight`] copies (on unless a benchmark turned it off).
+static DENSE_WEIGHTS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Turns the dense `Wᵀ` copies off and on again, for the benchmark to compare both in one
+/// process, step by step. Both give the same numbers, bit for bit.
+pub fn set_dense_weights(on: bool) {
+    DENSE_WEIGHTS.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// Multiply-adds from which a GEMM is worth sharing between threads (by gemm's own split or
 /// in row blocks); smaller ones run on the calling thread.
 const PARALLEL_MACS: usize = 1 << 21;

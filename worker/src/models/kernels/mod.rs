@@ -37,7 +37,7 @@ use data::*;
 use dropout::*;
 pub use dropout::{dropout, keep, Mask};
 use matmul::*;
-pub use matmul::{gemm_flops, set_row_blocks};
+pub use matmul::{gemm_flops, set_dense_weights, set_row_blocks};
 use simd::*;
 pub use simd::{exp, isa};
 
@@ -62,3 +62,19 @@ pub use norm::layer_norm;
 pub use sequences::{
     gathered_sequences, sequences, set_trace_prefix, trace_prefix, Assembly, TracePrefix,
 };
+
+/// Runs `f` on a thread of the pool the kernels share their loops out on.
+///
+/// Why: a parallel loop started from a thread outside the pool is injected into it, and the
+/// caller sleeps until a pool thread has run it, so every loop costs a wake-up each way
+/// (futex calls, which on a virtual machine are interrupts between vCPUs: 7–9 % of a UT
+/// step's samples went to waking threads). Started from a pool thread, the same loop is
+/// split in place, the caller working on its share while the other threads steal the rest.
+/// The kernels split their work by shape alone, so where the loops start changes no bit.
+pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        f()
+    } else {
+        rayon::scope(|_| f())
+    }
+}
