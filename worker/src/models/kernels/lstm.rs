@@ -157,71 +157,6 @@ fn cell_backward(a: [&[f32]; 4], s: [&[f32]; 4], dc: &mut [f32], dg: [&mut [f32]
     dc.copy_from_slice(&d[..n]);
 }
 
-/// `dst[c·dld + r] = src[r·sld + c]` for `r, c < 8`: one 8 × 8 block transposed, in
-/// registers where the CPU has AVX (element by element, moving a step's gates between the
-/// `[seq][4h]` and `[4h][seq]` layouts took 4–5 % of an LSTM forward).
-#[inline(always)]
-fn transpose8(src: &[f32], sld: usize, dst: &mut [f32], dld: usize) {
-    assert!(
-        src.len() >= 7 * sld + 8 && dst.len() >= 7 * dld + 8,
-        "transpose8 bounds"
-    );
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx") {
-        // SAFETY: AVX is present (checked above), and the assertion bounds the eight rows
-        // read and the eight written; `dst` is borrowed mutably, so they do not overlap.
-        return unsafe { transpose8_avx(src.as_ptr(), sld, dst.as_mut_ptr(), dld) };
-    }
-    for r in 0..8 {
-        for c in 0..8 {
-            dst[c * dld + r] = src[r * sld + c];
-        }
-    }
-}
-
-/// # Safety
-/// AVX must be available; `src` must be readable at `r·sld + c` and `dst` writable at
-/// `c·dld + r` for `r, c < 8`, without overlapping.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx")]
-unsafe fn transpose8_avx(src: *const f32, sld: usize, dst: *mut f32, dld: usize) {
-    use std::arch::x86_64::*;
-    // SAFETY: the caller's bounds; the loads and stores are unaligned.
-    unsafe {
-        let r: [__m256; 8] = std::array::from_fn(|k| _mm256_loadu_ps(src.add(k * sld)));
-        // Pairs of rows interleaved, then pairs of pairs, then the 128-bit halves swapped.
-        let t0 = _mm256_unpacklo_ps(r[0], r[1]);
-        let t1 = _mm256_unpackhi_ps(r[0], r[1]);
-        let t2 = _mm256_unpacklo_ps(r[2], r[3]);
-        let t3 = _mm256_unpackhi_ps(r[2], r[3]);
-        let t4 = _mm256_unpacklo_ps(r[4], r[5]);
-        let t5 = _mm256_unpackhi_ps(r[4], r[5]);
-        let t6 = _mm256_unpacklo_ps(r[6], r[7]);
-        let t7 = _mm256_unpackhi_ps(r[6], r[7]);
-        let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-        let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-        let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-        let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-        let s4 = _mm256_shuffle_ps::<0x44>(t4, t6);
-        let s5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
-        let s6 = _mm256_shuffle_ps::<0x44>(t5, t7);
-        let s7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
-        let out = [
-            _mm256_permute2f128_ps::<0x20>(s0, s4),
-            _mm256_permute2f128_ps::<0x20>(s1, s5),
-            _mm256_permute2f128_ps::<0x20>(s2, s6),
-            _mm256_permute2f128_ps::<0x20>(s3, s7),
-            _mm256_permute2f128_ps::<0x31>(s0, s4),
-            _mm256_permute2f128_ps::<0x31>(s1, s5),
-            _mm256_permute2f128_ps::<0x31>(s2, s6),
-            _mm256_permute2f128_ps::<0x31>(s3, s7),
-        ];
-        for (c, v) in out.into_iter().enumerate() {
-            _mm256_storeu_ps(dst.add(c * dld), v);
-        }
-    }
-}
-
 /// Which way [`relayout`] moves a step.
 #[derive(Clone, Copy, PartialEq)]
 enum Way {
@@ -626,20 +561,5 @@ mod tests {
             assert!(same, "part {k} (output, then dx, dW_ih, db, dW_hh) differs");
         }
         Ok(())
-    }
-
-    /// The 8 × 8 block transposition (AVX where present) against its definition, with row
-    /// strides other than 8 on both sides and nothing outside the block touched.
-    #[test]
-    fn transpose8_transposes_one_block() {
-        let (sld, dld) = (11, 13);
-        let src: Vec<f32> = (0..7 * sld + 8).map(|i| i as f32).collect();
-        let mut dst = vec![-1f32; 7 * dld + 8];
-        transpose8(&src, sld, &mut dst, dld);
-        for (i, &v) in dst.iter().enumerate() {
-            let (c, r) = (i / dld, i % dld);
-            let want = if r < 8 { src[r * sld + c] } else { -1.0 };
-            assert_eq!(v, want, "dst[{i}] (row {c}, column {r})");
-        }
     }
 }

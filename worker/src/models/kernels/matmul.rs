@@ -52,26 +52,6 @@ pub fn gemm_flops() -> u64 {
     GEMM_FLOPS.load(std::sync::atomic::Ordering::Relaxed)
 }
 
-/// `src [rows, cols]` transposed into `[cols, rows]`, by the pool in 32 × 32 tiles (one
-/// column at a time, every read was in another cache line).
-pub(super) fn transposed(src: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    const TILE: usize = 32;
-    let mut dst = zeroed(rows * cols);
-    dst.par_chunks_mut(TILE * rows)
-        .enumerate()
-        .for_each(|(t, block)| {
-            let c0 = t * TILE;
-            for r0 in (0..rows).step_by(TILE) {
-                for (c, out) in block.chunks_mut(rows).enumerate() {
-                    for r in r0..rows.min(r0 + TILE) {
-                        out[r] = src[r * cols + c0 + c];
-                    }
-                }
-            }
-        });
-    dst
-}
-
 /// Rows from which a product `x · Wᵀ` (W row-major `[n, k]`, the layout PyTorch's weights
 /// have) runs on a dense copy of `Wᵀ` instead of the strided view. gemm turns a row-major
 /// product around and packs W as its left operand, so the view is packed by gathering
