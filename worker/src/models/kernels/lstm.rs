@@ -37,22 +37,35 @@ struct Chunk {
     cs: Vec<f32>,
 }
 
-/// Sequences per independent group of the recurrence: one GEMM row block of the ISA's
-/// microkernel with two vector registers per column. gemm turns each step's `[4h × bsz]`
-/// product to `bsz` rows, and a row block of one vector holds only 6 accumulators, fewer
-/// than the 8 FMAs two pipes with a 4-cycle latency keep in flight. On a Zen 5 EPYC with
-/// AVX-512 (16 lanes a register) the LSTM-flat 512 recurrence's products ran at 87–99
-/// GFLOP/s on one thread with 16 sequences (40–45 % of the probe's 219–224) and at 138–165
-/// with 32; AVX2 (8 lanes) runs 16 as fast as 32 (`examples/gemm_shapes.rs`,
-/// docs/perf-history.md). A function of the build and the CPU alone, never of the thread
-/// count, so results do not depend on the pool; nor do they depend on the group size
-/// (`the_group_size_changes_no_bit_of_outputs_or_gradients`).
-fn seqs() -> usize {
-    if isa() == "avx512" {
-        32
+/// Sequences per independent group of the recurrence, for a batch of `bsz` on a pool of
+/// `threads`: the size whose groups, shared out between the threads, run the recurrence's
+/// products fastest. gemm turns each step's `[4h × bsz]` product to `bsz` rows; on AVX-512
+/// (16 lanes) a group of 16 is one vector of rows with 6 accumulators, fewer than the 8
+/// FMAs two pipes with a 4-cycle latency keep in flight, and larger groups fill the
+/// microkernel better. Measured on the LSTM-flat 512 recurrence, one thread (Zen 5 EPYC,
+/// `examples/gemm_shapes.rs`, docs/perf-history.md), in GFLOP/s for 16 / 32 / 64
+/// sequences: AVX-512 99 / 165 / 184, AVX2 (8 lanes, two vectors already at 16) 102 / 94 /
+/// 96. But a group is one task: at B = 64 on two threads one group of 64 would leave a
+/// thread idle, so each size's rate is weighed by the share of the threads its groups keep
+/// busy, `G / (threads · ⌈G / threads⌉)` for G groups. Results do not depend on the group
+/// size (`the_group_size_changes_no_bit_of_outputs_or_gradients`: gemm sums each element
+/// over the depth in blocks set by the depth and the microkernel, never by the row count),
+/// so neither the ISA nor the thread count moves a trajectory through this choice.
+fn seqs(bsz: usize, threads: usize) -> usize {
+    let rates: &[(usize, f64)] = if isa() == "avx512" {
+        &[(16, 99.0), (32, 165.0), (64, 184.0)]
     } else {
-        16
-    }
+        &[(16, 102.0), (32, 94.0), (64, 96.0)]
+    };
+    let threads = threads.max(1);
+    let speed = |&(size, rate): &(usize, f64)| {
+        let groups = bsz.div_ceil(size).max(1);
+        rate * groups as f64 / (threads * groups.div_ceil(threads)) as f64
+    };
+    rates
+        .iter()
+        .max_by(|a, b| speed(a).total_cmp(&speed(b)))
+        .map_or(16, |&(size, _)| size)
 }
 
 #[inline(always)]
@@ -493,7 +506,8 @@ impl CustomOp3 for LstmRecurrence {
 /// inside it), so no `[B, len, 4h]` tensor passes through candle's graph, whose backward
 /// would zero and add one on the calling thread.
 pub fn lstm_layer(x: &Tensor, wih: &Tensor, bias: &Tensor, whh: &Tensor) -> Result<Tensor> {
-    lstm_layer_grouped(x, wih, bias, whh, seqs())
+    let bsz = x.dim(0)?;
+    lstm_layer_grouped(x, wih, bias, whh, seqs(bsz, rayon::current_num_threads()))
 }
 
 /// [`lstm_layer`] with `seqs` sequences per group.
@@ -530,8 +544,9 @@ mod tests {
     }
 
     /// The group size only decides which sequences share a task: every output and every
-    /// gradient is the same to the bit for groups of 16 and 32 (and a batch that leaves a
-    /// partial group), so the size can follow the ISA without moving a trajectory. h = 160
+    /// gradient is the same to the bit for groups of 16, 32 and 64 (batches that leave a
+    /// partial group, and one group of the whole batch), so the size can follow the ISA
+    /// and the thread count without moving a trajectory. h = 160
     /// makes the backward recurrence's products 640 deep, past the 512 at which gemm splits
     /// the depth into blocks.
     #[test]
@@ -555,11 +570,31 @@ mod tests {
             }
             Ok(out)
         };
-        let (a, c) = (run(16)?, run(32)?);
-        for (k, (a, c)) in a.iter().zip(&c).enumerate() {
-            let same = a.iter().zip(c).all(|(p, q)| p.to_bits() == q.to_bits());
-            assert!(same, "part {k} (output, then dx, dW_ih, db, dW_hh) differs");
+        let a = run(16)?;
+        for seqs in [32, 64] {
+            let c = run(seqs)?;
+            for (k, (a, c)) in a.iter().zip(&c).enumerate() {
+                let same = a.iter().zip(c).all(|(p, q)| p.to_bits() == q.to_bits());
+                assert!(
+                    same,
+                    "groups of {seqs}: part {k} (output, then dx, dW_ih, db, dW_hh) differs"
+                );
+            }
         }
         Ok(())
+    }
+
+    /// The group size keeps every thread busy before it fills the microkernel: one group a
+    /// thread at B = 64 on two threads, the largest groups when there are many per thread,
+    /// the smallest when there are more threads than sequences to share.
+    #[test]
+    fn groups_fill_the_threads_first() {
+        let avx512 = isa() == "avx512";
+        assert_eq!(seqs(64, 2), if avx512 { 32 } else { 16 });
+        assert_eq!(seqs(512, 2), if avx512 { 64 } else { 16 });
+        assert_eq!(seqs(512, 16), if avx512 { 32 } else { 16 });
+        assert_eq!(seqs(64, 16), 16);
+        assert_eq!(seqs(1, 1), if avx512 { 64 } else { 16 });
+        assert_eq!(seqs(40, 0), if avx512 { 64 } else { 16 });
     }
 }
