@@ -2,8 +2,9 @@
 //! with the operand layout and thread count the kernels give it: the attention's per-head
 //! products (strided views into the packed projection, one thread: they run inside a loop
 //! over heads and sequences that the pool shares out), the LSTM recurrence's feature-major
-//! products (16 sequences a chunk, one thread), and the token-wise and weight-gradient
-//! products (the pool). Build it with and without the worker's `avx512` feature to compare
+//! products (16 to 64 sequences a group, one thread), and the token-wise and weight-gradient
+//! products (the pool; a tall `x · Wᵀ` reads a dense copy of `Wᵀ`, and a row block of one
+//! is timed both ways). Build it with and without the worker's `avx512` feature to compare
 //! the two instruction sets shape by shape:
 //!
 //! `cargo run --release -p groundlab-worker --example gemm_shapes [-- ROUNDS]` and the same
@@ -64,6 +65,8 @@ fn main() {
         shape("its backward W_hhᵀ · d, 32 sequences", (512, 32, 2048), c(512), r(32), 1),
         shape("LSTM-flat 512 W_hh · h, 64 sequences", (2048, 64, 512), r(512), r(64), 1),
         shape("UT B64 input projection", (8256, 768, 256), r(256), r(768), pool),
+        shape("its 464-row block, Wᵀ a dense copy", (464, 768, 256), r(256), r(768), 1),
+        shape("its 464-row block, W through a view", (464, 768, 256), r(256), c(256), 1),
         shape("UT B64 feed-forward", (8256, 256, 256), r(256), r(256), pool),
         shape("UT B64 its weight gradient", (768, 256, 8256), c(768), r(256), pool),
         shape("TFT B512 input projection", (79872, 768, 256), r(256), r(768), pool),

@@ -57,7 +57,9 @@ pub fn gemm_flops() -> u64 {
 /// product around and packs W as its left operand, so the view is packed by gathering
 /// one float per row of W, again for every row block; the copy is packed by contiguous
 /// reads. On the token-wise products of 8,256–79,872 rows (AVX-512, 2 cores, both layouts
-/// alternating in one run) the copy made them 9–26 % faster, and it costs one pass over W.
+/// alternating in one run) the copy made them 9–26 % faster, and it costs one pass over W
+/// (`examples/gemm_shapes.rs` times one row block both ways; `train_step --ab-dense-weights`
+/// whole steps).
 /// A gemm result does not depend on how its operands were laid out (the same products
 /// summed in the same order), so this changes no bit.
 const DENSE_WEIGHT_ROWS: usize = 1024;
