@@ -25,6 +25,53 @@ fn forward_reading(
     dense: bool,
 ) -> Vec<f32> {
     assert_eq!(b.len(), n, "linear: bias width");
+    // A tall product reads a dense copy of Wᵀ (see `dense_weight`).
+    let wt;
+    let (wb, wv) = if dense {
+        wt = transposed(w, n, k);
+        (&wt[..], View::dense(0, k, n, n))
+    } else {
+        (w, View::dense(0, n, k, k).t())
+    };
+    let relu_rows = |c: &mut [f32]| {
+        simd(
+            #[inline(always)]
+            || c.iter_mut().for_each(|v| *v = v.max(0.0)),
+        )
+    };
+    if let Some(block) = row_block(m, n, k) {
+        // One task per row block writes the block's bias rows, runs its GEMM onto them and
+        // applies the ReLU, while the rows are in cache: written for the whole output
+        // first, as below, they went out to memory and came back for the GEMM (3 % of a
+        // UT B = 512 step). The blocks and the calls are those of `gemm`'s own row blocks,
+        // so the numbers are the same to the bit.
+        // SAFETY: each task writes every element of its rows (the bias copies) before it
+        // reads any of them; `b`, `x` and the weight are inputs, not the output.
+        let (y, _) = unsafe {
+            par_written(m * n, block * n, |piece, off| {
+                for row in piece.chunks_mut(n) {
+                    std::ptr::copy_nonoverlapping(b.as_ptr(), row.as_mut_ptr().cast(), n);
+                }
+                let piece = &mut *(piece as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]);
+                let rows = piece.len() / n;
+                gemm(
+                    piece,
+                    View::dense(0, rows, n, n),
+                    true,
+                    x,
+                    View::dense(off / n * k, rows, k, k),
+                    wb,
+                    wv,
+                    1.0,
+                    gemm::Parallelism::None,
+                );
+                if relu {
+                    relu_rows(piece);
+                }
+            })
+        };
+        return y;
+    }
     // SAFETY: every row is a copy of the n-wide bias, written in full (`b` is fresh input,
     // not the output being written).
     let (mut y, _) = unsafe {
@@ -33,14 +80,6 @@ fn forward_reading(
                 std::ptr::copy_nonoverlapping(b.as_ptr(), row.as_mut_ptr().cast(), n);
             }
         })
-    };
-    // A tall product reads a dense copy of Wᵀ (see `dense_weight`).
-    let wt;
-    let (wb, wv) = if dense {
-        wt = transposed(w, n, k);
-        (&wt[..], View::dense(0, k, n, n))
-    } else {
-        (w, View::dense(0, n, k, k).t())
     };
     gemm(
         &mut y,
@@ -54,12 +93,7 @@ fn forward_reading(
         threads_for(m, n, k),
     );
     if relu {
-        y.par_chunks_mut(16384).for_each(|c| {
-            simd(
-                #[inline(always)]
-                || c.iter_mut().for_each(|v| *v = v.max(0.0)),
-            )
-        });
+        y.par_chunks_mut(16384).for_each(relu_rows);
     }
     y
 }

@@ -294,7 +294,7 @@ unsafe fn gemm_at(
 /// 6–49 % faster than gemm's own split, which shares each of its blocks out between the
 /// threads and synchronises them for every one. A function of the shape alone, never of
 /// the thread count, so that each element is summed the same way on any pool.
-fn row_block(rows: usize, cols: usize, depth: usize) -> Option<usize> {
+pub(super) fn row_block(rows: usize, cols: usize, depth: usize) -> Option<usize> {
     if !ROW_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
         || rows * cols * depth < PARALLEL_MACS
         || rows < 1024
