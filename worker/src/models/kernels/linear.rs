@@ -39,6 +39,13 @@ fn forward_reading(
             || c.iter_mut().for_each(|v| *v = v.max(0.0)),
         )
     };
+    // Every row of `rows` a copy of the n-wide bias.
+    let bias_rows = |rows: &mut [std::mem::MaybeUninit<f32>]| {
+        for row in rows.chunks_mut(n) {
+            // SAFETY: `row` is n floats wide and `b` (an input, not the output) holds n.
+            unsafe { std::ptr::copy_nonoverlapping(b.as_ptr(), row.as_mut_ptr().cast(), n) };
+        }
+    };
     if let Some(block) = row_block(m, n, k) {
         // One task per row block writes the block's bias rows, runs its GEMM onto them and
         // applies the ReLU, while the rows are in cache: written for the whole output
@@ -46,12 +53,10 @@ fn forward_reading(
         // UT B = 512 step). The blocks and the calls are those of `gemm`'s own row blocks,
         // so the numbers are the same to the bit.
         // SAFETY: each task writes every element of its rows (the bias copies) before it
-        // reads any of them; `b`, `x` and the weight are inputs, not the output.
+        // reads any of them; `x` and the weight are inputs, not the output.
         let (y, _) = unsafe {
             par_written(m * n, block * n, |piece, off| {
-                for row in piece.chunks_mut(n) {
-                    std::ptr::copy_nonoverlapping(b.as_ptr(), row.as_mut_ptr().cast(), n);
-                }
+                bias_rows(piece);
                 let piece = &mut *(piece as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]);
                 let rows = piece.len() / n;
                 gemm(
@@ -72,15 +77,8 @@ fn forward_reading(
         };
         return y;
     }
-    // SAFETY: every row is a copy of the n-wide bias, written in full (`b` is fresh input,
-    // not the output being written).
-    let (mut y, _) = unsafe {
-        rows_written(m * n, n, |block, _| {
-            for row in block.chunks_mut(n) {
-                std::ptr::copy_nonoverlapping(b.as_ptr(), row.as_mut_ptr().cast(), n);
-            }
-        })
-    };
+    // SAFETY: every row is written in full, a copy of the bias.
+    let (mut y, _) = unsafe { rows_written(m * n, n, |rows, _| bias_rows(rows)) };
     gemm(
         &mut y,
         View::dense(0, m, n, n),
@@ -279,18 +277,14 @@ pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, relu: bool) -> Result<Tensor> 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rng::{Seeded, Source};
 
     /// The dense `Wᵀ` copy changes how gemm packs W, not what it sums: the same bits either
     /// way, in row blocks and in one product (a UT input projection's shape, and odd ones).
     #[test]
     fn a_dense_copy_of_the_weight_changes_no_bit() {
-        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
-        let mut next = || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-        };
+        let mut r = Seeded::new(5, 0);
+        let mut next = || r.range(-0.5, 0.5) as f32;
         for (m, k, n) in [(2100, 48, 40), (1030, 256, 768), (333, 37, 29)] {
             let x: Vec<f32> = (0..m * k).map(|_| next()).collect();
             let w: Vec<f32> = (0..n * k).map(|_| next()).collect();
