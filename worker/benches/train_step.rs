@@ -4,7 +4,8 @@
 //!
 //! `cargo bench -p groundlab-worker --bench train_step -- --arch transformer_ut --hidden 256
 //!  --layers 4 --heads 8 --batch 64 [--eval [--pairs-per-trace K]] [--steps 20] [--warmup 3]
-//!  [--ab-row-blocks | --ab-trace-prefix | --ab-dense-weights | --ab-on-pool]`, or
+//!  [--ab-row-blocks | --ab-trace-prefix | --ab-dense-weights | --ab-on-pool |
+//!  --ab-thread-blocks]`, or
 //!  `-- --gemm M,N,K` (candle's matmul on
 //! `[M,K]·[K,N]`), or `-- --peak` (the cores' multiply-add ceiling, see `fma_peak`).
 //!
@@ -12,7 +13,9 @@
 //! GEMMs (`kernels::set_row_blocks`; without the first layer attending grouped by trace,
 //! `kernels::set_trace_prefix`, with `--pairs-per-trace`; without the dense `Wᵀ` copies of
 //! the tall linear products, `kernels::set_dense_weights`; started from the calling thread
-//! instead of a pool thread, `kernels::on_pool`, which runs every other step); the timings
+//! instead of a pool thread, `kernels::on_pool`, which runs every other step; with gemm's
+//! own split of the products under 1,024 rows instead of blocks by the pool's size,
+//! `kernels::set_thread_blocks`); the timings
 //! (`median_ms`, the phases) are the steps with them, and `ab` gives the median without and
 //! the geometric mean of with / without over neighbouring pairs of steps.
 //!
@@ -89,10 +92,16 @@ fn main() -> anyhow::Result<()> {
     let warmup: usize = arg(&args, "--warmup").map_or(Ok(3), |s| s.parse())?;
     let eval = args.iter().any(|a| a == "--eval");
     // At most one A/B: every other step without the feature it names.
-    let abs: Vec<&str> = ["row-blocks", "trace-prefix", "dense-weights", "on-pool"]
-        .into_iter()
-        .filter(|f| args.iter().any(|a| *a == format!("--ab-{f}")))
-        .collect();
+    let abs: Vec<&str> = [
+        "row-blocks",
+        "trace-prefix",
+        "dense-weights",
+        "on-pool",
+        "thread-blocks",
+    ]
+    .into_iter()
+    .filter(|f| args.iter().any(|a| *a == format!("--ab-{f}")))
+    .collect();
     if abs.len() > 1 {
         anyhow::bail!("--ab-{}: one A/B at a time", abs.join(" and --ab-"));
     }
@@ -165,6 +174,7 @@ fn main() -> anyhow::Result<()> {
         Some("row-blocks") => groundlab_worker::models::kernels::set_row_blocks(on),
         Some("trace-prefix") => groundlab_worker::models::kernels::set_trace_prefix(on),
         Some("dense-weights") => groundlab_worker::models::kernels::set_dense_weights(on),
+        Some("thread-blocks") => groundlab_worker::models::kernels::set_thread_blocks(on),
         _ => {}
     };
     for i in 0..steps {

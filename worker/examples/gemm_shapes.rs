@@ -4,7 +4,8 @@
 //! over heads and sequences that the pool shares out), the LSTM recurrence's feature-major
 //! products (16 to 64 sequences a group, one thread), and the token-wise and weight-gradient
 //! products (the pool; a tall `x · Wᵀ` reads a dense copy of `Wᵀ`, and a row block of one
-//! is timed both ways). Build it with and without the worker's `avx512` feature to compare
+//! is timed both ways; a weight gradient in gemm's own split and in the row blocks the
+//! kernels give it on AVX-512, one or two a thread). Build it with and without the worker's `avx512` feature to compare
 //! the two instruction sets shape by shape:
 //!
 //! `cargo run --release -p groundlab-worker --example gemm_shapes [-- ROUNDS]` and the same
@@ -12,6 +13,7 @@
 #[path = "common/strided.rs"]
 mod strided;
 
+use rayon::prelude::*;
 use std::time::Instant;
 use strided::{product, span};
 
@@ -23,6 +25,8 @@ struct Shape {
     a: (usize, usize),
     b: (usize, usize),
     threads: usize,
+    /// Row blocks, each a single-threaded product, shared out by the pool (1: one product).
+    blocks: usize,
 }
 
 fn shape(
@@ -38,7 +42,14 @@ fn shape(
         a,
         b,
         threads,
+        blocks: 1,
     }
+}
+
+/// `s` in `blocks` row blocks, each a single-threaded product shared out by the pool, as the
+/// kernels split products under 1,024 rows on AVX-512.
+fn in_blocks(s: Shape, blocks: usize) -> Shape {
+    Shape { blocks, ..s }
 }
 
 fn main() {
@@ -69,6 +80,11 @@ fn main() {
         shape("its 464-row block, W through a view", (464, 768, 256), r(256), c(256), 1),
         shape("UT B64 feed-forward", (8256, 256, 256), r(256), r(256), pool),
         shape("UT B64 its weight gradient", (768, 256, 8256), c(768), r(256), pool),
+        in_blocks(shape("  the same in 4 row blocks", (768, 256, 8256), c(768), r(256), pool), 4),
+        shape("TFT B64 feed-forward weight gradient", (256, 256, 9984), c(256), r(256), pool),
+        in_blocks(shape("  the same in 2 row blocks", (256, 256, 9984), c(256), r(256), pool), 2),
+        shape("TFT B512 input projection weight gradient", (768, 256, 79872), c(768), r(256), pool),
+        in_blocks(shape("  the same in 4 row blocks", (768, 256, 79872), c(768), r(256), pool), 4),
         shape("TFT B512 input projection", (79872, 768, 256), r(256), r(768), pool),
         shape("LSTM-flat B512 input projection", (15360, 2048, 512), r(512), r(2048), pool),
     ];
@@ -92,16 +108,31 @@ fn main() {
             .map(|_| {
                 let t = Instant::now();
                 for _ in 0..reps {
-                    product(&mut c, s.mnk, &a, s.a, &b, s.b, par);
+                    if s.blocks > 1 {
+                        // Row blocks of `a` (its rows `s.a.0` floats apart) and of `c`.
+                        let rows = m.div_ceil(s.blocks);
+                        c.par_chunks_mut(rows * n).enumerate().for_each(|(i, cb)| {
+                            let mb = (cb.len() / n, n, k);
+                            let none = gemm::Parallelism::None;
+                            product(cb, mb, &a[i * rows * s.a.0..], s.a, &b, s.b, none);
+                        });
+                    } else {
+                        product(&mut c, s.mnk, &a, s.a, &b, s.b, par);
+                    }
                 }
                 flop * reps as f64 / t.elapsed().as_secs_f64() / 1e9
             })
             .collect();
         rates.sort_by(f64::total_cmp);
         println!(
-            "{:<50} [{m} x {k}] · [{k} x {n}], {} thread(s): {:.1}",
+            "{:<50} [{m} x {k}] · [{k} x {n}], {} thread(s){}: {:.1}",
             s.what,
             s.threads,
+            if s.blocks > 1 {
+                format!(", {} blocks", s.blocks)
+            } else {
+                String::new()
+            },
             rates[rates.len() / 2]
         );
     }

@@ -286,23 +286,82 @@ unsafe fn gemm_at(
 
 /// Rows per block when a GEMM's output is split into row blocks, each one single-threaded
 /// GEMM, the blocks shared out by the pool; `None` keeps it whole for gemm to split between
-/// the threads itself (small products, and fewer than 1,024 rows: the weight gradients,
-/// `[h, B·len] · [B·len, h]`, ran as fast or faster that way). The blocks come in an even
-/// number of at most about 512 rows, so that two threads get equal shares. On the models'
-/// token-wise products (`[B·len, h] · [h, 3h]` and the like, 2 cores; `cargo run --release
-/// -p groundlab-worker --example gemm_row_blocks`, docs/perf-history.md, seventh round) blocks ran
-/// 6–49 % faster than gemm's own split, which shares each of its blocks out between the
-/// threads and synchronises them for every one. A function of the shape alone, never of
-/// the thread count, so that each element is summed the same way on any pool.
+/// the threads itself. gemm shares each of its depth blocks out between the threads and
+/// synchronises them for every one; a row block runs on one thread from start to end.
+///
+/// - 1,024 rows or more (the token-wise products, `[B·len, h] · [h, 3h]` and the like): an
+///   even number of blocks of at most about 512 rows, so that two threads get equal
+///   shares; on 2 cores they ran 6–49 % faster than gemm's own split (`cargo run --release
+///   -p groundlab-worker --example gemm_row_blocks`, docs/perf-history.md, seventh round).
+/// - 256 to 1,023 rows (the weight gradients `[h, B·len] · [B·len, h]`, and token-wise
+///   products of few tokens), on AVX-512 only: two blocks a thread where each keeps at
+///   least [`MIN_THREAD_BLOCK`] rows, else one, else (more threads than such blocks)
+///   gemm's split, which keeps every thread busy. On 2 cores (Zen 5) the weight gradients
+///   of UT and TFT at B = 64 and 512 ran 7–33 % faster in halves than in gemm's split, and
+///   3–55 % in quarters (`examples/gemm_shapes.rs`, alone); in whole steps quarters gave
+///   0.88–1.00 × the time (`train_step --ab-thread-blocks`) where halves gave 0.95–1.10 ×
+///   (a vCPU held up elsewhere leaves its half waiting, with nothing to steal). With the
+///   AVX2 kernels halves were within a few per cent of gemm's split, and gemm's split as
+///   fast or faster on the AVX2 EPYC: AVX2 keeps it.
+///
+/// Row blocks change no bit, so the split may follow the pool's size: gemm sums each
+/// element over the depth in blocks whose length depends on the depth and the cache sizes
+/// alone, not on how many rows it is given — except for a product of at most 64 × 64
+/// outputs, whose depth block is 512 (see [`keeps_gemms_depth_blocks`]).
 pub(super) fn row_block(rows: usize, cols: usize, depth: usize) -> Option<usize> {
-    if !ROW_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
-        || rows * cols * depth < PARALLEL_MACS
-        || rows < 1024
+    if !ROW_BLOCKS.load(std::sync::atomic::Ordering::Relaxed) || rows * cols * depth < PARALLEL_MACS
     {
         return None;
     }
-    let blocks = 2 * rows.div_ceil(2 * 512);
-    Some(rows.div_ceil(blocks).next_multiple_of(16))
+    let block = if rows >= 1024 {
+        let blocks = 2 * rows.div_ceil(2 * 512);
+        rows.div_ceil(blocks).next_multiple_of(16)
+    } else {
+        let t = candle_core::utils::get_num_threads();
+        if !(THREAD_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
+            && super::isa() == "avx512"
+            && t >= 2
+            && rows >= t * MIN_THREAD_BLOCK)
+        {
+            return None;
+        }
+        let per = if rows >= 2 * t * MIN_THREAD_BLOCK {
+            2 * t
+        } else {
+            t
+        };
+        rows.div_ceil(per).next_multiple_of(16)
+    };
+    keeps_gemms_depth_blocks(rows, cols, depth, block).then_some(block)
+}
+
+/// Whether [`row_block`] splits products under 1,024 rows by the pool's size (on unless a
+/// benchmark turned it off).
+static THREAD_BLOCKS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Turns the split of products under 1,024 rows by the pool's size off and on again (gemm
+/// then splits them itself), for the benchmark to compare both in one process. Both give
+/// the same numbers, bit for bit.
+pub fn set_thread_blocks(on: bool) {
+    THREAD_BLOCKS.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The fewest rows a block of a product under 1,024 rows gets when it is split by the pool's
+/// size (see [`row_block`]).
+const MIN_THREAD_BLOCK: usize = 128;
+
+/// Whether splitting `rows` into blocks of `block` rows leaves gemm's depth blocks as they
+/// are for the whole product. gemm computes at most 64 × 64 outputs with depth blocks of 512
+/// and larger products with blocks of its cache model's length, so for a depth over 512 a
+/// last block that small (with 64 columns or fewer) would add up its depth in other pieces.
+pub(super) fn keeps_gemms_depth_blocks(
+    rows: usize,
+    cols: usize,
+    depth: usize,
+    block: usize,
+) -> bool {
+    let last = rows - (rows.div_ceil(block) - 1) * block;
+    depth <= 512 || cols > 64 || last > 64
 }
 
 /// Whether [`row_block`] splits (on unless a benchmark turned it off).
@@ -310,8 +369,7 @@ static ROW_BLOCKS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool
 
 /// Turns the row-blocked GEMMs off and on again, for the benchmark to compare both in one
 /// process, step by step (this VM's speed drifts by more than the difference between
-/// separate runs). Both give the same numbers on any thread count, not the same as each
-/// other: only float rounding differs.
+/// separate runs). Both give the same numbers, bit for bit (see [`row_block`]).
 pub fn set_row_blocks(on: bool) {
     ROW_BLOCKS.store(on, std::sync::atomic::Ordering::Relaxed);
 }
@@ -372,5 +430,109 @@ unsafe fn gemm_one(
             false,
             par,
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::{Seeded, Source};
+
+    /// `c = a · b` (`a [m, k]` through `av`, `b [k, n]` row-major) by gemm, whole (its own
+    /// split between 2 threads) or in row blocks of `block` rows, each on one thread.
+    fn product(a: &[f32], av: View, b: &[f32], n: usize, block: Option<usize>) -> Vec<f32> {
+        let (m, k) = (av.rows, av.cols);
+        let bv = View::dense(0, k, n, n);
+        let mut c = vec![0f32; m * n];
+        let mut at = |r0: usize, rows: usize, par| {
+            let cv = View::dense(r0 * n, rows, n, n);
+            let ab = View {
+                off: av.off + r0 * av.rs,
+                rows,
+                ..av
+            };
+            // SAFETY: `c` is a dense `[m, n]` buffer, the views lie inside the operands.
+            unsafe { gemm_one(c.as_mut_ptr(), cv, false, a, ab, b, bv, 1.0, par) };
+        };
+        match block {
+            None => at(0, m, gemm::Parallelism::Rayon(2)),
+            Some(block) => (0..m)
+                .step_by(block)
+                .for_each(|r0| at(r0, block.min(m - r0), gemm::Parallelism::None)),
+        }
+        c
+    }
+
+    /// Row blocks give gemm's own bits: the weight gradients' shape (`a` a transposed view,
+    /// few rows, a deep sum) split as the pool would split it on 2 to 8 threads, token-wise
+    /// shapes in the blocks of 1,024 rows or more, and a depth over 512 with few columns,
+    /// where only blocks of more than 64 rows keep gemm's depth blocks (which
+    /// `keeps_gemms_depth_blocks` says, and the last case shows is needed).
+    #[test]
+    fn row_blocks_change_no_bit() {
+        let mut r = Seeded::new(3, 0);
+        let mut next = || r.range(-1.0, 1.0) as f32;
+        let differ = |x: &[f32], y: &[f32]| {
+            x.iter()
+                .zip(y)
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count()
+        };
+        // (m, k, n, a transposed, blocks)
+        let cases: [(usize, usize, usize, bool, &[usize]); 5] = [
+            (768, 3000, 256, true, &[384, 256, 192, 144, 128, 112]),
+            (256, 3000, 256, true, &[128]),
+            (320, 700, 96, false, &[160, 128]),
+            (2100, 600, 48, false, &[528, 272]),
+            (300, 1100, 40, false, &[160, 112]),
+        ];
+        for (m, k, n, at, blocks) in cases {
+            let a: Vec<f32> = (0..m * k).map(|_| next()).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| next()).collect();
+            let av = if at {
+                View::dense(0, k, m, m).t()
+            } else {
+                View::dense(0, m, k, k)
+            };
+            let whole = product(&a, av, &b, n, None);
+            for &block in blocks {
+                assert!(
+                    keeps_gemms_depth_blocks(m, n, k, block),
+                    "{m} rows in blocks of {block}"
+                );
+                let d = differ(&whole, &product(&a, av, &b, n, Some(block)));
+                assert_eq!(
+                    d, 0,
+                    "[{m} x {k}] · [{k} x {n}] in blocks of {block} rows: {d} floats differ"
+                );
+            }
+        }
+        // 300 rows in blocks of 96 leave a last block of 12 rows by 40 columns at depth
+        // 1,100: gemm sums it in depth blocks of 512 instead of 367.
+        assert!(!keeps_gemms_depth_blocks(300, 40, 1100, 96));
+        let a: Vec<f32> = (0..300 * 1100).map(|_| next()).collect();
+        let b: Vec<f32> = (0..1100 * 40).map(|_| next()).collect();
+        let av = View::dense(0, 300, 1100, 1100);
+        let whole = product(&a, av, &b, 40, None);
+        assert!(
+            differ(&whole, &product(&a, av, &b, 40, Some(96))) > 0,
+            "the guard is needed"
+        );
+    }
+
+    /// Every split `row_block` makes keeps gemm's depth blocks, on any pool size.
+    #[test]
+    fn row_block_never_leaves_a_small_last_block() {
+        for rows in (1..3000).step_by(7) {
+            for (cols, depth) in [(40, 1100), (256, 8256), (768, 600)] {
+                if let Some(block) = row_block(rows, cols, depth) {
+                    assert!(
+                        keeps_gemms_depth_blocks(rows, cols, depth, block),
+                        "{rows} rows, block {block}"
+                    );
+                    assert!(block >= 16 && block % 16 == 0);
+                }
+            }
+        }
     }
 }

@@ -37,7 +37,7 @@ use data::*;
 use dropout::*;
 pub use dropout::{dropout, keep, Mask};
 use matmul::*;
-pub use matmul::{gemm_flops, set_dense_weights, set_row_blocks};
+pub use matmul::{gemm_flops, set_dense_weights, set_row_blocks, set_thread_blocks};
 use simd::*;
 pub use simd::{exp, isa};
 
