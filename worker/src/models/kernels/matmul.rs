@@ -293,13 +293,14 @@ unsafe fn gemm_at(
 ///   even number of blocks of at most about 512 rows, so that two threads get equal
 ///   shares; on 2 cores they ran 6–49 % faster than gemm's own split (`cargo run --release
 ///   -p groundlab-worker --example gemm_row_blocks`, docs/perf-history.md, seventh round).
-/// - 256 to 1,023 rows (the weight gradients `[h, B·len] · [B·len, h]`, and token-wise
-///   products of few tokens), on AVX-512 only: two blocks a thread where each keeps at
+/// - 256 to 1,023 rows and a depth of 1,024 or more (the weight gradients `[h, B·len] ·
+///   [B·len, h]`), on AVX-512 only: two blocks a thread where each keeps at
 ///   least [`MIN_THREAD_BLOCK`] rows, else one, else (more threads than such blocks)
 ///   gemm's split, which keeps every thread busy. On 2 cores (Zen 5) the weight gradients
 ///   of UT and TFT at B = 64 and 512 ran 7–33 % faster in halves than in gemm's split, and
 ///   3–55 % in quarters (`examples/gemm_shapes.rs`, alone); in whole steps quarters gave
-///   0.88–1.00 × the time (`train_step --ab-thread-blocks`) where halves gave 0.95–1.10 ×
+///   0.88–1.07 × the time, 0.97 in the mean (`train_step --ab-thread-blocks`), where
+///   halves gave 0.95–1.10 ×
 ///   (a vCPU held up elsewhere leaves its half waiting, with nothing to steal). With the
 ///   AVX2 kernels halves were within a few per cent of gemm's split, and gemm's split as
 ///   fast or faster on the AVX2 EPYC: AVX2 keeps it.
@@ -321,6 +322,7 @@ pub(super) fn row_block(rows: usize, cols: usize, depth: usize) -> Option<usize>
         if !(THREAD_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
             && super::isa() == "avx512"
             && t >= 2
+            && depth >= THREAD_BLOCK_DEPTH
             && rows >= t * MIN_THREAD_BLOCK)
         {
             return None;
@@ -345,6 +347,13 @@ static THREAD_BLOCKS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicB
 pub fn set_thread_blocks(on: bool) {
     THREAD_BLOCKS.store(on, std::sync::atomic::Ordering::Relaxed);
 }
+
+/// The least depth of a product under 1,024 rows split by the pool's size: gemm
+/// synchronises its threads once per depth block (512 or so), so deep sums (the weight
+/// gradients, whose depth is the batch's tokens) pay for its split most. Shallow products
+/// of few rows stay with it (a 320-row token-wise product of depth 256 ran 5 % slower in
+/// halves).
+const THREAD_BLOCK_DEPTH: usize = 1024;
 
 /// The fewest rows a block of a product under 1,024 rows gets when it is split by the pool's
 /// size (see [`row_block`]).
