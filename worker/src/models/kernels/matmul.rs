@@ -241,7 +241,12 @@ unsafe fn gemm_at(
         }
         return;
     }
-    if let Some(block) = row_block(cv.rows, cv.cols, av.cols) {
+    let (rows, cols, depth) = (cv.rows, cv.cols, av.cols);
+    let block = row_block(rows, cols, depth).or_else(|| match par {
+        gemm::Parallelism::None => None,
+        _ => thread_block(rows, cols, depth),
+    });
+    if let Some(block) = block {
         let c = SendPtr(c);
         let one = |r0: usize| {
             let rows = block.min(cv.rows - r0);
@@ -289,56 +294,65 @@ unsafe fn gemm_at(
 /// the threads itself. gemm shares each of its depth blocks out between the threads and
 /// synchronises them for every one; a row block runs on one thread from start to end.
 ///
-/// - 1,024 rows or more (the token-wise products, `[B·len, h] · [h, 3h]` and the like): an
-///   even number of blocks of at most about 512 rows, so that two threads get equal
-///   shares; on 2 cores they ran 6–49 % faster than gemm's own split (`cargo run --release
-///   -p groundlab-worker --example gemm_row_blocks`, docs/perf-history.md, seventh round).
-/// - 256 to 1,023 rows and a depth of 1,024 or more (the weight gradients `[h, B·len] ·
-///   [B·len, h]`), on AVX-512 only: two blocks a thread where each keeps at
-///   least [`MIN_THREAD_BLOCK`] rows, else one, else (more threads than such blocks)
-///   gemm's split, which keeps every thread busy. On 2 cores (Zen 5) the weight gradients
-///   of UT and TFT at B = 64 and 512 ran 7–33 % faster in halves than in gemm's split, and
-///   3–55 % in quarters (`examples/gemm_shapes.rs`, alone); in whole steps quarters gave
-///   0.88–1.07 × the time, 0.97 in the mean (`train_step --ab-thread-blocks`), where
-///   halves gave 0.95–1.10 ×
-///   (a vCPU held up elsewhere leaves its half waiting, with nothing to steal). With the
-///   AVX2 kernels halves were within a few per cent of gemm's split, and gemm's split as
-///   fast or faster on the AVX2 EPYC: AVX2 keeps it.
+/// From 1,024 rows (the token-wise products, `[B·len, h] · [h, 3h]` and the like): an even
+/// number of blocks of at most about 512 rows, so that two threads get equal shares; on 2
+/// cores they ran 6–49 % faster than gemm's own split (`cargo run --release -p
+/// groundlab-worker --example gemm_row_blocks`, docs/perf-history.md, seventh round). Fewer
+/// rows: see [`thread_block`].
 ///
 /// Row blocks change no bit, so the split may follow the pool's size: gemm sums each
 /// element over the depth in blocks whose length depends on the depth and the cache sizes
 /// alone, not on how many rows it is given — except for a product of at most 64 × 64
 /// outputs, whose depth block is 512 (see [`keeps_gemms_depth_blocks`]).
 pub(super) fn row_block(rows: usize, cols: usize, depth: usize) -> Option<usize> {
-    if !ROW_BLOCKS.load(std::sync::atomic::Ordering::Relaxed) || rows * cols * depth < PARALLEL_MACS
+    if !ROW_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
+        || rows * cols * depth < PARALLEL_MACS
+        || rows < 1024
     {
         return None;
     }
-    let block = if rows >= 1024 {
-        let blocks = 2 * rows.div_ceil(2 * 512);
-        rows.div_ceil(blocks).next_multiple_of(16)
-    } else {
-        let t = candle_core::utils::get_num_threads();
-        if !(THREAD_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
-            && super::isa() == "avx512"
-            && t >= 2
-            && depth >= THREAD_BLOCK_DEPTH
-            && rows >= t * MIN_THREAD_BLOCK)
-        {
-            return None;
-        }
-        let per = if rows >= 2 * t * MIN_THREAD_BLOCK {
-            2 * t
-        } else {
-            t
-        };
-        rows.div_ceil(per).next_multiple_of(16)
-    };
+    let blocks = 2 * rows.div_ceil(2 * 512);
+    let block = rows.div_ceil(blocks).next_multiple_of(16);
     keeps_gemms_depth_blocks(rows, cols, depth, block).then_some(block)
 }
 
-/// Whether [`row_block`] splits products under 1,024 rows by the pool's size (on unless a
-/// benchmark turned it off).
+/// Rows per block for a product of 256 to 1,023 rows and a depth of at least
+/// [`THREAD_BLOCK_DEPTH`] that the caller shares between the pool's threads (the weight
+/// gradients, `[h, B·len] · [B·len, h]`), on AVX-512: two blocks a thread where each keeps
+/// [`MIN_THREAD_BLOCK`] rows, else one; `None` (gemm's own split) otherwise, and with more
+/// threads than such blocks, where gemm's split keeps every thread busy.
+///
+/// On 2 cores (Zen 5) these products alone ran 7–33 % faster in halves than in gemm's
+/// split and 3–55 % faster in quarters (`examples/gemm_shapes.rs`). In whole steps, every
+/// other one in gemm's split (`train_step --ab-thread-blocks`), quarters gave 0.91–0.97 ×
+/// at B = 64 and 0.88–1.07 × at B = 512; halves 0.95–1.10 ×, as a vCPU held up elsewhere
+/// leaves its half waiting with nothing left to steal. With the AVX2 kernels halves were
+/// within a few per cent of gemm's split, and on the AVX2 EPYC gemm's split was as fast or
+/// faster: AVX2 keeps it. Never for a product inside an already parallel loop (it runs on
+/// one thread; splitting it there only packs its right operand again per block, as it
+/// did the LSTM recurrence's backward before this rule).
+pub(super) fn thread_block(rows: usize, cols: usize, depth: usize) -> Option<usize> {
+    let t = candle_core::utils::get_num_threads();
+    if !(ROW_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
+        && THREAD_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
+        && super::isa() == "avx512"
+        && t >= 2
+        && (t * MIN_THREAD_BLOCK..1024).contains(&rows)
+        && depth >= THREAD_BLOCK_DEPTH
+        && rows * cols * depth >= PARALLEL_MACS)
+    {
+        return None;
+    }
+    let per = if rows >= 2 * t * MIN_THREAD_BLOCK {
+        2 * t
+    } else {
+        t
+    };
+    let block = rows.div_ceil(per).next_multiple_of(16);
+    keeps_gemms_depth_blocks(rows, cols, depth, block).then_some(block)
+}
+
+/// Whether [`thread_block`] splits (on unless a benchmark turned it off).
 static THREAD_BLOCKS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
 /// Turns the split of products under 1,024 rows by the pool's size off and on again (gemm
@@ -348,15 +362,14 @@ pub fn set_thread_blocks(on: bool) {
     THREAD_BLOCKS.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
-/// The least depth of a product under 1,024 rows split by the pool's size: gemm
+/// The least depth of a product [`thread_block`] splits: gemm
 /// synchronises its threads once per depth block (512 or so), so deep sums (the weight
 /// gradients, whose depth is the batch's tokens) pay for its split most. Shallow products
 /// of few rows stay with it (a 320-row token-wise product of depth 256 ran 5 % slower in
 /// halves).
 const THREAD_BLOCK_DEPTH: usize = 1024;
 
-/// The fewest rows a block of a product under 1,024 rows gets when it is split by the pool's
-/// size (see [`row_block`]).
+/// The fewest rows a block of [`thread_block`]'s gets.
 const MIN_THREAD_BLOCK: usize = 128;
 
 /// Whether splitting `rows` into blocks of `block` rows leaves gemm's depth blocks as they
@@ -529,12 +542,16 @@ mod tests {
         );
     }
 
-    /// Every split `row_block` makes keeps gemm's depth blocks, on any pool size.
+    /// Every split `row_block` and `thread_block` make keeps gemm's depth blocks.
     #[test]
     fn row_block_never_leaves_a_small_last_block() {
         for rows in (1..3000).step_by(7) {
             for (cols, depth) in [(40, 1100), (256, 8256), (768, 600)] {
-                if let Some(block) = row_block(rows, cols, depth) {
+                let blocks = [
+                    row_block(rows, cols, depth),
+                    thread_block(rows, cols, depth),
+                ];
+                for block in blocks.into_iter().flatten() {
                     assert!(
                         keeps_gemms_depth_blocks(rows, cols, depth, block),
                         "{rows} rows, block {block}"
