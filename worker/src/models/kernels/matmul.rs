@@ -241,11 +241,15 @@ unsafe fn gemm_at(
         }
         return;
     }
+    // Row blocks only for a product the caller shares out: one that runs on a single thread
+    // (inside a parallel loop, like the LSTM recurrence's per-group products) ran 3–9 %
+    // slower in 4 blocks of 512 rows in sequence than whole (`[2048 × 512] · [512 × 16..64]`
+    // on AVX-512), each block packing the right operand again.
     let (rows, cols, depth) = (cv.rows, cv.cols, av.cols);
-    let block = row_block(rows, cols, depth).or_else(|| match par {
+    let block = match par {
         gemm::Parallelism::None => None,
-        _ => thread_block(rows, cols, depth),
-    });
+        _ => row_block(rows, cols, depth).or_else(|| thread_block(rows, cols, depth)),
+    };
     if let Some(block) = block {
         let c = SendPtr(c);
         let one = |r0: usize| {
@@ -279,10 +283,7 @@ unsafe fn gemm_at(
                 )
             };
         };
-        match par {
-            gemm::Parallelism::None => (0..cv.rows).step_by(block).for_each(one),
-            _ => (0..cv.rows).into_par_iter().step_by(block).for_each(one),
-        }
+        (0..cv.rows).into_par_iter().step_by(block).for_each(one);
         return;
     }
     // SAFETY: the checks above, passed on.
