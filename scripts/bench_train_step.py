@@ -92,7 +92,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--torch-python", default=os.environ.get("TORCH_PYTHON", "python3"))
     ap.add_argument("--twin", default=os.path.join(root, "scripts", "twin"))
-    ap.add_argument("--out", default=None)
+    ap.add_argument("--out", default=None, help="append every run as a JSON line (with its round and side: before, ours, theirs, shared)")
     ap.add_argument("--batches", default="64,512")
     ap.add_argument("--skip", default="", help="comma list of arch:batch:mode cells to skip")
     ap.add_argument("--only", default="", help="comma list of arch:batch:mode cells to run (all if empty)")
@@ -149,7 +149,8 @@ def main():
             for k, r in this.items():
                 if r is None:
                     continue
-                r["round"] = rnd
+                # Which binary: the `--before` build prints the same `impl` as ours.
+                r["round"], r["side"] = rnd, k
                 runs[k].append(r)
                 if a.out:
                     with open(a.out, "a") as f:
