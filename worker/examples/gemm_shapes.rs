@@ -5,8 +5,8 @@
 //! products (16 to 64 sequences a group, one thread), and the token-wise and weight-gradient
 //! products (the pool; a tall `x · Wᵀ` reads a dense copy of `Wᵀ`, and a row block of one
 //! is timed both ways; a weight gradient in gemm's own split and in the row blocks the
-//! kernels give it on AVX-512, one or two a thread). Build it with and without the worker's `avx512` feature to compare
-//! the two instruction sets shape by shape:
+//! kernels give it on AVX-512, one or two a thread). Build it with and without the worker's
+//! `avx512` feature to compare the two instruction sets shape by shape:
 //!
 //! `cargo run --release -p groundlab-worker --example gemm_shapes [-- ROUNDS]` and the same
 //! with `--no-default-features` (another `CARGO_TARGET_DIR` keeps both builds).

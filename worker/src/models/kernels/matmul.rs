@@ -326,21 +326,26 @@ pub(super) fn row_block(rows: usize, cols: usize, depth: usize) -> Option<usize>
 /// On 2 cores (Zen 5) these products alone ran 7–33 % faster in halves than in gemm's
 /// split and 3–55 % faster in quarters (`examples/gemm_shapes.rs`). In whole steps, every
 /// other one in gemm's split (`train_step --ab-thread-blocks`), quarters gave 0.91–0.97 ×
-/// at B = 64 and 0.88–1.07 × at B = 512; halves 0.95–1.10 ×, as a vCPU held up elsewhere
+/// at B = 64 and 0.97–1.04 × at B = 512; halves 0.95–1.10 ×, as a vCPU held up elsewhere
 /// leaves its half waiting with nothing left to steal. With the AVX2 kernels halves were
 /// within a few per cent of gemm's split, and on the AVX2 EPYC gemm's split was as fast or
 /// faster: AVX2 keeps it. Never for a product inside an already parallel loop (it runs on
 /// one thread; splitting it there only packs its right operand again per block, as it
 /// did the LSTM recurrence's backward before this rule).
 pub(super) fn thread_block(rows: usize, cols: usize, depth: usize) -> Option<usize> {
-    let t = candle_core::utils::get_num_threads();
-    if !(ROW_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
+    let on = ROW_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
         && THREAD_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
-        && super::isa() == "avx512"
-        && t >= 2
-        && (t * MIN_THREAD_BLOCK..1024).contains(&rows)
-        && depth >= THREAD_BLOCK_DEPTH
-        && rows * cols * depth >= PARALLEL_MACS)
+        && super::isa() == "avx512";
+    on.then(|| split_by_threads(rows, cols, depth, candle_core::utils::get_num_threads()))
+        .flatten()
+}
+
+/// [`thread_block`]'s rule for a pool of `t` threads, the shape alone.
+fn split_by_threads(rows: usize, cols: usize, depth: usize, t: usize) -> Option<usize> {
+    if t < 2
+        || !(t * MIN_THREAD_BLOCK..1024).contains(&rows)
+        || depth < THREAD_BLOCK_DEPTH
+        || rows * cols * depth < PARALLEL_MACS
     {
         return None;
     }
@@ -349,7 +354,9 @@ pub(super) fn thread_block(rows: usize, cols: usize, depth: usize) -> Option<usi
     } else {
         t
     };
-    let block = rows.div_ceil(per).next_multiple_of(16);
+    // Equal blocks (to a row): rounded up to a multiple of 16, as `row_block`'s are, 769
+    // rows on 3 threads came out as five blocks of 144 and a last of 49.
+    let block = rows.div_ceil(per);
     keeps_gemms_depth_blocks(rows, cols, depth, block).then_some(block)
 }
 
@@ -543,21 +550,41 @@ mod tests {
         );
     }
 
-    /// Every split `row_block` and `thread_block` make keeps gemm's depth blocks.
+    /// The splits the two rules make: the weight gradients in two blocks a thread on 2 and 4
+    /// threads, in one a thread where two would leave fewer than 128 rows, gemm's own split
+    /// for more threads than such blocks, shallow products, a single thread or 1,024 rows
+    /// and more (`row_block`'s), which the guard declines only where a last block of at
+    /// most 64 rows and 64 columns would meet a depth over 512.
     #[test]
-    fn row_block_never_leaves_a_small_last_block() {
-        for rows in (1..3000).step_by(7) {
-            for (cols, depth) in [(40, 1100), (256, 8256), (768, 600)] {
-                let blocks = [
-                    row_block(rows, cols, depth),
-                    thread_block(rows, cols, depth),
-                ];
-                for block in blocks.into_iter().flatten() {
+    fn the_row_splits_of_each_shape() {
+        assert_eq!(split_by_threads(768, 256, 8256, 2), Some(192));
+        assert_eq!(split_by_threads(256, 256, 9984, 2), Some(128));
+        assert_eq!(split_by_threads(768, 256, 8256, 4), Some(192));
+        assert_eq!(split_by_threads(768, 256, 8256, 8), None);
+        assert_eq!(split_by_threads(768, 256, 8256, 1), None);
+        assert_eq!(split_by_threads(768, 256, 512, 2), None);
+        assert_eq!(split_by_threads(200, 256, 8256, 2), None);
+        assert_eq!(split_by_threads(1024, 256, 8256, 2), None);
+        assert_eq!(row_block(79872, 768, 256), Some(512));
+        assert_eq!(row_block(8256, 768, 256), Some(464));
+        assert_eq!(row_block(1000, 768, 256), None);
+        // 79,370 rows in blocks of 512 leave 10 in the last.
+        assert_eq!(row_block(79370, 256, 1100), Some(512));
+        assert_eq!(row_block(79370, 40, 512), Some(512));
+        assert_eq!(row_block(79370, 40, 1100), None);
+        // Every block of a split by the pool's size, the last one too, keeps more than 64
+        // rows, and the blocks share the rows out evenly enough that no thread gets more
+        // than two.
+        for t in 2..=8 {
+            for rows in 256..1024 {
+                if let Some(block) = split_by_threads(rows, 256, 8256, t) {
+                    let blocks = rows.div_ceil(block);
+                    let last = rows - (blocks - 1) * block;
                     assert!(
-                        keeps_gemms_depth_blocks(rows, cols, depth, block),
-                        "{rows} rows, block {block}"
+                        block >= MIN_THREAD_BLOCK && last > 64,
+                        "{rows} rows on {t}: {block}, last {last}"
                     );
-                    assert!(block >= 16 && block % 16 == 0);
+                    assert!(blocks <= 2 * t, "{rows} rows on {t}: {blocks} blocks");
                 }
             }
         }
