@@ -24,11 +24,13 @@ restricts the run to the cells named (e.g. `transformer_tft:512:train`).
 
 `--before` times an older build of our bench binary in the same cells, alternately with the
 current one, for before/after figures from one run. The GEMM yardstick (candle's matmul on
-2048³) is measured at the start and at the end; the table gives each training step's GEMM
-FLOP rate as a share of it. So is the FMA peak (`train_step --peak`: multiply-adds held in
-registers on the widest vector unit the CPU has, AVX-512 where it has it, the fastest any f32
-arithmetic runs here; never taken below the yardstick, and flagged if it reads below it), and
-a second table divides each cell's GEMM FLOPs by it: a floor under the step's time that no
+2048³) is measured at the start and at the end, and, in a run of its own beside each round's
+timed one, once after each training step (`train_step --share`); the table gives each step's
+GEMM FLOP rate as a share of the reading just after it (each round's median; the median of
+the rounds, and their range). The FMA peak is measured at the start and the end too
+(`train_step --peak`: multiply-adds held in registers on the widest vector unit the CPU has,
+AVX-512 where it has it, the fastest any f32 arithmetic runs here; never taken below the
+yardstick, and flagged if it reads below it), and a second table divides each cell's GEMM FLOPs by it: a floor under the step's time that no
 kernel can go below, and that floor as a share of PyTorch's time (above 0.5, a target of
 0.5 × PyTorch cannot be met on this machine by any implementation that does the model's
 arithmetic). Every table opens with the machine: the CPU's model, the instruction set our
@@ -146,6 +148,14 @@ def main():
                 "shared": run([exe] + common + ["--pairs-per-trace", str(a.pairs_per_trace)])
                 if ev and a.pairs_per_trace else None,
             }
+            # The GEMM share: a run of the same steps, each followed by one yardstick
+            # product (`--share`; on a VM whose speed drifts by half within a minute, a
+            # share against readings minutes apart measures the drift as much as the step),
+            # apart from the timed run, whose steps then follow no product of another size.
+            if not ev:
+                sh = run([exe] + common + ["--share"])
+                if ok(sh) and ok(this["ours"]) and sh.get("share_of_yardstick"):
+                    this["ours"]["share_of_yardstick"] = sh["share_of_yardstick"]
             for k, r in this.items():
                 if r is None:
                     continue
@@ -169,6 +179,9 @@ def main():
                        cpu_per_wall=med([r["cpu_per_wall"] for r in good]))
             if all("gemm_gflops" in r for r in good):
                 row["gemm_gflops"] = med([r["gemm_gflops"] for r in good])
+            shares = [r["share_of_yardstick"]["median"] for r in good if r.get("share_of_yardstick")]
+            if shares:
+                row["shares"] = shares
             ratios = [o["median_ms"] / t["median_ms"] for o, t in zip(rs, runs["theirs"]) if ok(o) and ok(t)]
             if ratios:
                 row["ratios"] = ratios
@@ -197,7 +210,7 @@ def main():
     print()
     # One ratio as is; several as their median and range.
     spread = lambda rs: "–" if not rs else f"{rs[0]:.2f}" if len(rs) == 1 else f"{med(rs):.2f} ({min(rs):.2f}–{max(rs):.2f})"
-    print("| model | B | mode | before ms | before / torch | ours ms | ours samples/s | ours cpu/wall | GEMM GFLOP/s (share of yardstick) | torch ms | torch samples/s | torch cpu/wall | ours / torch |")
+    print("| model | B | mode | before ms | before / torch | ours ms | ours samples/s | ours cpu/wall | GEMM GFLOP/s (share of the yardstick beside each step: median of the rounds, their range) | torch ms | torch samples/s | torch cpu/wall | ours / torch |")
     print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for o, t, bf in rows:
         if "error" in o:
@@ -213,7 +226,15 @@ def main():
             bft = f"{bf['median_ms']:.0f} | " + (spread(bf.get("ratios")) if t and "error" not in t else "–")
         else:
             bft = (bf or {}).get("error", "–") + " | –"
-        rate = f"{o['gemm_gflops']:.0f} ({o['gemm_gflops'] / peak:.0%})" if "gemm_gflops" in o and peak else "–"
+        # Each round's median share against the yardstick beside each step; the start/end
+        # mean only where a cell has no such reading.
+        if o.get("shares"):
+            sh = o["shares"]
+            rate = (f"{o['gemm_gflops']:.0f} ({med(sh):.0%}" + (f", {min(sh):.0%}–{max(sh):.0%}" if len(sh) > 1 else "") + ")")
+        elif "gemm_gflops" in o and peak:
+            rate = f"{o['gemm_gflops']:.0f} ({o['gemm_gflops'] / peak:.0%} of the start/end mean)"
+        else:
+            rate = "–"
         print(f"| {o['arch']} {o['hidden']}/{o['layers']}/{o['heads']} | {o['batch']} | {o['mode']} | {bft} | {ours} | {rate} | {tm} |")
     if ceiling:
         print()

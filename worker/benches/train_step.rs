@@ -5,7 +5,7 @@
 //! `cargo bench -p groundlab-worker --bench train_step -- --arch transformer_ut --hidden 256
 //!  --layers 4 --heads 8 --batch 64 [--eval [--pairs-per-trace K]] [--steps 20] [--warmup 3]
 //!  [--ab-row-blocks | --ab-trace-prefix | --ab-dense-weights | --ab-on-pool |
-//!  --ab-thread-blocks]`, or
+//!  --ab-thread-blocks] [--share]`, or
 //!  `-- --gemm M,N,K` (candle's matmul on
 //! `[M,K]·[K,N]`), or `-- --peak` (the cores' multiply-add ceiling, see `fma_peak`).
 //!
@@ -18,6 +18,11 @@
 //! `kernels::set_thread_blocks`); the timings
 //! (`median_ms`, the phases) are the steps with them, and `ab` gives the median without and
 //! the geometric mean of with / without over neighbouring pairs of steps.
+//!
+//! `--share`: after each timed step, one product of the yardstick (candle's matmul on
+//! 2048³); `share_of_yardstick` gives each step's GEMM FLOP rate over the yardstick's rate
+//! just after it (median, range, pairs). The step times are then of steps that follow a
+//! yardstick product.
 //!
 //! `--pairs-per-trace K`: the eval forward as the evaluation runs it, its B pairs drawn from
 //! ⌈B / K⌉ distinct traces (a test set pairs each trace with many descriptions, and the
@@ -106,6 +111,13 @@ fn main() -> anyhow::Result<()> {
         anyhow::bail!("--ab-{}: one A/B at a time", abs.join(" and --ab-"));
     }
     let ab_feature = abs.first().copied();
+    // `--share`: after each step, the yardstick once; the step's GEMM rate over the rate of
+    // the yardstick just after it. This VM's speed drifts by half within a minute, so a
+    // share against a yardstick read minutes away measures the drift as much as the step.
+    let share = args.iter().any(|a| a == "--share");
+    if share && ab_feature.is_some() {
+        anyhow::bail!("--share times every step beside the yardstick: not with an --ab-…");
+    }
     let per_trace: Option<usize> = arg(&args, "--pairs-per-trace")
         .map(|s| s.parse())
         .transpose()?;
@@ -168,6 +180,9 @@ fn main() -> anyhow::Result<()> {
     let f0 = groundlab_worker::models::kernels::gemm_flops();
     let (c0, m0, w0) = (cpu_seconds(), machine_cpu_seconds(), Instant::now());
     let mut times = Vec::with_capacity(steps);
+    let yardstick = share.then(Yardstick::new).transpose()?;
+    // (step ms, the yardstick's GFLOP/s just after it), with `--share`.
+    let mut beside = Vec::new();
     // With `--ab-…`, every other step runs without the feature.
     let mut off_times = Vec::new();
     let toggle = |on: bool| match ab_feature {
@@ -190,6 +205,9 @@ fn main() -> anyhow::Result<()> {
             on_pool(|| step(phases))?;
         }
         let ms = t.elapsed().as_secs_f64() * 1e3;
+        if let Some(y) = &yardstick {
+            beside.push((ms, y.gflops()?));
+        }
         if off {
             off_times.push(ms);
         } else {
@@ -209,6 +227,7 @@ fn main() -> anyhow::Result<()> {
         serde_json::json!({"pairs": logs.len(), "on_over_off": geomean,
             "off_median_ms": median_of(&mut off_times)})
     });
+    // The wall time and CPU share include the yardstick's runs with `--share`.
     let wall = w0.elapsed().as_secs_f64();
     // Every GEMM of a step runs through the kernels (candle's matmul is not called on the
     // CPU path), so this is the step's GEMM work, the attention's recomputed scores included.
@@ -216,6 +235,14 @@ fn main() -> anyhow::Result<()> {
     let (cpu, machine) = (cpu_seconds() - c0, machine_cpu_seconds() - m0);
     let median = median_of(&mut times);
     let timed = times.len() as f64;
+    // Each step's GEMM rate (its FLOPs are the same every step) over the yardstick's beside it.
+    let share = (!beside.is_empty()).then(|| {
+        let mut shares: Vec<f64> = beside.iter().map(|&(ms, y)| flops / ms / 1e6 / y).collect();
+        let mut yards: Vec<f64> = beside.iter().map(|&(_, y)| y).collect();
+        serde_json::json!({"pairs": shares.len(), "median": median_of(&mut shares),
+            "min": shares[0], "max": shares[shares.len() - 1],
+            "yardstick_median_gflops": median_of(&mut yards)})
+    });
     println!(
         "{}",
         serde_json::json!({
@@ -233,6 +260,7 @@ fn main() -> anyhow::Result<()> {
             "update_ms": phases[2] / timed,
             "ab": ab.map(|r| serde_json::json!({
                 "what": ab_feature, "result": r})),
+            "share_of_yardstick": share,
         })
     );
     Ok(())
@@ -265,6 +293,35 @@ fn gemm_throughput(mnk: &str) -> anyhow::Result<()> {
         })
     );
     Ok(())
+}
+
+/// The yardstick (candle's matmul on 2048³) as `--share` runs it after each step: one product
+/// a reading, its operands made once.
+struct Yardstick {
+    a: Tensor,
+    b: Tensor,
+}
+
+impl Yardstick {
+    const N: usize = 2048;
+
+    fn new() -> anyhow::Result<Yardstick> {
+        let ones = || Tensor::ones((Self::N, Self::N), candle_core::DType::F32, &Device::Cpu);
+        let y = Yardstick {
+            a: ones()?,
+            b: ones()?,
+        };
+        // The first product faults its output's pages in.
+        let _ = y.a.matmul(&y.b)?;
+        Ok(y)
+    }
+
+    /// One product's GFLOP/s.
+    fn gflops(&self) -> anyhow::Result<f64> {
+        let t = Instant::now();
+        let _ = self.a.matmul(&self.b)?;
+        Ok(2.0 * (Self::N as f64).powi(3) / t.elapsed().as_secs_f64() / 1e9)
+    }
 }
 
 /// The median seconds and GFLOP/s of candle's matmul on `[M,K]·[K,N]`.

@@ -388,6 +388,61 @@ fn lstm_layer() {
     }
 }
 
+/// An input no parameter reaches (a first layer's: the data) gets no gradient from the
+/// linear and LSTM kernels, which skip its product, and every parameter's gradient is then
+/// the same to the bit as when the input is a variable.
+#[test]
+fn an_input_no_parameter_reaches_gets_no_gradient_and_changes_no_bit() {
+    let mut r = Seeded::new(8, 0);
+    let bits = |t: &Tensor| -> Vec<u32> {
+        let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        v.iter().map(|x| x.to_bits()).collect()
+    };
+    // The gradients of `Σ w ⊙ f(x)` for the parameters, and whether x got one.
+    let grads = |x: &Tensor, params: &[&Var], f: &dyn Fn(&Tensor) -> Tensor, w: &Tensor| {
+        let g = (f(x) * w).unwrap().sum_all().unwrap().backward().unwrap();
+        let ps: Vec<Vec<u32>> = params
+            .iter()
+            .map(|p| bits(g.get(p.as_tensor()).expect("a parameter's gradient")))
+            .collect();
+        (ps, g.get(x).is_some())
+    };
+    for relu in [false, true] {
+        let x = random(&mut r, &[300, 37], -1.0, 1.0);
+        let w = random(&mut r, &[41, 37], -0.5, 0.5);
+        let b = random(&mut r, &[41], -0.5, 0.5);
+        let out = random(&mut r, &[300, 41], -1.0, 1.0);
+        let f = |x: &Tensor| kernels::linear(x, w.as_tensor(), b.as_tensor(), relu).unwrap();
+        let (tracked, got) = grads(x.as_tensor(), &[&w, &b], &f, out.as_tensor());
+        assert!(
+            got,
+            "linear relu={relu}: a variable input gets its gradient"
+        );
+        let data = x.as_tensor().detach();
+        let (plain, got) = grads(&data, &[&w, &b], &f, out.as_tensor());
+        assert!(!got, "linear relu={relu}: the data got a gradient");
+        assert_eq!(
+            tracked, plain,
+            "linear relu={relu}: parameter gradients differ"
+        );
+    }
+    let (bsz, len, d_in, h) = (40, 9, 13, 48);
+    let x = random(&mut r, &[bsz, len, d_in], -1.5, 1.5);
+    let wih = random(&mut r, &[4 * h, d_in], -0.3, 0.3);
+    let bias = random(&mut r, &[4 * h], -0.3, 0.3);
+    let whh = random(&mut r, &[4 * h, h], -0.3, 0.3);
+    let out = random(&mut r, &[bsz, len, h], -1.0, 1.0);
+    let f = |x: &Tensor| {
+        kernels::lstm_layer(x, wih.as_tensor(), bias.as_tensor(), whh.as_tensor()).unwrap()
+    };
+    let params = [&wih, &bias, &whh];
+    let (tracked, got) = grads(x.as_tensor(), &params, &f, out.as_tensor());
+    assert!(got, "lstm: a variable input gets its gradient");
+    let (plain, got) = grads(&x.as_tensor().detach(), &params, &f, out.as_tensor());
+    assert!(!got, "lstm: the data got a gradient");
+    assert_eq!(tracked, plain, "lstm: parameter gradients differ");
+}
+
 #[test]
 fn the_vectorisable_exp_is_within_two_ulps_of_libm() {
     let mut worst = 0f64;

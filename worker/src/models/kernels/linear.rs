@@ -249,9 +249,22 @@ impl CustomOp3 for Linear {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (m, k) = x.dims2()?;
         let n = w.dim(0)?;
+        // An input that no parameter reaches (the models' first layers read the data) gets no
+        // gradient: candle would only zero a buffer for it and add the product to it.
+        let want_dx = x.track_op();
         // The incoming gradient is copied only to pass it back through the ReLU.
-        let through = |g: &[f32]| -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
-            with_data(w, |w| with_data(x, |x| backward_new(g, x, w, (m, k, n))))?
+        let through = |g: &[f32]| -> Result<(Option<Vec<f32>>, Vec<f32>, Vec<f32>)> {
+            with_data(w, |w| {
+                with_data(x, |x| {
+                    if want_dx {
+                        let (dx, dw, db) = backward_new(g, x, w, (m, k, n));
+                        (Some(dx), dw, db)
+                    } else {
+                        let (dw, db) = backward(g, x, w, (m, k, n), None);
+                        (None, dw, db)
+                    }
+                })
+            })?
         };
         let (dx, dw, db) = if self.relu {
             let mut g = with_data(g, copied)?;
@@ -261,7 +274,8 @@ impl CustomOp3 for Linear {
             with_data(g, through)??
         };
         Ok((
-            Some(Tensor::from_vec(dx, (m, k), x.device())?),
+            dx.map(|dx| Tensor::from_vec(dx, (m, k), x.device()))
+                .transpose()?,
             Some(Tensor::from_vec(dw, (n, k), x.device())?),
             Some(Tensor::from_vec(db, n, x.device())?),
         ))

@@ -448,6 +448,7 @@ impl CustomOp3 for LstmRecurrence {
         // The permuted W_hh transposed once, so each step's GEMM reads it row-major.
         let wpt = transposed(&s.wp, h4, h);
         let m = bsz * len;
+        let want_dx = x.track_op();
         let (dx, dwih, dwb) = with_data(g, |g| {
             with_data(res, |hs| {
                 with_data(x, |x| {
@@ -477,8 +478,15 @@ impl CustomOp3 for LstmRecurrence {
                         );
                         drop(hshift);
                         // Through the input projection: dx, dW_ih and the bias (both biases
-                        // receive the same gradient, dL/dxi summed over rows).
-                        let (dx, dwih, db) = linear::backward_new(&dxi, x, wih, (m, d_in, h4));
+                        // receive the same gradient, dL/dxi summed over rows). No dx for an
+                        // input no parameter reaches (the first layer's: the data).
+                        let (dx, dwih, db) = if want_dx {
+                            let (dx, dwih, db) = linear::backward_new(&dxi, x, wih, (m, d_in, h4));
+                            (Some(dx), dwih, db)
+                        } else {
+                            let (dwih, db) = linear::backward(&dxi, x, wih, (m, d_in, h4), None);
+                            (None, dwih, db)
+                        };
                         let mut dwb = zeroed(h4 * (h + 1));
                         dwb.par_chunks_mut(h + 1)
                             .zip(dwhh.par_chunks(h))
@@ -493,7 +501,7 @@ impl CustomOp3 for LstmRecurrence {
             })
         })????;
         Ok((
-            Some(tensor(dx, x)?),
+            dx.map(|dx| tensor(dx, x)).transpose()?,
             Some(tensor(dwih, wih)?),
             Some(tensor(dwb, wb)?),
         ))
