@@ -5,7 +5,7 @@
 //! `cargo bench -p groundlab-worker --bench train_step -- --arch transformer_ut --hidden 256
 //!  --layers 4 --heads 8 --batch 64 [--eval [--pairs-per-trace K]] [--steps 20] [--warmup 3]
 //!  [--ab-row-blocks | --ab-trace-prefix | --ab-dense-weights | --ab-on-pool |
-//!  --ab-thread-blocks] [--share]`, or
+//!  --ab-thread-blocks | --ab-positions] [--share]`, or
 //!  `-- --gemm M,N,K` (candle's matmul on
 //! `[M,K]·[K,N]`), or `-- --peak` (the cores' multiply-add ceiling, see `fma_peak`).
 //!
@@ -15,7 +15,8 @@
 //! the tall linear products, `kernels::set_dense_weights`; started from the calling thread
 //! instead of a pool thread, `kernels::on_pool`, which runs every other step; with gemm's
 //! own split of the products under 1,024 rows instead of blocks by the pool's size,
-//! `kernels::set_thread_blocks`); the timings
+//! `kernels::set_thread_blocks`; with the positional table added by candle's broadcast add
+//! before the dropout, `kernels::set_fused_positions`); the timings
 //! (`median_ms`, the phases) are the steps with them, and `ab` gives the median without and
 //! the geometric mean of with / without over neighbouring pairs of steps.
 //!
@@ -103,6 +104,7 @@ fn main() -> anyhow::Result<()> {
         "dense-weights",
         "on-pool",
         "thread-blocks",
+        "positions",
     ]
     .into_iter()
     .filter(|f| args.iter().any(|a| *a == format!("--ab-{f}")))
@@ -190,6 +192,7 @@ fn main() -> anyhow::Result<()> {
         Some("trace-prefix") => groundlab_worker::models::kernels::set_trace_prefix(on),
         Some("dense-weights") => groundlab_worker::models::kernels::set_dense_weights(on),
         Some("thread-blocks") => groundlab_worker::models::kernels::set_thread_blocks(on),
+        Some("positions") => groundlab_worker::models::kernels::set_fused_positions(on),
         _ => {}
     };
     for i in 0..steps {

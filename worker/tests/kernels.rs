@@ -388,6 +388,59 @@ fn lstm_layer() {
     }
 }
 
+/// The positional table added inside dropout's pass gives the bits of the broadcast add and
+/// the dropout as two ops, output and gradient, for the layouts the Transformers use (a
+/// table along time for `[B, T, N, h]` objects, along words for `[B, S, h]`) and without a
+/// mask (eval mode); the table gets no gradient.
+#[test]
+fn positions_added_inside_dropout_give_the_two_ops_bits() {
+    let mut r = Seeded::new(9, 0);
+    let bits = |t: &Tensor| -> Vec<u32> {
+        let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        v.iter().map(|x| x.to_bits()).collect()
+    };
+    // (x's shape, the table's broadcast shape, its rows, rows of x to a position)
+    let cases: [(&[usize], &[usize], usize, usize); 3] = [
+        (&[5, 7, 3, 24], &[1, 7, 1, 24], 7, 3),
+        (&[9, 11, 40], &[1, 11, 40], 11, 1),
+        (&[300, 2, 1, 130], &[1, 2, 1, 130], 2, 1),
+    ];
+    for (k, (xs, ps, period, inner)) in cases.into_iter().enumerate() {
+        let x = random(&mut r, xs, -1.0, 1.0);
+        let pe = random(&mut r, ps, -1.0, 1.0).as_tensor().detach();
+        let table = pe.reshape((period, xs[xs.len() - 1])).unwrap();
+        let w = random(&mut r, xs, -1.0, 1.0);
+        for mask in [
+            Some(Mask {
+                seed: 77 + k as u64,
+                p: 0.1,
+            }),
+            None,
+        ] {
+            let fused = kernels::add_positions(x.as_tensor(), &table, inner, mask).unwrap();
+            let sum = x.as_tensor().broadcast_add(&pe).unwrap();
+            let two = match mask {
+                Some(m) => kernels::dropout(&sum, m).unwrap(),
+                None => sum,
+            };
+            assert_eq!(bits(&fused), bits(&two), "case {k}, {mask:?}: outputs");
+            let gf = (&fused * w.as_tensor()).unwrap().sum_all().unwrap();
+            let gf = gf.backward().unwrap();
+            let gt = (&two * w.as_tensor()).unwrap().sum_all().unwrap();
+            let gt = gt.backward().unwrap();
+            let (a, b) = (
+                gf.get(x.as_tensor()).unwrap(),
+                gt.get(x.as_tensor()).unwrap(),
+            );
+            assert_eq!(bits(a), bits(b), "case {k}, {mask:?}: gradients");
+            assert!(
+                gf.get(&table).is_none() && gf.get(&pe).is_none(),
+                "case {k}: the table got a gradient"
+            );
+        }
+    }
+}
+
 /// An input no parameter reaches (a first layer's: the data) gets no gradient from the
 /// linear and LSTM kernels, which skip its product, and every parameter's gradient is then
 /// the same to the bit as when the input is a variable.

@@ -5,7 +5,7 @@
 
 use super::kernels::{self, EncoderParams, Rows};
 use super::ops;
-pub use super::ops::{dropout, sigmoid, softmax_last, Mode};
+pub use super::ops::{add_positions_dropout, dropout, sigmoid, softmax_last, Mode};
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 

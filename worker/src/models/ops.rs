@@ -124,6 +124,37 @@ pub fn dropout(xs: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
     xs * mask
 }
 
+/// `dropout(xs + pe, p)` for a positional table `pe` that broadcasts to `xs` along one axis
+/// (`[1, T, 1, h]` to `[B, T, N, h]`, `[1, S, h]` to `[B, S, h]`). Fused: one op, the add
+/// inside dropout's pass and no gradient for the table (`kernels::add_positions`); the same
+/// numbers as the two ops, which the composite path runs.
+pub fn add_positions_dropout(xs: &Tensor, pe: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
+    if fused(xs) && kernels::fused_positions() && !pe.track_op() {
+        if let Some((period, inner)) = table_axis(xs.dims(), pe.dims()) {
+            let h = *xs.dims().last().expect("rank ≥ 1");
+            let table = pe.reshape((period, h))?;
+            return kernels::add_positions(xs, &table, inner, mode.mask(p));
+        }
+    }
+    dropout(&xs.broadcast_add(pe)?, p, mode)
+}
+
+/// For a table of `pe` dimensions broadcast to `x`'s: its positions and the rows of x to each
+/// (the product of x's dimensions between the table's axis and the last), when the table
+/// varies along at most one axis besides the last and matches x there.
+fn table_axis(x: &[usize], pe: &[usize]) -> Option<(usize, usize)> {
+    let r = x.len();
+    if r < 2 || pe.len() != r || pe[r - 1] != x[r - 1] {
+        return None;
+    }
+    let axes: Vec<usize> = (0..r - 1).filter(|&a| pe[a] != 1).collect();
+    match axes[..] {
+        [] => Some((1, 1)),
+        [a] if pe[a] == x[a] => Some((x[a], x[a + 1..r - 1].iter().product())),
+        _ => None,
+    }
+}
+
 /// `act(x Wᵀ + b)` over the last axis of `xs`. Fused (with a bias): one op, the bias and
 /// ReLU applied as the GEMM's rows are written, backward by two GEMMs and a column sum.
 pub fn linear(xs: &Tensor, weight: &Tensor, bias: Option<&Tensor>, relu: bool) -> Result<Tensor> {

@@ -12,7 +12,7 @@
 //! of the reference, so results differ from PyTorch only by float rounding.
 
 use super::kernels::Assembly;
-use super::nn::{dropout, positional_table, sigmoid, Linear, Mlp, Mode, Stack};
+use super::nn::{add_positions_dropout, positional_table, sigmoid, Linear, Mlp, Mode, Stack};
 use super::ops;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -148,10 +148,13 @@ impl Transformer {
         let t = objs.dim(1)?;
         let h = self.h;
         let pe_t = self.pe.narrow(0, 0, t)?.reshape((1, t, 1, h))?;
-        let o = self.fc_cast_obj.forward(objs)?.broadcast_add(&pe_t)?;
-        let o = self.tag(&dropout(&o, self.dropout, mode)?, true)?;
-        let bd = self.fc_cast_body.forward(body)?.broadcast_add(&pe_t)?;
-        let bd = self.tag(&dropout(&bd, self.dropout, mode)?, true)?;
+        let o = self.fc_cast_obj.forward(objs)?;
+        let o = self.tag(&add_positions_dropout(&o, &pe_t, self.dropout, mode)?, true)?;
+        let bd = self.fc_cast_body.forward(body)?;
+        let bd = self.tag(
+            &add_positions_dropout(&bd, &pe_t, self.dropout, mode)?,
+            true,
+        )?;
         Ok((o, bd))
     }
 
@@ -159,11 +162,10 @@ impl Transformer {
     /// word aggregation, their summary) and the query, `[B,R,h]`.
     fn encode_tail(&self, descr: &Tensor, mode: &mut Mode) -> Result<Tensor> {
         let (b, s, _) = descr.dims3()?;
-        let w = self
-            .fc_cast_words
-            .forward(descr)?
-            .broadcast_add(&self.pe.narrow(0, 0, s)?.unsqueeze(0)?)?;
-        let mut w = self.tag(&dropout(&w, self.dropout, mode)?, false)?; // [B,S,h]
+        let w = self.fc_cast_words.forward(descr)?;
+        let pe_s = self.pe.narrow(0, 0, s)?.unsqueeze(0)?;
+        let w = add_positions_dropout(&w, &pe_s, self.dropout, mode)?;
+        let mut w = self.tag(&w, false)?; // [B,S,h]
         if let Some(wt) = &self.word {
             w = wt
                 .reduce(&Tensor::cat(&[&w, &self.q(b)?], 1)?, mode)?

@@ -1,7 +1,7 @@
 //! Fused CPU kernels with hand-written backward passes: the linear layer (bias and ReLU
-//! around the GEMM), LayerNorm, dropout, the attention core, a whole Transformer encoder
-//! layer, the assembly of a Transformer's token sequences, an LSTM layer (input projection
-//! and recurrence), and Adam's update in place.
+//! around the GEMM), LayerNorm, dropout (and the positional encoding added before it), the
+//! attention core, a whole Transformer encoder layer, the assembly of a Transformer's token
+//! sequences, an LSTM layer (input projection and recurrence), and Adam's update in place.
 //!
 //! Why: candle runs every elementwise op, broadcast and reduction as its own single-threaded
 //! pass with a fresh output tensor, and its backward adds up the gradients of a tensor used
@@ -48,6 +48,7 @@ mod last_attention;
 mod linear;
 mod lstm;
 mod norm;
+mod positions;
 mod sequences;
 
 pub use adam::adam_update;
@@ -59,6 +60,7 @@ pub use encoder::{
 pub use linear::linear;
 pub use lstm::lstm_layer;
 pub use norm::layer_norm;
+pub use positions::{add_positions, fused_positions, set_fused_positions};
 pub use sequences::{
     gathered_sequences, sequences, set_trace_prefix, trace_prefix, Assembly, TracePrefix,
 };
