@@ -205,6 +205,9 @@ struct Linear {
     relu: bool,
 }
 
+/// `(dL/dx when wanted, dL/dW, dL/db)`.
+type Grads = (Option<Vec<f32>>, Vec<f32>, Vec<f32>);
+
 impl CustomOp3 for Linear {
     fn name(&self) -> &'static str {
         "groundlab-linear"
@@ -253,7 +256,7 @@ impl CustomOp3 for Linear {
         // gradient: candle would only zero a buffer for it and add the product to it.
         let want_dx = x.track_op();
         // The incoming gradient is copied only to pass it back through the ReLU.
-        let through = |g: &[f32]| -> Result<(Option<Vec<f32>>, Vec<f32>, Vec<f32>)> {
+        let through = |g: &[f32]| -> Result<Grads> {
             with_data(w, |w| {
                 with_data(x, |x| {
                     if want_dx {

@@ -88,7 +88,7 @@ impl CustomOp1 for AddPositions {
 pub fn add_positions(x: &Tensor, pe: &Tensor, inner: usize, mask: Option<Mask>) -> Result<Tensor> {
     let (period, h) = pe.dims2()?;
     let rows = x.elem_count() / h.max(1);
-    if h == 0 || inner == 0 || x.dims().last() != Some(&h) || rows % (inner * period) != 0 {
+    if h == 0 || inner == 0 || x.dims().last() != Some(&h) || !rows.is_multiple_of(inner * period) {
         candle_core::bail!(
             "groundlab-add-positions: x {:?}, table {:?}, {inner} rows a position",
             x.dims(),
