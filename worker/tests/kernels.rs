@@ -13,6 +13,12 @@ fn random(r: &mut Seeded, shape: &[usize], lo: f64, hi: f64) -> Var {
     Var::from_tensor(&Tensor::from_vec(v, shape, &Device::Cpu).unwrap()).unwrap()
 }
 
+/// The bits of every element of `t`, for comparisons that allow no rounding.
+fn bits(t: &Tensor) -> Vec<u32> {
+    let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
 /// `f` (fused) and `g` (composite) agree in value and in the gradient of `Σ w ⊙ out` with
 /// respect to each input.
 fn agree(
@@ -395,10 +401,6 @@ fn lstm_layer() {
 #[test]
 fn positions_added_inside_dropout_give_the_two_ops_bits() {
     let mut r = Seeded::new(9, 0);
-    let bits = |t: &Tensor| -> Vec<u32> {
-        let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        v.iter().map(|x| x.to_bits()).collect()
-    };
     // (x's shape, the table's broadcast shape, its rows, rows of x to a position)
     let cases: [(&[usize], &[usize], usize, usize); 3] = [
         (&[5, 7, 3, 24], &[1, 7, 1, 24], 7, 3),
@@ -447,10 +449,6 @@ fn positions_added_inside_dropout_give_the_two_ops_bits() {
 #[test]
 fn an_input_no_parameter_reaches_gets_no_gradient_and_changes_no_bit() {
     let mut r = Seeded::new(8, 0);
-    let bits = |t: &Tensor| -> Vec<u32> {
-        let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        v.iter().map(|x| x.to_bits()).collect()
-    };
     // The gradients of `Σ w ⊙ f(x)` for the parameters, and whether x got one.
     let grads = |x: &Tensor, params: &[&Var], f: &dyn Fn(&Tensor) -> Tensor, w: &Tensor| {
         let g = (f(x) * w).unwrap().sum_all().unwrap().backward().unwrap();
