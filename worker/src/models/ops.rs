@@ -492,6 +492,31 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
+    /// The fused positional add takes a table that varies along one axis besides the last and
+    /// matches x there (or along none); anything else goes to the two ops.
+    #[test]
+    fn the_table_axis_of_each_layout() {
+        // Objects and body: a table along time, N rows of x to each position.
+        assert_eq!(
+            table_axis(&[64, 30, 3, 256], &[1, 30, 1, 256]),
+            Some((30, 3))
+        );
+        assert_eq!(
+            table_axis(&[64, 30, 1, 256], &[1, 30, 1, 256]),
+            Some((30, 1))
+        );
+        // Words: a table along the words.
+        assert_eq!(table_axis(&[64, 9, 256], &[1, 9, 256]), Some((9, 1)));
+        // One position: the same row for every row of x.
+        assert_eq!(table_axis(&[64, 1, 3, 256], &[1, 1, 1, 256]), Some((1, 1)));
+        // A table that varies along two axes, is shorter than x, has another width or rank.
+        assert_eq!(table_axis(&[64, 30, 3, 256], &[1, 30, 3, 256]), None);
+        assert_eq!(table_axis(&[64, 30, 3, 256], &[1, 29, 1, 256]), None);
+        assert_eq!(table_axis(&[64, 30, 3, 256], &[1, 30, 1, 128]), None);
+        assert_eq!(table_axis(&[64, 30, 256], &[30, 256]), None);
+        assert_eq!(table_axis(&[256], &[256]), None);
+    }
+
     /// The composite assembly gives the fused op's sequences, value for value, in every
     /// layout (the fused op's gradients are checked in `worker/tests/kernels.rs`).
     #[test]
