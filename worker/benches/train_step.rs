@@ -182,7 +182,7 @@ fn main() -> anyhow::Result<()> {
     let f0 = groundlab_worker::models::kernels::gemm_flops();
     let (c0, m0, w0) = (cpu_seconds(), machine_cpu_seconds(), Instant::now());
     let mut times = Vec::with_capacity(steps);
-    let yardstick = share.then(Yardstick::new).transpose()?;
+    let yardstick = share.then(|| Product::new(2048, 2048, 2048)).transpose()?;
     // (step ms, the yardstick's GFLOP/s just after it), with `--share`.
     let mut beside = Vec::new();
     // With `--ab-…`, every other step runs without the feature.
@@ -298,50 +298,49 @@ fn gemm_throughput(mnk: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The yardstick (candle's matmul on 2048³) as `--share` runs it after each step: one product
-/// a reading, its operands made once.
-struct Yardstick {
+/// One candle matmul `[M,K]·[K,N]`, its operands made once and the first product (which
+/// faults its output's pages in) run: `--gemm` times it over and over, `--share` once after
+/// each step on the yardstick's 2048³.
+struct Product {
     a: Tensor,
     b: Tensor,
+    flop: f64,
 }
 
-impl Yardstick {
-    const N: usize = 2048;
-
-    fn new() -> anyhow::Result<Yardstick> {
-        let ones = || Tensor::ones((Self::N, Self::N), candle_core::DType::F32, &Device::Cpu);
-        let y = Yardstick {
-            a: ones()?,
-            b: ones()?,
+impl Product {
+    fn new(m: usize, n: usize, k: usize) -> anyhow::Result<Product> {
+        let ones = |r, c| Tensor::ones((r, c), candle_core::DType::F32, &Device::Cpu);
+        let p = Product {
+            a: ones(m, k)?,
+            b: ones(k, n)?,
+            flop: 2.0 * (m * n * k) as f64,
         };
-        // The first product faults its output's pages in.
-        let _ = y.a.matmul(&y.b)?;
-        Ok(y)
+        let _ = p.a.matmul(&p.b)?;
+        Ok(p)
+    }
+
+    /// One product's seconds.
+    fn seconds(&self) -> anyhow::Result<f64> {
+        let t = Instant::now();
+        let _ = self.a.matmul(&self.b)?;
+        Ok(t.elapsed().as_secs_f64())
     }
 
     /// One product's GFLOP/s.
     fn gflops(&self) -> anyhow::Result<f64> {
-        let t = Instant::now();
-        let _ = self.a.matmul(&self.b)?;
-        Ok(2.0 * (Self::N as f64).powi(3) / t.elapsed().as_secs_f64() / 1e9)
+        Ok(self.flop / self.seconds()? / 1e9)
     }
 }
 
 /// The median seconds and GFLOP/s of candle's matmul on `[M,K]·[K,N]`.
 fn gemm_timing(m: usize, n: usize, k: usize) -> anyhow::Result<(f64, f64)> {
-    let dev = Device::Cpu;
-    let a = Tensor::ones((m, k), candle_core::DType::F32, &dev)?;
-    let b = Tensor::ones((k, n), candle_core::DType::F32, &dev)?;
-    let _ = a.matmul(&b)?;
-    let reps = ((4e10 / (2.0 * (m * n * k) as f64)) as usize).clamp(3, 1000);
-    let mut times = Vec::with_capacity(reps);
-    for _ in 0..reps {
-        let t = Instant::now();
-        let _ = a.matmul(&b)?;
-        times.push(t.elapsed().as_secs_f64());
-    }
+    let p = Product::new(m, n, k)?;
+    let reps = ((4e10 / p.flop) as usize).clamp(3, 1000);
+    let mut times = (0..reps)
+        .map(|_| p.seconds())
+        .collect::<anyhow::Result<Vec<f64>>>()?;
     let med = median_of(&mut times);
-    Ok((med, 2.0 * (m * n * k) as f64 / med / 1e9))
+    Ok((med, p.flop / med / 1e9))
 }
 
 /// `--peak`: the cores' multiply-add ceiling (`kernels::peak`): every FMA instruction set of

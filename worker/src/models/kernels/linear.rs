@@ -168,6 +168,25 @@ pub(super) fn backward_new(
     (dx, dw, db)
 }
 
+/// [`backward_new`] when `want_dx`, else only `(dW, db)` ([`backward`] without `dL/dx`): an
+/// input no parameter reaches (a first layer's, the data) needs no gradient, and candle
+/// would only zero a buffer for it and add the product to it.
+pub(super) fn backward_wanted(
+    g: &[f32],
+    x: &[f32],
+    w: &[f32],
+    dims: (usize, usize, usize),
+    want_dx: bool,
+) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+    if want_dx {
+        let (dx, dw, db) = backward_new(g, x, w, dims);
+        (Some(dx), dw, db)
+    } else {
+        let (dw, db) = backward(g, x, w, dims, None);
+        (None, dw, db)
+    }
+}
+
 /// Sums of the columns of a row-major matrix `width` wide, in parallel over row blocks.
 pub(super) fn column_sums(g: &[f32], width: usize) -> Vec<f32> {
     let rows = rows_per_task(width);
@@ -252,21 +271,11 @@ impl CustomOp3 for Linear {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (m, k) = x.dims2()?;
         let n = w.dim(0)?;
-        // An input that no parameter reaches (the models' first layers read the data) gets no
-        // gradient: candle would only zero a buffer for it and add the product to it.
         let want_dx = x.track_op();
         // The incoming gradient is copied only to pass it back through the ReLU.
         let through = |g: &[f32]| -> Result<Grads> {
             with_data(w, |w| {
-                with_data(x, |x| {
-                    if want_dx {
-                        let (dx, dw, db) = backward_new(g, x, w, (m, k, n));
-                        (Some(dx), dw, db)
-                    } else {
-                        let (dw, db) = backward(g, x, w, (m, k, n), None);
-                        (None, dw, db)
-                    }
-                })
+                with_data(x, |x| backward_wanted(g, x, w, (m, k, n), want_dx))
             })?
         };
         let (dx, dw, db) = if self.relu {

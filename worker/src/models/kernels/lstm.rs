@@ -480,13 +480,8 @@ impl CustomOp3 for LstmRecurrence {
                         // Through the input projection: dx, dW_ih and the bias (both biases
                         // receive the same gradient, dL/dxi summed over rows). No dx for an
                         // input no parameter reaches (the first layer's: the data).
-                        let (dx, dwih, db) = if want_dx {
-                            let (dx, dwih, db) = linear::backward_new(&dxi, x, wih, (m, d_in, h4));
-                            (Some(dx), dwih, db)
-                        } else {
-                            let (dwih, db) = linear::backward(&dxi, x, wih, (m, d_in, h4), None);
-                            (None, dwih, db)
-                        };
+                        let (dx, dwih, db) =
+                            linear::backward_wanted(&dxi, x, wih, (m, d_in, h4), want_dx);
                         let mut dwb = zeroed(h4 * (h + 1));
                         dwb.par_chunks_mut(h + 1)
                             .zip(dwhh.par_chunks(h))

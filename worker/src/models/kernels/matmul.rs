@@ -248,7 +248,9 @@ unsafe fn gemm_at(
     let (rows, cols, depth) = (cv.rows, cv.cols, av.cols);
     let block = match par {
         gemm::Parallelism::None => None,
-        _ => row_block(rows, cols, depth).or_else(|| thread_block(rows, cols, depth)),
+        gemm::Parallelism::Rayon(t) => {
+            row_block(rows, cols, depth).or_else(|| thread_block(rows, cols, depth, t))
+        }
     };
     if let Some(block) = block {
         let c = SendPtr(c);
@@ -318,7 +320,7 @@ pub(super) fn row_block(rows: usize, cols: usize, depth: usize) -> Option<usize>
 }
 
 /// Rows per block for a product of 256 to 1,023 rows and a depth of at least
-/// [`THREAD_BLOCK_DEPTH`] that the caller shares between the pool's threads (the weight
+/// [`THREAD_BLOCK_DEPTH`] that the caller shares between `threads` of the pool (the weight
 /// gradients, `[h, B·len] · [B·len, h]`), on AVX-512: two blocks a thread where each keeps
 /// [`MIN_THREAD_BLOCK`] rows, else one; `None` (gemm's own split) otherwise, and with more
 /// threads than such blocks, where gemm's split keeps every thread busy.
@@ -332,11 +334,16 @@ pub(super) fn row_block(rows: usize, cols: usize, depth: usize) -> Option<usize>
 /// faster: AVX2 keeps it. Never for a product inside an already parallel loop (it runs on
 /// one thread; splitting it there only packs its right operand again per block, as it
 /// did the LSTM recurrence's backward before this rule).
-pub(super) fn thread_block(rows: usize, cols: usize, depth: usize) -> Option<usize> {
+pub(super) fn thread_block(
+    rows: usize,
+    cols: usize,
+    depth: usize,
+    threads: usize,
+) -> Option<usize> {
     let on = ROW_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
         && THREAD_BLOCKS.load(std::sync::atomic::Ordering::Relaxed)
         && super::isa() == "avx512";
-    on.then(|| split_by_threads(rows, cols, depth, candle_core::utils::get_num_threads()))
+    on.then(|| split_by_threads(rows, cols, depth, threads))
         .flatten()
 }
 
