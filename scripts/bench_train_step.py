@@ -30,8 +30,8 @@ GEMM FLOP rate as a share of the reading just after it (each round's median; the
 the rounds, and their range). The FMA peak is measured at the start and the end too
 (`train_step --peak`: multiply-adds held in registers on the widest vector unit the CPU has,
 AVX-512 where it has it, the fastest any f32 arithmetic runs here; never taken below the
-yardstick, and flagged if it reads below it), and a second table divides each cell's GEMM FLOPs by it: a floor under the step's time that no
-kernel can go below, and that floor as a share of PyTorch's time (above 0.5, a target of
+yardstick, and flagged if it reads below it), and a second table divides each cell's GEMM
+FLOPs by it: a floor under the step's time that no kernel can go below, and that floor as a share of PyTorch's time (above 0.5, a target of
 0.5 × PyTorch cannot be met on this machine by any implementation that does the model's
 arithmetic). Every table opens with the machine: the CPU's model, the instruction set our
 kernels dispatched to (`kernels::isa()`) and the probe's.
