@@ -140,22 +140,47 @@ fn assert_runs_whole(runs: &Path) {
 }
 
 const CHAOS_JOBS: usize = 8;
+const CHAOS_STEPS: u64 = 2000;
+const CHAOS_KILLS: usize = 24;
 
-/// The runs under `runs` that have written their `result.json` (ended).
-fn results_written(runs: &Path) -> usize {
-    entries_under(runs)
-        .iter()
-        .filter(|p| name_of(p) == "result.json")
-        .count()
+/// How far the sweep under `runs` has got, in steps summed over its jobs: a job's newest
+/// checkpoint, or all of its `steps` once its `result.json` is written. It never goes back:
+/// a killed attempt resumes from its newest checkpoint, which stays until a newer one is
+/// whole.
+fn steps_done(runs: &Path, steps: u64) -> u64 {
+    let mut per_run: BTreeMap<PathBuf, u64> = BTreeMap::new();
+    for p in entries_under(runs) {
+        let name = name_of(&p);
+        let (run, at) = if name == "result.json" {
+            (p.parent().unwrap().to_path_buf(), steps)
+        } else if let Some(n) = name.strip_prefix("step_").and_then(|s| s.parse().ok()) {
+            let dir = p.parent().unwrap();
+            if name_of(dir) != "checkpoints" {
+                continue;
+            }
+            (dir.parent().unwrap().to_path_buf(), n)
+        } else {
+            continue;
+        };
+        let e = per_run.entry(run).or_default();
+        *e = (*e).max(at);
+    }
+    per_run.values().sum()
 }
 
-/// A sweep of 8 small jobs under 24 kill -9s at seeded random moments — of workers mostly,
-/// of the coordinator every fourth time (restarted at once, as a user would) — resumed to
-/// completion: every job has exactly one result, equal to the uninterrupted run's.
+/// A sweep of 8 small jobs under 24 kill -9s at seeded random points of its progress — of
+/// workers mostly, of the coordinator every fourth time (restarted at once, as a user
+/// would) — resumed to completion: every job has exactly one result, equal to the
+/// uninterrupted run's.
 #[test]
 fn a_sweep_under_two_dozen_kill9s_ends_with_the_uninterrupted_results() {
-    let text = grid("chaos", &["lstm_flat", "transformer_ut"], 4, 2000)
-        .replace("checkpoint_every = 20", "checkpoint_every = 25");
+    let text = grid(
+        "chaos",
+        &["lstm_flat", "transformer_ut"],
+        4,
+        CHAOS_STEPS as usize,
+    )
+    .replace("checkpoint_every = 20", "checkpoint_every = 25");
     let reference = Env::new("chaos-ref");
     let g = reference.write("g.toml", &text);
     let t0 = Instant::now();
@@ -166,38 +191,62 @@ fn a_sweep_under_two_dozen_kill9s_ends_with_the_uninterrupted_results() {
 
     let env = Env::new("chaos");
     let g = env.write("g.toml", &text);
-    // Kills land while jobs run: the schedule spreads over about the uninterrupted run's
-    // length, and every job may crash as often as it is hit.
+    let runs = env.dir.join("runs");
+    // Every job may crash as often as it is hit.
     let extra = ["--crash-limit", "1000"];
     let mut rng = SplitMix(0x5eed_c4a0);
-    // Never under 0.3 s: a worker killed before its handshake is a bad start, and three in a
-    // row stop a sweep (rightly: that is a broken worker binary).
-    let mean_gap = (uninterrupted.as_secs_f64() / 60.0).clamp(0.3, 1.5);
+    // The kills follow the sweep's progress, not the clock, so that they land while jobs
+    // run on a machine of any speed: the i-th waits until the jobs have done about
+    // (i + ½)/25 of their steps.
+    let total = CHAOS_JOBS as u64 * CHAOS_STEPS;
+    let at: Vec<u64> = (0..CHAOS_KILLS)
+        .map(|i| {
+            let share = (i as f64 + 0.5 + rng.between(-0.4, 0.4)) / (CHAOS_KILLS + 1) as f64;
+            (share * total as f64) as u64
+        })
+        .collect();
+    // A worker killed before its handshake is a bad start, and three in a row stop a sweep
+    // (rightly: that is a broken worker binary); so only processes this old are killed.
+    let settled = Duration::from_millis(300);
+    let mut first_seen: BTreeMap<u32, Instant> = BTreeMap::new();
     let mut coord = env.spawn_sweep(&g, 2, &extra, "sweep-0.log");
+    let mut coord_since = Instant::now();
     let (mut worker_kills, mut coordinator_kills) = (0, 0);
     let mut log = 0;
-    while worker_kills + coordinator_kills < 24 {
-        // The reference may have shared the cores with the other tests of this file (and the
-        // chaos run not), so its length is only a first guess: a schedule that falls behind
-        // the jobs' progress closes its gaps to the floor, so that the kills still land
-        // while jobs run.
-        let done = results_written(&env.dir.join("runs")) as f64 / CHAOS_JOBS as f64;
-        let behind = done > (worker_kills + coordinator_kills) as f64 / 24.0;
-        let gap = if behind { 0.3 } else { mean_gap };
-        std::thread::sleep(Duration::from_secs_f64(rng.between(1.0, 2.0) * gap));
+    while worker_kills + coordinator_kills < CHAOS_KILLS {
+        std::thread::sleep(Duration::from_millis(25));
         if let Some(status) = coord.try_wait().unwrap() {
             // Finished before the schedule did: the kills so far stand; the sweep is done.
             assert!(status.success(), "{status:?}");
             break;
         }
+        let now = Instant::now();
         let workers = children(coord.id());
-        if rng.next().is_multiple_of(4) || workers.is_empty() {
+        for w in &workers {
+            first_seen.entry(*w).or_insert(now);
+        }
+        let kill = worker_kills + coordinator_kills;
+        if steps_done(&runs, CHAOS_STEPS) < at[kill] {
+            continue;
+        }
+        if kill % 4 == 3 {
+            if now - coord_since < settled {
+                continue;
+            }
             kill_coordinator(&mut coord);
             coordinator_kills += 1;
             log += 1;
             coord = env.spawn_sweep(&g, 2, &extra, &format!("sweep-{log}.log"));
+            coord_since = Instant::now();
         } else {
-            let w = workers[(rng.next() % workers.len() as u64) as usize];
+            let old: Vec<u32> = workers
+                .into_iter()
+                .filter(|w| now - first_seen[w] >= settled)
+                .collect();
+            if old.is_empty() {
+                continue;
+            }
+            let w = old[(rng.next() % old.len() as u64) as usize];
             // A worker that exited between the look and the kill is no kill.
             if Command::new("kill")
                 .args(["-9", &w.to_string()])
@@ -216,10 +265,9 @@ fn a_sweep_under_two_dozen_kill9s_ends_with_the_uninterrupted_results() {
         uninterrupted.as_secs_f64()
     );
     assert!(
-        worker_kills + coordinator_kills >= 20,
-        "the sweep outran the schedule ({worker_kills} + {coordinator_kills} kills): make the jobs longer"
+        worker_kills + coordinator_kills >= 20 && coordinator_kills >= 4 && worker_kills >= 14,
+        "the sweep outran the schedule ({worker_kills} + {coordinator_kills} kills)"
     );
-    assert!(coordinator_kills >= 2 && worker_kills >= 10);
     // One more run is a resume with nothing to do.
     let again = env.sweep(&g, 2);
     ok(&again);
