@@ -5,7 +5,7 @@
 //! `cargo bench -p groundlab-worker --bench train_step -- --arch transformer_ut --hidden 256
 //!  --layers 4 --heads 8 --batch 64 [--eval [--pairs-per-trace K]] [--steps 20] [--warmup 3]
 //!  [--ab-row-blocks | --ab-trace-prefix | --ab-dense-weights | --ab-on-pool |
-//!  --ab-thread-blocks | --ab-positions] [--share]`, or
+//!  --ab-thread-blocks | --ab-positions | --ab-direct-grads] [--share]`, or
 //!  `-- --gemm M,N,K` (candle's matmul on
 //! `[M,K]·[K,N]`), or `-- --peak` (the cores' multiply-add ceiling, see `fma_peak`).
 //!
@@ -16,7 +16,8 @@
 //! instead of a pool thread, `kernels::on_pool`, which runs every other step; with gemm's
 //! own split of the products under 1,024 rows instead of blocks by the pool's size,
 //! `kernels::set_thread_blocks`; with the positional table added by candle's broadcast add
-//! before the dropout, `kernels::set_fused_positions`); the timings
+//! before the dropout, `kernels::set_fused_positions`; with every parameter gradient
+//! through candle's store, `kernels::set_direct`); the timings
 //! (`median_ms`, the phases) are the steps with them, and `ab` gives the median without and
 //! the geometric mean of with / without over neighbouring pairs of steps.
 //!
@@ -105,6 +106,7 @@ fn main() -> anyhow::Result<()> {
         "on-pool",
         "thread-blocks",
         "positions",
+        "direct-grads",
     ]
     .into_iter()
     .filter(|f| args.iter().any(|a| *a == format!("--ab-{f}")))
@@ -167,7 +169,7 @@ fn main() -> anyhow::Result<()> {
             let p = model.forward(&objs, &body, &descr, &mut Mode::Train(&mut rng))?;
             let loss = bce_loss(&p, &y)?;
             let t1 = Instant::now();
-            let grads = loss.backward()?;
+            let grads = groundlab_worker::models::backward(&loss)?;
             let t2 = Instant::now();
             opt.step(&grads)?;
             phases[0] += (t1 - t0).as_secs_f64() * 1e3;
@@ -193,6 +195,7 @@ fn main() -> anyhow::Result<()> {
         Some("dense-weights") => groundlab_worker::models::kernels::set_dense_weights(on),
         Some("thread-blocks") => groundlab_worker::models::kernels::set_thread_blocks(on),
         Some("positions") => groundlab_worker::models::kernels::set_fused_positions(on),
+        Some("direct-grads") => groundlab_worker::models::kernels::set_direct(on),
         _ => {}
     };
     for i in 0..steps {

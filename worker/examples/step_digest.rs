@@ -70,7 +70,7 @@ fn digest(cfg: &ModelConfig, steps: usize) -> anyhow::Result<u64> {
         let p = model.forward(&objs, &body, &descr, &mut Mode::Train(&mut rng))?;
         let loss = bce_loss(&p, &y)?;
         h.add(loss.to_scalar::<f32>()?.to_bits());
-        opt.step(&loss.backward()?)?;
+        opt.step(&groundlab_worker::models::backward(&loss)?)?;
     }
     let mut params = named(&model.varmap);
     params.sort_by(|a, b| a.0.cmp(&b.0));

@@ -38,18 +38,8 @@ fn agree(
         "{name}: outputs differ by {d}"
     );
     let w = random(r, a.dims(), -1.0, 1.0);
-    let ga = (a * w.as_tensor())
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .backward()
-        .unwrap();
-    let gb = (b * w.as_tensor())
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .backward()
-        .unwrap();
+    let ga = kernels::backward(&(a * w.as_tensor()).unwrap().sum_all().unwrap()).unwrap();
+    let gb = kernels::backward(&(b * w.as_tensor()).unwrap().sum_all().unwrap()).unwrap();
     for (k, v) in inputs.iter().enumerate() {
         let x = ga
             .get(v.as_tensor())
@@ -427,9 +417,9 @@ fn positions_added_inside_dropout_give_the_two_ops_bits() {
             };
             assert_eq!(bits(&fused), bits(&two), "case {k}, {mask:?}: outputs");
             let gf = (&fused * w.as_tensor()).unwrap().sum_all().unwrap();
-            let gf = gf.backward().unwrap();
+            let gf = kernels::backward(&gf).unwrap();
             let gt = (&two * w.as_tensor()).unwrap().sum_all().unwrap();
-            let gt = gt.backward().unwrap();
+            let gt = kernels::backward(&gt).unwrap();
             let (a, b) = (
                 gf.get(x.as_tensor()).unwrap(),
                 gt.get(x.as_tensor()).unwrap(),
@@ -451,7 +441,7 @@ fn an_input_no_parameter_reaches_gets_no_gradient_and_changes_no_bit() {
     let mut r = Seeded::new(8, 0);
     // The gradients of `Σ w ⊙ f(x)` for the parameters, and whether x got one.
     let grads = |x: &Tensor, params: &[&Var], f: &dyn Fn(&Tensor) -> Tensor, w: &Tensor| {
-        let g = (f(x) * w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g = kernels::backward(&(f(x) * w).unwrap().sum_all().unwrap()).unwrap();
         let ps: Vec<Vec<u32>> = params
             .iter()
             .map(|p| bits(g.get(p.as_tensor()).expect("a parameter's gradient")))

@@ -7,7 +7,7 @@ use candle_core::{Device, Tensor};
 use common::max_abs;
 use groundlab_shared::spec::{Arch, ModelConfig, SftVariant};
 use groundlab_worker::models::params::named;
-use groundlab_worker::models::{bce_loss, Mode, Model};
+use groundlab_worker::models::{backward, bce_loss, Mode, Model};
 use groundlab_worker::rng::{Seeded, Source};
 
 #[test]
@@ -182,7 +182,7 @@ fn every_parameter_gets_a_gradient_in_train_mode() {
                 .forward(&objs, &body, &descr, &mut Mode::Train(&mut rng))
                 .unwrap();
             assert_eq!(p.dims(), &[4, 1]);
-            let g = bce_loss(&p, &y).unwrap().backward().unwrap();
+            let g = backward(&bce_loss(&p, &y).unwrap()).unwrap();
             for (k, v) in named(&m.varmap) {
                 let gr = g
                     .get(v.as_tensor())
@@ -190,6 +190,92 @@ fn every_parameter_gets_a_gradient_in_train_mode() {
                 let mx = max_abs(gr);
                 assert!(mx > 0.0, "{arch} {variant:?}: {k} has a zero gradient");
             }
+        }
+    }
+}
+
+/// The fused kernels hand their parameters' gradients to `models::backward` directly (a
+/// Transformer's encoder stack as one op reading its variables outside candle's graph, the
+/// LSTM's `W_hh`, every linear's weight and bias): every parameter gets the gradient the
+/// graph candle differentiates alone gives (`kernels::set_direct(false)`), to the bit but
+/// for the sign of a zero (candle's `0 + g` makes a −0 +0). On such a graph
+/// `Tensor::backward` is an error naming the way out, never gradients silently missing.
+#[test]
+fn gradients_handed_to_the_store_are_the_ones_candle_gives() {
+    use groundlab_worker::models::kernels;
+    let (objs, body, descr, y) = batch(4, 54, 6);
+    let unsigned = |t: &Tensor| -> Vec<u32> {
+        values(t)
+            .iter()
+            .map(|v| if *v == 0.0 { 0 } else { v.to_bits() })
+            .collect()
+    };
+    for arch in Arch::ALL {
+        let m = Model::new(&ModelConfig::new(arch, 16, 3, 2), 8, &Device::Cpu).unwrap();
+        let loss = |direct: bool| {
+            kernels::set_direct(direct);
+            let mut rng = Seeded::new(2, 0);
+            let p = m.forward(&objs, &body, &descr, &mut Mode::Train(&mut rng));
+            kernels::set_direct(true);
+            bce_loss(&p.unwrap(), &y).unwrap()
+        };
+        let handed = loss(true);
+        let err = handed.backward().map(|_| ()).unwrap_err().to_string();
+        assert!(err.contains("kernels::backward"), "{arch}: {err}");
+        let handed = backward(&handed).unwrap();
+        let candles = loss(false).backward().unwrap();
+        for (k, v) in named(&m.varmap) {
+            let (a, b) = (handed.get(v.as_tensor()), candles.get(v.as_tensor()));
+            let (a, b) = (
+                a.unwrap_or_else(|| panic!("{arch}: {k}: no gradient handed")),
+                b.unwrap_or_else(|| panic!("{arch}: {k}: no gradient from candle")),
+            );
+            assert_eq!(unsigned(a), unsigned(b), "{arch}: {k}");
+        }
+    }
+}
+
+/// Six training steps at once (UT, LSTM-flat, TFT, twice), each started on the kernels'
+/// pool: while a kernel of one waits for its parallel loop, rayon may run another's whole
+/// backward on the waiting thread, and each must still get its own gradients, the ones it
+/// gets alone. (A thread's collected gradients reset instead of restored after such a
+/// nested backward failed this test 2 times in 2.)
+#[test]
+fn steps_at_once_on_the_pool_each_get_their_own_gradients() {
+    use groundlab_worker::models::kernels::on_pool;
+    let (objs, body, descr, y) = batch(16, 54, 9);
+    let grads_of = |arch: Arch| -> Vec<Vec<f32>> {
+        let m = Model::new(&ModelConfig::new(arch, 64, 3, 2), 3, &Device::Cpu).unwrap();
+        let mut rng = Seeded::new(5, 0);
+        on_pool(|| {
+            let p = m.forward(&objs, &body, &descr, &mut Mode::Train(&mut rng));
+            let g = backward(&bce_loss(&p.unwrap(), &y).unwrap()).unwrap();
+            named(&m.varmap)
+                .iter()
+                .map(|(k, v)| {
+                    values(
+                        g.get(v.as_tensor())
+                            .unwrap_or_else(|| panic!("{arch}: {k}")),
+                    )
+                })
+                .collect()
+        })
+    };
+    let archs = [Arch::TransformerUt, Arch::LstmFlat, Arch::TransformerTft].repeat(2);
+    let alone: Vec<_> = archs.iter().map(|&a| grads_of(a)).collect();
+    for round in 0..4 {
+        let together: Vec<_> = std::thread::scope(|s| {
+            let runs: Vec<_> = archs
+                .iter()
+                .map(|&a| s.spawn(move || grads_of(a)))
+                .collect();
+            runs.into_iter().map(|r| r.join().unwrap()).collect()
+        });
+        for ((a, t), arch) in alone.iter().zip(&together).zip(&archs) {
+            assert!(
+                a == t,
+                "round {round}: {arch}'s gradients changed beside the others"
+            );
         }
     }
 }
@@ -237,8 +323,8 @@ fn the_inference_twin_gives_the_eval_forward_and_records_no_graph() {
         let got = twin.forward(&objs, &body, &descr, &mut Mode::Eval).unwrap();
         assert_eq!(values(&got), values(&want), "{arch}");
         // No graph: the twin's output has no gradient to give (the model's does).
-        assert!(want.sum_all().unwrap().backward().is_ok());
-        let grads = got.sum_all().unwrap().backward().unwrap();
+        assert!(backward(&want.sum_all().unwrap()).is_ok());
+        let grads = backward(&got.sum_all().unwrap()).unwrap();
         assert!(
             named(&m.varmap)
                 .iter()

@@ -13,6 +13,10 @@ pub mod transformer;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarMap;
 use groundlab_shared::spec::ModelConfig;
+/// The gradients of a loss: every call that trains goes through it, not `Tensor::backward`,
+/// because the fused kernels hand their parameters' gradients to it directly (see
+/// `kernels/grads.rs`).
+pub use kernels::backward;
 pub use ops::Mode;
 pub use params::WeightsError;
 use std::collections::HashMap;

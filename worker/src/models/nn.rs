@@ -281,6 +281,23 @@ impl Stack {
             return self.norm.forward(&xs.narrow(1, l - 1, 1)?)?.squeeze(1);
         }
         let last = self.layers.len() - 1;
+        if first.is_none() {
+            // One op for the whole stack (`ops::encoder_stack`).
+            let biases = self
+                .layers
+                .iter()
+                .map(EncoderLayer::biases)
+                .collect::<Result<Vec<_>>>()?;
+            let ps: Vec<EncoderParams> = self
+                .layers
+                .iter()
+                .zip(&biases)
+                .map(|(l, (ob, b1, b2))| l.params(ob, b1, b2))
+                .collect();
+            let (heads, p) = (self.layers[0].attn.heads, self.layers[0].dropout);
+            let x = ops::encoder_stack(xs, &ps, heads, p, mode, Rows::Last)?;
+            return self.norm.forward(&x)?.squeeze(1);
+        }
         let mut x = xs.clone();
         for (k, l) in self.layers.iter().enumerate() {
             let rows = if k == last { Rows::Last } else { Rows::All };

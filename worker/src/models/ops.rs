@@ -266,6 +266,37 @@ pub fn attention(qkv: &Tensor, heads: usize, p: f64, mode: &mut Mode) -> Result<
 
 const LN_EPS: f64 = 1e-5;
 
+/// Post-norm encoder layers one after another (each as [`encoder_layer`]) on `xs [n, l, h]`,
+/// all but the last computing every row, the last `last` rows. Fused: one op for the whole
+/// stack, the layers' dropout seeds drawn in layer order, as the layers one by one draw them.
+pub fn encoder_stack(
+    xs: &Tensor,
+    ws: &[EncoderParams],
+    heads: usize,
+    p: f64,
+    mode: &mut Mode,
+    last: Rows,
+) -> Result<Tensor> {
+    if fused(xs) {
+        let masks = ws
+            .iter()
+            .map(|_| match mode {
+                Mode::Train(_) if p > 0.0 => Some([(); 4].map(|_| mode.mask(p).expect("train"))),
+                _ => None,
+            })
+            .collect();
+        let (n, len, _) = xs.dims3()?;
+        let keep = mode.is_train() && kernels::keep_softmax(n, heads, len);
+        return kernels::encoder_stack(xs, ws, heads, masks, last, keep);
+    }
+    let mut x = xs.clone();
+    for (k, w) in ws.iter().enumerate() {
+        let rows = if k + 1 == ws.len() { last } else { Rows::All };
+        x = encoder_layer(&x, w, heads, p, mode, rows)?;
+    }
+    Ok(x)
+}
+
 /// One post-norm encoder layer (ReLU feed-forward of width h, dropout `p` in four places) of
 /// `xs [n, l, h]`; `Rows::Last`: only the last position's output, `[n, 1, h]`. Fused: the
 /// whole layer as one op, its four dropout seeds drawn in the order the composite form

@@ -157,7 +157,7 @@ pub fn compare_tensors(
     let prob_diff = max_abs(&(cpu(&prob)? - &t["output.prob"])?)?;
     let loss = bce_loss(&prob, &on("input.label")?)?;
     let loss_diff = (cpu(&loss)?.to_scalar::<f32>()? - t["output.loss"].to_scalar::<f32>()?).abs();
-    let grads = loss.backward()?;
+    let grads = super::backward(&loss)?;
     let mut report = Report {
         name: name.clone(),
         prob_diff,

@@ -129,7 +129,7 @@ mod tests {
                 .sum_all()
                 .unwrap();
             let g: Vec<f32> = var.as_tensor().sqr().unwrap().to_vec1().unwrap();
-            opt.step(&loss.backward().unwrap()).unwrap();
+            opt.step(&crate::models::backward(&loss).unwrap()).unwrap();
             let (bc1, bc2) = (1.0 - 0.9f64.powi(t), 1.0 - 0.999f64.powi(t));
             for i in 0..1000 {
                 let g = g[i] as f64;

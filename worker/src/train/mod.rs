@@ -221,7 +221,7 @@ pub fn train_to(
                 return Ok((lv, Vec::new()));
             }
             let p: Vec<f32> = prob.flatten_all()?.to_vec1()?;
-            opt.step(&loss.backward()?)?;
+            opt.step(&crate::models::backward(&loss)?)?;
             Ok((lv, p))
         })?;
         if !lv.is_finite() {

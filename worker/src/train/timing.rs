@@ -89,7 +89,7 @@ pub fn train_steps(
     let mut step = || -> candle_core::Result<()> {
         let p = model.forward(&objs, &body, &descr, &mut Mode::Train(&mut rng))?;
         let loss = bce_loss(&p, &y)?;
-        let grads = loss.backward()?;
+        let grads = crate::models::backward(&loss)?;
         opt.step(&grads)?;
         dev.synchronize()
     };

@@ -23,6 +23,22 @@ pub(super) fn with_data<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R>
     Ok(f(cpu_f32(cpu, layout, "kernel")?))
 }
 
+/// Runs `f` on the f32 data of several contiguous CPU tensors at once.
+pub(super) fn with_all_data<R, const N: usize>(
+    ts: [&Tensor; N],
+    f: impl FnOnce([&[f32]; N]) -> R,
+) -> Result<R> {
+    let held: Vec<_> = ts.iter().map(|t| t.storage_and_layout()).collect();
+    let mut data: [&[f32]; N] = [&[]; N];
+    for (d, (storage, layout)) in data.iter_mut().zip(&held) {
+        let Storage::Cpu(cpu) = &**storage else {
+            candle_core::bail!("fused kernels run on the CPU only");
+        };
+        *d = cpu_f32(cpu, layout, "kernel")?;
+    }
+    Ok(f(data))
+}
+
 pub(super) fn tensor(v: Vec<f32>, like: &Tensor) -> Result<Tensor> {
     Tensor::from_vec(v, like.shape(), like.device())
 }

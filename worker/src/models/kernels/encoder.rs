@@ -100,6 +100,10 @@ struct EncoderLayer {
     rows: Rows,
     /// Keep the attention softmax for backward (`All`): l² floats per head and sequence.
     keep: bool,
+    /// The twelve parameters, variables read outside candle's graph (the op's only input is
+    /// then `x`), their gradients handed to the store (`grads`); `None`: they come packed as
+    /// the second input.
+    params: Option<[Tensor; 12]>,
     saved: Mutex<Option<Saved>>,
 }
 
@@ -329,41 +333,62 @@ impl EncoderLayer {
     }
 }
 
-impl CustomOp2 for EncoderLayer {
-    fn name(&self) -> &'static str {
-        "groundlab-encoder-layer"
-    }
-
-    fn cpu_fwd(
+impl EncoderLayer {
+    /// Checks `x [n, l, h]` and the parameters' sizes, then runs the layer, keeping what
+    /// backward needs.
+    fn checked_forward(
         &self,
-        xs: &CpuStorage,
+        x: &[f32],
         xl: &Layout,
-        ps: &CpuStorage,
-        pl: &Layout,
+        p: &[&[f32]; 12],
     ) -> Result<(CpuStorage, Shape)> {
-        let (x, p) = (cpu_f32(xs, xl, self.name())?, cpu_f32(ps, pl, self.name())?);
-        let (n, len, h) = xl.shape().dims3()?;
-        if p.len() != sizes(h).iter().sum::<usize>() || h % self.heads != 0 || len == 0 {
-            candle_core::bail!(
-                "{}: {} packed parameters for h = {h}, {} heads, length {len}",
-                self.name(),
-                p.len(),
-                self.heads
-            );
-        }
-        let (y, saved, shape) = self.run(x, None, &unpack(p, h), (n, len, h));
-        *self.saved.lock().expect("encoder state") = Some(saved);
+        let (y, shape) = self.forward_on(x, xl.shape().dims3()?, p)?;
         Ok((CpuStorage::F32(y), shape))
     }
 
-    fn bwd(
+    /// [`EncoderLayer::checked_forward`] on `x [n, l, h]` given as its data and dims.
+    fn forward_on(
+        &self,
+        x: &[f32],
+        (n, len, h): (usize, usize, usize),
+        p: &[&[f32]; 12],
+    ) -> Result<(Vec<f32>, Shape)> {
+        let sizes_ok = p.iter().zip(sizes(h)).all(|(p, n)| p.len() == n);
+        if !sizes_ok || h % self.heads != 0 || len == 0 {
+            candle_core::bail!(
+                "{}: parameters of {:?} floats for h = {h}, {} heads, length {len}",
+                self.name(),
+                p.map(|p| p.len()),
+                self.heads
+            );
+        }
+        if x.len() != n * len * h {
+            candle_core::bail!("{}: {} floats for [{n}, {len}, {h}]", self.name(), x.len());
+        }
+        let (y, saved, shape) = self.run(x, None, p, (n, len, h));
+        *self.saved.lock().expect("encoder state") = Some(saved);
+        Ok((y, shape))
+    }
+
+    /// `(dL/dx, dL/d each parameter in `EncoderParams::all` order)` from `g = dL/dy`.
+    fn gradients(
         &self,
         x: &Tensor,
-        packed: &Tensor,
-        _res: &Tensor,
+        p: &[&[f32]; 12],
         g: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (n, len, h) = x.dims3()?;
+    ) -> Result<(Vec<f32>, [Vec<f32>; 12])> {
+        let dims = x.dims3()?;
+        with_data(x, |x| with_data(g, |g| self.gradients_on(x, dims, p, g)))??
+    }
+
+    /// [`EncoderLayer::gradients`] with `x [n, l, h]` and `g` given as their data.
+    fn gradients_on(
+        &self,
+        x: &[f32],
+        (n, len, h): (usize, usize, usize),
+        p: &[&[f32]; 12],
+        g: &[f32],
+    ) -> Result<(Vec<f32>, [Vec<f32>; 12])> {
         let m = n * len;
         let guard = self.saved.lock().expect("encoder state");
         let Some(s) = guard.as_ref() else {
@@ -378,65 +403,109 @@ impl CustomOp2 for EncoderLayer {
         if self.rows == Rows::Last && s.last.is_none() {
             candle_core::bail!("{}: no saved attention for backward", self.name());
         }
-        let (dx, dp) = with_data(x, |x| {
-            with_data(packed, |p| {
-                with_data(g, |g| {
-                    let p = unpack(p, h);
-                    let in_w = p[0];
-                    let (d_o, dxr, tail) = self.tail_backward(s, g, &p, (len, h));
-                    let (dx, din_w, din_b) = match self.rows {
-                        Rows::All => {
-                            let kept = self.keep.then_some(&s.probs[..]);
-                            let dqkv = attention::backward(&s.proj, &d_o, dims, self.mask(0), kept);
-                            drop(d_o);
-                            let mut dx = dxr;
-                            let (dw, db) =
-                                linear::backward(&dqkv, x, in_w, (m, h, 3 * h), Some(&mut dx));
-                            (dx, dw, db)
-                        }
-                        Rows::Last => {
-                            let last = s.last.as_ref().expect("checked before");
-                            let [dq, mut dx, dw_kv, db_kv] = last_attention_backward(
-                                x,
-                                (in_w, p[1]),
-                                last,
-                                &d_o,
-                                dims,
-                                self.mask(0),
-                            );
-                            drop(d_o);
-                            let xr = last_rows(x, len, h);
-                            let mut dxr = dxr;
-                            let (dw_q, db_q) = linear::backward(
-                                &dq,
-                                &xr,
-                                &in_w[..h * h],
-                                (n, h, h),
-                                Some(&mut dxr),
-                            );
-                            for (s, d) in dx.chunks_mut(len * h).zip(dxr.chunks(h)) {
-                                s[(len - 1) * h..]
-                                    .iter_mut()
-                                    .zip(d)
-                                    .for_each(|(s, &d)| *s += d);
-                            }
-                            (dx, [dw_q, dw_kv].concat(), [db_q, db_kv].concat())
-                        }
-                    };
-                    let [dout_w, dout_b, dl1_w, dl1_b, dl2_w, dl2_b, dn1_w, dn1_b, dn2_w, dn2_b] =
-                        tail;
-                    let mut dp = Vec::with_capacity(p.iter().map(|s| s.len()).sum());
-                    for part in [
-                        din_w, din_b, dout_w, dout_b, dl1_w, dl1_b, dl2_w, dl2_b, dn1_w, dn1_b,
-                        dn2_w, dn2_b,
-                    ] {
-                        dp.extend_from_slice(&part);
+        Ok({
+            let in_w = p[0];
+            let (d_o, dxr, tail) = self.tail_backward(s, g, p, (len, h));
+            let (dx, din_w, din_b) = match self.rows {
+                Rows::All => {
+                    let kept = self.keep.then_some(&s.probs[..]);
+                    let dqkv = attention::backward(&s.proj, &d_o, dims, self.mask(0), kept);
+                    drop(d_o);
+                    let mut dx = dxr;
+                    let (dw, db) = linear::backward(&dqkv, x, in_w, (m, h, 3 * h), Some(&mut dx));
+                    (dx, dw, db)
+                }
+                Rows::Last => {
+                    let last = s.last.as_ref().expect("checked before");
+                    let [dq, mut dx, dw_kv, db_kv] =
+                        last_attention_backward(x, (in_w, p[1]), last, &d_o, dims, self.mask(0));
+                    drop(d_o);
+                    let xr = last_rows(x, len, h);
+                    let mut dxr = dxr;
+                    let (dw_q, db_q) =
+                        linear::backward(&dq, &xr, &in_w[..h * h], (n, h, h), Some(&mut dxr));
+                    for (s, d) in dx.chunks_mut(len * h).zip(dxr.chunks(h)) {
+                        s[(len - 1) * h..]
+                            .iter_mut()
+                            .zip(d)
+                            .for_each(|(s, &d)| *s += d);
                     }
-                    (dx, dp)
-                })
-            })
-        })???;
-        Ok((Some(tensor(dx, x)?), Some(tensor(dp, packed)?)))
+                    (dx, [dw_q, dw_kv].concat(), [db_q, db_kv].concat())
+                }
+            };
+            let [dout_w, dout_b, dl1_w, dl1_b, dl2_w, dl2_b, dn1_w, dn1_b, dn2_w, dn2_b] = tail;
+            (
+                dx,
+                [
+                    din_w, din_b, dout_w, dout_b, dl1_w, dl1_b, dl2_w, dl2_b, dn1_w, dn1_b, dn2_w,
+                    dn2_b,
+                ],
+            )
+        })
+    }
+
+    fn name(&self) -> &'static str {
+        "groundlab-encoder-layer"
+    }
+}
+
+/// The parameters packed as the second input.
+impl CustomOp2 for EncoderLayer {
+    fn name(&self) -> &'static str {
+        EncoderLayer::name(self)
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ps: &CpuStorage,
+        pl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, p) = (cpu_f32(xs, xl, self.name())?, cpu_f32(ps, pl, self.name())?);
+        let h = xl.dims().last().copied().unwrap_or(0);
+        if p.len() != sizes(h).iter().sum::<usize>() {
+            candle_core::bail!("{}: {} packed parameters for h = {h}", self.name(), p.len());
+        }
+        self.checked_forward(x, xl, &unpack(p, h))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        packed: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let h = x.dims3()?.2;
+        let (dx, dp) = with_data(packed, |p| self.gradients(x, &unpack(p, h), g))??;
+        Ok((Some(tensor(dx, x)?), Some(tensor(dp.concat(), packed)?)))
+    }
+}
+
+/// The parameters read directly (`params`), `x` the only input.
+impl CustomOp1 for EncoderLayer {
+    fn name(&self) -> &'static str {
+        EncoderLayer::name(self)
+    }
+
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_f32(xs, xl, self.name())?;
+        let Some(params) = &self.params else {
+            candle_core::bail!("{}: no parameters", self.name());
+        };
+        with_all_data(params.each_ref(), |p| self.checked_forward(x, xl, &p))?
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let Some(params) = &self.params else {
+            candle_core::bail!("{}: no parameters", self.name());
+        };
+        let (dx, dp) = with_all_data(params.each_ref(), |p| self.gradients(x, &p, g))??;
+        for (var, d) in params.iter().zip(dp) {
+            grads::give_read(self.name(), var, tensor(d, var)?)?;
+        }
+        Ok(Some(tensor(dx, x)?))
     }
 }
 
@@ -463,16 +532,144 @@ pub fn encoder_layer(
     rows: Rows,
     keep: bool,
 ) -> Result<Tensor> {
-    x.contiguous()?.apply_op2(
-        &p.packed()?,
-        EncoderLayer {
+    let x = x.contiguous()?;
+    let mut layer = EncoderLayer {
+        heads,
+        masks,
+        rows,
+        keep,
+        params: None,
+        saved: Mutex::new(None),
+    };
+    // Variables read directly, their gradients handed to the store, save the packing and
+    // candle's passes through it. A layer on an input that tracks no gradient must take
+    // its parameters as an input: the op is in candle's graph only through its inputs.
+    if x.track_op() && grads::reads_directly(&p.all()) {
+        layer.params = Some(p.all().map(Tensor::clone));
+        x.apply_op1(layer)
+    } else {
+        x.apply_op2(&p.packed()?, layer)
+    }
+}
+
+/// Encoder layers one after another, as one op: no gradient between two of them passes
+/// through candle's graph, whose backward would zero a buffer of the layer's output and
+/// add the gradient into it on the calling thread (a third of a megabyte per sequence of a
+/// UT 256 step, every layer). Each layer reads its parameters directly (`grads`) and runs
+/// as [`encoder_layer`] does; the op keeps the inputs of all but the first for backward,
+/// as the graph of separate layers keeps their outputs.
+struct EncoderStack {
+    layers: Vec<EncoderLayer>,
+    /// The input of each layer after the first.
+    inputs: Mutex<Vec<Vec<f32>>>,
+}
+
+impl CustomOp1 for EncoderStack {
+    fn name(&self) -> &'static str {
+        "groundlab-encoder-stack"
+    }
+
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_f32(xs, xl, self.name())?;
+        let mut dims = xl.shape().dims3()?;
+        let mut inputs = Vec::with_capacity(self.layers.len().saturating_sub(1));
+        let mut y: Option<(Vec<f32>, Shape)> = None;
+        for layer in &self.layers {
+            let Some(params) = &layer.params else {
+                candle_core::bail!("{}: a layer without its parameters", self.name());
+            };
+            let input = match y.take() {
+                Some((prev, shape)) => {
+                    dims = shape.dims3()?;
+                    inputs.push(prev);
+                    inputs.last().expect("just pushed")
+                }
+                None => x,
+            };
+            y = Some(with_all_data(params.each_ref(), |p| {
+                layer.forward_on(input, dims, &p)
+            })??);
+        }
+        let Some((y, shape)) = y else {
+            candle_core::bail!("{}: no layers", self.name());
+        };
+        *self.inputs.lock().expect("stack state") = inputs;
+        Ok((CpuStorage::F32(y), shape))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let inputs = self.inputs.lock().expect("stack state");
+        let dims = x.dims3()?;
+        let dx = with_data(x, |x| -> Result<Vec<f32>> {
+            let mut g = with_data(g, <[f32]>::to_vec)?;
+            for (k, layer) in self.layers.iter().enumerate().rev() {
+                let input = if k == 0 { x } else { &inputs[k - 1][..] };
+                let params = layer.params.as_ref().expect("checked in forward");
+                let (dx, dp) = with_all_data(params.each_ref(), |p| {
+                    layer.gradients_on(input, dims, &p, &g)
+                })??;
+                for (var, d) in params.iter().zip(dp) {
+                    grads::give_read(self.name(), var, tensor(d, var)?)?;
+                }
+                g = dx;
+            }
+            Ok(g)
+        })??;
+        Ok(Some(tensor(dx, x)?))
+    }
+}
+
+/// `layers` one after another on `x [n, l, h]`, all but the last computing every row, the
+/// last `last` rows; `masks` (one per layer) in train mode, `keep` as [`encoder_layer`]'s.
+/// One op where the parameters can be read directly ([`EncoderStack`]), else layer by layer.
+pub fn encoder_stack(
+    x: &Tensor,
+    layers: &[EncoderParams],
+    heads: usize,
+    masks: Vec<Option<LayerMasks>>,
+    last: Rows,
+    keep: bool,
+) -> Result<Tensor> {
+    if masks.len() != layers.len() {
+        candle_core::bail!(
+            "encoder stack: {} masks for {} layers",
+            masks.len(),
+            layers.len()
+        );
+    }
+    let x = x.contiguous()?;
+    let rows = |k: usize| {
+        if k + 1 == layers.len() {
+            last
+        } else {
+            Rows::All
+        }
+    };
+    let direct = x.track_op() && layers.iter().all(|p| grads::reads_directly(&p.all()));
+    if !direct || layers.len() < 2 {
+        let mut y = x;
+        for (k, (p, m)) in layers.iter().zip(masks).enumerate() {
+            y = encoder_layer(&y, p, heads, m, rows(k), keep)?;
+        }
+        return Ok(y);
+    }
+    let layers = layers
+        .iter()
+        .zip(masks)
+        .enumerate()
+        .map(|(k, (p, masks))| EncoderLayer {
             heads,
             masks,
-            rows,
+            rows: rows(k),
             keep,
+            params: Some(p.all().map(Tensor::clone)),
             saved: Mutex::new(None),
-        },
-    )
+        })
+        .collect();
+    x.apply_op1(EncoderStack {
+        layers,
+        inputs: Mutex::new(Vec::new()),
+    })
 }
 
 /// One encoder layer for inference whose input projection is given: `qkv [n, l, 3h]` is
@@ -501,6 +698,7 @@ pub fn encoder_layer_projected(
         masks: None,
         rows,
         keep: false,
+        params: None,
         saved: Mutex::new(None),
     };
     let (y, shape) = with_data(x, |x| {
@@ -559,6 +757,7 @@ pub fn encoder_layer_grouped(
         masks: None,
         rows: Rows::All,
         keep: false,
+        params: None,
         saved: Mutex::new(None),
     };
     let dims = attention::Dims { n, len, h, heads };

@@ -265,7 +265,7 @@ impl CustomOp3 for Linear {
         &self,
         x: &Tensor,
         w: &Tensor,
-        _b: &Tensor,
+        b: &Tensor,
         res: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
@@ -288,8 +288,8 @@ impl CustomOp3 for Linear {
         Ok((
             dx.map(|dx| Tensor::from_vec(dx, (m, k), x.device()))
                 .transpose()?,
-            Some(Tensor::from_vec(dw, (n, k), x.device())?),
-            Some(Tensor::from_vec(db, n, x.device())?),
+            grads::give(w, Tensor::from_vec(dw, (n, k), x.device())?),
+            grads::give(b, Tensor::from_vec(db, n, x.device())?),
         ))
     }
 }

@@ -13,12 +13,16 @@
 use super::*;
 use std::sync::Mutex;
 
-/// One LSTM layer: `x [B, len, d_in]`, `W_ih`, `[W_hh | b]` → every step's output `[B, len,
-/// h]`, from a zero state (gates i, f, g, o). The gate activations and cell states of the
-/// forward pass are kept for backward (in the op, which the graph owns and drops with itself).
+/// One LSTM layer: `x [B, len, d_in]`, `W_ih`, `[W_hh | b]` (or, with `whh`, the bias `b`
+/// alone) → every step's output `[B, len, h]`, from a zero state (gates i, f, g, o). The
+/// gate activations and cell states of the forward pass are kept for backward (in the op,
+/// which the graph owns and drops with itself).
 struct LstmRecurrence {
     /// Sequences per group ([`seqs`]).
     seqs: usize,
+    /// `W_hh`, a variable read outside candle's graph, its gradient handed to the store
+    /// (`grads`); `None`: it comes packed with the bias as the third input.
+    whh: Option<Tensor>,
     saved: Mutex<Option<Saved>>,
 }
 
@@ -223,13 +227,14 @@ fn relayout(
     }
 }
 
-/// `W_hh` (the first h columns of each `[W_hh | b]` row, `h + 1` apart) with its rows
-/// reordered from gate-major (`q·h + j`) to unit-major (`j·4 + q`).
-fn permute_rows(wb: &[f32], h: usize) -> Vec<f32> {
+/// `W_hh` (the first h columns of each row of `wb`, `stride` apart: `h + 1` in `[W_hh | b]`,
+/// `h` in `W_hh` alone) with its rows reordered from gate-major (`q·h + j`) to unit-major
+/// (`j·4 + q`).
+fn permute_rows(wb: &[f32], h: usize, stride: usize) -> Vec<f32> {
     let mut wp = vec![0f32; 4 * h * h];
     for j in 0..h {
         for q in 0..4 {
-            let r = (q * h + j) * (h + 1);
+            let r = (q * h + j) * stride;
             wp[(j * 4 + q) * h..(j * 4 + q + 1) * h].copy_from_slice(&wb[r..r + h]);
         }
     }
@@ -402,20 +407,30 @@ impl CustomOp3 for LstmRecurrence {
             cpu_f32(rs, rl, name)?,
         );
         let (bsz, len, d_in) = xl.shape().dims3()?;
-        let (h4, h1) = rl.shape().dims2()?;
+        let h4 = rl.dims().first().copied().unwrap_or(0);
         let h = h4 / 4;
-        if h4 % 4 != 0 || h1 != h + 1 || wl.shape().dims2()? != (h4, d_in) {
+        let want = match &self.whh {
+            Some(whh) => whh.dims() == [h4, h] && rl.dims() == [h4],
+            None => rl.dims() == [h4, h + 1],
+        };
+        if !h4.is_multiple_of(4) || !want || wl.shape().dims2()? != (h4, d_in) {
             candle_core::bail!(
-                "{name}: W_ih {:?} and [W_hh | b] {:?} for input width {d_in}",
+                "{name}: W_ih {:?}, W_hh {:?} and [W_hh | b] or b {:?} for input width {d_in}",
                 wl.dims(),
+                self.whh.as_ref().map(|w| w.dims()),
                 rl.dims()
             );
         }
-        let bias: Vec<f32> = wb.chunks(h + 1).map(|r| r[h]).collect();
+        let (bias, wp) = match &self.whh {
+            Some(whh) => (wb.to_vec(), with_data(whh, |w| permute_rows(w, h, h))?),
+            None => (
+                wb.chunks(h + 1).map(|r| r[h]).collect(),
+                permute_rows(wb, h, h + 1),
+            ),
+        };
         // The input projections of every step at once (one large GEMM); they live only
         // inside this op, so their gradient never passes through candle's graph.
         let xi = linear::forward(x, wih, &bias, (bsz * len, d_in, h4), false);
-        let wp = permute_rows(wb, h);
         let mut hs = zeroed(bsz * len * h);
         // Groups of sequences run their whole recurrence as independent tasks: no fork and
         // join per time step, one single-threaded GEMM per step and group. The group size is
@@ -449,7 +464,8 @@ impl CustomOp3 for LstmRecurrence {
         let wpt = transposed(&s.wp, h4, h);
         let m = bsz * len;
         let want_dx = x.track_op();
-        let (dx, dwih, dwb) = with_data(g, |g| {
+        // (dx, dW_ih, d[W_hh | b] or, with `whh`, db, and then dW_hh).
+        let grads = with_data(g, |g| {
             with_data(res, |hs| {
                 with_data(x, |x| {
                     with_data(wih, |wih| {
@@ -482,6 +498,9 @@ impl CustomOp3 for LstmRecurrence {
                         // input no parameter reaches (the first layer's: the data).
                         let (dx, dwih, db) =
                             linear::backward_wanted(&dxi, x, wih, (m, d_in, h4), want_dx);
+                        if self.whh.is_some() {
+                            return (dx, dwih, db, Some(dwhh));
+                        }
                         let mut dwb = zeroed(h4 * (h + 1));
                         dwb.par_chunks_mut(h + 1)
                             .zip(dwhh.par_chunks(h))
@@ -490,14 +509,18 @@ impl CustomOp3 for LstmRecurrence {
                                 row[..h].copy_from_slice(w);
                                 row[h] = b;
                             });
-                        (dx, dwih, dwb)
+                        (dx, dwih, dwb, None)
                     })
                 })
             })
         })????;
+        let (dx, dwih, dwb, dwhh) = grads;
+        if let (Some(whh), Some(dwhh)) = (&self.whh, dwhh) {
+            grads::give_read(self.name(), whh, tensor(dwhh, whh)?)?;
+        }
         Ok((
             dx.map(|dx| tensor(dx, x)).transpose()?,
-            Some(tensor(dwih, wih)?),
+            grads::give(wih, tensor(dwih, wih)?),
             Some(tensor(dwb, wb)?),
         ))
     }
@@ -521,12 +544,19 @@ fn lstm_layer_grouped(
     whh: &Tensor,
     seqs: usize,
 ) -> Result<Tensor> {
-    let wb = Tensor::cat(&[whh, &bias.unsqueeze(1)?], 1)?;
+    // W_hh read directly, its gradient handed to the store, saves the concatenation and
+    // candle's passes through it; the bias (a sum of two) stays in candle's graph.
+    let (third, whh) = if grads::reads_directly(&[whh]) {
+        (bias.contiguous()?, Some(whh.clone()))
+    } else {
+        (Tensor::cat(&[whh, &bias.unsqueeze(1)?], 1)?, None)
+    };
     x.contiguous()?.apply_op3(
         &wih.contiguous()?,
-        &wb,
+        &third,
         LstmRecurrence {
             seqs,
+            whh,
             saved: Mutex::new(None),
         },
     )
@@ -563,7 +593,7 @@ mod tests {
         let weights = uniform(&mut r, &[b, len, h], 1.0)?;
         let run = |seqs: usize| -> Result<Vec<Vec<f32>>> {
             let y = lstm_layer_grouped(&x, &wih, &bias, &whh, seqs)?;
-            let grads = (&y * &weights)?.sum_all()?.backward()?;
+            let grads = crate::models::backward(&(&y * &weights)?.sum_all()?)?;
             let mut out = vec![y.flatten_all()?.to_vec1::<f32>()?];
             for v in [&x, &wih, &bias, &whh] {
                 let g = grads

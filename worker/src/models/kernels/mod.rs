@@ -1,7 +1,9 @@
 //! Fused CPU kernels with hand-written backward passes: the linear layer (bias and ReLU
 //! around the GEMM), LayerNorm, dropout (and the positional encoding added before it), the
-//! attention core, a whole Transformer encoder layer, the assembly of a Transformer's token
-//! sequences, an LSTM layer (input projection and recurrence), and Adam's update in place.
+//! attention core, a whole Transformer encoder layer (and a stack of them as one op), the
+//! assembly of a Transformer's token sequences, an LSTM layer (input projection and
+//! recurrence), and Adam's update in place. Their parameters' gradients go straight to the
+//! gradient store (`grads.rs`): train through [`backward`], not `Tensor::backward`.
 //!
 //! Why: candle runs every elementwise op, broadcast and reduction as its own single-threaded
 //! pass with a fresh output tensor, and its backward adds up the gradients of a tensor used
@@ -44,6 +46,7 @@ pub use simd::{exp, isa};
 mod adam;
 mod attention;
 mod encoder;
+mod grads;
 mod last_attention;
 mod linear;
 mod lstm;
@@ -54,9 +57,10 @@ mod sequences;
 pub use adam::adam_update;
 pub use attention::{attention, attention_mask_index};
 pub use encoder::{
-    encoder_layer, encoder_layer_grouped, encoder_layer_projected, keep_softmax, EncoderParams,
-    LayerMasks, Rows, KEPT_SOFTMAX_MAX,
+    encoder_layer, encoder_layer_grouped, encoder_layer_projected, encoder_stack, keep_softmax,
+    EncoderParams, LayerMasks, Rows, KEPT_SOFTMAX_MAX,
 };
+pub use grads::{backward, direct, set_direct};
 pub use linear::linear;
 pub use lstm::lstm_layer;
 pub use norm::layer_norm;
