@@ -210,8 +210,9 @@ fn gradients_handed_to_the_store_are_the_ones_candle_gives() {
             .map(|v| if *v == 0.0 { 0 } else { v.to_bits() })
             .collect()
     };
-    for arch in Arch::ALL {
-        let m = Model::new(&ModelConfig::new(arch, 16, 3, 2), 8, &Device::Cpu).unwrap();
+    // One layer: an encoder layer op of its own; three: the stack op.
+    for (arch, layers) in Arch::ALL.into_iter().flat_map(|a| [(a, 1), (a, 3)]) {
+        let m = Model::new(&ModelConfig::new(arch, 16, layers, 2), 8, &Device::Cpu).unwrap();
         let loss = |direct: bool| {
             kernels::set_direct(direct);
             let mut rng = Seeded::new(2, 0);
@@ -221,16 +222,16 @@ fn gradients_handed_to_the_store_are_the_ones_candle_gives() {
         };
         let handed = loss(true);
         let err = handed.backward().map(|_| ()).unwrap_err().to_string();
-        assert!(err.contains("kernels::backward"), "{arch}: {err}");
+        assert!(err.contains("kernels::backward"), "{arch} ×{layers}: {err}");
         let handed = backward(&handed).unwrap();
         let candles = loss(false).backward().unwrap();
         for (k, v) in named(&m.varmap) {
             let (a, b) = (handed.get(v.as_tensor()), candles.get(v.as_tensor()));
             let (a, b) = (
-                a.unwrap_or_else(|| panic!("{arch}: {k}: no gradient handed")),
-                b.unwrap_or_else(|| panic!("{arch}: {k}: no gradient from candle")),
+                a.unwrap_or_else(|| panic!("{arch} ×{layers}: {k}: no gradient handed")),
+                b.unwrap_or_else(|| panic!("{arch} ×{layers}: {k}: no gradient from candle")),
             );
-            assert_eq!(unsigned(a), unsigned(b), "{arch}: {k}");
+            assert_eq!(unsigned(a), unsigned(b), "{arch} ×{layers}: {k}");
         }
     }
 }

@@ -15,6 +15,10 @@
 //! read their variables outside candle's graph when [`direct`] is on (the default), and
 //! their backward then refuses to run outside [`backward`], which would drop those
 //! gradients; `set_direct(false)` builds the graph candle alone can differentiate.
+//!
+//! The list is per thread. A `Tensor::backward` that rayon runs on a thread inside another
+//! step's [`backward`] (a whole job stolen while a kernel waits for its loop) would give its
+//! linear layers' gradients to that list: train through [`backward`] only.
 
 use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor};
