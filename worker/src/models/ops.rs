@@ -266,6 +266,21 @@ pub fn attention(qkv: &Tensor, heads: usize, p: f64, mode: &mut Mode) -> Result<
 
 const LN_EPS: f64 = 1e-5;
 
+/// A fused layer's four dropout masks in train mode (attention, after attention, inside
+/// and after the feed-forward: the order the composite form draws them in).
+fn layer_masks(p: f64, mode: &mut Mode) -> Option<kernels::LayerMasks> {
+    match mode {
+        Mode::Train(_) if p > 0.0 => Some([(); 4].map(|_| mode.mask(p).expect("train"))),
+        _ => None,
+    }
+}
+
+/// Whether fused layers on `xs [n, l, h]` keep their attention softmax for a backward.
+fn keeps_softmax(xs: &Tensor, heads: usize, mode: &Mode) -> Result<bool> {
+    let (n, len, _) = xs.dims3()?;
+    Ok(mode.is_train() && kernels::keep_softmax(n, heads, len))
+}
+
 /// Post-norm encoder layers one after another (each as [`encoder_layer`]) on `xs [n, l, h]`,
 /// all but the last computing every row, the last `last` rows. Fused: one op for the whole
 /// stack, the layers' dropout seeds drawn in layer order, as the layers one by one draw them.
@@ -278,15 +293,8 @@ pub fn encoder_stack(
     last: Rows,
 ) -> Result<Tensor> {
     if fused(xs) {
-        let masks = ws
-            .iter()
-            .map(|_| match mode {
-                Mode::Train(_) if p > 0.0 => Some([(); 4].map(|_| mode.mask(p).expect("train"))),
-                _ => None,
-            })
-            .collect();
-        let (n, len, _) = xs.dims3()?;
-        let keep = mode.is_train() && kernels::keep_softmax(n, heads, len);
+        let masks = ws.iter().map(|_| layer_masks(p, mode)).collect();
+        let keep = keeps_softmax(xs, heads, mode)?;
         return kernels::encoder_stack(xs, ws, heads, masks, last, keep);
     }
     let mut x = xs.clone();
@@ -310,12 +318,8 @@ pub fn encoder_layer(
     rows: Rows,
 ) -> Result<Tensor> {
     if fused(xs) {
-        let masks = match mode {
-            Mode::Train(_) if p > 0.0 => Some([(); 4].map(|_| mode.mask(p).expect("train"))),
-            _ => None,
-        };
-        let (n, len, _) = xs.dims3()?;
-        let keep = mode.is_train() && kernels::keep_softmax(n, heads, len);
+        let masks = layer_masks(p, mode);
+        let keep = keeps_softmax(xs, heads, mode)?;
         return kernels::encoder_layer(xs, w, heads, masks, rows, keep);
     }
     let qkv = linear(xs, w.in_proj_weight, Some(w.in_proj_bias), false)?;
