@@ -600,21 +600,25 @@ impl CustomOp1 for EncoderStack {
     fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
         let inputs = self.inputs.lock().expect("stack state");
         let dims = x.dims3()?;
-        let dx = with_data(x, |x| -> Result<Vec<f32>> {
-            let mut g = with_data(g, <[f32]>::to_vec)?;
-            for (k, layer) in self.layers.iter().enumerate().rev() {
-                let input = if k == 0 { x } else { &inputs[k - 1][..] };
-                let params = layer.params.as_ref().expect("checked in forward");
-                let (dx, dp) = with_all_data(params.each_ref(), |p| {
-                    layer.gradients_on(input, dims, &p, &g)
-                })??;
-                for (var, d) in params.iter().zip(dp) {
-                    grads::give_read(self.name(), var, tensor(d, var)?)?;
+        let dx = with_data(x, |x| {
+            with_data(g, |out| -> Result<Vec<f32>> {
+                // The gradient of the layer above: the op's output gradient for the last.
+                let mut above: Option<Vec<f32>> = None;
+                for (k, layer) in self.layers.iter().enumerate().rev() {
+                    let input = if k == 0 { x } else { &inputs[k - 1][..] };
+                    let params = layer.params.as_ref().expect("checked in forward");
+                    let g = above.as_deref().unwrap_or(out);
+                    let (dx, dp) = with_all_data(params.each_ref(), |p| {
+                        layer.gradients_on(input, dims, &p, g)
+                    })??;
+                    for (var, d) in params.iter().zip(dp) {
+                        grads::give_read(self.name(), var, tensor(d, var)?)?;
+                    }
+                    above = Some(dx);
                 }
-                g = dx;
-            }
-            Ok(g)
-        })??;
+                above.ok_or_else(|| candle_core::Error::Msg(format!("{}: no layers", self.name())))
+            })
+        })???;
         Ok(Some(tensor(dx, x)?))
     }
 }
