@@ -210,7 +210,7 @@ fn gradients_handed_to_the_store_are_the_ones_candle_gives() {
             .map(|v| if *v == 0.0 { 0 } else { v.to_bits() })
             .collect()
     };
-    // One layer: an encoder layer op of its own; three: the stack op.
+    // Stacks of one layer and of three (the stack op in both).
     for (arch, layers) in Arch::ALL.into_iter().flat_map(|a| [(a, 1), (a, 3)]) {
         let m = Model::new(&ModelConfig::new(arch, 16, layers, 2), 8, &Device::Cpu).unwrap();
         let loss = |direct: bool| {

@@ -280,7 +280,6 @@ impl Stack {
             let l = xs.dim(1)?;
             return self.norm.forward(&xs.narrow(1, l - 1, 1)?)?.squeeze(1);
         }
-        let last = self.layers.len() - 1;
         if first.is_none() {
             // One op for the whole stack (`ops::encoder_stack`).
             let biases = self
@@ -300,7 +299,7 @@ impl Stack {
         }
         let mut x = xs.clone();
         for (k, l) in self.layers.iter().enumerate() {
-            let rows = if k == last { Rows::Last } else { Rows::All };
+            let rows = Rows::of_layer(k, self.layers.len(), Rows::Last);
             x = match first {
                 Some(First::Projected(qkv)) if k == 0 => l.projected(&x, qkv, rows)?,
                 Some(First::Grouped(pre, pt)) if k == 0 => match rows {

@@ -299,8 +299,7 @@ pub fn encoder_stack(
     }
     let mut x = xs.clone();
     for (k, w) in ws.iter().enumerate() {
-        let rows = if k + 1 == ws.len() { last } else { Rows::All };
-        x = encoder_layer(&x, w, heads, p, mode, rows)?;
+        x = encoder_layer(&x, w, heads, p, mode, Rows::of_layer(k, ws.len(), last))?;
     }
     Ok(x)
 }

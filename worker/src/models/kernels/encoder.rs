@@ -80,6 +80,18 @@ pub enum Rows {
     Last,
 }
 
+impl Rows {
+    /// The rows layer `k` of a stack of `n` computes: all but in the last layer, `last`
+    /// there.
+    pub fn of_layer(k: usize, n: usize, last: Rows) -> Rows {
+        if k + 1 == n {
+            last
+        } else {
+            Rows::All
+        }
+    }
+}
+
 struct Saved {
     /// `All`: the packed projection `[m, 3h]`.
     proj: Vec<f32>,
@@ -100,10 +112,6 @@ struct EncoderLayer {
     rows: Rows,
     /// Keep the attention softmax for backward (`All`): l² floats per head and sequence.
     keep: bool,
-    /// The twelve parameters, variables read outside candle's graph (the op's only input is
-    /// then `x`), their gradients handed to the store (`grads`); `None`: they come packed as
-    /// the second input.
-    params: Option<[Tensor; 12]>,
     saved: Mutex<Option<Saved>>,
 }
 
@@ -334,19 +342,8 @@ impl EncoderLayer {
 }
 
 impl EncoderLayer {
-    /// Checks `x [n, l, h]` and the parameters' sizes, then runs the layer, keeping what
-    /// backward needs.
-    fn checked_forward(
-        &self,
-        x: &[f32],
-        xl: &Layout,
-        p: &[&[f32]; 12],
-    ) -> Result<(CpuStorage, Shape)> {
-        let (y, shape) = self.forward_on(x, xl.shape().dims3()?, p)?;
-        Ok((CpuStorage::F32(y), shape))
-    }
-
-    /// [`EncoderLayer::checked_forward`] on `x [n, l, h]` given as its data and dims.
+    /// Checks `x [n, l, h]` (its data and dims) and the parameters' sizes, then runs the
+    /// layer, keeping what backward needs.
     fn forward_on(
         &self,
         x: &[f32],
@@ -370,18 +367,8 @@ impl EncoderLayer {
         Ok((y, shape))
     }
 
-    /// `(dL/dx, dL/d each parameter in `EncoderParams::all` order)` from `g = dL/dy`.
-    fn gradients(
-        &self,
-        x: &Tensor,
-        p: &[&[f32]; 12],
-        g: &Tensor,
-    ) -> Result<(Vec<f32>, [Vec<f32>; 12])> {
-        let dims = x.dims3()?;
-        with_data(x, |x| with_data(g, |g| self.gradients_on(x, dims, p, g)))??
-    }
-
-    /// [`EncoderLayer::gradients`] with `x [n, l, h]` and `g` given as their data.
+    /// `(dL/dx, dL/d each parameter in `EncoderParams::all` order)` from `g = dL/dy`, with
+    /// `x [n, l, h]` and `g` given as their data.
     fn gradients_on(
         &self,
         x: &[f32],
@@ -467,7 +454,8 @@ impl CustomOp2 for EncoderLayer {
         if p.len() != sizes(h).iter().sum::<usize>() {
             candle_core::bail!("{}: {} packed parameters for h = {h}", self.name(), p.len());
         }
-        self.checked_forward(x, xl, &unpack(p, h))
+        let (y, shape) = self.forward_on(x, xl.shape().dims3()?, &unpack(p, h))?;
+        Ok((CpuStorage::F32(y), shape))
     }
 
     fn bwd(
@@ -477,35 +465,15 @@ impl CustomOp2 for EncoderLayer {
         _res: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let h = x.dims3()?.2;
-        let (dx, dp) = with_data(packed, |p| self.gradients(x, &unpack(p, h), g))??;
+        let dims = x.dims3()?;
+        let (dx, dp) = with_data(x, |xd| {
+            with_data(g, |g| {
+                with_data(packed, |p| {
+                    self.gradients_on(xd, dims, &unpack(p, dims.2), g)
+                })
+            })
+        })????;
         Ok((Some(tensor(dx, x)?), Some(tensor(dp.concat(), packed)?)))
-    }
-}
-
-/// The parameters read directly (`params`), `x` the only input.
-impl CustomOp1 for EncoderLayer {
-    fn name(&self) -> &'static str {
-        EncoderLayer::name(self)
-    }
-
-    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = cpu_f32(xs, xl, self.name())?;
-        let Some(params) = &self.params else {
-            candle_core::bail!("{}: no parameters", self.name());
-        };
-        with_all_data(params.each_ref(), |p| self.checked_forward(x, xl, &p))?
-    }
-
-    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
-        let Some(params) = &self.params else {
-            candle_core::bail!("{}: no parameters", self.name());
-        };
-        let (dx, dp) = with_all_data(params.each_ref(), |p| self.gradients(x, &p, g))??;
-        for (var, d) in params.iter().zip(dp) {
-            grads::give_read(self.name(), var, tensor(d, var)?)?;
-        }
-        Ok(Some(tensor(dx, x)?))
     }
 }
 
@@ -533,33 +501,39 @@ pub fn encoder_layer(
     keep: bool,
 ) -> Result<Tensor> {
     let x = x.contiguous()?;
-    let mut layer = EncoderLayer {
-        heads,
-        masks,
-        rows,
-        keep,
-        params: None,
-        saved: Mutex::new(None),
-    };
     // Variables read directly, their gradients handed to the store, save the packing and
-    // candle's passes through it. A layer on an input that tracks no gradient must take
-    // its parameters as an input: the op is in candle's graph only through its inputs.
-    if x.track_op() && grads::reads_directly(&p.all()) {
-        layer.params = Some(p.all().map(Tensor::clone));
-        x.apply_op1(layer)
-    } else {
-        x.apply_op2(&p.packed()?, layer)
+    // candle's passes through it: a stack of one.
+    if reads_directly(&x, std::slice::from_ref(p)) {
+        return stack_op(&x, std::slice::from_ref(p), heads, vec![masks], rows, keep);
     }
+    x.apply_op2(
+        &p.packed()?,
+        EncoderLayer {
+            heads,
+            masks,
+            rows,
+            keep,
+            saved: Mutex::new(None),
+        },
+    )
 }
 
-/// Encoder layers one after another, as one op: no gradient between two of them passes
+/// Whether layers on `x` may read their parameters directly (`grads`): each a variable,
+/// and `x` in the graph (a layer on an input that tracks no gradient must take its
+/// parameters as an input: the op is in candle's graph only through its inputs).
+fn reads_directly(x: &Tensor, layers: &[EncoderParams]) -> bool {
+    x.track_op() && layers.iter().all(|p| grads::reads_directly(&p.all()))
+}
+
+/// Encoder layers (one or more) one after another, as one op: no gradient between two of them passes
 /// through candle's graph, whose backward would zero a buffer of the layer's output and
 /// add the gradient into it on the calling thread (a third of a megabyte per sequence of a
 /// UT 256 step, every layer). Each layer reads its parameters directly (`grads`) and runs
 /// as [`encoder_layer`] does; the op keeps the inputs of all but the first for backward,
 /// as the graph of separate layers keeps their outputs.
 struct EncoderStack {
-    layers: Vec<EncoderLayer>,
+    /// Each layer with its twelve parameters, variables read outside candle's graph.
+    layers: Vec<(EncoderLayer, [Tensor; 12])>,
     /// The input of each layer after the first.
     inputs: Mutex<Vec<Vec<f32>>>,
 }
@@ -571,26 +545,21 @@ impl CustomOp1 for EncoderStack {
 
     fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = cpu_f32(xs, xl, self.name())?;
-        let mut dims = xl.shape().dims3()?;
-        let mut inputs = Vec::with_capacity(self.layers.len().saturating_sub(1));
-        let mut y: Option<(Vec<f32>, Shape)> = None;
-        for layer in &self.layers {
-            let Some(params) = &layer.params else {
-                candle_core::bail!("{}: a layer without its parameters", self.name());
-            };
-            let input = match y.take() {
-                Some((prev, shape)) => {
-                    dims = shape.dims3()?;
-                    inputs.push(prev);
-                    inputs.last().expect("just pushed")
-                }
-                None => x,
-            };
-            y = Some(with_all_data(params.each_ref(), |p| {
-                layer.forward_on(input, dims, &p)
-            })??);
+        // Every layer but the last computes every row: each input has x's dims.
+        let dims = xl.shape().dims3()?;
+        let mut inputs: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
+        let mut out = None;
+        for (k, (layer, params)) in self.layers.iter().enumerate() {
+            let input = inputs.last().map_or(x, Vec::as_slice);
+            let (y, shape) =
+                with_all_data(params.each_ref(), |p| layer.forward_on(input, dims, &p))??;
+            if k + 1 < self.layers.len() {
+                inputs.push(y);
+            } else {
+                out = Some((y, shape));
+            }
         }
-        let Some((y, shape)) = y else {
+        let Some((y, shape)) = out else {
             candle_core::bail!("{}: no layers", self.name());
         };
         *self.inputs.lock().expect("stack state") = inputs;
@@ -604,9 +573,8 @@ impl CustomOp1 for EncoderStack {
             with_data(g, |out| -> Result<Vec<f32>> {
                 // The gradient of the layer above: the op's output gradient for the last.
                 let mut above: Option<Vec<f32>> = None;
-                for (k, layer) in self.layers.iter().enumerate().rev() {
+                for (k, (layer, params)) in self.layers.iter().enumerate().rev() {
                     let input = if k == 0 { x } else { &inputs[k - 1][..] };
-                    let params = layer.params.as_ref().expect("checked in forward");
                     let g = above.as_deref().unwrap_or(out);
                     let (dx, dp) = with_all_data(params.each_ref(), |p| {
                         layer.gradients_on(input, dims, &p, g)
@@ -642,32 +610,40 @@ pub fn encoder_stack(
         );
     }
     let x = x.contiguous()?;
-    let rows = |k: usize| {
-        if k + 1 == layers.len() {
-            last
-        } else {
-            Rows::All
-        }
-    };
-    let direct = x.track_op() && layers.iter().all(|p| grads::reads_directly(&p.all()));
-    if !direct || layers.len() < 2 {
-        let mut y = x;
-        for (k, (p, m)) in layers.iter().zip(masks).enumerate() {
-            y = encoder_layer(&y, p, heads, m, rows(k), keep)?;
-        }
-        return Ok(y);
+    if !layers.is_empty() && reads_directly(&x, layers) {
+        return stack_op(&x, layers, heads, masks, last, keep);
     }
+    let mut y = x;
+    for (k, (p, m)) in layers.iter().zip(masks).enumerate() {
+        y = encoder_layer(&y, p, heads, m, Rows::of_layer(k, layers.len(), last), keep)?;
+    }
+    Ok(y)
+}
+
+/// [`EncoderStack`] on `x` (contiguous), `layers` read directly, the last computing `last`
+/// rows.
+fn stack_op(
+    x: &Tensor,
+    layers: &[EncoderParams],
+    heads: usize,
+    masks: Vec<Option<LayerMasks>>,
+    last: Rows,
+    keep: bool,
+) -> Result<Tensor> {
+    let n = layers.len();
     let layers = layers
         .iter()
         .zip(masks)
         .enumerate()
-        .map(|(k, (p, masks))| EncoderLayer {
-            heads,
-            masks,
-            rows: rows(k),
-            keep,
-            params: Some(p.all().map(Tensor::clone)),
-            saved: Mutex::new(None),
+        .map(|(k, (p, masks))| {
+            let layer = EncoderLayer {
+                heads,
+                masks,
+                rows: Rows::of_layer(k, n, last),
+                keep,
+                saved: Mutex::new(None),
+            };
+            (layer, p.all().map(Tensor::clone))
         })
         .collect();
     x.apply_op1(EncoderStack {
@@ -702,7 +678,6 @@ pub fn encoder_layer_projected(
         masks: None,
         rows,
         keep: false,
-        params: None,
         saved: Mutex::new(None),
     };
     let (y, shape) = with_data(x, |x| {
@@ -761,7 +736,6 @@ pub fn encoder_layer_grouped(
         masks: None,
         rows: Rows::All,
         keep: false,
-        params: None,
         saved: Mutex::new(None),
     };
     let dims = attention::Dims { n, len, h, heads };

@@ -12,7 +12,7 @@
 //! without the passes.
 //!
 //! A model's forward builds the graph for one or the other: the encoder layer and the LSTM
-//! read their variables outside candle's graph when [`direct`] is on (the default), and
+//! read their variables outside candle's graph when [`set_direct`] is on (the default), and
 //! their backward then refuses to run outside [`backward`], which would drop those
 //! gradients; `set_direct(false)` builds the graph candle alone can differentiate.
 //!
@@ -41,7 +41,7 @@ pub fn set_direct(on: bool) {
 }
 
 /// Whether a forward pass builds the graph whose parameter gradients [`backward`] collects.
-pub fn direct() -> bool {
+fn direct() -> bool {
     DIRECT.load(Ordering::Relaxed)
 }
 

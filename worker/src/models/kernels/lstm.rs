@@ -464,8 +464,7 @@ impl CustomOp3 for LstmRecurrence {
         let wpt = transposed(&s.wp, h4, h);
         let m = bsz * len;
         let want_dx = x.track_op();
-        // (dx, dW_ih, d[W_hh | b] or, with `whh`, db, and then dW_hh).
-        let grads = with_data(g, |g| {
+        let (dx, dwih, db, dwhh) = with_data(g, |g| {
             with_data(res, |hs| {
                 with_data(x, |x| {
                     with_data(wih, |wih| {
@@ -498,30 +497,34 @@ impl CustomOp3 for LstmRecurrence {
                         // input no parameter reaches (the first layer's: the data).
                         let (dx, dwih, db) =
                             linear::backward_wanted(&dxi, x, wih, (m, d_in, h4), want_dx);
-                        if self.whh.is_some() {
-                            return (dx, dwih, db, Some(dwhh));
-                        }
-                        let mut dwb = zeroed(h4 * (h + 1));
-                        dwb.par_chunks_mut(h + 1)
-                            .zip(dwhh.par_chunks(h))
-                            .zip(&db)
-                            .for_each(|((row, w), &b)| {
-                                row[..h].copy_from_slice(w);
-                                row[h] = b;
-                            });
-                        (dx, dwih, dwb, None)
+                        (dx, dwih, db, dwhh)
                     })
                 })
             })
         })????;
-        let (dx, dwih, dwb, dwhh) = grads;
-        if let (Some(whh), Some(dwhh)) = (&self.whh, dwhh) {
-            grads::give_read(self.name(), whh, tensor(dwhh, whh)?)?;
-        }
+        // The third input's gradient: the bias's, with W_hh's handed to the store, or
+        // `[dW_hh | db]`.
+        let third = match &self.whh {
+            Some(whh) => {
+                grads::give_read(self.name(), whh, tensor(dwhh, whh)?)?;
+                db
+            }
+            None => {
+                let mut dwb = zeroed(h4 * (h + 1));
+                dwb.par_chunks_mut(h + 1)
+                    .zip(dwhh.par_chunks(h))
+                    .zip(&db)
+                    .for_each(|((row, w), &b)| {
+                        row[..h].copy_from_slice(w);
+                        row[h] = b;
+                    });
+                dwb
+            }
+        };
         Ok((
             dx.map(|dx| tensor(dx, x)).transpose()?,
             grads::give(wih, tensor(dwih, wih)?),
-            Some(tensor(dwb, wb)?),
+            Some(tensor(third, wb)?),
         ))
     }
 }

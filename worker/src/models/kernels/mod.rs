@@ -60,7 +60,7 @@ pub use encoder::{
     encoder_layer, encoder_layer_grouped, encoder_layer_projected, encoder_stack, keep_softmax,
     EncoderParams, LayerMasks, Rows, KEPT_SOFTMAX_MAX,
 };
-pub use grads::{backward, direct, set_direct};
+pub use grads::{backward, set_direct};
 pub use linear::linear;
 pub use lstm::lstm_layer;
 pub use norm::layer_norm;
