@@ -504,7 +504,7 @@ pub fn encoder_layer(
     // Variables read directly, their gradients handed to the store, save the packing and
     // candle's passes through it: a stack of one.
     if reads_directly(&x, std::slice::from_ref(p)) {
-        return stack_op(&x, std::slice::from_ref(p), heads, vec![masks], rows, keep);
+        return encoder_stack(&x, std::slice::from_ref(p), heads, vec![masks], rows, keep);
     }
     x.apply_op2(
         &p.packed()?,
@@ -610,27 +610,16 @@ pub fn encoder_stack(
         );
     }
     let x = x.contiguous()?;
-    if !layers.is_empty() && reads_directly(&x, layers) {
-        return stack_op(&x, layers, heads, masks, last, keep);
-    }
-    let mut y = x;
-    for (k, (p, m)) in layers.iter().zip(masks).enumerate() {
-        y = encoder_layer(&y, p, heads, m, Rows::of_layer(k, layers.len(), last), keep)?;
-    }
-    Ok(y)
-}
-
-/// [`EncoderStack`] on `x` (contiguous), `layers` read directly, the last computing `last`
-/// rows.
-fn stack_op(
-    x: &Tensor,
-    layers: &[EncoderParams],
-    heads: usize,
-    masks: Vec<Option<LayerMasks>>,
-    last: Rows,
-    keep: bool,
-) -> Result<Tensor> {
     let n = layers.len();
+    if n == 0 || !reads_directly(&x, layers) {
+        // Layer by layer: each reads its parameters directly where it can (a stack of
+        // one), else takes them packed.
+        let mut y = x;
+        for (k, (p, m)) in layers.iter().zip(masks).enumerate() {
+            y = encoder_layer(&y, p, heads, m, Rows::of_layer(k, n, last), keep)?;
+        }
+        return Ok(y);
+    }
     let layers = layers
         .iter()
         .zip(masks)
