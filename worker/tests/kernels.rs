@@ -433,6 +433,94 @@ fn positions_added_inside_dropout_give_the_two_ops_bits() {
     }
 }
 
+/// A Transformer's input tokens as one op (`kernels::tokens`: the input encoder's two
+/// layers, the positions and dropout, the flagged projection) give the bits of the separate
+/// ops, output and every parameter's gradient (but for the sign of a zero, which candle's
+/// `0 + g` between the ops makes +0), with and without a mask, for the objects' layout (a
+/// table along time, several rows a position) and the words' (one row a position); the data
+/// gets no gradient. Its parameters are read outside candle's graph: `Tensor::backward`
+/// refuses it, which shows the one op ran.
+#[test]
+fn input_tokens_as_one_op_give_the_separate_ops_bits() {
+    let mut r = Seeded::new(10, 0);
+    let unsigned = |t: &Tensor| -> Vec<u32> {
+        bits(t)
+            .into_iter()
+            .map(|b| if b == 0x8000_0000 { 0 } else { b })
+            .collect()
+    };
+    let h = 24;
+    // (rows of x, its width, the table's rows, rows of x to a position)
+    for (k, (m, d_in, period, inner)) in [(3 * 5 * 4, 39, 5, 4), (6 * 9, 50, 9, 1)]
+        .into_iter()
+        .enumerate()
+    {
+        let x = random(&mut r, &[m, d_in], -1.0, 1.0).as_tensor().detach();
+        let params = [
+            random(&mut r, &[h, d_in], -0.5, 0.5),
+            random(&mut r, &[h], -0.5, 0.5),
+            random(&mut r, &[h, h], -0.5, 0.5),
+            random(&mut r, &[h], -0.5, 0.5),
+            random(&mut r, &[h, h], -0.5, 0.5),
+            random(&mut r, &[h], -0.5, 0.5),
+        ];
+        let t = |i: usize| params[i].as_tensor();
+        let table = random(&mut r, &[period, h], -1.0, 1.0).as_tensor().detach();
+        let out = random(&mut r, &[m, h], -1.0, 1.0);
+        let layers = [(t(0), t(1), true), (t(2), t(3), false)];
+        for mask in [
+            Some(Mask {
+                seed: 31 + k as u64,
+                p: 0.25,
+            }),
+            None,
+        ] {
+            let pe = kernels::Positions {
+                table: &table,
+                inner,
+            };
+            let one = kernels::tokens(&x, &layers, pe, mask, (t(4), t(5))).unwrap();
+            let mut y = x.clone();
+            for (w, b, relu) in layers {
+                y = kernels::linear(&y, w, b, relu).unwrap();
+            }
+            let y = kernels::add_positions(&y, &table, inner, mask).unwrap();
+            let ops = kernels::linear(&y, t(4), t(5), false).unwrap();
+            assert_eq!(bits(&one), bits(&ops), "case {k}, {mask:?}: outputs");
+            let loss = |y: &Tensor| (y * out.as_tensor()).unwrap().sum_all().unwrap();
+            let err = loss(&one).backward().map(|_| ()).unwrap_err().to_string();
+            assert!(err.contains("kernels::backward"), "case {k}: {err}");
+            let (g1, g2) = (
+                kernels::backward(&loss(&one)).unwrap(),
+                kernels::backward(&loss(&ops)).unwrap(),
+            );
+            for (i, p) in params.iter().enumerate() {
+                let (a, b) = (g1.get(p.as_tensor()), g2.get(p.as_tensor()));
+                let (a, b) = (
+                    a.unwrap_or_else(|| panic!("case {k}: parameter {i}: no gradient")),
+                    b.expect("the separate ops' gradient"),
+                );
+                assert_eq!(
+                    unsigned(a),
+                    unsigned(b),
+                    "case {k}, {mask:?}: parameter {i}"
+                );
+                assert!(values_nonzero(a), "case {k}: parameter {i}: all zero");
+            }
+            assert!(g1.get(&x).is_none(), "case {k}: the data got a gradient");
+        }
+    }
+}
+
+fn values_nonzero(t: &Tensor) -> bool {
+    t.flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .any(|v| *v != 0.0)
+}
+
 /// An input no parameter reaches (a first layer's: the data) gets no gradient from the
 /// linear and LSTM kernels, which skip its product, and every parameter's gradient is then
 /// the same to the bit as when the input is a variable.

@@ -91,6 +91,21 @@ impl Mlp {
     }
 }
 
+impl Mlp {
+    /// Its two layers as [`ops::tokens`] takes them (weight, bias, ReLU after it).
+    pub fn layers(&self) -> Result<[kernels::Layer<'_>; 2]> {
+        fn bias(l: &Linear) -> Result<&Tensor> {
+            l.bias
+                .as_ref()
+                .ok_or_else(|| candle_core::Error::Msg("an Mlp's layers have biases".into()))
+        }
+        Ok([
+            (&self.l0.weight, bias(&self.l0)?, true),
+            (&self.l1.weight, bias(&self.l1)?, false),
+        ])
+    }
+}
+
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         self.l1.forward(&self.l0.forward_relu(xs)?)

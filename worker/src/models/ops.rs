@@ -189,9 +189,8 @@ pub fn linear_flagged(xs: &Tensor, weight: &Tensor, bias: &Tensor, hot: usize) -
     let h = *xs.dims().last().expect("rank ≥ 1");
     let flags = weight.dim(1)? - h;
     if fused(xs) {
-        let col = weight.narrow(1, h + hot, 1)?.squeeze(1)?;
-        let folded = weight.narrow(1, 0, h)?.contiguous()?;
-        return linear(xs, &folded, Some(&(bias + col)?), false);
+        let (folded, bias) = flag_folded(weight, bias, h, hot)?;
+        return linear(xs, &folded, Some(&bias), false);
     }
     let mut shape = xs.dims().to_vec();
     *shape.last_mut().expect("rank") = flags;
@@ -205,6 +204,58 @@ pub fn linear_flagged(xs: &Tensor, weight: &Tensor, bias: &Tensor, hot: usize) -
         Some(bias),
         false,
     )
+}
+
+/// The weight `[n, h]` and bias of a flagged projection `[x, e_hot] Wᵀ + b` (W `[n, h +
+/// flags]`) with the flag's column folded into the bias.
+fn flag_folded(weight: &Tensor, bias: &Tensor, h: usize, hot: usize) -> Result<(Tensor, Tensor)> {
+    let col = weight.narrow(1, h + hot, 1)?.squeeze(1)?;
+    let folded = weight.narrow(1, 0, h)?.contiguous()?;
+    Ok((folded, (bias + col)?))
+}
+
+/// A Transformer's input tokens: `linear_flagged(add_positions_dropout(f(xs), pe, p), fw,
+/// fb, hot)`, the input encoder `f` of `xs [.., k]` (`fc`, linear layers each with or
+/// without a ReLU), the positional table `pe` (broadcast along one axis, as
+/// [`add_positions_dropout`] takes it) and dropout, then the flagged projection. Fused: one
+/// op (`kernels::tokens`), whose intermediates' gradients never pass through candle's
+/// store; the same numbers as the separate ops, which run where it does not apply.
+pub fn tokens(
+    xs: &Tensor,
+    fc: &[kernels::Layer],
+    pe: &Tensor,
+    p: f64,
+    mode: &mut Mode,
+    (fw, fb): (&Tensor, &Tensor),
+    hot: usize,
+) -> Result<Tensor> {
+    let mut dims = xs.dims().to_vec();
+    let k = dims.pop().expect("rank ≥ 1");
+    let m = dims.iter().product::<usize>();
+    let h = match fc.last() {
+        Some((w, _, _)) => w.dim(0)?,
+        None => k,
+    };
+    dims.push(h);
+    if fused(xs) && kernels::fused_positions() && !pe.track_op() && fw.dim(1)? > h {
+        if let Some((period, inner)) = table_axis(&dims, pe.dims()) {
+            let table = pe.reshape((period, h))?;
+            let pe = kernels::Positions {
+                table: &table,
+                inner,
+            };
+            let (folded, bias) = flag_folded(fw, fb, h, hot)?;
+            let x2 = xs.reshape((m, k))?;
+            let y = kernels::tokens(&x2, fc, pe, mode.mask(p), (&folded, &bias))?;
+            *dims.last_mut().expect("rank ≥ 1") = fw.dim(0)?;
+            return y.reshape(dims);
+        }
+    }
+    let mut y = xs.clone();
+    for (w, b, relu) in fc {
+        y = linear(&y, w, Some(b), *relu)?;
+    }
+    linear_flagged(&add_positions_dropout(&y, pe, p, mode)?, fw, fb, hot)
 }
 
 /// ReLU with PyTorch's derivative, 0 where the input is 0 (as the fused kernels have it).

@@ -12,7 +12,7 @@
 //! of the reference, so results differ from PyTorch only by float rounding.
 
 use super::kernels::Assembly;
-use super::nn::{add_positions_dropout, positional_table, sigmoid, Linear, Mlp, Mode, Stack};
+use super::nn::{positional_table, sigmoid, Linear, Mlp, Mode, Stack};
 use super::ops;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -106,15 +106,31 @@ impl Transformer {
         positional_table(5000, self.h, self.pe.device())?.unsqueeze(1)
     }
 
-    /// Appends the modality flag (sensory or words) and applies the shared projection
-    /// (h + 2 → h).
-    fn tag(&self, xs: &Tensor, sensory: bool) -> Result<Tensor> {
+    /// `xs` encoded by `fc`, with the positions `pe` and dropout, then the modality flag
+    /// (sensory or words) appended and the shared projection (h + 2 → h) applied: one op
+    /// where the kernels apply (`ops::tokens`).
+    fn tokens(
+        &self,
+        fc: &Mlp,
+        xs: &Tensor,
+        pe: &Tensor,
+        sensory: bool,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
         let proj = &self.dim_adjust_proj;
         let bias = proj
             .bias
             .as_ref()
             .ok_or_else(|| candle_core::Error::Msg("dim_adjust_proj has a bias".into()))?;
-        ops::linear_flagged(xs, &proj.weight, bias, usize::from(!sensory))
+        ops::tokens(
+            xs,
+            &fc.layers()?,
+            pe,
+            self.dropout,
+            mode,
+            (&proj.weight, bias),
+            usize::from(!sensory),
+        )
     }
 
     /// The query broadcast to `[n, 1, h]`.
@@ -148,13 +164,8 @@ impl Transformer {
         let t = objs.dim(1)?;
         let h = self.h;
         let pe_t = self.pe.narrow(0, 0, t)?.reshape((1, t, 1, h))?;
-        let o = self.fc_cast_obj.forward(objs)?;
-        let o = self.tag(&add_positions_dropout(&o, &pe_t, self.dropout, mode)?, true)?;
-        let bd = self.fc_cast_body.forward(body)?;
-        let bd = self.tag(
-            &add_positions_dropout(&bd, &pe_t, self.dropout, mode)?,
-            true,
-        )?;
+        let o = self.tokens(&self.fc_cast_obj, objs, &pe_t, true, mode)?;
+        let bd = self.tokens(&self.fc_cast_body, body, &pe_t, true, mode)?;
         Ok((o, bd))
     }
 
@@ -162,10 +173,8 @@ impl Transformer {
     /// word aggregation, their summary) and the query, `[B,R,h]`.
     fn encode_tail(&self, descr: &Tensor, mode: &mut Mode) -> Result<Tensor> {
         let (b, s, _) = descr.dims3()?;
-        let w = self.fc_cast_words.forward(descr)?;
         let pe_s = self.pe.narrow(0, 0, s)?.unsqueeze(0)?;
-        let w = add_positions_dropout(&w, &pe_s, self.dropout, mode)?;
-        let mut w = self.tag(&w, false)?; // [B,S,h]
+        let mut w = self.tokens(&self.fc_cast_words, descr, &pe_s, false, mode)?; // [B,S,h]
         if let Some(wt) = &self.word {
             w = wt
                 .reduce(&Tensor::cat(&[&w, &self.q(b)?], 1)?, mode)?

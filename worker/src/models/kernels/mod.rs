@@ -1,5 +1,6 @@
 //! Fused CPU kernels with hand-written backward passes: the linear layer (bias and ReLU
-//! around the GEMM), LayerNorm, dropout (and the positional encoding added before it), the
+//! around the GEMM), LayerNorm, dropout (and the positional encoding added before it), a
+//! Transformer's input tokens (two projections, the positions and dropout between them), the
 //! attention core, a whole Transformer encoder layer (and a stack of them as one op), the
 //! assembly of a Transformer's token sequences, an LSTM layer (input projection and
 //! recurrence), and Adam's update in place. Their parameters' gradients go straight to the
@@ -53,6 +54,7 @@ mod lstm;
 mod norm;
 mod positions;
 mod sequences;
+mod tokens;
 
 pub use adam::adam_update;
 pub use attention::{attention, attention_mask_index};
@@ -68,6 +70,7 @@ pub use positions::{add_positions, fused_positions, set_fused_positions};
 pub use sequences::{
     gathered_sequences, sequences, set_trace_prefix, trace_prefix, Assembly, TracePrefix,
 };
+pub use tokens::{set_fused_tokens, tokens, Layer, Positions};
 
 /// Runs `f` on a thread of the pool the kernels share their loops out on.
 ///
