@@ -5,7 +5,8 @@
 //! `cargo bench -p groundlab-worker --bench train_step -- --arch transformer_ut --hidden 256
 //!  --layers 4 --heads 8 --batch 64 [--eval [--pairs-per-trace K]] [--steps 20] [--warmup 3]
 //!  [--ab-row-blocks | --ab-trace-prefix | --ab-dense-weights | --ab-on-pool |
-//!  --ab-thread-blocks | --ab-positions | --ab-direct-grads | --ab-tokens] [--share]`, or
+//!  --ab-thread-blocks | --ab-positions | --ab-direct-grads | --ab-tokens |
+//!  --ab-stack-over] [--share]`, or
 //!  `-- --gemm M,N,K` (candle's matmul on
 //! `[M,K]·[K,N]`), or `-- --peak` (the cores' multiply-add ceiling, see `fma_peak`).
 //!
@@ -18,7 +19,8 @@
 //! `kernels::set_thread_blocks`; with the positional table added by candle's broadcast add
 //! before the dropout, `kernels::set_fused_positions`; with every parameter gradient
 //! through candle's store, `kernels::set_direct`; with a Transformer's input tokens as
-//! separate ops, `kernels::set_fused_tokens`); the timings
+//! separate ops, `kernels::set_fused_tokens`; with the sequences assembled by their own op
+//! before the encoder stack, `kernels::set_stack_over_sequences`); the timings
 //! (`median_ms`, the phases) are the steps with them, and `ab` gives the median without and
 //! the geometric mean of with / without over neighbouring pairs of steps.
 //!
@@ -109,6 +111,7 @@ fn main() -> anyhow::Result<()> {
         "positions",
         "direct-grads",
         "tokens",
+        "stack-over",
     ]
     .into_iter()
     .filter(|f| args.iter().any(|a| *a == format!("--ab-{f}")))
@@ -199,6 +202,7 @@ fn main() -> anyhow::Result<()> {
         Some("positions") => groundlab_worker::models::kernels::set_fused_positions(on),
         Some("direct-grads") => groundlab_worker::models::kernels::set_direct(on),
         Some("tokens") => groundlab_worker::models::kernels::set_fused_tokens(on),
+        Some("stack-over") => groundlab_worker::models::kernels::set_stack_over_sequences(on),
         _ => {}
     };
     for i in 0..steps {

@@ -443,12 +443,6 @@ fn positions_added_inside_dropout_give_the_two_ops_bits() {
 #[test]
 fn input_tokens_as_one_op_give_the_separate_ops_bits() {
     let mut r = Seeded::new(10, 0);
-    let unsigned = |t: &Tensor| -> Vec<u32> {
-        bits(t)
-            .into_iter()
-            .map(|b| if b == 0x8000_0000 { 0 } else { b })
-            .collect()
-    };
     let h = 24;
     // (rows of x, its width, the table's rows, rows of x to a position)
     for (k, (m, d_in, period, inner)) in [(3 * 5 * 4, 39, 5, 4), (6 * 9, 50, 9, 1)]
@@ -500,16 +494,84 @@ fn input_tokens_as_one_op_give_the_separate_ops_bits() {
                     a.unwrap_or_else(|| panic!("case {k}: parameter {i}: no gradient")),
                     b.expect("the separate ops' gradient"),
                 );
-                assert_eq!(
-                    unsigned(a),
-                    unsigned(b),
-                    "case {k}, {mask:?}: parameter {i}"
-                );
+                let d = differing(a, b);
+                assert_eq!(d, 0, "case {k}, {mask:?}: parameter {i}: {d} floats differ");
                 assert!(values_nonzero(a), "case {k}: parameter {i}: all zero");
             }
             assert!(g1.get(&x).is_none(), "case {k}: the data got a gradient");
         }
     }
+}
+
+/// The encoder stack over the sequences it assembles itself (`kernels::encoder_stack_over`)
+/// gives the bits of the assembly and the stack as two ops, output and every gradient (the
+/// stack's parameters and the three parts; but for the sign of a zero), for each of the four
+/// layouts, stacks of one and two layers, with masks and without.
+#[test]
+fn the_stack_over_its_own_sequences_gives_the_two_ops_bits() {
+    use kernels::Assembly;
+    let mut r = Seeded::new(12, 0);
+    let (b, t, n, rr, h, heads) = (3, 4, 2, 3, 16, 4);
+    let o = random(&mut r, &[b, t, n, h], -1.0, 1.0);
+    let bd = random(&mut r, &[b, t, 1, h], -1.0, 1.0);
+    let tail = random(&mut r, &[b, rr, h], -1.0, 1.0);
+    let layers: Vec<Vec<Var>> = (0..2).map(|_| random_layer(&mut r, h)).collect();
+    let hows = [
+        Assembly::Joint,
+        Assembly::PerEntity,
+        Assembly::PerToken,
+        Assembly::PerStep,
+    ];
+    for (how, depth, masked) in hows
+        .into_iter()
+        .flat_map(|how| [(how, 1, true), (how, 2, true), (how, 2, false)])
+    {
+        let ps: Vec<_> = layers[..depth].iter().map(|l| layer_params(l)).collect();
+        let masks = |k: u64| {
+            masked.then(|| {
+                [1, 2, 3, 4].map(|i| Mask {
+                    seed: 10 * k + i,
+                    p: 0.2,
+                })
+            })
+        };
+        let ms = || (0..depth as u64).map(masks).collect::<Vec<_>>();
+        let parts = (o.as_tensor(), bd.as_tensor(), tail.as_tensor());
+        let case = format!("{how:?}, {depth} layers, masks {masked}");
+        let one =
+            kernels::encoder_stack_over(parts, how, &ps, heads, ms(), Rows::Last, true).unwrap();
+        let x = kernels::sequences(parts.0, parts.1, parts.2, how).unwrap();
+        let two = kernels::encoder_stack(&x, &ps, heads, ms(), Rows::Last, true).unwrap();
+        assert_eq!(bits(&one), bits(&two), "{case}: outputs");
+        let w = random(&mut r, one.dims(), -1.0, 1.0);
+        let loss = |y: &Tensor| (y * w.as_tensor()).unwrap().sum_all().unwrap();
+        let (g1, g2) = (
+            kernels::backward(&loss(&one)).unwrap(),
+            kernels::backward(&loss(&two)).unwrap(),
+        );
+        let mut vars: Vec<&Var> = vec![&o, &bd, &tail];
+        vars.extend(layers[..depth].iter().flatten());
+        for (i, v) in vars.into_iter().enumerate() {
+            let (a, b) = (g1.get(v.as_tensor()), g2.get(v.as_tensor()));
+            let a = a.unwrap_or_else(|| panic!("{case}: input {i}: no gradient"));
+            let d = differing(a, b.expect("the two ops' gradient"));
+            assert_eq!(d, 0, "{case}: input {i}: {d} floats differ");
+            assert!(values_nonzero(a), "{case}: input {i}: all zero");
+        }
+    }
+}
+
+/// How many elements of `a` and `b` differ in their bits, a zero's sign aside.
+fn differing(a: &Tensor, b: &Tensor) -> usize {
+    let unsigned = |t: &Tensor| -> Vec<u32> {
+        bits(t)
+            .into_iter()
+            .map(|b| if b == 0x8000_0000 { 0 } else { b })
+            .collect()
+    };
+    let (a, b) = (unsigned(a), unsigned(b));
+    assert_eq!(a.len(), b.len(), "shapes");
+    a.iter().zip(&b).filter(|(x, y)| x != y).count()
 }
 
 fn values_nonzero(t: &Tensor) -> bool {

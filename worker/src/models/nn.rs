@@ -288,6 +288,43 @@ impl Stack {
         self.reduce_with(xs, None, mode)
     }
 
+    /// [`Stack::reduce`] of the sequences `how` assembles from the objects, the body and the
+    /// tail (as [`ops::sequences`]): one op for the assembly and the whole stack
+    /// (`ops::encoder_stack_over`).
+    pub fn reduce_over(
+        &self,
+        parts: (&Tensor, &Tensor, &Tensor),
+        how: kernels::Assembly,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
+        if self.layers.is_empty() {
+            return self.reduce(&ops::sequences(parts.0, parts.1, parts.2, how)?, mode);
+        }
+        let x = self.with_params(|ps, heads, p| {
+            ops::encoder_stack_over(parts, how, ps, heads, p, mode, Rows::Last)
+        })?;
+        self.norm.forward(&x)?.squeeze(1)
+    }
+
+    /// `f(every layer's parameters, heads, dropout)`, for a stack with layers.
+    fn with_params<R>(
+        &self,
+        f: impl FnOnce(&[EncoderParams], usize, f64) -> Result<R>,
+    ) -> Result<R> {
+        let biases = self
+            .layers
+            .iter()
+            .map(EncoderLayer::biases)
+            .collect::<Result<Vec<_>>>()?;
+        let ps: Vec<EncoderParams> = self
+            .layers
+            .iter()
+            .zip(&biases)
+            .map(|(l, (ob, b1, b2))| l.params(ob, b1, b2))
+            .collect();
+        f(&ps, self.layers[0].attn.heads, self.layers[0].dropout)
+    }
+
     /// [`Stack::reduce`], with `first`: what the first layer is given besides its input, if
     /// anything (inference).
     fn reduce_with(&self, xs: &Tensor, first: Option<First>, mode: &mut Mode) -> Result<Tensor> {
@@ -297,19 +334,9 @@ impl Stack {
         }
         if first.is_none() {
             // One op for the whole stack (`ops::encoder_stack`).
-            let biases = self
-                .layers
-                .iter()
-                .map(EncoderLayer::biases)
-                .collect::<Result<Vec<_>>>()?;
-            let ps: Vec<EncoderParams> = self
-                .layers
-                .iter()
-                .zip(&biases)
-                .map(|(l, (ob, b1, b2))| l.params(ob, b1, b2))
-                .collect();
-            let (heads, p) = (self.layers[0].attn.heads, self.layers[0].dropout);
-            let x = ops::encoder_stack(xs, &ps, heads, p, mode, Rows::Last)?;
+            let x = self.with_params(|ps, heads, p| {
+                ops::encoder_stack(xs, ps, heads, p, mode, Rows::Last)
+            })?;
             return self.norm.forward(&x)?.squeeze(1);
         }
         let mut x = xs.clone();

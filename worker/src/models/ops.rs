@@ -355,6 +355,29 @@ pub fn encoder_stack(
     Ok(x)
 }
 
+/// [`encoder_stack`] over [`sequences`]`(o, bd, tail, how)`. Fused: one op that assembles
+/// the sequences itself (`kernels::encoder_stack_over`), so that their gradient goes to the
+/// parts without passing through candle's store; the same numbers.
+pub fn encoder_stack_over(
+    parts: (&Tensor, &Tensor, &Tensor),
+    how: Assembly,
+    ws: &[EncoderParams],
+    heads: usize,
+    p: f64,
+    mode: &mut Mode,
+    last: Rows,
+) -> Result<Tensor> {
+    let (o, bd, tail) = parts;
+    if fused(o) {
+        if let Some((n, len)) = kernels::sequence_shape(o.dims(), bd.dims(), tail.dims(), how) {
+            let masks = ws.iter().map(|_| layer_masks(p, mode)).collect();
+            let keep = mode.is_train() && kernels::keep_softmax(n, heads, len);
+            return kernels::encoder_stack_over(parts, how, ws, heads, masks, last, keep);
+        }
+    }
+    encoder_stack(&sequences(o, bd, tail, how)?, ws, heads, p, mode, last)
+}
+
 /// One post-norm encoder layer (ReLU feed-forward of width h, dropout `p` in four places) of
 /// `xs [n, l, h]`; `Rows::Last`: only the last position's output, `[n, 1, h]`. Fused: the
 /// whole layer as one op, its four dropout seeds drawn in the order the composite form

@@ -234,7 +234,7 @@ impl Transformer {
         let (o, bd) = self.encode_trace(objs, body, mode)?;
         let tail = self.encode_tail(descr, mode)?;
         let (first, how, second) = self.stages();
-        let st = first.reduce(&ops::sequences(&o, &bd, &tail, how)?, mode)?;
+        let st = first.reduce_over((&o, &bd, &tail), how, mode)?;
         self.head(st, second, b, mode)
     }
 

@@ -538,15 +538,11 @@ struct EncoderStack {
     inputs: Mutex<Vec<Vec<f32>>>,
 }
 
-impl CustomOp1 for EncoderStack {
-    fn name(&self) -> &'static str {
-        "groundlab-encoder-stack"
-    }
-
-    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = cpu_f32(xs, xl, self.name())?;
+impl EncoderStack {
+    /// The stack's output for the input `x` (`dims` = `[n, l, h]`), keeping what backward
+    /// needs.
+    fn run(&self, x: &[f32], dims: (usize, usize, usize)) -> Result<(Vec<f32>, Shape)> {
         // Every layer but the last computes every row: each input has x's dims.
-        let dims = xl.shape().dims3()?;
         let mut inputs: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
         let mut out = None;
         for (k, (layer, params)) in self.layers.iter().enumerate() {
@@ -559,36 +555,183 @@ impl CustomOp1 for EncoderStack {
                 out = Some((y, shape));
             }
         }
-        let Some((y, shape)) = out else {
-            candle_core::bail!("{}: no layers", self.name());
+        let Some(out) = out else {
+            candle_core::bail!("groundlab-encoder-stack: no layers");
         };
         *self.inputs.lock().expect("stack state") = inputs;
+        Ok(out)
+    }
+
+    /// The gradient of the input `x` from the output's, `out`; the layers' parameters get
+    /// theirs (`grads`).
+    fn gradient(&self, x: &[f32], dims: (usize, usize, usize), out: &[f32]) -> Result<Vec<f32>> {
+        let inputs = self.inputs.lock().expect("stack state");
+        // The gradient of the layer above: the op's output gradient for the last.
+        let mut above: Option<Vec<f32>> = None;
+        for (k, (layer, params)) in self.layers.iter().enumerate().rev() {
+            let input = if k == 0 { x } else { &inputs[k - 1][..] };
+            let g = above.as_deref().unwrap_or(out);
+            let (dx, dp) = with_all_data(params.each_ref(), |p| {
+                layer.gradients_on(input, dims, &p, g)
+            })??;
+            for (var, d) in params.iter().zip(dp) {
+                grads::give_read("groundlab-encoder-stack", var, tensor(d, var)?)?;
+            }
+            above = Some(dx);
+        }
+        above.ok_or_else(|| candle_core::Error::Msg("groundlab-encoder-stack: no layers".into()))
+    }
+}
+
+impl CustomOp1 for EncoderStack {
+    fn name(&self) -> &'static str {
+        "groundlab-encoder-stack"
+    }
+
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_f32(xs, xl, self.name())?;
+        let (y, shape) = self.run(x, xl.shape().dims3()?)?;
         Ok((CpuStorage::F32(y), shape))
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
-        let inputs = self.inputs.lock().expect("stack state");
         let dims = x.dims3()?;
-        let dx = with_data(x, |x| {
-            with_data(g, |out| -> Result<Vec<f32>> {
-                // The gradient of the layer above: the op's output gradient for the last.
-                let mut above: Option<Vec<f32>> = None;
-                for (k, (layer, params)) in self.layers.iter().enumerate().rev() {
-                    let input = if k == 0 { x } else { &inputs[k - 1][..] };
-                    let g = above.as_deref().unwrap_or(out);
-                    let (dx, dp) = with_all_data(params.each_ref(), |p| {
-                        layer.gradients_on(input, dims, &p, g)
-                    })??;
-                    for (var, d) in params.iter().zip(dp) {
-                        grads::give_read(self.name(), var, tensor(d, var)?)?;
-                    }
-                    above = Some(dx);
-                }
-                above.ok_or_else(|| candle_core::Error::Msg(format!("{}: no layers", self.name())))
-            })
-        })???;
+        let dx = with_data(x, |x| with_data(g, |out| self.gradient(x, dims, out)))???;
         Ok(Some(tensor(dx, x)?))
     }
+}
+
+/// An [`EncoderStack`] over the sequences it assembles itself from their parts (as
+/// [`sequences`](super::sequences) does): the objects, the body and the tail. The
+/// sequences' gradient then goes from the stack's first layer to the parts' without passing
+/// through candle's store, which zeroed a buffer of the sequences' size and added it in on
+/// one thread (68 MB at a UT 256 step of B = 512).
+struct StackOverSequences {
+    stack: EncoderStack,
+    how: Assembly,
+    /// The assembled sequences, the first layer's input, for backward.
+    x: Mutex<Vec<f32>>,
+}
+
+impl CustomOp3 for StackOverSequences {
+    fn name(&self) -> &'static str {
+        "groundlab-encoder-stack-over-sequences"
+    }
+
+    fn cpu_fwd(
+        &self,
+        os: &CpuStorage,
+        ol: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+        ts: &CpuStorage,
+        tl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = sequences::Dims::of(ol.dims(), bl.dims(), tl.dims(), self.name())?;
+        let parts = (
+            cpu_f32(os, ol, self.name())?,
+            cpu_f32(bs, bl, self.name())?,
+            cpu_f32(ts, tl, self.name())?,
+        );
+        let x = sequences::assemble(parts, d, self.how);
+        let (n, len) = d.out(self.how);
+        let (y, shape) = self.stack.run(&x, (n, len, d.h))?;
+        *self.x.lock().expect("stack state") = x;
+        Ok((CpuStorage::F32(y), shape))
+    }
+
+    fn bwd(
+        &self,
+        o: &Tensor,
+        bd: &Tensor,
+        tail: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = sequences::Dims::of(o.dims(), bd.dims(), tail.dims(), self.name())?;
+        let (n, len) = d.out(self.how);
+        let x = self.x.lock().expect("stack state");
+        let dx = with_data(g, |out| self.stack.gradient(&x, (n, len, d.h), out))??;
+        let (dobj, dbody, dtail) = sequences::split(&dx, d, self.how);
+        Ok((
+            Some(tensor(dobj, o)?),
+            Some(tensor(dbody, bd)?),
+            Some(tensor(dtail, tail)?),
+        ))
+    }
+}
+
+static OVER_SEQUENCES: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Turns [`encoder_stack_over`]'s one op off (the assembly and the stack run as two ops)
+/// and on again, for the benchmark to compare both in one process. Both give the same
+/// numbers, bit for bit.
+pub fn set_stack_over_sequences(on: bool) {
+    OVER_SEQUENCES.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The stack's layers, each with its masks and its parameters read directly.
+fn stack_layers(
+    layers: &[EncoderParams],
+    heads: usize,
+    masks: Vec<Option<LayerMasks>>,
+    last: Rows,
+    keep: bool,
+) -> Vec<(EncoderLayer, [Tensor; 12])> {
+    let n = layers.len();
+    layers
+        .iter()
+        .zip(masks)
+        .enumerate()
+        .map(|(k, (p, masks))| {
+            let layer = EncoderLayer {
+                heads,
+                masks,
+                rows: Rows::of_layer(k, n, last),
+                keep,
+                saved: Mutex::new(None),
+            };
+            (layer, p.all().map(Tensor::clone))
+        })
+        .collect()
+}
+
+/// [`encoder_stack`] over the sequences assembled from `o [B, T, N, h]`, `bd [B, T, 1, h]`
+/// and `tail [B, R, h]` as `how` lays them out: one op where the stack's parameters can be
+/// read directly ([`StackOverSequences`]), else the assembly and the stack, which give the
+/// same numbers.
+#[allow(clippy::too_many_arguments)]
+pub fn encoder_stack_over(
+    (o, bd, tail): (&Tensor, &Tensor, &Tensor),
+    how: Assembly,
+    layers: &[EncoderParams],
+    heads: usize,
+    masks: Vec<Option<LayerMasks>>,
+    last: Rows,
+    keep: bool,
+) -> Result<Tensor> {
+    let direct = OVER_SEQUENCES.load(std::sync::atomic::Ordering::Relaxed)
+        && !layers.is_empty()
+        && masks.len() == layers.len()
+        && (o.track_op() || bd.track_op() || tail.track_op())
+        && layers.iter().all(|p| grads::reads_directly(&p.all()));
+    if !direct {
+        let x = super::sequences(o, bd, tail, how)?;
+        return encoder_stack(&x, layers, heads, masks, last, keep);
+    }
+    let layers = stack_layers(layers, heads, masks, last, keep);
+    o.contiguous()?.apply_op3(
+        &bd.contiguous()?,
+        &tail.contiguous()?,
+        StackOverSequences {
+            stack: EncoderStack {
+                layers,
+                inputs: Mutex::new(Vec::new()),
+            },
+            how,
+            x: Mutex::new(Vec::new()),
+        },
+    )
 }
 
 /// `layers` one after another on `x [n, l, h]`, all but the last computing every row, the
@@ -620,21 +763,7 @@ pub fn encoder_stack(
         }
         return Ok(y);
     }
-    let layers = layers
-        .iter()
-        .zip(masks)
-        .enumerate()
-        .map(|(k, (p, masks))| {
-            let layer = EncoderLayer {
-                heads,
-                masks,
-                rows: Rows::of_layer(k, n, last),
-                keep,
-                saved: Mutex::new(None),
-            };
-            (layer, p.all().map(Tensor::clone))
-        })
-        .collect();
+    let layers = stack_layers(layers, heads, masks, last, keep);
     x.apply_op1(EncoderStack {
         layers,
         inputs: Mutex::new(Vec::new()),

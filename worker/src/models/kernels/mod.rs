@@ -59,8 +59,9 @@ mod tokens;
 pub use adam::adam_update;
 pub use attention::{attention, attention_mask_index};
 pub use encoder::{
-    encoder_layer, encoder_layer_grouped, encoder_layer_projected, encoder_stack, keep_softmax,
-    EncoderParams, LayerMasks, Rows, KEPT_SOFTMAX_MAX,
+    encoder_layer, encoder_layer_grouped, encoder_layer_projected, encoder_stack,
+    encoder_stack_over, keep_softmax, set_stack_over_sequences, EncoderParams, LayerMasks, Rows,
+    KEPT_SOFTMAX_MAX,
 };
 pub use grads::{backward, set_direct};
 pub use linear::linear;
@@ -68,7 +69,8 @@ pub use lstm::lstm_layer;
 pub use norm::layer_norm;
 pub use positions::{add_positions, fused_positions, set_fused_positions};
 pub use sequences::{
-    gathered_sequences, sequences, set_trace_prefix, trace_prefix, Assembly, TracePrefix,
+    gathered_sequences, sequence_shape, sequences, set_trace_prefix, trace_prefix, Assembly,
+    TracePrefix,
 };
 pub use tokens::{set_fused_tokens, tokens, Layer, Positions};
 

@@ -34,12 +34,12 @@ pub enum Assembly {
 }
 
 #[derive(Clone, Copy)]
-struct Dims {
+pub(super) struct Dims {
     b: usize,
     t: usize,
     n: usize,
     r: usize,
-    h: usize,
+    pub h: usize,
 }
 
 /// Where an output row comes from.
@@ -61,8 +61,17 @@ impl Dims {
     fn k(&self) -> usize {
         self.e() + self.r
     }
+    /// The dimensions of objects `o`, body `bd` and tail `tail` of the same samples, or an
+    /// error naming `op` and the shapes.
+    pub(super) fn of(o: &[usize], bd: &[usize], tail: &[usize], op: &str) -> Result<Dims> {
+        dims(o, bd, tail).ok_or_else(|| {
+            candle_core::Error::Msg(format!(
+                "{op}: objects {o:?}, body {bd:?}, tail {tail:?} (want [B,T,N,h], [B,T,1,h], [B,R,h], none empty)"
+            ))
+        })
+    }
     /// Sequences and their length.
-    fn out(&self, how: Assembly) -> (usize, usize) {
+    pub(super) fn out(&self, how: Assembly) -> (usize, usize) {
         match how {
             Assembly::Joint => (self.b, self.t * self.e() + self.r),
             Assembly::PerEntity => (self.b * self.e(), self.t + self.r),
@@ -219,6 +228,27 @@ fn backward(g: &[f32], d: Dims, how: Assembly) -> (Vec<f32>, Vec<f32>, Vec<f32>)
     }
 }
 
+/// The sequences of the parts `(o, bd, tail)` of `d`'s samples, laid out as `how` says.
+pub(super) fn assemble(parts: (&[f32], &[f32], &[f32]), d: Dims, how: Assembly) -> Vec<f32> {
+    forward(parts, None, d, how)
+}
+
+/// The parts' gradients `(objects, body, tail)` from the sequences', `g`.
+pub(super) fn split(g: &[f32], d: Dims, how: Assembly) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    backward(g, d, how)
+}
+
+/// The sequences' count and length for parts of these shapes, as [`sequences`] lays them
+/// out (`None` for shapes it refuses).
+pub fn sequence_shape(
+    o: &[usize],
+    bd: &[usize],
+    tail: &[usize],
+    how: Assembly,
+) -> Option<(usize, usize)> {
+    dims(o, bd, tail).map(|d| d.out(how))
+}
+
 struct Sequences(Assembly);
 
 fn dims(o: &[usize], bd: &[usize], tail: &[usize]) -> Option<Dims> {
@@ -250,15 +280,7 @@ impl CustomOp3 for Sequences {
         ts: &CpuStorage,
         tl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let d = dims(ol.dims(), bl.dims(), tl.dims()).ok_or_else(|| {
-            candle_core::Error::Msg(format!(
-                "{}: objects {:?}, body {:?}, tail {:?} (want [B,T,N,h], [B,T,1,h], [B,R,h], none empty)",
-                self.name(),
-                ol.dims(),
-                bl.dims(),
-                tl.dims()
-            ))
-        })?;
+        let d = Dims::of(ol.dims(), bl.dims(), tl.dims(), self.name())?;
         let parts = (
             cpu_f32(os, ol, self.name())?,
             cpu_f32(bs, bl, self.name())?,
