@@ -627,13 +627,7 @@ impl CustomOp3 for StackOverSequences {
         ts: &CpuStorage,
         tl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let d = sequences::Dims::of(ol.dims(), bl.dims(), tl.dims(), self.name())?;
-        let parts = (
-            cpu_f32(os, ol, self.name())?,
-            cpu_f32(bs, bl, self.name())?,
-            cpu_f32(ts, tl, self.name())?,
-        );
-        let x = sequences::assemble(parts, d, self.how);
+        let (x, d) = sequences::assembled([(os, ol), (bs, bl), (ts, tl)], self.how, self.name())?;
         let (n, len) = d.out(self.how);
         let (y, shape) = self.stack.run(&x, (n, len, d.h))?;
         *self.x.lock().expect("stack state") = x;

@@ -228,9 +228,20 @@ fn backward(g: &[f32], d: Dims, how: Assembly) -> (Vec<f32>, Vec<f32>, Vec<f32>)
     }
 }
 
-/// The sequences of the parts `(o, bd, tail)` of `d`'s samples, laid out as `how` says.
-pub(super) fn assemble(parts: (&[f32], &[f32], &[f32]), d: Dims, how: Assembly) -> Vec<f32> {
-    forward(parts, None, d, how)
+/// The sequences, laid out as `how` says, of the parts (objects, body, tail: storage and
+/// layout each) a custom op `op` was given, and the parts' dimensions.
+pub(super) fn assembled(
+    [(os, ol), (bs, bl), (ts, tl)]: [(&CpuStorage, &Layout); 3],
+    how: Assembly,
+    op: &str,
+) -> Result<(Vec<f32>, Dims)> {
+    let d = Dims::of(ol.dims(), bl.dims(), tl.dims(), op)?;
+    let parts = (
+        cpu_f32(os, ol, op)?,
+        cpu_f32(bs, bl, op)?,
+        cpu_f32(ts, tl, op)?,
+    );
+    Ok((forward(parts, None, d, how), d))
 }
 
 /// The parts' gradients `(objects, body, tail)` from the sequences', `g`.
@@ -280,17 +291,9 @@ impl CustomOp3 for Sequences {
         ts: &CpuStorage,
         tl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let d = Dims::of(ol.dims(), bl.dims(), tl.dims(), self.name())?;
-        let parts = (
-            cpu_f32(os, ol, self.name())?,
-            cpu_f32(bs, bl, self.name())?,
-            cpu_f32(ts, tl, self.name())?,
-        );
+        let (y, d) = assembled([(os, ol), (bs, bl), (ts, tl)], self.0, self.name())?;
         let (seqs, len) = d.out(self.0);
-        Ok((
-            CpuStorage::F32(forward(parts, None, d, self.0)),
-            Shape::from((seqs, len, d.h)),
-        ))
+        Ok((CpuStorage::F32(y), Shape::from((seqs, len, d.h))))
     }
 
     fn bwd(
