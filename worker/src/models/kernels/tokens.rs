@@ -139,9 +139,11 @@ impl CustomOp3 for Tokens {
         let (m, _) = x.dims2()?;
         let (n, h) = w2.dims2()?;
         let mid = saved.last().expect("the encoder has layers");
-        let (mut g_above, dw2, db2) = with_all_data([g, w2], |[g, w2]| {
-            linear::backward_new(g, mid, w2, (m, h, n))
-        })?;
+        // `with_data` makes the incoming gradient contiguous if a consumer's backward left
+        // it strided.
+        let (mut g_above, dw2, db2) = with_data(g, |g| {
+            with_data(w2, |w2| linear::backward_new(g, mid, w2, (m, h, n)))
+        })??;
         if let Some(mask) = self.mask {
             mask_in_place(&mut g_above, mask);
         }
