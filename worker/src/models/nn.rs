@@ -89,9 +89,7 @@ impl Mlp {
             )?,
         })
     }
-}
 
-impl Mlp {
     /// Its two layers as [`ops::tokens`] takes them (weight, bias, ReLU after it).
     pub fn layers(&self) -> Result<[kernels::Layer<'_>; 2]> {
         fn bias(l: &Linear) -> Result<&Tensor> {

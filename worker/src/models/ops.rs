@@ -326,10 +326,21 @@ fn layer_masks(p: f64, mode: &mut Mode) -> Option<kernels::LayerMasks> {
     }
 }
 
-/// Whether fused layers on `xs [n, l, h]` keep their attention softmax for a backward.
-fn keeps_softmax(xs: &Tensor, heads: usize, mode: &Mode) -> Result<bool> {
+/// Whether fused layers on `n` sequences of `len` keep their attention softmax for a
+/// backward.
+fn keeps_softmax((n, len): (usize, usize), heads: usize, mode: &Mode) -> bool {
+    mode.is_train() && kernels::keep_softmax(n, heads, len)
+}
+
+/// [`keeps_softmax`] for layers on `xs [n, l, h]`.
+fn keeps_softmax_on(xs: &Tensor, heads: usize, mode: &Mode) -> Result<bool> {
     let (n, len, _) = xs.dims3()?;
-    Ok(mode.is_train() && kernels::keep_softmax(n, heads, len))
+    Ok(keeps_softmax((n, len), heads, mode))
+}
+
+/// The masks of a stack of `layers` fused layers, drawn in layer order.
+fn stack_masks(layers: usize, p: f64, mode: &mut Mode) -> Vec<Option<kernels::LayerMasks>> {
+    (0..layers).map(|_| layer_masks(p, mode)).collect()
 }
 
 /// Post-norm encoder layers one after another (each as [`encoder_layer`]) on `xs [n, l, h]`,
@@ -344,8 +355,8 @@ pub fn encoder_stack(
     last: Rows,
 ) -> Result<Tensor> {
     if fused(xs) {
-        let masks = ws.iter().map(|_| layer_masks(p, mode)).collect();
-        let keep = keeps_softmax(xs, heads, mode)?;
+        let masks = stack_masks(ws.len(), p, mode);
+        let keep = keeps_softmax_on(xs, heads, mode)?;
         return kernels::encoder_stack(xs, ws, heads, masks, last, keep);
     }
     let mut x = xs.clone();
@@ -369,9 +380,9 @@ pub fn encoder_stack_over(
 ) -> Result<Tensor> {
     let (o, bd, tail) = parts;
     if fused(o) {
-        if let Some((n, len)) = kernels::sequence_shape(o.dims(), bd.dims(), tail.dims(), how) {
-            let masks = ws.iter().map(|_| layer_masks(p, mode)).collect();
-            let keep = mode.is_train() && kernels::keep_softmax(n, heads, len);
+        if let Some(shape) = kernels::sequence_shape(o.dims(), bd.dims(), tail.dims(), how) {
+            let masks = stack_masks(ws.len(), p, mode);
+            let keep = keeps_softmax(shape, heads, mode);
             return kernels::encoder_stack_over(parts, how, ws, heads, masks, last, keep);
         }
     }
@@ -392,7 +403,7 @@ pub fn encoder_layer(
 ) -> Result<Tensor> {
     if fused(xs) {
         let masks = layer_masks(p, mode);
-        let keep = keeps_softmax(xs, heads, mode)?;
+        let keep = keeps_softmax_on(xs, heads, mode)?;
         return kernels::encoder_layer(xs, w, heads, masks, rows, keep);
     }
     let qkv = linear(xs, w.in_proj_weight, Some(w.in_proj_bias), false)?;

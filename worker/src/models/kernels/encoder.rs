@@ -503,7 +503,7 @@ pub fn encoder_layer(
     let x = x.contiguous()?;
     // Variables read directly, their gradients handed to the store, save the packing and
     // candle's passes through it: a stack of one.
-    if reads_directly(&x, std::slice::from_ref(p)) {
+    if reads_directly(&[&x], std::slice::from_ref(p)) {
         return encoder_stack(&x, std::slice::from_ref(p), heads, vec![masks], rows, keep);
     }
     x.apply_op2(
@@ -518,11 +518,11 @@ pub fn encoder_layer(
     )
 }
 
-/// Whether layers on `x` may read their parameters directly (`grads`): each a variable,
-/// and `x` in the graph (a layer on an input that tracks no gradient must take its
-/// parameters as an input: the op is in candle's graph only through its inputs).
-fn reads_directly(x: &Tensor, layers: &[EncoderParams]) -> bool {
-    x.track_op() && layers.iter().all(|p| grads::reads_directly(&p.all()))
+/// Whether layers on `inputs` may read their parameters directly (`grads`): each a
+/// variable, and an input in the graph (layers on inputs that track no gradient must take
+/// their parameters as an input: the op is in candle's graph only through its inputs).
+fn reads_directly(inputs: &[&Tensor], layers: &[EncoderParams]) -> bool {
+    inputs.iter().any(|x| x.track_op()) && layers.iter().all(|p| grads::reads_directly(&p.all()))
 }
 
 /// Encoder layers (one or more) one after another, as one op: no gradient between two of them passes
@@ -646,7 +646,7 @@ impl CustomOp3 for StackOverSequences {
         let (n, len) = d.out(self.how);
         let x = self.x.lock().expect("stack state");
         let dx = with_data(g, |out| self.stack.gradient(&x, (n, len, d.h), out))??;
-        let (dobj, dbody, dtail) = sequences::split(&dx, d, self.how);
+        let (dobj, dbody, dtail) = sequences::backward(&dx, d, self.how);
         Ok((
             Some(tensor(dobj, o)?),
             Some(tensor(dbody, bd)?),
@@ -707,8 +707,7 @@ pub fn encoder_stack_over(
     let direct = OVER_SEQUENCES.load(std::sync::atomic::Ordering::Relaxed)
         && !layers.is_empty()
         && masks.len() == layers.len()
-        && (o.track_op() || bd.track_op() || tail.track_op())
-        && layers.iter().all(|p| grads::reads_directly(&p.all()));
+        && reads_directly(&[o, bd, tail], layers);
     if !direct {
         let x = super::sequences(o, bd, tail, how)?;
         return encoder_stack(&x, layers, heads, masks, last, keep);
@@ -748,7 +747,7 @@ pub fn encoder_stack(
     }
     let x = x.contiguous()?;
     let n = layers.len();
-    if n == 0 || !reads_directly(&x, layers) {
+    if n == 0 || !reads_directly(&[&x], layers) {
         // Layer by layer: each reads its parameters directly where it can (a stack of
         // one), else takes them packed.
         let mut y = x;

@@ -180,7 +180,7 @@ fn forward(
 }
 
 /// The gradients of the three parts from that of the sequences, `g`.
-fn backward(g: &[f32], d: Dims, how: Assembly) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+pub(super) fn backward(g: &[f32], d: Dims, how: Assembly) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let h = d.h;
     let row = |i: usize| &g[i * h..(i + 1) * h];
     // Per sample, so that every part is written in whole samples by the pool.
@@ -242,11 +242,6 @@ pub(super) fn assembled(
         cpu_f32(ts, tl, op)?,
     );
     Ok((forward(parts, None, d, how), d))
-}
-
-/// The parts' gradients `(objects, body, tail)` from the sequences', `g`.
-pub(super) fn split(g: &[f32], d: Dims, how: Assembly) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    backward(g, d, how)
 }
 
 /// The sequences' count and length for parts of these shapes, as [`sequences`] lays them

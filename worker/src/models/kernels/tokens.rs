@@ -12,6 +12,7 @@
 //! f32 add, the same mask), so the numbers are those of the separate ops.
 #![allow(unsafe_code)]
 
+use super::positions::AddPositions;
 use super::*;
 use std::sync::Mutex;
 
@@ -38,38 +39,11 @@ pub type Layer<'a> = (&'a Tensor, &'a Tensor, bool);
 struct Tokens {
     /// The input encoder's layers (weight, bias, ReLU), variables read directly.
     layers: Vec<(Tensor, Tensor, bool)>,
-    /// The table's rows, `[period, h]`.
-    pe: Vec<f32>,
-    period: usize,
-    inner: usize,
-    mask: Option<Mask>,
+    /// The positions and the mask applied to the encoder's output.
+    positions: AddPositions,
     /// The input of each encoder layer after the first and the last projection's input
     /// (after the positions and dropout), for backward.
     saved: Mutex<Vec<Vec<f32>>>,
-}
-
-impl Tokens {
-    /// `y ← (y + pe) ⊙ mask` in place over rows of h, in parallel; element indices (the
-    /// mask's) count from the start of `y` whatever the chunking.
-    fn add_positions(&self, y: &mut [f32]) {
-        let h = self.pe.len() / self.period;
-        let chunk = rows_per_task(h) * h;
-        y.par_chunks_mut(chunk).enumerate().for_each(|(c, y)| {
-            let off = c * chunk;
-            let r0 = off / h;
-            for (k, row) in y.chunks_mut(h).enumerate() {
-                let pos = ((r0 + k) / self.inner) % self.period;
-                let pe = &self.pe[pos * h..(pos + 1) * h];
-                simd(
-                    #[inline(always)]
-                    || row.iter_mut().zip(pe).for_each(|(v, &p)| *v += p),
-                );
-            }
-            if let Some(m) = self.mask {
-                mask_from(y, m, off as u64);
-            }
-        });
-    }
 }
 
 impl CustomOp3 for Tokens {
@@ -101,14 +75,13 @@ impl CustomOp3 for Tokens {
         let chained = shapes
             .iter()
             .try_fold(k, |d, &(o, i)| (i == d).then_some(o));
-        if chained != Some(h) || b2.len() != n || self.pe.len() != self.period * h {
+        if chained != Some(h) || b2.len() != n {
             candle_core::bail!(
-                "{}: x {:?}, encoder {shapes:?}, W₂ {:?}, b₂ {:?}, table of {} floats",
+                "{}: x {:?}, encoder {shapes:?}, W₂ {:?}, b₂ {:?}",
                 self.name(),
                 xl.dims(),
                 wl.dims(),
-                bl.dims(),
-                self.pe.len()
+                bl.dims()
             );
         }
         let mut saved: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
@@ -121,7 +94,7 @@ impl CustomOp3 for Tokens {
             saved.push(y);
         }
         let mid = saved.last_mut().expect("the encoder has layers");
-        self.add_positions(mid);
+        self.positions.add_in_place(mid);
         let y = linear::forward(mid, w2, b2, (m, h, n), false);
         *self.saved.lock().expect("tokens state") = saved;
         Ok((CpuStorage::F32(y), Shape::from((m, n))))
@@ -144,7 +117,7 @@ impl CustomOp3 for Tokens {
         let (mut g_above, dw2, db2) = with_data(g, |g| {
             with_data(w2, |w2| linear::backward_new(g, mid, w2, (m, h, n)))
         })??;
-        if let Some(mask) = self.mask {
+        if let Some(mask) = self.positions.mask {
             mask_in_place(&mut g_above, mask);
         }
         for (k, (w, b, _)) in self.layers.iter().enumerate().rev() {
@@ -201,17 +174,14 @@ pub fn tokens(
         let y = super::add_positions(&y, pe.table, pe.inner, mask)?;
         return super::linear(&y, w2, b2, false);
     }
-    let (period, h) = pe.table.dims2()?;
-    let m = x.dim(0)?;
-    if h == 0 || pe.inner == 0 || !m.is_multiple_of(pe.inner * period) {
-        candle_core::bail!(
-            "groundlab-tokens: x {:?}, table {:?}, {} rows a position",
-            x.dims(),
-            pe.table.dims(),
-            pe.inner
-        );
-    }
-    let table = with_data(pe.table, |p| p.to_vec())?;
+    let h = w2.dim(1)?;
+    let positions = AddPositions::new(
+        pe.table,
+        pe.inner,
+        mask,
+        &[x.dim(0)?, h],
+        "groundlab-tokens",
+    )?;
     x.contiguous()?.apply_op3(
         &w2.contiguous()?,
         &b2.contiguous()?,
@@ -220,10 +190,7 @@ pub fn tokens(
                 .iter()
                 .map(|(w, b, relu)| ((*w).clone(), (*b).clone(), *relu))
                 .collect(),
-            pe: table,
-            period,
-            inner: pe.inner,
-            mask,
+            positions,
             saved: Mutex::new(Vec::new()),
         },
     )
