@@ -103,6 +103,9 @@ def main():
     ap.add_argument("--before", default=None, help="an older train_step binary to time alongside")
     ap.add_argument("--pairs-per-trace", type=int, default=0,
                     help="also time each eval cell with its pairs on 512 / K distinct traces")
+    ap.add_argument("--gemm-bound", action="store_true",
+                    help="also replay each training cell's GEMM calls alone (train_step --gemm-bound): "
+                         "the time its GEMMs take at their best, against the floor")
     ap.add_argument("--procs", type=int, default=0,
                     help="run this many one-thread processes per side at once; report ms per step / procs")
     a = ap.parse_args()
@@ -190,7 +193,15 @@ def main():
 
         theirs = summary("theirs", "") if runs["theirs"] else None
         before = summary("before", "") if runs["before"] else None
-        rows.append((summary("ours", "eval" if ev else "train"), theirs, before))
+        row = summary("ours", "eval" if ev else "train")
+        if a.gemm_bound and not ev:
+            gb = run([exe] + common + ["--gemm-bound"])
+            if ok(gb) and gb.get("gemm_alone"):
+                row["gemm_alone"] = dict(gb["gemm_alone"], step_ms=gb["median_ms"])
+                if a.out:
+                    with open(a.out, "a") as f:
+                        f.write(json.dumps(dict(gb, side="bound")) + "\n")
+        rows.append((row, theirs, before))
         if runs["shared"]:
             rows.append((summary("shared", f"eval, {a.pairs_per_trace} pairs per trace"), theirs, None))
     gemm.append(run([exe, "--gemm", "2048,2048,2048"]))
@@ -253,6 +264,28 @@ def main():
                          if t and "error" not in t else ("–", "–"))
             print(f"| {o['arch']} {o['hidden']}/{o['layers']}/{o['heads']} | {o['batch']} | {o['mode']} "
                   f"| {o['gemm_gflop_per_step']:.1f} | {floor:.0f} | {tm} | {share} |")
+
+    bound = [o for o, _, _ in rows if o.get("gemm_alone")]
+    if bound:
+        print()
+        print("The cell's GEMM calls replayed alone (train_step --gemm-bound: one step's calls recorded, each "
+              "replayed on hot buffers of its own, the least of several runs; a one-thread call counted at its "
+              "time over the threads): a lower bound on any step that makes these calls, against the floor at "
+              "the FMA probe read in the same process")
+        print()
+        print(machine_line(fma[0]))
+        print()
+        print("| model | B | GEMM calls (distinct) | GEMMs alone ms | floor ms (probe GFLOP/s) | alone / floor "
+              "| that run's step ms | step / alone | the call that takes most of it |")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---|")
+        for o in bound:
+            g = o["gemm_alone"]
+            t = (g.get("top") or [{}])[0]
+            print(f"| {o['arch']} {o['hidden']}/{o['layers']}/{o['heads']} | {o['batch']} | {g['calls']} ({g['distinct']}) "
+                  f"| {g['ms']:.0f} | {g['floor_ms']:.0f} ({g['peak_gflops']:.0f}) | {g['over_floor']:.2f} "
+                  f"| {g['step_ms']:.0f} | {g['step_over_alone']:.2f} "
+                  f"| {t.get('call', '–')} × {t.get('calls', 0)}: {t.get('share_of_alone', 0):.0%}, "
+                  f"{t.get('gflops_alone', 0):.0f} GFLOP/s |")
 
 if __name__ == "__main__":
     main()

@@ -6,7 +6,7 @@
 //!  --layers 4 --heads 8 --batch 64 [--eval [--pairs-per-trace K]] [--steps 20] [--warmup 3]
 //!  [--ab-row-blocks | --ab-trace-prefix | --ab-dense-weights | --ab-on-pool |
 //!  --ab-thread-blocks | --ab-positions | --ab-direct-grads | --ab-tokens |
-//!  --ab-stack-over] [--share]`, or
+//!  --ab-stack-over] [--share] [--gemm-bound]`, or
 //!  `-- --gemm M,N,K` (candle's matmul on
 //! `[M,K]·[K,N]`), or `-- --peak` (the cores' multiply-add ceiling, see `fma_peak`).
 //!
@@ -28,6 +28,15 @@
 //! 2048³); `share_of_yardstick` gives each step's GEMM FLOP rate over the yardstick's rate
 //! just after it (median, range, pairs). The step times are then of steps that follow a
 //! yardstick product.
+//!
+//! `--gemm-bound`: after the timed steps, one more step with the kernels' GEMM calls recorded
+//! (`kernels::record_gemms`), then each distinct call replayed alone (the least time of
+//! several runs on hot buffers of its own; a call that ran on one thread counted as if the
+//! pool ran such calls side by side, its time over the pool's threads) and the FMA probe
+//! read in the same process. `gemm_alone` gives the sum, a lower bound on the time any step
+//! making these GEMM calls takes: against the floor (the same FLOPs at the probe's peak) it
+//! says how far gemm's own rates keep a step above the floor, whatever the rest of the step
+//! does; `top` lists the calls that take the most of it.
 //!
 //! `--pairs-per-trace K`: the eval forward as the evaluation runs it, its B pairs drawn from
 //! ⌈B / K⌉ distinct traces (a test set pairs each trace with many descriptions, and the
@@ -127,6 +136,7 @@ fn main() -> anyhow::Result<()> {
     if share && ab_feature.is_some() {
         anyhow::bail!("--share times every step beside the yardstick: not with an --ab-…");
     }
+    let bound = args.iter().any(|a| a == "--gemm-bound");
     let per_trace: Option<usize> = arg(&args, "--pairs-per-trace")
         .map(|s| s.parse())
         .transpose()?;
@@ -249,6 +259,15 @@ fn main() -> anyhow::Result<()> {
     let median = median_of(&mut times);
     let timed = times.len() as f64;
     // Each step's GEMM rate (its FLOPs are the same every step) over the yardstick's beside it.
+    let gemm_alone = if bound {
+        Some(gemm_bound(
+            || on_pool(|| step(&mut [0f64; 3])),
+            flops,
+            median,
+        )?)
+    } else {
+        None
+    };
     let share = (!beside.is_empty()).then(|| {
         let mut shares: Vec<f64> = beside.iter().map(|&(ms, y)| flops / ms / 1e6 / y).collect();
         let mut yards: Vec<f64> = beside.iter().map(|&(_, y)| y).collect();
@@ -274,9 +293,67 @@ fn main() -> anyhow::Result<()> {
             "ab": ab.map(|r| serde_json::json!({
                 "what": ab_feature, "result": r})),
             "share_of_yardstick": share,
+            "gemm_alone": gemm_alone,
         })
     );
     Ok(())
+}
+
+/// `--gemm-bound`: one step with its GEMM calls recorded, each distinct call replayed alone,
+/// and the FMA probe read after them (see the top of this file). `flops` and `median_ms` are
+/// the timed steps'.
+fn gemm_bound(
+    mut step: impl FnMut() -> candle_core::Result<()>,
+    flops: f64,
+    median_ms: f64,
+) -> anyhow::Result<serde_json::Value> {
+    use groundlab_worker::models::kernels::{peak, record_gemms, recorded_gemms};
+    let threads = candle_core::utils::get_num_threads().max(1);
+    record_gemms(true);
+    let stepped = step();
+    record_gemms(false);
+    stepped?;
+    let calls = recorded_gemms();
+    // (description, calls, seconds in the step's count, GFLOP/s alone)
+    let mut rows: Vec<(String, usize, f64, f64)> = on_pool(|| {
+        calls
+            .iter()
+            .map(|(call, n)| {
+                // About 0.1 s of replays a call (at 100 GFLOP/s), at least 3 of them.
+                let reps = ((1e10 / call.flop()) as usize).clamp(3, 5000);
+                let best = call.replay_seconds(reps);
+                let share = if call.single_threaded() {
+                    best / threads as f64
+                } else {
+                    best
+                };
+                (
+                    call.describe(),
+                    *n,
+                    share * *n as f64,
+                    call.flop() / best / 1e9,
+                )
+            })
+            .collect()
+    });
+    let alone: f64 = rows.iter().map(|r| r.2).sum();
+    let isas = peak::probe(threads, 3e10, 7);
+    let fma = isas[0].by_threads.last().map_or(0.0, |&(_, g)| g);
+    let floor = flops / fma / 1e9;
+    rows.sort_by(|x, y| y.2.total_cmp(&x.2));
+    let top: Vec<serde_json::Value> = rows
+        .iter()
+        .take(12)
+        .map(|(what, n, s, g)| {
+            serde_json::json!({"call": what, "calls": n, "ms": s * 1e3,
+                "share_of_alone": s / alone, "gflops_alone": g})
+        })
+        .collect();
+    Ok(serde_json::json!({
+        "ms": alone * 1e3, "floor_ms": floor * 1e3, "peak_gflops": fma, "peak_isa": isas[0].isa,
+        "over_floor": alone / floor, "step_over_alone": median_ms * 1e-3 / alone,
+        "calls": calls.iter().map(|c| c.1).sum::<usize>(), "distinct": calls.len(), "top": top,
+    }))
 }
 
 /// The median of `xs`, which it sorts.

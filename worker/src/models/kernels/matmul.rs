@@ -1,12 +1,13 @@
 //! The GEMM calls of every kernel: strided matrix views, the `gemm` crate (the one candle
 //! uses) called on them without copying heads or time steps out, row-blocked where that is
-//! faster, the thread count per product, and the FLOP counter the benchmarks read.
+//! faster, the thread count per product, the FLOP counter the benchmarks read, and the
+//! record of one step's calls that `train_step --gemm-bound` replays one by one.
 #![allow(unsafe_code)]
 
 use super::*;
 
 /// A row-major-or-strided matrix view: `rows × cols`, element `(r, c)` at `off + r·rs + c·cs`.
-#[derive(Clone, Copy)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub(super) struct View {
     pub off: usize,
     pub rows: usize,
@@ -50,6 +51,135 @@ static GEMM_FLOPS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::
 /// See [`GEMM_FLOPS`].
 pub fn gemm_flops() -> u64 {
     GEMM_FLOPS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Whether [`gemm_at`] records its calls (see [`record_gemms`]).
+static RECORDING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Each distinct call made while recording, and how many times it was made.
+static RECORDED: std::sync::Mutex<Option<std::collections::HashMap<GemmCall, usize>>> =
+    std::sync::Mutex::new(None);
+
+/// One GEMM call as a kernel made it, for a benchmark to replay alone: the output, left and
+/// right operand views (each moved to the start of its own buffer, keeping its offset's
+/// alignment to 64 bytes, so that the attention's one call per sequence and head, the same
+/// shape at another offset, is one call made many times), whether it added to its output,
+/// and the threads it was given.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct GemmCall {
+    c: View,
+    a: View,
+    b: View,
+    accumulate: bool,
+    /// 0 for a call on the calling thread (`Parallelism::None`), else the pool's threads.
+    threads: usize,
+}
+
+impl GemmCall {
+    fn new(c: View, accumulate: bool, a: View, b: View, par: gemm::Parallelism) -> GemmCall {
+        let rebase = |v: View| View {
+            off: v.off % 16,
+            ..v
+        };
+        GemmCall {
+            c: rebase(c),
+            a: rebase(a),
+            b: rebase(b),
+            accumulate,
+            threads: match par {
+                gemm::Parallelism::None => 0,
+                gemm::Parallelism::Rayon(t) => t.max(1),
+            },
+        }
+    }
+
+    /// `(m, n, k)`: `[m × k] · [k × n]`.
+    pub fn shape(&self) -> (usize, usize, usize) {
+        (self.c.rows, self.c.cols, self.a.cols)
+    }
+
+    pub fn flop(&self) -> f64 {
+        let (m, n, k) = self.shape();
+        2.0 * (m * n * k) as f64
+    }
+
+    /// Whether the call ran on the calling thread alone (inside a loop the pool shares out,
+    /// or too small to share).
+    pub fn single_threaded(&self) -> bool {
+        self.threads == 0
+    }
+
+    /// The shape, the operands' strides (row, column) and the threads, for a table.
+    pub fn describe(&self) -> String {
+        let (m, n, k) = self.shape();
+        format!(
+            "[{m} x {k}] · [{k} x {n}], a ({}, {}), b ({}, {}){}, {}",
+            self.a.rs,
+            self.a.cs,
+            self.b.rs,
+            self.b.cs,
+            if self.accumulate { ", added" } else { "" },
+            match self.threads {
+                0 => "one thread".to_string(),
+                t => format!("{t} threads"),
+            }
+        )
+    }
+
+    /// The least seconds of `reps` runs of this call alone, on buffers of its own (operands
+    /// of 0.5 and 0.25, hot in the caches after the first run), through the same split into
+    /// row blocks as in the step. Adds to [`gemm_flops`] like any call.
+    pub fn replay_seconds(&self, reps: usize) -> f64 {
+        let a = vec![0.5f32; self.a.end()];
+        let b = vec![0.25f32; self.b.end()];
+        let mut c = vec![0f32; self.c.end()];
+        let par = match self.threads {
+            0 => gemm::Parallelism::None,
+            t => gemm::Parallelism::Rayon(t),
+        };
+        (0..reps.max(1))
+            .map(|_| {
+                let t = std::time::Instant::now();
+                // SAFETY: `c` is a buffer of its own, spanning the view (`end()`), aliasing
+                // neither `a` nor `b`, initialised (so an adding call reads zeros or its own
+                // sums).
+                unsafe {
+                    gemm_at(
+                        c.as_mut_ptr(),
+                        c.len(),
+                        self.c,
+                        self.accumulate,
+                        &a,
+                        self.a,
+                        &b,
+                        self.b,
+                        1.0,
+                        par,
+                    )
+                };
+                t.elapsed().as_secs_f64()
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+}
+
+/// Starts (clearing what was recorded) or stops recording the kernels' GEMM calls. A step
+/// with it on takes one lock per call; the benchmark records one step, not the timed ones.
+pub fn record_gemms(on: bool) {
+    let mut r = RECORDED.lock().unwrap_or_else(|e| e.into_inner());
+    if on {
+        *r = Some(Default::default());
+    }
+    RECORDING.store(on, std::sync::atomic::Ordering::SeqCst);
+}
+
+/// The calls recorded since [`record_gemms`] turned it on, each distinct one with how many
+/// times it was made, the most FLOPs first.
+pub fn recorded_gemms() -> Vec<(GemmCall, usize)> {
+    let r = RECORDED.lock().unwrap_or_else(|e| e.into_inner()).take();
+    let mut calls: Vec<(GemmCall, usize)> = r.into_iter().flatten().collect();
+    calls.sort_by(|x, y| (y.0.flop() * y.1 as f64).total_cmp(&(x.0.flop() * x.1 as f64)));
+    calls
 }
 
 /// Rows from which a product `x · Wᵀ` (W row-major `[n, k]`, the layout PyTorch's weights
@@ -230,6 +360,13 @@ unsafe fn gemm_at(
         2 * (cv.rows * cv.cols * av.cols) as u64,
         std::sync::atomic::Ordering::Relaxed,
     );
+    if RECORDING.load(std::sync::atomic::Ordering::Relaxed) {
+        let call = GemmCall::new(cv, accumulate, av, bv, par);
+        let mut r = RECORDED.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(r) = r.as_mut() {
+            *r.entry(call).or_default() += 1;
+        }
+    }
     if av.cols == 0 {
         if !accumulate {
             for r in 0..cv.rows {
@@ -595,5 +732,64 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The record of a step's GEMM calls: the same call at another offset (the attention's
+    /// one per sequence and head) is one entry made twice, a call's views keep their offsets'
+    /// alignment, and a replay runs the call and times it. Other tests' GEMMs may run while
+    /// this one records, so it looks for its own calls among whatever else was recorded.
+    #[test]
+    fn a_recorded_call_is_grouped_by_shape_and_replays() {
+        let (m, k, n) = (24, 40, 7);
+        let a = vec![0.5f32; 3 * m * k + 5];
+        let b = vec![0.25f32; k * n];
+        let mut c = vec![0f32; 3 * m * n];
+        let bv = View::dense(0, k, n, n);
+        record_gemms(true);
+        for (i, off) in [5, 5 + 2 * m * k].into_iter().enumerate() {
+            let cv = View::dense(i * 2 * m * n, m, n, n);
+            gemm(
+                &mut c,
+                cv,
+                false,
+                &a,
+                View::dense(off, m, k, k),
+                &b,
+                bv,
+                1.0,
+                gemm::Parallelism::None,
+            );
+        }
+        record_gemms(false);
+        let calls = recorded_gemms();
+        let mine: Vec<&(GemmCall, usize)> = calls
+            .iter()
+            .filter(|(call, _)| call.shape() == (m, n, k) && call.a.rs == k)
+            .collect();
+        assert_eq!(mine.len(), 1, "{calls:?}");
+        let (call, count) = mine[0];
+        assert!(*count >= 2, "{count}");
+        // 5 and 5 + 2·24·40 are both 5 modulo 16 (and 0 and 2·24·7 both 0): one offset,
+        // kept to the alignment.
+        assert_eq!((call.a.off, call.c.off), (5, 0));
+        assert!(call.single_threaded() && !call.accumulate);
+        assert_eq!(call.flop(), (2 * m * n * k) as f64);
+        let s = call.replay_seconds(3);
+        assert!(s.is_finite() && s > 0.0, "{s}");
+        let sum = 0.5 * 0.25 * k as f32;
+        assert!(c[..m * n].iter().chain(&c[2 * m * n..]).all(|&x| x == sum));
+        // Off again: nothing more is recorded.
+        gemm(
+            &mut c,
+            View::dense(0, m, n, n),
+            false,
+            &a,
+            View::dense(5, m, k, k),
+            &b,
+            bv,
+            1.0,
+            gemm::Parallelism::None,
+        );
+        assert!(recorded_gemms().is_empty());
     }
 }

@@ -40,7 +40,10 @@ use data::*;
 use dropout::*;
 pub use dropout::{dropout, keep, Mask};
 use matmul::*;
-pub use matmul::{gemm_flops, set_dense_weights, set_row_blocks, set_thread_blocks};
+pub use matmul::{
+    gemm_flops, record_gemms, recorded_gemms, set_dense_weights, set_row_blocks, set_thread_blocks,
+    GemmCall,
+};
 use simd::*;
 pub use simd::{exp, isa};
 
