@@ -269,9 +269,9 @@ def main():
     if bound:
         print()
         print("The cell's GEMM calls replayed alone (train_step --gemm-bound: one step's calls recorded, each "
-              "replayed on hot buffers of its own, the least of several runs; a one-thread call counted at its "
-              "time over the threads): a lower bound on any step that makes these calls, against the floor at "
-              "the FMA probe read in the same process")
+              "replayed on hot buffers of its own, a one-thread call as one copy a thread side by side, its best "
+              "rate of five as a fraction of the FMA probe read just before it): the step's GEMMs alone in "
+              "floors, a lower bound for any step that makes these calls")
         print()
         print(machine_line(fma[0]))
         print()
@@ -285,7 +285,7 @@ def main():
                   f"| {g['ms']:.0f} | {g['floor_ms']:.0f} ({g['peak_gflops']:.0f}) | {g['over_floor']:.2f} "
                   f"| {g['step_ms']:.0f} | {g['step_over_alone']:.2f} "
                   f"| {t.get('call', '–')} × {t.get('calls', 0)}: {t.get('share_of_alone', 0):.0%}, "
-                  f"{t.get('gflops_alone', 0):.0f} GFLOP/s |")
+                  f"at {t.get('of_the_peak', 0):.0%} of the peak |")
 
 if __name__ == "__main__":
     main()

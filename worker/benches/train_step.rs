@@ -30,13 +30,14 @@
 //! yardstick product.
 //!
 //! `--gemm-bound`: after the timed steps, one more step with the kernels' GEMM calls recorded
-//! (`kernels::record_gemms`), then each distinct call replayed alone (the least time of
-//! several runs on hot buffers of its own; a call that ran on one thread counted as if the
-//! pool ran such calls side by side, its time over the pool's threads) and the FMA probe
-//! read in the same process. `gemm_alone` gives the sum, a lower bound on the time any step
-//! making these GEMM calls takes: against the floor (the same FLOPs at the probe's peak) it
-//! says how far gemm's own rates keep a step above the floor, whatever the rest of the step
-//! does; `top` lists the calls that take the most of it.
+//! (`kernels::record_gemms`), then each distinct call replayed alone on hot buffers of its
+//! own (a one-thread call as one copy a pool thread, side by side, as the pool runs such
+//! calls in a step), five times, each time just after a short reading of the FMA probe: its
+//! best rate as a fraction of the best of those readings (`of_the_peak`), so that the VM's
+//! drift cancels. `gemm_alone.over_floor` is the step's FLOPs over their calls'
+//! efficiencies, over the FLOPs: how many times the floor the step's GEMMs alone take at
+//! their best, a lower bound for any step that makes these calls, whatever the rest of it
+//! does (`ms`: that at the best peak read; `top`: the calls that take most of it).
 //!
 //! `--pairs-per-trace K`: the eval forward as the evaluation runs it, its B pairs drawn from
 //! ⌈B / K⌉ distinct traces (a test set pairs each trace with many descriptions, and the
@@ -299,9 +300,9 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `--gemm-bound`: one step with its GEMM calls recorded, each distinct call replayed alone,
-/// and the FMA probe read after them (see the top of this file). `flops` and `median_ms` are
-/// the timed steps'.
+/// `--gemm-bound`: one step with its GEMM calls recorded, then each distinct call replayed
+/// alone, its rate taken as a fraction of the FMA probe's read just before it (see the top
+/// of this file). `flops` and `median_ms` are the timed steps'.
 fn gemm_bound(
     mut step: impl FnMut() -> candle_core::Result<()>,
     flops: f64,
@@ -314,45 +315,64 @@ fn gemm_bound(
     record_gemms(false);
     stepped?;
     let calls = recorded_gemms();
-    // (description, calls, seconds in the step's count, GFLOP/s alone)
-    let mut rows: Vec<(String, usize, f64, f64)> = on_pool(|| {
-        calls
-            .iter()
-            .map(|(call, n)| {
-                // About 0.1 s of replays a call (at 100 GFLOP/s), at least 3 of them.
-                let reps = ((1e10 / call.flop()) as usize).clamp(3, 5000);
-                let best = call.replay_seconds(reps);
-                let share = if call.single_threaded() {
-                    best / threads as f64
-                } else {
-                    best
-                };
-                (
-                    call.describe(),
-                    *n,
-                    share * *n as f64,
-                    call.flop() / best / 1e9,
-                )
-            })
-            .collect()
-    });
-    let alone: f64 = rows.iter().map(|r| r.2).sum();
+    // The widest FMA set at its best accumulator count, read once in full; then a short
+    // reading of it before every replay, so that each call's rate is taken against the
+    // cores' rate of that moment (this VM's speed drifts by half within a minute).
     let isas = peak::probe(threads, 3e10, 7);
-    let fma = isas[0].by_threads.last().map_or(0.0, |&(_, g)| g);
-    let floor = flops / fma / 1e9;
+    let (isa, chains) = (peak::fma_isas()[0], isas[0].chains);
+    let mut best_peak = isas[0].by_threads.last().map_or(0.0, |&(_, g)| g);
+    let total: f64 = calls.iter().map(|(c, n)| c.flop() * *n as f64).sum();
+    // (description, calls, FLOPs over the efficiency, efficiency, GFLOP/s)
+    let mut rows: Vec<(String, usize, f64, f64, f64)> = Vec::new();
+    let mut covered = 0.0;
+    let mut weighted = 0.0;
+    on_pool(|| {
+        for (call, n) in &calls {
+            let f = call.flop() * *n as f64;
+            // The calls past 99.5 % of the FLOPs count as if at the peak: the bound only
+            // gets lower for it.
+            if covered >= 0.995 * total {
+                weighted += f;
+                continue;
+            }
+            covered += f;
+            // A one-thread call runs as the pool runs such calls in a step: one copy a thread.
+            let copies = if call.single_threaded() { threads } else { 1 };
+            let mut replay = call.replay(copies);
+            // About 20 ms a run at 200 GFLOP/s.
+            let reps = ((4e9 / (call.flop() * copies as f64)) as usize).clamp(1, 20_000);
+            replay.run(1);
+            // The best of five runs over the best of the five probe readings between them:
+            // each best is of the VM's good moments in the same second or so, and a probe
+            // read low for a moment (a vCPU held elsewhere) does not count against the call.
+            let (mut p, mut rate) = (0f64, 0f64);
+            for _ in 0..5 {
+                p = p.max(peak::fma_rate(isa, chains, threads, 6e9, 1));
+                rate = rate.max(call.flop() * (copies * reps) as f64 / replay.run(reps) / 1e9);
+            }
+            best_peak = best_peak.max(p);
+            let eff = rate / p;
+            weighted += f / eff;
+            rows.push((call.describe(), *n, f / eff, eff, rate));
+        }
+    });
+    let over_floor = weighted / total;
+    let floor = flops / best_peak / 1e9;
     rows.sort_by(|x, y| y.2.total_cmp(&x.2));
     let top: Vec<serde_json::Value> = rows
         .iter()
         .take(12)
-        .map(|(what, n, s, g)| {
-            serde_json::json!({"call": what, "calls": n, "ms": s * 1e3,
-                "share_of_alone": s / alone, "gflops_alone": g})
+        .map(|(what, n, w, e, g)| {
+            serde_json::json!({"call": what, "calls": n, "share_of_alone": w / weighted,
+                "of_the_peak": e, "gflops": g})
         })
         .collect();
     Ok(serde_json::json!({
-        "ms": alone * 1e3, "floor_ms": floor * 1e3, "peak_gflops": fma, "peak_isa": isas[0].isa,
-        "over_floor": alone / floor, "step_over_alone": median_ms * 1e-3 / alone,
-        "calls": calls.iter().map(|c| c.1).sum::<usize>(), "distinct": calls.len(), "top": top,
+        "over_floor": over_floor, "floor_ms": floor * 1e3, "ms": over_floor * floor * 1e3,
+        "peak_gflops": best_peak, "peak_isa": isa.name(),
+        "step_over_alone": median_ms * 1e-3 / (over_floor * floor),
+        "calls": calls.iter().map(|c| c.1).sum::<usize>(), "distinct": calls.len(),
+        "replayed": rows.len(), "top": top,
     }))
 }
 

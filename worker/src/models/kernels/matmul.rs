@@ -126,40 +126,69 @@ impl GemmCall {
         )
     }
 
-    /// The least seconds of `reps` runs of this call alone, on buffers of its own (operands
-    /// of 0.5 and 0.25, hot in the caches after the first run), through the same split into
-    /// row blocks as in the step. Adds to [`gemm_flops`] like any call.
-    pub fn replay_seconds(&self, reps: usize) -> f64 {
-        let a = vec![0.5f32; self.a.end()];
-        let b = vec![0.25f32; self.b.end()];
-        let mut c = vec![0f32; self.c.end()];
-        let par = match self.threads {
+    /// Buffers to replay this call on: `copies` sets of its own (operands of 0.5 and 0.25),
+    /// for as many copies of it side by side.
+    pub fn replay(&self, copies: usize) -> Replay {
+        Replay {
+            call: *self,
+            bufs: (0..copies.max(1))
+                .map(|_| {
+                    (
+                        vec![0.5f32; self.a.end()],
+                        vec![0.25f32; self.b.end()],
+                        vec![0f32; self.c.end()],
+                    )
+                })
+                .collect(),
+        }
+    }
+}
+
+/// A [`GemmCall`] with buffers to run it on (see [`GemmCall::replay`]).
+pub struct Replay {
+    call: GemmCall,
+    bufs: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)>,
+}
+
+impl Replay {
+    /// Runs the call `reps` times on each set of buffers, the sets side by side on the pool
+    /// (the copies of a one-thread call as the pool runs such calls in a step; a call given
+    /// the pool's threads through the same split into row blocks as in the step), and gives
+    /// the seconds it all took. Adds to [`gemm_flops`] like any call.
+    pub fn run(&mut self, reps: usize) -> f64 {
+        let call = self.call;
+        let par = match call.threads {
             0 => gemm::Parallelism::None,
             t => gemm::Parallelism::Rayon(t),
         };
-        (0..reps.max(1))
-            .map(|_| {
-                let t = std::time::Instant::now();
+        let t = std::time::Instant::now();
+        self.bufs.par_iter_mut().for_each(|(a, b, c)| {
+            for _ in 0..reps {
                 // SAFETY: `c` is a buffer of its own, spanning the view (`end()`), aliasing
-                // neither `a` nor `b`, initialised (so an adding call reads zeros or its own
+                // neither `a` nor `b`, initialised (an adding call reads zeros or its own
                 // sums).
                 unsafe {
                     gemm_at(
                         c.as_mut_ptr(),
                         c.len(),
-                        self.c,
-                        self.accumulate,
-                        &a,
-                        self.a,
-                        &b,
-                        self.b,
+                        call.c,
+                        call.accumulate,
+                        a,
+                        call.a,
+                        b,
+                        call.b,
                         1.0,
                         par,
                     )
                 };
-                t.elapsed().as_secs_f64()
-            })
-            .fold(f64::INFINITY, f64::min)
+            }
+        });
+        t.elapsed().as_secs_f64()
+    }
+
+    /// The copies side by side.
+    pub fn copies(&self) -> usize {
+        self.bufs.len()
     }
 }
 
@@ -774,8 +803,9 @@ mod tests {
         assert_eq!((call.a.off, call.c.off), (5, 0));
         assert!(call.single_threaded() && !call.accumulate);
         assert_eq!(call.flop(), (2 * m * n * k) as f64);
-        let s = call.replay_seconds(3);
-        assert!(s.is_finite() && s > 0.0, "{s}");
+        let mut replay = call.replay(2);
+        let s = replay.run(3);
+        assert!(s.is_finite() && s > 0.0 && replay.copies() == 2, "{s}");
         let sum = 0.5 * 0.25 * k as f32;
         assert!(c[..m * n].iter().chain(&c[2 * m * n..]).all(|&x| x == sum));
         // Off again: nothing more is recorded.

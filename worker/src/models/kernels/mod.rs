@@ -42,7 +42,7 @@ pub use dropout::{dropout, keep, Mask};
 use matmul::*;
 pub use matmul::{
     gemm_flops, record_gemms, recorded_gemms, set_dense_weights, set_row_blocks, set_thread_blocks,
-    GemmCall,
+    GemmCall, Replay,
 };
 use simd::*;
 pub use simd::{exp, isa};
