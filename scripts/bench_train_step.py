@@ -270,7 +270,7 @@ def main():
         print()
         print("The cell's GEMM calls replayed alone (train_step --gemm-bound: one step's calls recorded, each "
               "replayed on hot buffers of its own, a one-thread call as one copy a thread side by side, its best "
-              "rate of five as a fraction of the FMA probe read just before it): the step's GEMMs alone in "
+              "rate of five runs over the best of the five FMA-probe readings between them): the step's GEMMs alone in "
               "floors, a lower bound for any step that makes these calls")
         print()
         print(machine_line(fma[0]))

@@ -259,7 +259,6 @@ fn main() -> anyhow::Result<()> {
     let (cpu, machine) = (cpu_seconds() - c0, machine_cpu_seconds() - m0);
     let median = median_of(&mut times);
     let timed = times.len() as f64;
-    // Each step's GEMM rate (its FLOPs are the same every step) over the yardstick's beside it.
     let gemm_alone = if bound {
         Some(gemm_bound(
             || on_pool(|| step(&mut [0f64; 3])),
@@ -269,6 +268,7 @@ fn main() -> anyhow::Result<()> {
     } else {
         None
     };
+    // Each step's GEMM rate (its FLOPs are the same every step) over the yardstick's beside it.
     let share = (!beside.is_empty()).then(|| {
         let mut shares: Vec<f64> = beside.iter().map(|&(ms, y)| flops / ms / 1e6 / y).collect();
         let mut yards: Vec<f64> = beside.iter().map(|&(_, y)| y).collect();
@@ -301,8 +301,9 @@ fn main() -> anyhow::Result<()> {
 }
 
 /// `--gemm-bound`: one step with its GEMM calls recorded, then each distinct call replayed
-/// alone, its rate taken as a fraction of the FMA probe's read just before it (see the top
-/// of this file). `flops` and `median_ms` are the timed steps'.
+/// alone, its best rate of five runs taken as a fraction of the best of the five FMA-probe
+/// readings between them (see the top of this file). `flops` and `median_ms` are the timed
+/// steps'.
 fn gemm_bound(
     mut step: impl FnMut() -> candle_core::Result<()>,
     flops: f64,

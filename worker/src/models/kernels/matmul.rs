@@ -765,7 +765,8 @@ mod tests {
 
     /// The record of a step's GEMM calls: the same call at another offset (the attention's
     /// one per sequence and head) is one entry made twice, a call's views keep their offsets'
-    /// alignment, and a replay runs the call and times it. Other tests' GEMMs may run while
+    /// alignment, nothing is recorded once it is off, and a replay runs the call and times
+    /// it. Other tests' GEMMs may run while
     /// this one records, so it looks for its own calls among whatever else was recorded.
     #[test]
     fn a_recorded_call_is_grouped_by_shape_and_replays() {
@@ -790,7 +791,23 @@ mod tests {
             );
         }
         record_gemms(false);
+        // Off: a call of another shape made now is not recorded.
+        gemm(
+            &mut c,
+            View::dense(0, m - 1, n, n),
+            false,
+            &a,
+            View::dense(5, m - 1, k, k),
+            &b,
+            bv,
+            1.0,
+            gemm::Parallelism::None,
+        );
         let calls = recorded_gemms();
+        assert!(
+            !calls.iter().any(|(call, _)| call.shape() == (m - 1, n, k)),
+            "{calls:?}"
+        );
         let mine: Vec<&(GemmCall, usize)> = calls
             .iter()
             .filter(|(call, _)| call.shape() == (m, n, k) && call.a.rs == k)
@@ -808,18 +825,5 @@ mod tests {
         assert!(s.is_finite() && s > 0.0 && replay.copies() == 2, "{s}");
         let sum = 0.5 * 0.25 * k as f32;
         assert!(c[..m * n].iter().chain(&c[2 * m * n..]).all(|&x| x == sum));
-        // Off again: nothing more is recorded.
-        gemm(
-            &mut c,
-            View::dense(0, m, n, n),
-            false,
-            &a,
-            View::dense(5, m, k, k),
-            &b,
-            bv,
-            1.0,
-            gemm::Parallelism::None,
-        );
-        assert!(recorded_gemms().is_empty());
     }
 }
